@@ -1,0 +1,165 @@
+//! The validated form of a task spec, with every default filled in and the relationship list
+//! expanded. Only [`crate::parse_spec`] builds one, so holding a [`TaskSpec`] means every rule
+//! of `task-specs/README.md` holds.
+
+use firmware_like_runtime::tables::{EntityKind, GateMode};
+
+/// Defaults of the optional fields (documented in `task-specs/README.md`).
+pub mod defaults {
+    /// `task.rate_hz`: the paper's 10 Hz.
+    pub const RATE_HZ: f64 = 10.0;
+    /// `budget.points_per_entity`: 128, so a pair cloud has 256 points.
+    pub const POINTS_PER_ENTITY: usize = 128;
+    /// `budget.min_points_per_entity`.
+    pub const MIN_POINTS_PER_ENTITY: usize = 16;
+    /// `budget.observation_points`: the benchmark's 2048 sampled points per frame.
+    pub const OBSERVATION_POINTS: usize = 2048;
+    /// `budget.knn_k`: DGCNN's k.
+    pub const KNN_K: usize = 16;
+    /// `budget.encoder_widths`.
+    pub const ENCODER_WIDTHS: [usize; 3] = [64, 64, 128];
+    /// `budget.shared_width`.
+    pub const SHARED_WIDTH: usize = 256;
+    /// `budget.latent_dim`.
+    pub const LATENT_DIM: usize = 64;
+    /// `budget.rnd_widths`.
+    pub const RND_WIDTHS: [usize; 2] = [128, 128];
+    /// `budget.rnd_output_dim`.
+    pub const RND_OUTPUT_DIM: usize = 64;
+    /// `budget.film_width`.
+    pub const FILM_WIDTH: usize = 32;
+    /// `budget.aux_widths`.
+    pub const AUX_WIDTHS: [usize; 1] = [64];
+    /// `budget.deadline_ms`.
+    pub const DEADLINE_MS: f64 = 10.0;
+    /// `detection.theta_imp`: the paper's importance gate.
+    pub const THETA_IMP: f64 = 0.5;
+    /// `detection.alpha`: reachable with 12 demonstrations by cross-fitting (needs alpha >= 1/13).
+    pub const ALPHA: f64 = 0.1;
+    /// `detection.gate_mode`.
+    pub const GATE_MODE: &str = "gate";
+    /// `training.progress_tolerance`: progress bins of width 0.1.
+    pub const PROGRESS_TOLERANCE: f64 = 0.1;
+}
+
+/// One entity of a task.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EntitySpec {
+    /// Identifier, unique in the task.
+    pub name: String,
+    /// Segmentation text prompt.
+    pub prompt: String,
+    /// What the entity is.
+    pub kind: EntityKind,
+}
+
+/// One relationship, as indices into the entity list.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RelationshipSpec {
+    /// `"<a>-<b>"`.
+    pub name: String,
+    /// First entity (one-hot channel 0).
+    pub a: usize,
+    /// Second entity (one-hot channel 1).
+    pub b: usize,
+}
+
+/// The fixed budget of a task.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BudgetSpec {
+    /// Points sampled per entity for a pair cloud.
+    pub points_per_entity: usize,
+    /// Minimum points for an entity to count as observed.
+    pub min_points_per_entity: usize,
+    /// Most points in one observation.
+    pub observation_points: usize,
+    /// Neighbours in the kNN graph.
+    pub knn_k: usize,
+    /// EdgeConv output widths.
+    pub encoder_widths: Vec<usize>,
+    /// Shared 1x1 layer width.
+    pub shared_width: usize,
+    /// Latent size.
+    pub latent_dim: usize,
+    /// RND hidden widths.
+    pub rnd_widths: Vec<usize>,
+    /// RND output size.
+    pub rnd_output_dim: usize,
+    /// FiLM hidden width.
+    pub film_width: usize,
+    /// Auxiliary estimator hidden widths.
+    pub aux_widths: Vec<usize>,
+    /// Per-tick deadline in milliseconds.
+    pub deadline_ms: f64,
+}
+
+impl BudgetSpec {
+    /// Points in one pair cloud.
+    pub fn points_per_pair(&self) -> usize {
+        2 * self.points_per_entity
+    }
+
+    /// The deadline in whole nanoseconds.
+    pub fn deadline_ns(&self) -> u64 {
+        ms_to_ns(self.deadline_ms)
+    }
+}
+
+/// Detection settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DetectionSpec {
+    /// Importance gate.
+    pub theta_imp: f64,
+    /// Conformal miscoverage.
+    pub alpha: f64,
+    /// How importance enters the alarm.
+    pub gate_mode: GateMode,
+}
+
+/// Training settings the model depends on.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainingSpec {
+    /// Progress-bin width for "same progress" in the triplet loss.
+    pub progress_tolerance: f64,
+}
+
+/// A validated task spec.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskSpec {
+    /// The file it came from, as shown in messages.
+    pub file: String,
+    /// Task identifier.
+    pub name: String,
+    /// Line of `task.name` in the file (for messages about the task as a whole).
+    pub name_line: usize,
+    /// Human description.
+    pub description: String,
+    /// Control rate in Hz.
+    pub rate_hz: f64,
+    /// Entities in declaration order.
+    pub entities: Vec<EntitySpec>,
+    /// Relationships in spec order (all unique pairs unless the spec lists them).
+    pub relationships: Vec<RelationshipSpec>,
+    /// The budget.
+    pub budget: BudgetSpec,
+    /// Detection settings.
+    pub detection: DetectionSpec,
+    /// Training settings.
+    pub training: TrainingSpec,
+}
+
+impl TaskSpec {
+    /// Control period in whole nanoseconds.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.rate_hz).round() as u64
+    }
+
+    /// Stable hash of the normalised spec (see [`crate::hash`]).
+    pub fn spec_hash(&self) -> u64 {
+        crate::hash::spec_hash(self)
+    }
+}
+
+pub(crate) fn ms_to_ns(ms: f64) -> u64 {
+    (ms * 1e6).round() as u64
+}
