@@ -260,6 +260,10 @@ const fn open_unit(value: f32) -> bool {
     value > 0.0 && value < 1.0
 }
 
+const fn progress_tolerance_ok(value: f32) -> bool {
+    value > 0.0 && value <= 0.5
+}
+
 impl TaskTable {
     /// Checks every invariant the runtime relies on. `const`, so generated tables are checked
     /// by the compiler.
@@ -326,7 +330,7 @@ impl TaskTable {
         let training = &self.training;
         if !open_unit(self.detection.theta_imp)
             || !open_unit(self.detection.alpha)
-            || !(training.progress_tolerance > 0.0 && training.progress_tolerance <= 0.5)
+            || !progress_tolerance_ok(training.progress_tolerance)
         {
             return Err(TableDefect::DetectionSetting);
         }

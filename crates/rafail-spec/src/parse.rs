@@ -370,7 +370,7 @@ impl Checker<'_> {
             if let Some(first) = first_line.get(&key) {
                 self.error(
                     &rel.a.span(),
-                    format!("{field}"),
+                    field.clone(),
                     format!(
                         "pairs `{}` and `{}` again (first listed on line {first}); relationships are unordered pairs",
                         entities[a].name, entities[b].name
@@ -638,14 +638,19 @@ impl Checker<'_> {
         } else if let Some((rate_hz, rate_span)) = rate {
             let period_ms = 1000.0 / rate_hz;
             if deadline_ms > period_ms {
+                let written = if deadline_span.is_some() {
+                    ""
+                } else {
+                    " (the default)"
+                };
                 let span = deadline_span.unwrap_or(rate_span);
                 self.error(
                     &span,
                     "budget.deadline_ms",
                     format!(
-                        "is {deadline_ms} ms, longer than the {period_ms} ms control period at rate_hz = {rate_hz}"
+                        "is {deadline_ms} ms{written}, longer than the {period_ms} ms control period at rate_hz = {rate_hz}"
                     ),
-                    format!("lower deadline_ms to at most {period_ms} or lower task.rate_hz"),
+                    format!("set budget.deadline_ms to at most {period_ms} or lower task.rate_hz"),
                 );
             }
         }
