@@ -87,3 +87,28 @@ fn shipped_specs_are_valid() {
     let names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(names, ["pickplace", "pouring", "uprighting"]);
 }
+
+#[test]
+fn the_schema_readme_example_is_valid() {
+    let readme = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../task-specs/README.md"),
+    )
+    .unwrap();
+    let example = readme
+        .split("```toml\n")
+        .nth(1)
+        .and_then(|rest| rest.split("```").next())
+        .expect("task-specs/README.md has a ```toml example");
+    let spec = rafail_spec::parse_spec("README example", example).unwrap_or_else(|errors| {
+        panic!(
+            "{}",
+            errors
+                .iter()
+                .map(ToString::to_string)
+                .collect::<Vec<_>>()
+                .join("\n")
+        )
+    });
+    assert_eq!(spec.relationships.len(), 1);
+    assert_eq!(spec.budget.knn_k, rafail_spec::defaults::KNN_K);
+}
