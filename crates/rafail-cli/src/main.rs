@@ -1,14 +1,15 @@
 //! `rafail`: the command-line front end of RAFAIL.
 //!
-//! Subcommands so far: `tasks` (the tasks compiled into this build) and `spec check` (validate
-//! spec files with the same rules and messages as the build). Later work adds simulation,
-//! training, export, replay and the deployment node.
+//! Subcommands: `tasks` (the tasks compiled into this build), `spec check` (validate spec files
+//! with the same rules and messages as the build), `sim` (generate the simulated benchmark) and
+//! `data inspect` (summarise and draw an episode store).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod sim;
 mod tasks;
 
 /// Relationship-aware failure detection for robot manipulation.
@@ -32,6 +33,62 @@ enum Command {
         #[command(subcommand)]
         command: SpecCommand,
     },
+    /// Generate the simulated benchmark: demonstrations and rollouts as zarr episode stores.
+    ///
+    /// With one task, writes DIR/demos.zarr and DIR/rollouts.zarr; with several (the default is
+    /// every compiled task), DIR/<task>/demos.zarr and DIR/<task>/rollouts.zarr.
+    Sim {
+        /// Task(s) to simulate: names, comma-separated or repeated, or `all`.
+        #[arg(long = "task", default_value = "all")]
+        tasks: Vec<String>,
+        /// Successful demonstrations per task.
+        #[arg(long, default_value_t = 12)]
+        demos: usize,
+        /// Rollouts with induced variations per task.
+        #[arg(long, default_value_t = 60)]
+        rollouts: usize,
+        /// Seed of the whole run; same seed, same bytes.
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// Output directory.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Scenario file (TOML) with variation parameters; missing fields take the defaults.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Print the scenario (the default one, or --scenario's) as TOML and exit.
+        #[arg(long)]
+        print_scenario: bool,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Work with episode stores.
+    Data {
+        #[command(subcommand)]
+        command: DataCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum DataCommand {
+    /// Print episodes, lengths, success rate, failure steps and points per entity of a store.
+    Inspect {
+        /// The store (a zarr v2 or v3 directory).
+        store: PathBuf,
+        /// Validate against this compiled task's spec (entity names mapped by name).
+        #[arg(long)]
+        task: Option<String>,
+        /// Draw one frame's point cloud coloured by entity (and its RGB image) to this PNG.
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// Episode of the frame to draw.
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Step of the frame to draw.
+        #[arg(long, default_value_t = 0)]
+        step: usize,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -51,5 +108,34 @@ fn main() -> ExitCode {
         Command::Spec {
             command: SpecCommand::Check { files },
         } => tasks::check_specs(&files),
+        Command::Sim {
+            tasks,
+            demos,
+            rollouts,
+            seed,
+            out,
+            scenario,
+            print_scenario,
+            threads,
+        } => sim::run(sim::SimArgs {
+            tasks,
+            demos,
+            rollouts,
+            seed,
+            out,
+            scenario,
+            print_scenario,
+            threads,
+        }),
+        Command::Data {
+            command:
+                DataCommand::Inspect {
+                    store,
+                    task,
+                    png,
+                    episode,
+                    step,
+                },
+        } => sim::inspect(&store, task.as_deref(), png.as_deref(), episode, step),
     }
 }

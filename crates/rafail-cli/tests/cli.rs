@@ -130,3 +130,119 @@ fn spec_check_reports_a_task_defined_twice_and_a_missing_file() {
         "{stderr}"
     );
 }
+
+/// A quarter-resolution camera keeps the simulation tests fast.
+const SMALL_SCENARIO: &str = "[camera]\nwidth = 80\nheight = 72\nfx = 63.0\nfy = 63.0\ncx = 40.0\ncy = 36.0\nrgb_width = 24\nrgb_height = 24\n";
+
+fn tree_bytes(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                out.push((
+                    path.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&path).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn sim_is_deterministic_and_its_stores_can_be_inspected() {
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-sim");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let scenario = tmp.join("small.toml");
+    std::fs::write(&scenario, SMALL_SCENARIO).unwrap();
+    let run = |out: &str| {
+        let output = rafail(
+            &[
+                "sim",
+                "--task",
+                "pickplace",
+                "--demos",
+                "1",
+                "--rollouts",
+                "2",
+                "--seed",
+                "3",
+                "--scenario",
+                scenario.to_str().unwrap(),
+                "--out",
+                out,
+            ],
+            &tmp,
+        );
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        String::from_utf8(output.stdout).unwrap()
+    };
+    let stdout = run("a");
+    assert!(stdout.contains("a/demos.zarr: 1 episodes"), "{stdout}");
+    assert!(stdout.contains("a/rollouts.zarr: 2 episodes"), "{stdout}");
+    run("b");
+    let (a, b) = (tree_bytes(&tmp.join("a")), tree_bytes(&tmp.join("b")));
+    assert!(!a.is_empty());
+    assert!(a == b, "same seed, same bytes");
+
+    let png = tmp.join("frame.png");
+    let output = rafail(
+        &[
+            "data",
+            "inspect",
+            "a/demos.zarr",
+            "--task",
+            "pickplace",
+            "--png",
+            png.to_str().unwrap(),
+            "--step",
+            "5",
+        ],
+        &tmp,
+    );
+    let stdout = String::from_utf8(output.stdout).unwrap();
+    assert!(
+        output.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(
+        stdout.contains("cylinder") && stdout.contains("episodes"),
+        "{stdout}"
+    );
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+}
+
+#[test]
+fn sim_prints_the_default_scenario_and_rejects_a_bad_one() {
+    let output = rafail(&["sim", "--print-scenario"], &workspace());
+    assert!(output.status.success());
+    let stdout = String::from_utf8(output.stdout).unwrap();
+    assert!(
+        stdout.contains("[camera]")
+            && stdout.contains("width = 320")
+            && stdout.contains("[rollouts]"),
+        "{stdout}"
+    );
+
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-bad-scenario");
+    std::fs::create_dir_all(&tmp).unwrap();
+    std::fs::write(tmp.join("bad.toml"), "[camera]\nwidht = 3\n").unwrap();
+    let output = rafail(&["sim", "--scenario", "bad.toml", "--out", "x"], &tmp);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8(output.stderr).unwrap();
+    assert!(
+        stderr.contains("bad.toml") && stderr.contains("widht"),
+        "{stderr}"
+    );
+}

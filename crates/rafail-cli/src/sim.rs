@@ -1,0 +1,197 @@
+//! `rafail sim` (generate the simulated benchmark) and `rafail data inspect` (look at a store).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rafail::TaskTable;
+use rafail_sim::generate::{Counts, StoreStats, generate};
+use rafail_sim::scenario::Scenario;
+
+/// Options of `rafail sim`.
+pub struct SimArgs {
+    pub tasks: Vec<String>,
+    pub demos: usize,
+    pub rollouts: usize,
+    pub seed: u64,
+    pub out: Option<PathBuf>,
+    pub scenario: Option<PathBuf>,
+    pub print_scenario: bool,
+    pub threads: Option<usize>,
+}
+
+fn load_scenario(path: Option<&Path>) -> Result<Scenario, String> {
+    match path {
+        None => Ok(Scenario::default()),
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+            Scenario::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
+        }
+    }
+}
+
+fn resolve_tasks(names: &[String]) -> Result<Vec<&'static TaskTable>, String> {
+    let compiled: Vec<&str> = rafail::TASKS.iter().map(|t| t.name).collect();
+    let names: Vec<&str> = names
+        .iter()
+        .flat_map(|n| n.split(','))
+        .map(str::trim)
+        .filter(|n| !n.is_empty())
+        .collect();
+    if names.is_empty() || names == ["all"] {
+        return Ok(rafail::TASKS.to_vec());
+    }
+    names
+        .iter()
+        .map(|name| {
+            rafail::task(name).ok_or_else(|| {
+                format!(
+                    "task `{name}` is not compiled into this build (compiled: {})",
+                    compiled.join(", ")
+                )
+            })
+        })
+        .collect()
+}
+
+fn describe(stats: &StoreStats) -> String {
+    let modes: Vec<String> = stats
+        .modes
+        .iter()
+        .map(|(mode, n, failed)| format!("{mode} {failed}/{n} failed"))
+        .collect();
+    let retries = if stats.demo_retries > 0 {
+        format!(
+            ", {} failed demonstration attempts redrawn",
+            stats.demo_retries
+        )
+    } else {
+        String::new()
+    };
+    format!(
+        "{} episodes, {} frames, {} successful ({:.0}%){retries}{}",
+        stats.episodes,
+        stats.frames,
+        stats.successes,
+        100.0 * stats.successes as f64 / stats.episodes.max(1) as f64,
+        if stats.modes.len() > 1 || stats.modes.first().is_some_and(|m| m.0 != "demo") {
+            format!("; {}", modes.join(", "))
+        } else {
+            String::new()
+        }
+    )
+}
+
+/// Runs `rafail sim`.
+pub fn run(args: SimArgs) -> ExitCode {
+    let scenario = match load_scenario(args.scenario.as_deref()) {
+        Ok(scenario) => scenario,
+        Err(e) => return fail(&e),
+    };
+    if args.print_scenario {
+        print!("{}", scenario.to_toml());
+        return ExitCode::SUCCESS;
+    }
+    let Some(out) = args.out else {
+        return fail("--out DIR is required (or --print-scenario)");
+    };
+    let tasks = match resolve_tasks(&args.tasks) {
+        Ok(tasks) => tasks,
+        Err(e) => return fail(&e),
+    };
+    if let Some(threads) = args.threads
+        && let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build_global()
+    {
+        return fail(&format!("cannot set up {threads} threads: {e}"));
+    }
+    let counts = Counts {
+        demos: args.demos,
+        rollouts: args.rollouts,
+    };
+    let bar = ProgressBar::new((tasks.len() * (counts.demos + counts.rollouts)) as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg:12} [{bar:30}] {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let single = tasks.len() == 1;
+    for table in tasks {
+        bar.set_message(table.name);
+        // One task: DIR/demos.zarr; several: DIR/<task>/demos.zarr.
+        let dir = if single {
+            out.clone()
+        } else {
+            out.join(table.name)
+        };
+        match generate(table, &scenario, counts, args.seed, &dir, &|| bar.inc(1)) {
+            Ok((demos, rollouts)) => {
+                for (store, stats) in [("demos", &demos), ("rollouts", &rollouts)] {
+                    let line = format!(
+                        "{}: {}/{store}.zarr: {}",
+                        table.name,
+                        dir.display(),
+                        describe(stats)
+                    );
+                    // A hidden bar (output not a terminal) drops println: print directly then.
+                    if bar.is_hidden() {
+                        println!("{line}");
+                    } else {
+                        bar.println(line);
+                    }
+                }
+            }
+            Err(e) => {
+                bar.abandon();
+                return fail(&e);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    println!(
+        "generated in {:.1} s with {} threads",
+        started.elapsed().as_secs_f64(),
+        rayon::current_num_threads()
+    );
+    ExitCode::SUCCESS
+}
+
+/// Runs `rafail data inspect`.
+pub fn inspect(
+    store: &Path,
+    task: Option<&str>,
+    png: Option<&Path>,
+    episode: usize,
+    step: usize,
+) -> ExitCode {
+    let opened = match task {
+        Some(name) => match rafail::task(name) {
+            Some(table) => rafail_data::EpisodeStore::open_for_task(store, table),
+            None => return fail(&format!("task `{name}` is not compiled into this build")),
+        },
+        None => rafail_data::EpisodeStore::open(store),
+    };
+    let store_data = match opened {
+        Ok(store) => store,
+        Err(e) => return fail(&e.to_string()),
+    };
+    print!("{}", store_data.summary());
+    if let Some(png) = png {
+        if let Err(e) = rafail_data::render_frame_png(&store_data, episode, step, png) {
+            return fail(&e.to_string());
+        }
+        println!("wrote {} (episode {episode}, step {step})", png.display());
+    }
+    ExitCode::SUCCESS
+}
+
+fn fail(message: &str) -> ExitCode {
+    eprintln!("error: {message}");
+    ExitCode::FAILURE
+}

@@ -1,0 +1,117 @@
+//! What a store holds, in memory: its [`StoreLayout`] (the shapes shared by every episode) and
+//! one [`Episode`], plus the array and attribute names of the format ([`names`]).
+
+use std::fmt;
+
+/// Array paths and root attribute names of the format (METHOD.md section 5).
+pub mod names {
+    /// `f32 [T, N, C>=3]`: xyz in metres, extra channels ignored.
+    pub const POINT_CLOUD: &str = "data/point_cloud";
+    /// `u8 [T, N]`: entity index, 255 = background.
+    pub const POINT_ENTITY: &str = "data/point_entity";
+    /// `f32 [T, 8]`: end-effector xyz, quaternion xyzw, gripper.
+    pub const STATE: &str = "data/state";
+    /// `u8 [T, H, W, 3]`: RGB.
+    pub const IMG: &str = "data/img";
+    /// `f32 [T, H, W]`: depth in metres, 0 = no return.
+    pub const DEPTH: &str = "data/depth";
+    /// `f32 [T]`: ground-truth task progress.
+    pub const PROGRESS: &str = "data/progress";
+    /// `f32 [T, R]`: ground-truth relationship importance.
+    pub const IMPORTANCE: &str = "data/importance";
+    /// `i64 [E]`: cumulative episode ends.
+    pub const EPISODE_ENDS: &str = "meta/episode_ends";
+    /// `u8 [E]`: 1 = success.
+    pub const EPISODE_SUCCESS: &str = "meta/episode_success";
+    /// `i64 [E]`: step of the failure within its episode, -1 none.
+    pub const FAILURE_STEP: &str = "meta/failure_step";
+    /// `i64 [E]`: relationship index (spec order) of the failure, -1 none.
+    pub const FAILURE_RELATIONSHIP: &str = "meta/failure_relationship";
+    /// Root attribute: the task spec name.
+    pub const ATTR_TASK: &str = "task";
+    /// Root attribute: the entity names, index = value in `data/point_entity`.
+    pub const ATTR_ENTITIES: &str = "entities";
+    /// Root attribute: frames per second.
+    pub const ATTR_FPS: &str = "fps";
+    /// Optional root attribute written by this crate: R, the number of relationships, so that
+    /// `meta/failure_relationship` can be checked in stores without `data/importance`.
+    pub const ATTR_NUM_RELATIONSHIPS: &str = "num_relationships";
+}
+
+/// The value of `data/point_entity` for points that belong to no entity.
+pub const BACKGROUND: u8 = 255;
+
+/// Number of values in one `data/state` row.
+pub const STATE_DIM: usize = 8;
+
+/// Zarr format version of a store.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum ZarrFormat {
+    /// Zarr v2 (`.zgroup`/`.zarray`, Blosc-compressed like DP3/ManiFlow stores).
+    V2,
+    /// Zarr v3 (`zarr.json`, zstd-compressed); the writer's default.
+    #[default]
+    V3,
+}
+
+impl fmt::Display for ZarrFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            ZarrFormat::V2 => "zarr v2",
+            ZarrFormat::V3 => "zarr v3",
+        })
+    }
+}
+
+/// The shapes and attributes shared by every episode of a store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoreLayout {
+    /// Task spec name (root attribute `task`).
+    pub task: String,
+    /// Entity names; `data/point_entity` values index this list (root attribute `entities`).
+    /// A store opened for a task table reports the table's entities, in spec order.
+    pub entities: Vec<String>,
+    /// R, the number of relationships: the columns of `data/importance` and the bound of
+    /// `meta/failure_relationship`. 0 when reading a store that says nothing about it (no
+    /// `data/importance`, no `num_relationships` attribute) and was not opened for a task.
+    pub relationships: usize,
+    /// Frames per second (root attribute `fps`, 10 for the shipped tasks).
+    pub fps: f32,
+    /// N, the points in every frame.
+    pub points_per_frame: usize,
+    /// (H, W) of `data/img`, when the store has images.
+    pub image_hw: Option<(usize, usize)>,
+    /// (H, W) of `data/depth`, when the store has depth.
+    pub depth_hw: Option<(usize, usize)>,
+    /// Whether `data/progress` and `data/importance` are present.
+    pub ground_truth: bool,
+    /// Zarr format version.
+    pub zarr_format: ZarrFormat,
+}
+
+/// One episode, every per-frame array flattened row-major by step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// Number of frames.
+    pub steps: usize,
+    /// `steps * N` points, xyz in metres.
+    pub point_cloud: Vec<[f32; 3]>,
+    /// `steps * N` entity indices (255 = background).
+    pub point_entity: Vec<u8>,
+    /// One state per step: ee xyz, quaternion xyzw, gripper.
+    pub state: Vec<[f32; 8]>,
+    /// `steps * H * W * 3` RGB bytes, when the layout has images.
+    pub img: Option<Vec<u8>>,
+    /// `steps * H * W` depths in metres, when the layout has depth.
+    pub depth: Option<Vec<f32>>,
+    /// Whether the episode succeeded.
+    pub success: bool,
+    /// Step of the failure within the episode, -1 for none (or unknown).
+    pub failure_step: i64,
+    /// Relationship (spec order) that failed, -1 for none (or unknown).
+    pub failure_relationship: i64,
+    /// `steps` progress values, when the layout has ground truth.
+    pub progress: Option<Vec<f32>>,
+    /// `steps * R` importances, when the layout has ground truth.
+    pub importance: Option<Vec<f32>>,
+}

@@ -1,0 +1,46 @@
+//! Episode stores: the zarr interchange format of RAFAIL episodes (`../shared/METHOD.md`
+//! section 5, DP3/ManiFlow compatible).
+//!
+//! One store per task holds every episode, each array concatenated over episodes along its first
+//! axis (frames), with `meta/episode_ends` marking the cumulative episode ends:
+//!
+//! | array | dtype, shape | content |
+//! |---|---|---|
+//! | `data/point_cloud` | `f32 [T, N, C>=3]` | xyz in metres; extra channels are ignored when reading |
+//! | `data/point_entity` | `u8 [T, N]` | entity index in the store's `entities` order, 255 = background |
+//! | `data/state` | `f32 [T, 8]` | end-effector xyz, quaternion xyzw, gripper (0 open, 1 closed) |
+//! | `data/img` | `u8 [T, H, W, 3]` | optional RGB frames |
+//! | `data/depth` | `f32 [T, H, W]` | optional depth in metres (0 = no return) |
+//! | `data/progress`, `data/importance` | `f32 [T]`, `f32 [T, R]` | optional ground truth |
+//! | `meta/episode_ends` | `i64 [E]` | cumulative ends, strictly increasing, last = T |
+//! | `meta/episode_success` | `u8 [E]` | optional (default 1) |
+//! | `meta/failure_step`, `meta/failure_relationship` | `i64 [E]` | optional (default -1 = none) |
+//!
+//! Root group attributes: `task` (spec name), `entities` (names), `fps`.
+//!
+//! Modules:
+//! - [`layout`]: the in-memory shapes, [`StoreLayout`] and [`Episode`], and the array names;
+//! - [`writer`]: [`StoreWriter`], the streaming, byte-deterministic writer;
+//! - [`reader`]: [`EpisodeStore`], the validating reader (any zarr v2/v3 store in the format,
+//!   including ones written by Python `zarr`, Blosc-compressed v2 like DP3/ManiFlow);
+//! - [`summary`]: [`StoreSummary`], the statistics printed by `rafail data inspect`;
+//! - [`render`]: [`render_frame_png`], a picture of one frame for eyeballing a store;
+//! - [`error`]: [`DataError`], whose messages name the array, the problem and the fix.
+//!
+//! The zarr plumbing (array creation for both format versions, dtype checks) is private in
+//! `zarr`; no `zarrs` type appears in this crate's API, so a zarrs upgrade stays internal.
+
+pub mod error;
+pub mod layout;
+pub mod reader;
+pub mod render;
+pub mod summary;
+pub mod writer;
+mod zarr;
+
+pub use error::DataError;
+pub use layout::{Episode, StoreLayout, ZarrFormat};
+pub use reader::{EpisodeLabels, EpisodeStore, Frame};
+pub use render::{entity_colour, frame_png_size, render_frame_png};
+pub use summary::{EntityPoints, FailureRecord, StoreSummary};
+pub use writer::StoreWriter;

@@ -1,0 +1,1070 @@
+//! [`EpisodeStore`]: opens a store, validates all of it, and reads episodes and frames.
+//!
+//! Any zarr v2 or v3 store in the format is read, whoever wrote it (this crate, Python `zarr`,
+//! DP3/ManiFlow tools with Blosc). [`EpisodeStore::open`] checks the metadata of every array
+//! (presence, dtype, rank, shapes consistent with each other), the root attributes, the episode
+//! ends and labels, and scans the values that would poison training silently: non-finite
+//! points, states or ground truth, and entity indices beyond the store's entities. Image and
+//! depth values are not scanned (any byte is a valid colour; depth is only displayed). The
+//! scan reads the store once, in blocks of frames, and also counts the points of each entity
+//! for [`EpisodeStore::summary`].
+//!
+//! [`EpisodeStore::open_for_task`] binds the store to a compiled task table: the store's
+//! entities are mapped onto the spec's by name, and every entity index handed out afterwards
+//! is in spec order (store entities the spec does not know become background).
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use firmware_like_runtime::tables::TaskTable;
+use serde_json::{Map, Value};
+use zarrs::array::ElementOwned;
+
+use crate::error::DataError;
+use crate::layout::{BACKGROUND, Episode, STATE_DIM, StoreLayout, names};
+use crate::zarr::{self, Dtype, Store, ZArray};
+
+/// Point values decoded per validation block (at least one chunk): bounds the memory of the
+/// scan in [`EpisodeStore::open`].
+const SCAN_BLOCK_VALUES: usize = 1 << 21;
+
+/// The labels of one episode (defaults when the store has no label arrays: success, -1, -1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeLabels {
+    /// `meta/episode_success`.
+    pub success: bool,
+    /// `meta/failure_step`: step within the episode, -1 none.
+    pub failure_step: i64,
+    /// `meta/failure_relationship`: relationship index in spec order, -1 none.
+    pub failure_relationship: i64,
+}
+
+/// One frame of a store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// N points, xyz in metres.
+    pub point_cloud: Vec<[f32; 3]>,
+    /// N entity indices (spec order when opened for a task), 255 = background.
+    pub point_entity: Vec<u8>,
+    /// End-effector xyz, quaternion xyzw, gripper.
+    pub state: [f32; 8],
+    /// H * W * 3 RGB bytes, when the store has images.
+    pub img: Option<Vec<u8>>,
+    /// H * W depths, when the store has depth.
+    pub depth: Option<Vec<f32>>,
+    /// Ground-truth progress, when present.
+    pub progress: Option<f32>,
+    /// R ground-truth importances, when present.
+    pub importance: Option<Vec<f32>>,
+}
+
+#[derive(Debug)]
+struct Arrays {
+    point_cloud: ZArray,
+    point_entity: ZArray,
+    state: ZArray,
+    img: Option<ZArray>,
+    depth: Option<ZArray>,
+    progress: Option<ZArray>,
+    importance: Option<ZArray>,
+}
+
+/// An opened, validated episode store.
+#[derive(Debug)]
+pub struct EpisodeStore {
+    path: PathBuf,
+    layout: StoreLayout,
+    /// The `entities` attribute as stored.
+    stored_entities: Vec<String>,
+    /// Stored `data/point_entity` value -> value handed out (identity until bound to a task).
+    entity_map: [u8; 256],
+    /// C, channels of `data/point_cloud` (only the first 3 are read).
+    channels: u64,
+    /// Cumulative episode ends.
+    ends: Vec<usize>,
+    labels: Vec<EpisodeLabels>,
+    /// Points counted per stored entity value over the whole store.
+    stored_points: Box<[u64; 256]>,
+    /// The `num_relationships` attribute, when present.
+    num_relationships_attr: Option<usize>,
+    arrays: Arrays,
+}
+
+impl EpisodeStore {
+    /// Opens and validates the store at `path` (see the module docs for what is checked).
+    /// Entity indices are those of the store's `entities` attribute.
+    pub fn open(path: &Path) -> Result<Self, DataError> {
+        let store = zarr::open_store(path)?;
+        let (zarr_format, attributes) = zarr::open_root(&store, path)?;
+        let task = attr_task(&attributes)?;
+        let stored_entities = attr_entities(&attributes)?;
+        let fps = attr_fps(&attributes)?;
+        let num_relationships_attr = attr_num_relationships(&attributes)?;
+
+        // Per-frame arrays: dtypes and shapes, all against T and N of data/point_cloud.
+        let point_cloud = require(&store, names::POINT_CLOUD)?;
+        zarr::check_dtype(&point_cloud, names::POINT_CLOUD, &[Dtype::F32])?;
+        let shape = point_cloud.shape().to_vec();
+        if shape.len() != 3 || shape[1] == 0 || shape[2] < 3 {
+            return Err(wrong_shape(
+                names::POINT_CLOUD,
+                &shape,
+                "[T, N>=1, C>=3]".into(),
+            ));
+        }
+        let (frames, n, channels) = (shape[0], shape[1], shape[2]);
+        let tn = format!("[T={frames}, N={n}] (frames and points of data/point_cloud)");
+
+        let point_entity = require(&store, names::POINT_ENTITY)?;
+        zarr::check_dtype(&point_entity, names::POINT_ENTITY, &[Dtype::U8])?;
+        check_shape(&point_entity, names::POINT_ENTITY, &[frames, n], &tn)?;
+
+        let state = require(&store, names::STATE)?;
+        zarr::check_dtype(&state, names::STATE, &[Dtype::F32])?;
+        check_shape(
+            &state,
+            names::STATE,
+            &[frames, STATE_DIM as u64],
+            &format!("[T={frames}, 8] (ee xyz, quaternion xyzw, gripper)"),
+        )?;
+
+        let img = zarr::open_array(&store, names::IMG)?;
+        let image_hw = match &img {
+            Some(img) => {
+                zarr::check_dtype(img, names::IMG, &[Dtype::U8])?;
+                let shape = img.shape();
+                if shape.len() != 4 || shape[0] != frames || shape[3] != 3 {
+                    return Err(wrong_shape(
+                        names::IMG,
+                        shape,
+                        format!("[T={frames}, H, W, 3] (RGB)"),
+                    ));
+                }
+                Some((to_usize(shape[1]), to_usize(shape[2])))
+            }
+            None => None,
+        };
+        let depth = zarr::open_array(&store, names::DEPTH)?;
+        let depth_hw = match &depth {
+            Some(depth) => {
+                zarr::check_dtype(depth, names::DEPTH, &[Dtype::F32])?;
+                let shape = depth.shape();
+                if shape.len() != 3 || shape[0] != frames {
+                    return Err(wrong_shape(
+                        names::DEPTH,
+                        shape,
+                        format!("[T={frames}, H, W]"),
+                    ));
+                }
+                Some((to_usize(shape[1]), to_usize(shape[2])))
+            }
+            None => None,
+        };
+
+        let progress = zarr::open_array(&store, names::PROGRESS)?;
+        let importance = zarr::open_array(&store, names::IMPORTANCE)?;
+        let mut relationships = num_relationships_attr.unwrap_or(0);
+        match (&progress, &importance) {
+            (Some(progress), Some(importance)) => {
+                zarr::check_dtype(progress, names::PROGRESS, &[Dtype::F32])?;
+                check_shape(
+                    progress,
+                    names::PROGRESS,
+                    &[frames],
+                    &format!("[T={frames}]"),
+                )?;
+                zarr::check_dtype(importance, names::IMPORTANCE, &[Dtype::F32])?;
+                let shape = importance.shape();
+                if shape.len() != 2 || shape[0] != frames || shape[1] == 0 {
+                    return Err(wrong_shape(
+                        names::IMPORTANCE,
+                        shape,
+                        format!("[T={frames}, R>=1] (one column per relationship)"),
+                    ));
+                }
+                let columns = to_usize(shape[1]);
+                if let Some(attr) = num_relationships_attr
+                    && attr != columns
+                {
+                    return Err(wrong_shape(
+                        names::IMPORTANCE,
+                        shape,
+                        format!("[T={frames}, R={attr}] (root attribute num_relationships)"),
+                    ));
+                }
+                relationships = columns;
+            }
+            (None, None) => {}
+            (Some(_), None) => {
+                return Err(DataError::MissingArray {
+                    array: names::IMPORTANCE.into(),
+                    help: "ground truth comes as a pair: write data/importance [T, R] beside \
+                           data/progress, or remove data/progress"
+                        .into(),
+                });
+            }
+            (None, Some(_)) => {
+                return Err(DataError::MissingArray {
+                    array: names::PROGRESS.into(),
+                    help: "ground truth comes as a pair: write data/progress [T] beside \
+                           data/importance, or remove data/importance"
+                        .into(),
+                });
+            }
+        }
+
+        let ends = read_episode_ends(&store, frames)?;
+        let labels = read_labels(&store, &ends, relationships)?;
+
+        let layout = StoreLayout {
+            task,
+            entities: stored_entities.clone(),
+            relationships,
+            fps,
+            points_per_frame: to_usize(n),
+            image_hw,
+            depth_hw,
+            ground_truth: progress.is_some(),
+            zarr_format,
+        };
+        let mut entity_map = [BACKGROUND; 256];
+        for (value, slot) in entity_map
+            .iter_mut()
+            .enumerate()
+            .take(stored_entities.len())
+        {
+            *slot = value as u8;
+        }
+        let mut store = EpisodeStore {
+            path: path.to_path_buf(),
+            layout,
+            stored_entities,
+            entity_map,
+            channels,
+            ends,
+            labels,
+            stored_points: Box::new([0; 256]),
+            num_relationships_attr,
+            arrays: Arrays {
+                point_cloud,
+                point_entity,
+                state,
+                img,
+                depth,
+                progress,
+                importance,
+            },
+        };
+        store.scan_values()?;
+        Ok(store)
+    }
+
+    /// Opens the store for a compiled task: everything [`open`](Self::open) checks, plus the
+    /// `task` attribute equals `table.name`, every spec entity is in the store (by name),
+    /// `data/importance` has one column per spec relationship and `meta/failure_relationship`
+    /// indexes them. Entity indices read afterwards are in spec order; store entities the spec
+    /// does not have are read as background (255).
+    pub fn open_for_task(path: &Path, table: &TaskTable) -> Result<Self, DataError> {
+        let mut store = Self::open(path)?;
+        store.bind_task(table)?;
+        Ok(store)
+    }
+
+    fn bind_task(&mut self, table: &TaskTable) -> Result<(), DataError> {
+        if self.layout.task != table.name {
+            return Err(DataError::TaskMismatch {
+                store: self.layout.task.clone(),
+                table: table.name.to_string(),
+            });
+        }
+        let mut spec_index_of_stored = [BACKGROUND; 256];
+        for (spec_index, entity) in table.entities.iter().enumerate() {
+            let Some(stored) = self.stored_entities.iter().position(|n| n == entity.name) else {
+                return Err(DataError::MissingEntity {
+                    entity: entity.name.to_string(),
+                    task: table.name.to_string(),
+                    store_entities: self.stored_entities.clone(),
+                });
+            };
+            // Spec entity counts are far below 255 (engine limits), so the index fits a u8.
+            spec_index_of_stored[stored] = spec_index as u8;
+        }
+        let r = table.relationships.len();
+        if let Some(importance) = &self.arrays.importance {
+            let shape = importance.shape();
+            if to_usize(shape[1]) != r {
+                return Err(wrong_shape(
+                    names::IMPORTANCE,
+                    shape,
+                    format!(
+                        "[T={}, R={r}] (task `{}` has {r} relationships, in spec order)",
+                        shape[0], table.name
+                    ),
+                ));
+            }
+        }
+        if let Some(attr) = self.num_relationships_attr
+            && attr != r
+        {
+            return Err(DataError::attribute(
+                names::ATTR_NUM_RELATIONSHIPS,
+                format!("is {attr}, but task `{}` has {r} relationships", table.name),
+                "the store was written for another version of the task spec; regenerate it",
+            ));
+        }
+        check_failure_relationships(&self.labels, r)?;
+        self.entity_map = spec_index_of_stored;
+        self.layout.entities = table.entities.iter().map(|e| e.name.to_string()).collect();
+        self.layout.relationships = r;
+        Ok(())
+    }
+
+    /// The store's layout. After [`open_for_task`](Self::open_for_task), `entities` are the
+    /// spec's, in spec order, and `relationships` is the spec's count.
+    pub fn layout(&self) -> &StoreLayout {
+        &self.layout
+    }
+
+    /// The store directory.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The `entities` attribute as stored (before any remapping to a spec).
+    pub fn stored_entities(&self) -> &[String] {
+        &self.stored_entities
+    }
+
+    /// Number of episodes.
+    pub fn len(&self) -> usize {
+        self.ends.len()
+    }
+
+    /// Whether the store has no episodes.
+    pub fn is_empty(&self) -> bool {
+        self.ends.is_empty()
+    }
+
+    /// Total frames T over all episodes.
+    pub fn frames(&self) -> usize {
+        self.ends.last().copied().unwrap_or(0)
+    }
+
+    /// Global frame indices of episode `i`.
+    ///
+    /// # Panics
+    /// If `i >= self.len()`, like slice indexing; [`episode`](Self::episode) returns an error
+    /// instead.
+    pub fn episode_range(&self, i: usize) -> Range<usize> {
+        let start = if i == 0 { 0 } else { self.ends[i - 1] };
+        start..self.ends[i]
+    }
+
+    /// Steps of episode `i` (panics like [`episode_range`](Self::episode_range)).
+    pub fn episode_len(&self, i: usize) -> usize {
+        self.episode_range(i).len()
+    }
+
+    /// The labels of episode `i`.
+    pub fn labels(&self, i: usize) -> Result<EpisodeLabels, DataError> {
+        self.check_episode(i)?;
+        Ok(self.labels[i])
+    }
+
+    /// The episode and step of global frame `frame`.
+    pub fn locate(&self, frame: usize) -> Result<(usize, usize), DataError> {
+        if frame >= self.frames() {
+            return Err(DataError::OutOfRange {
+                what: "frame".into(),
+                index: frame,
+                len: self.frames(),
+            });
+        }
+        Ok(locate(&self.ends, frame))
+    }
+
+    /// Reads episode `i` whole.
+    pub fn episode(&self, i: usize) -> Result<Episode, DataError> {
+        self.check_episode(i)?;
+        let range = self.episode_range(i);
+        let (point_cloud, point_entity) = self.points(range.clone())?;
+        let labels = self.labels[i];
+        Ok(Episode {
+            steps: range.len(),
+            point_cloud,
+            point_entity,
+            state: self.states(range.clone())?,
+            img: self.images(range.clone())?,
+            depth: self.depths(range.clone())?,
+            success: labels.success,
+            failure_step: labels.failure_step,
+            failure_relationship: labels.failure_relationship,
+            progress: self.progress(range.clone())?,
+            importance: self.importance(range)?,
+        })
+    }
+
+    /// Reads step `step` of episode `episode`.
+    ///
+    /// Each call decodes the chunks holding the frame (up to 128 frames in stores written by
+    /// [`StoreWriter`](crate::StoreWriter)); to read many frames, read whole episodes or frame
+    /// ranges ([`points`](Self::points), ...) instead.
+    pub fn frame(&self, episode: usize, step: usize) -> Result<Frame, DataError> {
+        self.check_episode(episode)?;
+        let range = self.episode_range(episode);
+        if step >= range.len() {
+            return Err(DataError::OutOfRange {
+                what: format!("episode {episode} step"),
+                index: step,
+                len: range.len(),
+            });
+        }
+        let t = range.start + step;
+        let frames = t..t + 1;
+        let (point_cloud, point_entity) = self.points(frames.clone())?;
+        let state = self.states(frames.clone())?;
+        Ok(Frame {
+            point_cloud,
+            point_entity,
+            state: state.first().copied().unwrap_or([0.0; STATE_DIM]),
+            img: self.images(frames.clone())?,
+            depth: self.depths(frames.clone())?,
+            progress: self
+                .progress(frames.clone())?
+                .and_then(|p| p.first().copied()),
+            importance: self.importance(frames)?,
+        })
+    }
+
+    /// Points and their entity indices of global frames `frames`, `len * N` each.
+    pub fn points(&self, frames: Range<usize>) -> Result<(Vec<[f32; 3]>, Vec<u8>), DataError> {
+        let range = self.frame_range(&frames)?;
+        let n = self.layout.points_per_frame as u64;
+        let xyz: Vec<f32> = read(
+            &self.arrays.point_cloud,
+            names::POINT_CLOUD,
+            vec![range.clone(), 0..n, 0..3],
+        )?;
+        let mut entity: Vec<u8> = read(
+            &self.arrays.point_entity,
+            names::POINT_ENTITY,
+            vec![range, 0..n],
+        )?;
+        for value in &mut entity {
+            *value = self.entity_map[usize::from(*value)];
+        }
+        Ok((to_rows::<3>(&xyz), entity))
+    }
+
+    /// States of global frames `frames`.
+    pub fn states(&self, frames: Range<usize>) -> Result<Vec<[f32; 8]>, DataError> {
+        let range = self.frame_range(&frames)?;
+        let values: Vec<f32> = read(
+            &self.arrays.state,
+            names::STATE,
+            vec![range, 0..STATE_DIM as u64],
+        )?;
+        Ok(to_rows::<STATE_DIM>(&values))
+    }
+
+    /// RGB bytes of global frames `frames` (`len * H * W * 3`), `None` without images.
+    pub fn images(&self, frames: Range<usize>) -> Result<Option<Vec<u8>>, DataError> {
+        let range = self.frame_range(&frames)?;
+        match (&self.arrays.img, self.layout.image_hw) {
+            (Some(img), Some((h, w))) => {
+                read(img, names::IMG, vec![range, 0..h as u64, 0..w as u64, 0..3]).map(Some)
+            }
+            _ => Ok(None),
+        }
+    }
+
+    /// Depths of global frames `frames` (`len * H * W`), `None` without depth.
+    pub fn depths(&self, frames: Range<usize>) -> Result<Option<Vec<f32>>, DataError> {
+        let range = self.frame_range(&frames)?;
+        match (&self.arrays.depth, self.layout.depth_hw) {
+            (Some(depth), Some((h, w))) => {
+                read(depth, names::DEPTH, vec![range, 0..h as u64, 0..w as u64]).map(Some)
+            }
+            _ => Ok(None),
+        }
+    }
+
+    /// Ground-truth progress of global frames `frames`, `None` without ground truth.
+    pub fn progress(&self, frames: Range<usize>) -> Result<Option<Vec<f32>>, DataError> {
+        let range = self.frame_range(&frames)?;
+        match &self.arrays.progress {
+            Some(progress) => read(progress, names::PROGRESS, vec![range]).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    /// Ground-truth importances of global frames `frames` (`len * R`), `None` without.
+    pub fn importance(&self, frames: Range<usize>) -> Result<Option<Vec<f32>>, DataError> {
+        let range = self.frame_range(&frames)?;
+        match &self.arrays.importance {
+            Some(importance) => {
+                let r = importance.shape()[1];
+                read(importance, names::IMPORTANCE, vec![range, 0..r]).map(Some)
+            }
+            None => Ok(None),
+        }
+    }
+
+    /// Points per entity over the whole store, in [`layout`](Self::layout) entity order, and
+    /// the background points last (counted while validating, no extra read).
+    pub fn entity_point_counts(&self) -> (Vec<u64>, u64) {
+        let mut counts = vec![0u64; self.layout.entities.len()];
+        let mut background = 0;
+        for (stored, &count) in self.stored_points.iter().enumerate() {
+            match counts.get_mut(usize::from(self.entity_map[stored])) {
+                Some(slot) => *slot += count,
+                None => background += count,
+            }
+        }
+        (counts, background)
+    }
+
+    fn check_episode(&self, i: usize) -> Result<(), DataError> {
+        if i < self.len() {
+            Ok(())
+        } else {
+            Err(DataError::OutOfRange {
+                what: "episode".into(),
+                index: i,
+                len: self.len(),
+            })
+        }
+    }
+
+    fn frame_range(&self, frames: &Range<usize>) -> Result<Range<u64>, DataError> {
+        if frames.start > frames.end || frames.end > self.frames() {
+            return Err(DataError::OutOfRange {
+                what: format!("frame range {}..{} end", frames.start, frames.end),
+                index: frames.end,
+                len: self.frames(),
+            });
+        }
+        Ok(frames.start as u64..frames.end as u64)
+    }
+
+    /// The value checks of [`open`](Self::open), block by block, and the entity point counts.
+    fn scan_values(&mut self) -> Result<(), DataError> {
+        let total = self.frames();
+        let n = self.layout.points_per_frame;
+        let entities = self.stored_entities.len();
+        // Whole chunks of data/point_cloud per block, so that no chunk is decoded twice.
+        let chunk = self
+            .arrays
+            .point_cloud
+            .chunk_shape(&[0, 0, 0])
+            .ok()
+            .and_then(|shape| shape.first().map(|frames| to_usize(frames.get())))
+            .unwrap_or(1);
+        let budget = SCAN_BLOCK_VALUES / (n * self.channels as usize).max(1);
+        let block = (budget / chunk).max(1) * chunk;
+        let mut counts = [0u64; 256];
+        let mut start = 0;
+        while start < total {
+            let end = (start + block).min(total);
+            let range = start as u64..end as u64;
+            let xyz: Vec<f32> = read(
+                &self.arrays.point_cloud,
+                names::POINT_CLOUD,
+                vec![range.clone(), 0..n as u64, 0..3],
+            )?;
+            if let Some(i) = xyz.iter().position(|v| !v.is_finite()) {
+                let (frame, point) = (start + i / 3 / n, i / 3 % n);
+                let (episode, step) = locate(&self.ends, frame);
+                return Err(DataError::invalid(
+                    names::POINT_CLOUD,
+                    format!(
+                        "frame {frame} (episode {episode}, step {step}), point {point} has a \
+                         non-finite coordinate ({})",
+                        xyz[i]
+                    ),
+                    "drop invalid depth returns before sampling the frame's points",
+                ));
+            }
+            let entity: Vec<u8> = read(
+                &self.arrays.point_entity,
+                names::POINT_ENTITY,
+                vec![range.clone(), 0..n as u64],
+            )?;
+            for (i, &value) in entity.iter().enumerate() {
+                if usize::from(value) >= entities && value != BACKGROUND {
+                    let (frame, point) = (start + i / n, i % n);
+                    let (episode, step) = locate(&self.ends, frame);
+                    return Err(DataError::invalid(
+                        names::POINT_ENTITY,
+                        format!(
+                            "frame {frame} (episode {episode}, step {step}), point {point} has \
+                             entity {value}, but the store lists {entities} entities ({}): \
+                             values must be 0..={} or 255 (background)",
+                            self.stored_entities.join(", "),
+                            entities - 1
+                        ),
+                        "fix the labels, or add the missing entity to the root attribute \
+                         `entities`",
+                    ));
+                }
+                counts[usize::from(value)] += 1;
+            }
+            let state: Vec<f32> =
+                read(&self.arrays.state, names::STATE, vec![range.clone(), 0..8])?;
+            self.check_finite(names::STATE, &state, start, STATE_DIM)?;
+            if let Some(progress) = &self.arrays.progress {
+                let values: Vec<f32> = read(progress, names::PROGRESS, vec![range.clone()])?;
+                self.check_finite(names::PROGRESS, &values, start, 1)?;
+            }
+            if let Some(importance) = &self.arrays.importance {
+                let r = importance.shape()[1];
+                let values: Vec<f32> =
+                    read(importance, names::IMPORTANCE, vec![range.clone(), 0..r])?;
+                self.check_finite(names::IMPORTANCE, &values, start, to_usize(r))?;
+            }
+            start = end;
+        }
+        *self.stored_points = counts;
+        Ok(())
+    }
+
+    fn check_finite(
+        &self,
+        array: &str,
+        values: &[f32],
+        first_frame: usize,
+        per_frame: usize,
+    ) -> Result<(), DataError> {
+        match values.iter().position(|v| !v.is_finite()) {
+            None => Ok(()),
+            Some(i) => {
+                let frame = first_frame + i / per_frame;
+                let (episode, step) = locate(&self.ends, frame);
+                Err(DataError::invalid(
+                    array,
+                    format!(
+                        "frame {frame} (episode {episode}, step {step}) holds {}, not a finite \
+                         number",
+                        values[i]
+                    ),
+                    "regenerate the frame's values; NaN and infinity are not allowed",
+                ))
+            }
+        }
+    }
+}
+
+/// Episode and step of a global frame below `ends.last()`.
+fn locate(ends: &[usize], frame: usize) -> (usize, usize) {
+    let episode = ends.partition_point(|&end| end <= frame);
+    let start = if episode == 0 { 0 } else { ends[episode - 1] };
+    (episode, frame - start)
+}
+
+fn to_rows<const K: usize>(values: &[f32]) -> Vec<[f32; K]> {
+    values
+        .chunks_exact(K)
+        .map(|row| {
+            let mut out = [0.0; K];
+            out.copy_from_slice(row);
+            out
+        })
+        .collect()
+}
+
+/// Array extents beyond usize cannot be read on this machine anyway; saturate instead of
+/// wrapping so the shape checks fail loudly.
+fn to_usize(value: u64) -> usize {
+    usize::try_from(value).unwrap_or(usize::MAX)
+}
+
+fn read<T: ElementOwned>(
+    array: &ZArray,
+    name: &str,
+    subset: Vec<Range<u64>>,
+) -> Result<Vec<T>, DataError> {
+    array
+        .retrieve_array_subset::<Vec<T>>(&subset)
+        .map_err(|err| DataError::zarr(name, err))
+}
+
+fn require(store: &Arc<Store>, name: &str) -> Result<ZArray, DataError> {
+    zarr::open_array(store, name)?.ok_or_else(|| DataError::MissingArray {
+        array: name.to_string(),
+        help: match name {
+            names::EPISODE_ENDS => "every store needs the cumulative episode ends (i64 [E]); a \
+                                    store written by StoreWriter lacks it when the writer was \
+                                    not finished"
+                .to_string(),
+            _ => format!("every episode store has {name}; see METHOD.md section 5"),
+        },
+    })
+}
+
+fn wrong_shape(array: &str, found: &[u64], expected: String) -> DataError {
+    DataError::WrongShape {
+        array: array.to_string(),
+        found: found.to_vec(),
+        expected,
+    }
+}
+
+fn check_shape(
+    array: &ZArray,
+    name: &str,
+    expected: &[u64],
+    described: &str,
+) -> Result<(), DataError> {
+    if array.shape() == expected {
+        Ok(())
+    } else {
+        Err(wrong_shape(name, array.shape(), described.to_string()))
+    }
+}
+
+fn read_episode_ends(store: &Arc<Store>, frames: u64) -> Result<Vec<usize>, DataError> {
+    let array = require(store, names::EPISODE_ENDS)?;
+    zarr::check_dtype(&array, names::EPISODE_ENDS, &[Dtype::I64])?;
+    if array.shape().len() != 1 {
+        return Err(wrong_shape(
+            names::EPISODE_ENDS,
+            array.shape(),
+            "[E]".into(),
+        ));
+    }
+    let episodes = array.shape()[0];
+    let all = 0..episodes;
+    let values: Vec<i64> = read(&array, names::EPISODE_ENDS, vec![all])?;
+    let help = "episode_ends holds the cumulative frame count after each episode, e.g. [120, \
+                250, 370] for episodes of 120, 130 and 120 frames";
+    let mut previous = 0i64;
+    for (i, &end) in values.iter().enumerate() {
+        if end <= previous {
+            return Err(DataError::invalid(
+                names::EPISODE_ENDS,
+                format!(
+                    "entry {i} is {end}, not above the previous end {previous}: the ends must \
+                     be strictly increasing (no empty episodes)"
+                ),
+                help,
+            ));
+        }
+        previous = end;
+    }
+    if u64::try_from(previous).ok() != Some(frames) {
+        return Err(DataError::invalid(
+            names::EPISODE_ENDS,
+            format!(
+                "the last end is {previous}, but data/point_cloud has {frames} frames (T); the \
+                 last end must equal T"
+            ),
+            help,
+        ));
+    }
+    Ok(values.iter().map(|&end| to_usize(end as u64)).collect())
+}
+
+fn read_labels(
+    store: &Arc<Store>,
+    ends: &[usize],
+    relationships: usize,
+) -> Result<Vec<EpisodeLabels>, DataError> {
+    let episodes = ends.len() as u64;
+    let expected = format!("[E={episodes}] (one entry per episode of meta/episode_ends)");
+    let open = |name: &str, accepted: &[Dtype]| -> Result<Option<(ZArray, Dtype)>, DataError> {
+        match zarr::open_array(store, name)? {
+            Some(array) => {
+                let dtype = zarr::check_dtype(&array, name, accepted)?;
+                check_shape(&array, name, &[episodes], &expected)?;
+                Ok(Some((array, dtype)))
+            }
+            None => Ok(None),
+        }
+    };
+    let every_episode = 0..episodes;
+    let all = vec![every_episode];
+    let success: Option<Vec<u8>> = match open(names::EPISODE_SUCCESS, &[Dtype::U8, Dtype::Bool])? {
+        // Python writers naturally produce numpy bool; it means the same.
+        Some((array, Dtype::Bool)) => Some(
+            read::<bool>(&array, names::EPISODE_SUCCESS, all.clone())?
+                .into_iter()
+                .map(u8::from)
+                .collect(),
+        ),
+        Some((array, _)) => Some(read(&array, names::EPISODE_SUCCESS, all.clone())?),
+        None => None,
+    };
+    let failure_step: Option<Vec<i64>> = match open(names::FAILURE_STEP, &[Dtype::I64])? {
+        Some((array, _)) => Some(read(&array, names::FAILURE_STEP, all.clone())?),
+        None => None,
+    };
+    let failure_relationship: Option<Vec<i64>> =
+        match open(names::FAILURE_RELATIONSHIP, &[Dtype::I64])? {
+            Some((array, _)) => Some(read(&array, names::FAILURE_RELATIONSHIP, all)?),
+            None => None,
+        };
+
+    let mut labels = Vec::with_capacity(ends.len());
+    let mut start = 0;
+    for (e, &end) in ends.iter().enumerate() {
+        let steps = end - start;
+        start = end;
+        let success = match success.as_ref().map(|s| s[e]) {
+            None | Some(1) => true,
+            Some(0) => false,
+            Some(value) => {
+                return Err(DataError::invalid(
+                    names::EPISODE_SUCCESS,
+                    format!("episode {e} has value {value}"),
+                    "use 1 for a success and 0 for a failure",
+                ));
+            }
+        };
+        let step = failure_step.as_ref().map_or(-1, |s| s[e]);
+        if step < -1 || step >= steps as i64 {
+            return Err(DataError::invalid(
+                names::FAILURE_STEP,
+                format!(
+                    "episode {e} has failure step {step}, but the episode has {steps} steps \
+                     (valid: -1 for none, or 0..{steps})"
+                ),
+                "failure steps count from the start of their episode, not of the store",
+            ));
+        }
+        let relationship = failure_relationship.as_ref().map_or(-1, |r| r[e]);
+        if success && step != -1 {
+            return Err(DataError::invalid(
+                names::FAILURE_STEP,
+                format!(
+                    "episode {e} is a success (meta/episode_success) but has failure step {step}"
+                ),
+                "set the failure step of successful episodes to -1",
+            ));
+        }
+        if success && relationship != -1 {
+            return Err(DataError::invalid(
+                names::FAILURE_RELATIONSHIP,
+                format!(
+                    "episode {e} is a success (meta/episode_success) but has failure \
+                     relationship {relationship}"
+                ),
+                "set the failure relationship of successful episodes to -1",
+            ));
+        }
+        labels.push(EpisodeLabels {
+            success,
+            failure_step: step,
+            failure_relationship: relationship,
+        });
+    }
+    check_failure_relationships(&labels, relationships)?;
+    Ok(labels)
+}
+
+/// `relationships` = 0 means R is unknown: only the lower bound is checked.
+fn check_failure_relationships(
+    labels: &[EpisodeLabels],
+    relationships: usize,
+) -> Result<(), DataError> {
+    for (e, label) in labels.iter().enumerate() {
+        let value = label.failure_relationship;
+        let beyond = relationships > 0 && value >= relationships as i64;
+        if value < -1 || beyond {
+            return Err(DataError::invalid(
+                names::FAILURE_RELATIONSHIP,
+                if relationships > 0 {
+                    format!(
+                        "episode {e} has failure relationship {value}, beyond the \
+                         {relationships} relationships (valid: -1 for none, or 0..{relationships})"
+                    )
+                } else {
+                    format!("episode {e} has failure relationship {value} (valid: -1 or >= 0)")
+                },
+                "relationship indices follow the spec's relationship order of the store's task",
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn attr_task(attributes: &Map<String, Value>) -> Result<String, DataError> {
+    let help = "set it to the task spec name, e.g. in Python \
+                `zarr.open_group(path).attrs[\"task\"] = \"pickplace\"`";
+    match attributes.get(names::ATTR_TASK) {
+        None => Err(DataError::attribute(names::ATTR_TASK, "is missing", help)),
+        Some(Value::String(task)) if !task.is_empty() => Ok(task.clone()),
+        Some(other) => Err(DataError::attribute(
+            names::ATTR_TASK,
+            format!("is {other}, not a non-empty string"),
+            help,
+        )),
+    }
+}
+
+fn attr_entities(attributes: &Map<String, Value>) -> Result<Vec<String>, DataError> {
+    let help = "set it to the entity names in the order of the data/point_entity values, e.g. \
+                `attrs[\"entities\"] = [\"gripper\", \"cylinder\", \"bowl\"]`";
+    let Some(value) = attributes.get(names::ATTR_ENTITIES) else {
+        return Err(DataError::attribute(
+            names::ATTR_ENTITIES,
+            "is missing",
+            help,
+        ));
+    };
+    let not_list = || {
+        DataError::attribute(
+            names::ATTR_ENTITIES,
+            format!("is {value}, not a list of names"),
+            help,
+        )
+    };
+    let list = value.as_array().ok_or_else(not_list)?;
+    let mut entities = Vec::with_capacity(list.len());
+    for item in list {
+        let name = item
+            .as_str()
+            .filter(|s| !s.is_empty())
+            .ok_or_else(not_list)?;
+        if entities.iter().any(|e| e == name) {
+            return Err(DataError::attribute(
+                names::ATTR_ENTITIES,
+                format!("lists `{name}` twice"),
+                "entity names must be unique: readers map them onto the task spec by name",
+            ));
+        }
+        entities.push(name.to_string());
+    }
+    if entities.is_empty() || entities.len() >= usize::from(BACKGROUND) {
+        return Err(DataError::attribute(
+            names::ATTR_ENTITIES,
+            format!("has {} names", entities.len()),
+            "a store has 1 to 254 entities (the value 255 marks background points)",
+        ));
+    }
+    Ok(entities)
+}
+
+fn attr_fps(attributes: &Map<String, Value>) -> Result<f32, DataError> {
+    let help = "set it to the recording rate in frames per second, e.g. `attrs[\"fps\"] = 10`";
+    match attributes.get(names::ATTR_FPS) {
+        None => Err(DataError::attribute(names::ATTR_FPS, "is missing", help)),
+        Some(value) => match value.as_f64() {
+            Some(fps) if fps.is_finite() && fps > 0.0 && fps <= f64::from(f32::MAX) => {
+                Ok(fps as f32)
+            }
+            _ => Err(DataError::attribute(
+                names::ATTR_FPS,
+                format!("is {value}, not a positive number"),
+                help,
+            )),
+        },
+    }
+}
+
+fn attr_num_relationships(attributes: &Map<String, Value>) -> Result<Option<usize>, DataError> {
+    match attributes.get(names::ATTR_NUM_RELATIONSHIPS) {
+        None => Ok(None),
+        Some(value) => value
+            .as_u64()
+            .filter(|&r| r > 0)
+            .map(|r| Some(to_usize(r)))
+            .ok_or_else(|| {
+                DataError::attribute(
+                    names::ATTR_NUM_RELATIONSHIPS,
+                    format!("is {value}, not a positive integer"),
+                    "it is the task's relationship count R; remove it if unknown",
+                )
+            }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn attrs(value: Value) -> Map<String, Value> {
+        value.as_object().cloned().unwrap_or_default()
+    }
+
+    #[test]
+    fn frames_locate_to_episode_and_step() {
+        let ends = [3, 7, 8];
+        let located: Vec<_> = (0..8).map(|t| locate(&ends, t)).collect();
+        assert_eq!(
+            located,
+            [
+                (0, 0),
+                (0, 1),
+                (0, 2),
+                (1, 0),
+                (1, 1),
+                (1, 2),
+                (1, 3),
+                (2, 0)
+            ]
+        );
+    }
+
+    #[test]
+    fn fps_accepts_integers_and_floats_only_when_positive() {
+        assert_eq!(attr_fps(&attrs(json!({"fps": 10}))), Ok(10.0));
+        assert_eq!(attr_fps(&attrs(json!({"fps": 7.5}))), Ok(7.5));
+        for bad in [
+            json!({"fps": 0}),
+            json!({"fps": -3}),
+            json!({"fps": "10"}),
+            json!({}),
+        ] {
+            let err = attr_fps(&attrs(bad.clone())).expect_err("bad fps");
+            assert_eq!(err.array(), Some("fps"), "{bad}");
+        }
+    }
+
+    #[test]
+    fn entities_must_be_unique_non_empty_names() {
+        assert_eq!(
+            attr_entities(&attrs(json!({"entities": ["a", "b"]}))),
+            Ok(vec!["a".to_string(), "b".to_string()])
+        );
+        for bad in [
+            json!({"entities": []}),
+            json!({"entities": ["a", ""]}),
+            json!({"entities": ["a", 3]}),
+            json!({"entities": ["a", "a"]}),
+        ] {
+            assert!(attr_entities(&attrs(bad.clone())).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn num_relationships_is_optional_but_positive() {
+        assert_eq!(attr_num_relationships(&attrs(json!({}))), Ok(None));
+        assert_eq!(
+            attr_num_relationships(&attrs(json!({"num_relationships": 3}))),
+            Ok(Some(3))
+        );
+        assert!(attr_num_relationships(&attrs(json!({"num_relationships": 0}))).is_err());
+        assert!(attr_num_relationships(&attrs(json!({"num_relationships": "3"}))).is_err());
+    }
+
+    #[test]
+    fn failure_relationships_are_bounded_when_r_is_known() {
+        let label = |r| EpisodeLabels {
+            success: false,
+            failure_step: 0,
+            failure_relationship: r,
+        };
+        assert!(check_failure_relationships(&[label(-1), label(2)], 3).is_ok());
+        assert!(check_failure_relationships(&[label(3)], 3).is_err());
+        assert!(check_failure_relationships(&[label(9)], 0).is_ok());
+        assert!(check_failure_relationships(&[label(-2)], 0).is_err());
+    }
+
+    #[test]
+    fn stores_can_be_shared_between_threads() {
+        fn shareable<T: Send + Sync>() {}
+        shareable::<EpisodeStore>();
+    }
+}

@@ -1,0 +1,779 @@
+//! [`StoreWriter`]: writes episodes into a new store, one at a time.
+//!
+//! Streaming: each per-frame array keeps at most one chunk of frames in memory; a chunk is
+//! encoded and written as soon as it is full, and the arrays' shapes are only fixed (metadata
+//! written) by [`StoreWriter::finish`]. The per-episode label arrays (`meta/...`, E entries)
+//! are small and written at the end too. A writer dropped without `finish` therefore leaves a
+//! store without `meta/episode_ends`, which the reader refuses, never a store that silently
+//! misses its last episodes.
+//!
+//! Byte-deterministic: the same layout and episodes give the same bytes in every file. Chunk
+//! sizes depend only on the layout, the metadata JSON is written by this crate with a fixed key
+//! order and no timestamps, ids or library versions, the partly filled last chunk is padded
+//! with the fill value, and the compressors run single-threaded.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde_json::{Map, Value, json};
+use zarrs::array::Element;
+use zarrs::filesystem::FilesystemStore;
+
+use crate::error::DataError;
+use crate::layout::{BACKGROUND, Episode, STATE_DIM, StoreLayout, names};
+use crate::zarr::{self, ArraySpec, Dtype, Store, ZArray};
+
+/// At most this many frames per chunk (DP3 stores use chunks of about this size).
+const MAX_CHUNK_FRAMES: usize = 128;
+/// Fewer frames per chunk when frames are large (images): a chunk stays below about 8 MiB
+/// decoded, so the writer's buffers and a reader's chunk decodes stay small.
+const TARGET_CHUNK_BYTES: usize = 8 << 20;
+
+/// Frames per chunk for an array whose frames take `frame_bytes` bytes.
+fn chunk_frames(frame_bytes: usize) -> usize {
+    (TARGET_CHUNK_BYTES / frame_bytes.max(1)).clamp(1, MAX_CHUNK_FRAMES)
+}
+
+/// One per-frame array being written: the frames not yet in a full chunk are buffered.
+#[derive(Debug)]
+struct FrameArray<T> {
+    name: &'static str,
+    array: ZArray,
+    /// Shape of one frame (the array's shape without axis 0).
+    frame_shape: Vec<u64>,
+    /// Elements in one frame.
+    frame_len: usize,
+    chunk_frames: usize,
+    buffer: Vec<T>,
+    chunks_stored: u64,
+    fill: T,
+}
+
+impl<T: Element + Copy> FrameArray<T> {
+    #[allow(clippy::too_many_arguments)]
+    fn create(
+        store: &Arc<Store>,
+        layout: &StoreLayout,
+        name: &'static str,
+        dtype: Dtype,
+        frame_shape: &[usize],
+        fill: T,
+        fill_json: Value,
+        dimension_names: &[&str],
+    ) -> Result<Self, DataError> {
+        let frame_len: usize = frame_shape.iter().product();
+        let chunk_frames = chunk_frames(frame_len * std::mem::size_of::<T>());
+        let frame_shape: Vec<u64> = frame_shape.iter().map(|&d| d as u64).collect();
+        let mut shape = vec![0];
+        shape.extend_from_slice(&frame_shape);
+        let mut chunks = vec![chunk_frames as u64];
+        chunks.extend_from_slice(&frame_shape);
+        let spec = ArraySpec {
+            name,
+            dtype,
+            shape,
+            chunks,
+            fill: fill_json,
+            dimension_names,
+        };
+        Ok(FrameArray {
+            name,
+            array: zarr::new_array(store, layout.zarr_format, &spec)?,
+            frame_shape,
+            frame_len,
+            chunk_frames,
+            buffer: Vec::with_capacity(chunk_frames * frame_len),
+            chunks_stored: 0,
+            fill,
+        })
+    }
+
+    fn set_frames(&mut self, frames: u64) -> Result<(), DataError> {
+        let mut shape = vec![frames];
+        shape.extend_from_slice(&self.frame_shape);
+        self.array
+            .set_shape(shape)
+            .map_err(|err| DataError::zarr(self.name, err))?;
+        Ok(())
+    }
+
+    fn store_buffer(&mut self) -> Result<(), DataError> {
+        let mut index = vec![0; 1 + self.frame_shape.len()];
+        index[0] = self.chunks_stored;
+        self.array
+            .store_chunk(&index, &self.buffer)
+            .map_err(|err| DataError::zarr(self.name, err))?;
+        self.buffer.clear();
+        self.chunks_stored += 1;
+        Ok(())
+    }
+
+    /// Appends whole frames (`data.len()` is a multiple of the frame length).
+    fn push(&mut self, data: &[T]) -> Result<(), DataError> {
+        debug_assert_eq!(data.len() % self.frame_len, 0);
+        let chunk_len = self.chunk_frames * self.frame_len;
+        let mut rest = data;
+        while !rest.is_empty() {
+            let take = (chunk_len - self.buffer.len()).min(rest.len());
+            self.buffer.extend_from_slice(&rest[..take]);
+            rest = &rest[take..];
+            if self.buffer.len() == chunk_len {
+                // The chunk grid must cover a chunk before it can be stored.
+                self.set_frames((self.chunks_stored + 1) * self.chunk_frames as u64)?;
+                self.store_buffer()?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the last, partly filled chunk and the metadata with the final frame count.
+    fn finish(mut self, frames: u64) -> Result<(), DataError> {
+        self.set_frames(frames)?;
+        if !self.buffer.is_empty() {
+            // Zarr chunks on the edge are stored full size; the padding is never read back.
+            self.buffer
+                .resize(self.chunk_frames * self.frame_len, self.fill);
+            self.store_buffer()?;
+        }
+        self.array
+            .store_metadata()
+            .map_err(|err| DataError::zarr(self.name, err))
+    }
+}
+
+/// Writes an `[E]` array in one chunk.
+fn store_episode_array<T: Element>(
+    store: &Arc<Store>,
+    layout: &StoreLayout,
+    name: &'static str,
+    dtype: Dtype,
+    values: &[T],
+    fill: Value,
+) -> Result<(), DataError> {
+    let len = values.len() as u64;
+    let spec = ArraySpec {
+        name,
+        dtype,
+        shape: vec![len],
+        chunks: vec![len.max(1)],
+        fill,
+        dimension_names: &["episode"],
+    };
+    let array = zarr::new_array(store, layout.zarr_format, &spec)?;
+    if len > 0 {
+        array
+            .store_chunk(&[0], values)
+            .map_err(|err| DataError::zarr(name, err))?;
+    }
+    array
+        .store_metadata()
+        .map_err(|err| DataError::zarr(name, err))
+}
+
+/// Writes a new episode store: [`create`](Self::create), [`append`](Self::append) each episode,
+/// then [`finish`](Self::finish).
+#[derive(Debug)]
+pub struct StoreWriter {
+    path: PathBuf,
+    store: Arc<Store>,
+    layout: StoreLayout,
+    point_cloud: FrameArray<f32>,
+    point_entity: FrameArray<u8>,
+    state: FrameArray<f32>,
+    img: Option<FrameArray<u8>>,
+    depth: Option<FrameArray<f32>>,
+    progress: Option<FrameArray<f32>>,
+    importance: Option<FrameArray<f32>>,
+    episode_ends: Vec<i64>,
+    success: Vec<u8>,
+    failure_step: Vec<i64>,
+    failure_relationship: Vec<i64>,
+    frames: u64,
+}
+
+impl StoreWriter {
+    /// Creates the store directory `path` (it must not exist, or be an empty directory: the
+    /// writer never overwrites a store) and its groups and root attributes.
+    pub fn create(path: &Path, layout: StoreLayout) -> Result<Self, DataError> {
+        validate_layout(&layout)?;
+        prepare_directory(path)?;
+        let store = Arc::new(FilesystemStore::new(path).map_err(|err| DataError::Io {
+            path: path.to_path_buf(),
+            problem: err.to_string(),
+            help: "the store path must be valid UTF-8".to_string(),
+        })?);
+
+        let mut attributes = Map::new();
+        attributes.insert(names::ATTR_TASK.into(), json!(layout.task));
+        attributes.insert(names::ATTR_ENTITIES.into(), json!(layout.entities));
+        attributes.insert(names::ATTR_FPS.into(), fps_json(layout.fps));
+        if layout.relationships > 0 {
+            attributes.insert(
+                names::ATTR_NUM_RELATIONSHIPS.into(),
+                json!(layout.relationships),
+            );
+        }
+        zarr::store_group(&store, layout.zarr_format, "/", attributes)?;
+        zarr::store_group(&store, layout.zarr_format, "/data", Map::new())?;
+        zarr::store_group(&store, layout.zarr_format, "/meta", Map::new())?;
+
+        let n = layout.points_per_frame;
+        let point_cloud = FrameArray::create(
+            &store,
+            &layout,
+            names::POINT_CLOUD,
+            Dtype::F32,
+            &[n, 3],
+            0.0,
+            json!(0.0),
+            &["frame", "point", "channel"],
+        )?;
+        let point_entity = FrameArray::create(
+            &store,
+            &layout,
+            names::POINT_ENTITY,
+            Dtype::U8,
+            &[n],
+            BACKGROUND,
+            json!(BACKGROUND),
+            &["frame", "point"],
+        )?;
+        let state = FrameArray::create(
+            &store,
+            &layout,
+            names::STATE,
+            Dtype::F32,
+            &[STATE_DIM],
+            0.0,
+            json!(0.0),
+            &["frame", "state"],
+        )?;
+        let img = layout
+            .image_hw
+            .map(|(h, w)| {
+                FrameArray::create(
+                    &store,
+                    &layout,
+                    names::IMG,
+                    Dtype::U8,
+                    &[h, w, 3],
+                    0,
+                    json!(0),
+                    &["frame", "row", "column", "rgb"],
+                )
+            })
+            .transpose()?;
+        let depth = layout
+            .depth_hw
+            .map(|(h, w)| {
+                FrameArray::create(
+                    &store,
+                    &layout,
+                    names::DEPTH,
+                    Dtype::F32,
+                    &[h, w],
+                    0.0,
+                    json!(0.0),
+                    &["frame", "row", "column"],
+                )
+            })
+            .transpose()?;
+        let (progress, importance) = if layout.ground_truth {
+            let progress = FrameArray::create(
+                &store,
+                &layout,
+                names::PROGRESS,
+                Dtype::F32,
+                &[],
+                0.0,
+                json!(0.0),
+                &["frame"],
+            )?;
+            let importance = FrameArray::create(
+                &store,
+                &layout,
+                names::IMPORTANCE,
+                Dtype::F32,
+                &[layout.relationships],
+                0.0,
+                json!(0.0),
+                &["frame", "relationship"],
+            )?;
+            (Some(progress), Some(importance))
+        } else {
+            (None, None)
+        };
+
+        Ok(StoreWriter {
+            path: path.to_path_buf(),
+            store,
+            layout,
+            point_cloud,
+            point_entity,
+            state,
+            img,
+            depth,
+            progress,
+            importance,
+            episode_ends: Vec::new(),
+            success: Vec::new(),
+            failure_step: Vec::new(),
+            failure_relationship: Vec::new(),
+            frames: 0,
+        })
+    }
+
+    /// The layout the store is written with.
+    pub fn layout(&self) -> &StoreLayout {
+        &self.layout
+    }
+
+    /// The store directory.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Episodes appended so far.
+    pub fn len(&self) -> usize {
+        self.episode_ends.len()
+    }
+
+    /// Whether no episode was appended yet.
+    pub fn is_empty(&self) -> bool {
+        self.episode_ends.is_empty()
+    }
+
+    /// Checks `episode` against the layout and appends it. Nothing is written when the episode
+    /// is refused, so the writer stays usable.
+    pub fn append(&mut self, episode: &Episode) -> Result<(), DataError> {
+        self.validate_episode(episode)?;
+        self.point_cloud.push(episode.point_cloud.as_flattened())?;
+        self.point_entity.push(&episode.point_entity)?;
+        self.state.push(episode.state.as_flattened())?;
+        if let (Some(array), Some(img)) = (&mut self.img, &episode.img) {
+            array.push(img)?;
+        }
+        if let (Some(array), Some(depth)) = (&mut self.depth, &episode.depth) {
+            array.push(depth)?;
+        }
+        if let (Some(array), Some(progress)) = (&mut self.progress, &episode.progress) {
+            array.push(progress)?;
+        }
+        if let (Some(array), Some(importance)) = (&mut self.importance, &episode.importance) {
+            array.push(importance)?;
+        }
+        self.frames += episode.steps as u64;
+        let end = i64::try_from(self.frames).map_err(|_| {
+            DataError::episode(self.len(), "steps", "the store exceeds i64::MAX frames")
+        })?;
+        self.episode_ends.push(end);
+        self.success.push(u8::from(episode.success));
+        self.failure_step.push(episode.failure_step);
+        self.failure_relationship.push(episode.failure_relationship);
+        Ok(())
+    }
+
+    /// Writes the last chunks, the final array shapes and the label arrays.
+    pub fn finish(self) -> Result<(), DataError> {
+        let frames = self.frames;
+        self.point_cloud.finish(frames)?;
+        self.point_entity.finish(frames)?;
+        self.state.finish(frames)?;
+        if let Some(img) = self.img {
+            img.finish(frames)?;
+        }
+        for array in [self.depth, self.progress, self.importance]
+            .into_iter()
+            .flatten()
+        {
+            array.finish(frames)?;
+        }
+        let (store, layout) = (&self.store, &self.layout);
+        store_episode_array(
+            store,
+            layout,
+            names::EPISODE_ENDS,
+            Dtype::I64,
+            &self.episode_ends,
+            json!(0),
+        )?;
+        store_episode_array(
+            store,
+            layout,
+            names::EPISODE_SUCCESS,
+            Dtype::U8,
+            &self.success,
+            json!(1),
+        )?;
+        store_episode_array(
+            store,
+            layout,
+            names::FAILURE_STEP,
+            Dtype::I64,
+            &self.failure_step,
+            json!(-1),
+        )?;
+        store_episode_array(
+            store,
+            layout,
+            names::FAILURE_RELATIONSHIP,
+            Dtype::I64,
+            &self.failure_relationship,
+            json!(-1),
+        )
+    }
+
+    fn validate_episode(&self, episode: &Episode) -> Result<(), DataError> {
+        let index = self.len();
+        let layout = &self.layout;
+        let steps = episode.steps;
+        let err = |field: &str, problem: String| Err(DataError::episode(index, field, problem));
+        if steps == 0 {
+            return err("steps", "is 0; an episode has at least one frame".into());
+        }
+        let n = layout.points_per_frame;
+        check_len(
+            index,
+            "point_cloud",
+            episode.point_cloud.len(),
+            steps * n,
+            "steps * N",
+        )?;
+        check_len(
+            index,
+            "point_entity",
+            episode.point_entity.len(),
+            steps * n,
+            "steps * N",
+        )?;
+        check_len(index, "state", episode.state.len(), steps, "steps")?;
+        if let Some(i) = episode
+            .point_cloud
+            .iter()
+            .position(|p| !p.iter().all(|v| v.is_finite()))
+        {
+            return err(
+                "point_cloud",
+                format!(
+                    "point {} of step {} is {:?}, not finite; drop invalid points when sampling",
+                    i % n,
+                    i / n,
+                    episode.point_cloud[i]
+                ),
+            );
+        }
+        let entities = layout.entities.len();
+        if let Some(i) = episode
+            .point_entity
+            .iter()
+            .position(|&e| usize::from(e) >= entities && e != BACKGROUND)
+        {
+            return err(
+                "point_entity",
+                format!(
+                    "point {} of step {} has entity {}, but the layout has {entities} entities \
+                     (values 0..={} or 255 for background)",
+                    i % n,
+                    i / n,
+                    episode.point_entity[i],
+                    entities - 1
+                ),
+            );
+        }
+        if let Some(i) = episode
+            .state
+            .iter()
+            .position(|s| !s.iter().all(|v| v.is_finite()))
+        {
+            return err(
+                "state",
+                format!("step {i} is {:?}, not finite", episode.state[i]),
+            );
+        }
+        match (layout.image_hw, &episode.img) {
+            (Some((h, w)), Some(img)) => {
+                check_len(
+                    index,
+                    "img",
+                    img.len(),
+                    steps * h * w * 3,
+                    "steps * H * W * 3",
+                )?;
+            }
+            (None, None) => {}
+            (Some(_), None) => return err("img", "is None, but the layout has images".into()),
+            (None, Some(_)) => {
+                return err(
+                    "img",
+                    "is given, but the layout has no images (image_hw)".into(),
+                );
+            }
+        }
+        match (layout.depth_hw, &episode.depth) {
+            (Some((h, w)), Some(depth)) => {
+                check_len(index, "depth", depth.len(), steps * h * w, "steps * H * W")?;
+            }
+            (None, None) => {}
+            (Some(_), None) => return err("depth", "is None, but the layout has depth".into()),
+            (None, Some(_)) => {
+                return err(
+                    "depth",
+                    "is given, but the layout has no depth (depth_hw)".into(),
+                );
+            }
+        }
+        let r = layout.relationships;
+        for (field, values, len, what) in [
+            ("progress", &episode.progress, steps, "steps"),
+            ("importance", &episode.importance, steps * r, "steps * R"),
+        ] {
+            match (layout.ground_truth, values) {
+                (true, Some(values)) => {
+                    check_len(index, field, values.len(), len, what)?;
+                    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                        return err(field, format!("value {i} is {}, not finite", values[i]));
+                    }
+                }
+                (false, None) => {}
+                (true, None) => {
+                    return err(field, "is None, but the layout has ground truth".into());
+                }
+                (false, Some(_)) => {
+                    return err(
+                        field,
+                        "is given, but the layout has no ground truth (ground_truth)".into(),
+                    );
+                }
+            }
+        }
+        let failure_step = episode.failure_step;
+        if failure_step < -1 || failure_step >= steps as i64 {
+            return err(
+                "failure_step",
+                format!("is {failure_step}; use -1 (none) or a step in 0..{steps}"),
+            );
+        }
+        let relationship = episode.failure_relationship;
+        if relationship < -1 || relationship >= r as i64 {
+            return err(
+                "failure_relationship",
+                if r == 0 {
+                    format!(
+                        "is {relationship}, but the layout has relationships = 0; set \
+                         layout.relationships to the task's relationship count"
+                    )
+                } else {
+                    format!("is {relationship}; use -1 (none) or a relationship in 0..{r}")
+                },
+            );
+        }
+        if episode.success && (failure_step != -1 || relationship != -1) {
+            return err(
+                "success",
+                format!(
+                    "is true, but failure_step is {failure_step} and failure_relationship is \
+                     {relationship}; a successful episode has both -1"
+                ),
+            );
+        }
+        Ok(())
+    }
+}
+
+fn check_len(
+    episode: usize,
+    field: &str,
+    len: usize,
+    expected: usize,
+    what: &str,
+) -> Result<(), DataError> {
+    if len == expected {
+        Ok(())
+    } else {
+        Err(DataError::episode(
+            episode,
+            field,
+            format!("has {len} elements, expected {what} = {expected}"),
+        ))
+    }
+}
+
+/// `fps` is written as an integer when it is one, as Python writers do (`"fps": 10`).
+fn fps_json(fps: f32) -> Value {
+    if fps.fract() == 0.0 && fps <= u32::MAX as f32 {
+        json!(fps as u32)
+    } else {
+        json!(fps)
+    }
+}
+
+fn validate_layout(layout: &StoreLayout) -> Result<(), DataError> {
+    if layout.task.is_empty() {
+        return Err(DataError::layout("task", "is empty; name the task spec"));
+    }
+    if layout.entities.is_empty() || layout.entities.len() >= usize::from(BACKGROUND) {
+        return Err(DataError::layout(
+            "entities",
+            format!(
+                "has {} names; a store has 1 to 254 entities (255 marks background points)",
+                layout.entities.len()
+            ),
+        ));
+    }
+    for (i, name) in layout.entities.iter().enumerate() {
+        if name.is_empty() {
+            return Err(DataError::layout("entities", format!("name {i} is empty")));
+        }
+        if layout.entities[..i].contains(name) {
+            return Err(DataError::layout(
+                "entities",
+                format!("`{name}` appears twice; readers map entities by name"),
+            ));
+        }
+    }
+    if !(layout.fps.is_finite() && layout.fps > 0.0) {
+        return Err(DataError::layout(
+            "fps",
+            format!("is {}; use the task rate, e.g. 10", layout.fps),
+        ));
+    }
+    if layout.points_per_frame == 0 {
+        return Err(DataError::layout("points_per_frame", "is 0"));
+    }
+    for (field, hw) in [("image_hw", layout.image_hw), ("depth_hw", layout.depth_hw)] {
+        if let Some((h, w)) = hw
+            && (h == 0 || w == 0)
+        {
+            return Err(DataError::layout(
+                field,
+                format!("is ({h}, {w}); use None for no images"),
+            ));
+        }
+    }
+    if layout.ground_truth && layout.relationships == 0 {
+        return Err(DataError::layout(
+            "relationships",
+            "is 0 but ground_truth is set; data/importance needs one column per relationship",
+        ));
+    }
+    Ok(())
+}
+
+fn prepare_directory(path: &Path) -> Result<(), DataError> {
+    let io_err = |problem: String, help: &str| DataError::Io {
+        path: path.to_path_buf(),
+        problem,
+        help: help.to_string(),
+    };
+    if path.exists() {
+        let mut entries = std::fs::read_dir(path).map_err(|err| {
+            io_err(
+                format!("exists and cannot be listed: {err}"),
+                "choose a new path for the store",
+            )
+        })?;
+        if entries.next().is_some() {
+            return Err(io_err(
+                "exists and is not empty".into(),
+                "remove it or choose another path; the writer never overwrites a store",
+            ));
+        }
+        Ok(())
+    } else {
+        std::fs::create_dir_all(path).map_err(|err| {
+            io_err(
+                format!("cannot be created: {err}"),
+                "check that the parent directory is writable",
+            )
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunks_hold_up_to_128_frames_and_about_8_mib() {
+        // 1024 points * xyz * f32: 12 KiB per frame.
+        assert_eq!(chunk_frames(1024 * 3 * 4), 128);
+        assert_eq!(chunk_frames(4), 128);
+        // A 480 x 640 RGB frame is 900 KiB: 9 frames per chunk.
+        assert_eq!(chunk_frames(480 * 640 * 3), 9);
+        assert_eq!(chunk_frames(64 << 20), 1);
+        assert_eq!(chunk_frames(0), 128);
+    }
+
+    #[test]
+    fn integral_fps_is_written_as_an_integer() {
+        assert_eq!(fps_json(10.0), json!(10));
+        assert_eq!(fps_json(7.5), json!(7.5));
+    }
+
+    #[test]
+    fn layout_checks_name_the_field() {
+        let good = StoreLayout {
+            task: "pickplace".into(),
+            entities: vec!["gripper".into(), "bowl".into()],
+            relationships: 1,
+            fps: 10.0,
+            points_per_frame: 4,
+            image_hw: Some((2, 2)),
+            depth_hw: None,
+            ground_truth: true,
+            zarr_format: crate::ZarrFormat::V3,
+        };
+        assert_eq!(validate_layout(&good), Ok(()));
+        let cases: [(&str, StoreLayout); 5] = [
+            (
+                "task",
+                StoreLayout {
+                    task: String::new(),
+                    ..good.clone()
+                },
+            ),
+            (
+                "entities",
+                StoreLayout {
+                    entities: vec![],
+                    ..good.clone()
+                },
+            ),
+            (
+                "points_per_frame",
+                StoreLayout {
+                    points_per_frame: 0,
+                    ..good.clone()
+                },
+            ),
+            (
+                "image_hw",
+                StoreLayout {
+                    image_hw: Some((0, 2)),
+                    ..good.clone()
+                },
+            ),
+            (
+                "fps",
+                StoreLayout {
+                    fps: -1.0,
+                    ..good.clone()
+                },
+            ),
+        ];
+        for (field, layout) in cases {
+            match validate_layout(&layout) {
+                Err(DataError::InvalidLayout { field: f, .. }) => assert_eq!(f, field),
+                other => panic!("{field}: {other:?}"),
+            }
+        }
+        let many = StoreLayout {
+            entities: (0..255).map(|i| format!("e{i}")).collect(),
+            ..good
+        };
+        assert!(
+            validate_layout(&many).is_err(),
+            "255 collides with background"
+        );
+    }
+}

@@ -1,0 +1,253 @@
+//! Writer -> reader round trips, byte-determinism, writer argument checks and the summary.
+
+mod common;
+
+use common::*;
+use rafail_data::{DataError, EpisodeStore, StoreWriter, ZarrFormat};
+
+#[test]
+fn round_trip_equal_in_both_formats() {
+    let scratch = Scratch::new("round-trip");
+    for format in FORMATS {
+        for layout in [full_layout(format), minimal_layout(format)] {
+            // 70 + 90 + 5 frames cross the 128-frame chunk boundary mid-episode.
+            let episodes = vec![
+                episode(&layout, 1, 70, false),
+                episode(&layout, 2, 90, true),
+                episode(&layout, 3, 5, false),
+            ];
+            let path = scratch.path(&format!("{format:?}-{}", layout.ground_truth));
+            write_store(&path, &layout, &episodes);
+
+            let store = EpisodeStore::open(&path).expect("open");
+            assert_eq!(store.layout(), &layout);
+            assert_eq!(store.len(), 3);
+            assert_eq!(store.frames(), 165);
+            assert_eq!(store.episode_range(1), 70..160);
+            for (i, expected) in episodes.iter().enumerate() {
+                assert_eq!(&store.episode(i).expect("episode"), expected, "episode {i}");
+            }
+            let frame = store.frame(1, 3).expect("frame");
+            let n = layout.points_per_frame;
+            assert_eq!(frame.point_cloud, episodes[1].point_cloud[3 * n..4 * n]);
+            assert_eq!(frame.state, episodes[1].state[3]);
+            assert_eq!(store.locate(75).expect("locate"), (1, 5));
+        }
+    }
+}
+
+#[test]
+fn same_episodes_give_identical_bytes() {
+    let scratch = Scratch::new("determinism");
+    for format in FORMATS {
+        let layout = full_layout(format);
+        let episodes = vec![
+            episode(&layout, 7, 130, true),
+            episode(&layout, 8, 20, false),
+        ];
+        let a = scratch.path(&format!("{format:?}-a"));
+        let b = scratch.path(&format!("{format:?}-b"));
+        write_store(&a, &layout, &episodes);
+        write_store(&b, &layout, &episodes);
+        let (tree_a, tree_b) = (tree(&a), tree(&b));
+        assert!(tree_a.len() > 10, "{format:?}: {} files", tree_a.len());
+        assert_eq!(
+            tree_a.iter().map(|(p, _)| p).collect::<Vec<_>>(),
+            tree_b.iter().map(|(p, _)| p).collect::<Vec<_>>()
+        );
+        for ((path, bytes_a), (_, bytes_b)) in tree_a.iter().zip(&tree_b) {
+            assert!(bytes_a == bytes_b, "{format:?}: {} differs", path.display());
+        }
+        // The metadata is the format's: v2 writes .zarray/.zgroup, v3 zarr.json.
+        let names: Vec<String> = tree_a
+            .iter()
+            .map(|(p, _)| p.to_string_lossy().into_owned())
+            .collect();
+        let marker = match format {
+            ZarrFormat::V2 => "data/point_cloud/.zarray",
+            ZarrFormat::V3 => "data/point_cloud/zarr.json",
+        };
+        assert!(names.iter().any(|n| n == marker), "{names:?}");
+        let zarr_metadata = tree_a
+            .iter()
+            .find(|(p, _)| p.to_string_lossy() == marker)
+            .map(|(_, bytes)| String::from_utf8_lossy(bytes).into_owned())
+            .unwrap_or_default();
+        let codec = match format {
+            ZarrFormat::V2 => "blosc",
+            ZarrFormat::V3 => "zstd",
+        };
+        assert!(zarr_metadata.contains(codec), "{zarr_metadata}");
+        assert!(!zarr_metadata.contains("_zarrs"), "{zarr_metadata}");
+    }
+}
+
+#[test]
+fn labels_and_attributes_are_written() {
+    let scratch = Scratch::new("labels");
+    let layout = minimal_layout(ZarrFormat::V3);
+    let path = scratch.path("store");
+    write_store(&path, &layout, &small_episodes(&layout));
+    let (shape, ends) = get_array::<i64>(&path, "meta/episode_ends");
+    assert_eq!((shape, ends), (vec![3], vec![4, 9, 12]));
+    let (_, success) = get_array::<u8>(&path, "meta/episode_success");
+    assert_eq!(success, vec![1, 0, 1]);
+    let (_, step) = get_array::<i64>(&path, "meta/failure_step");
+    assert_eq!(step, vec![-1, 2, -1]);
+    let (_, relationship) = get_array::<i64>(&path, "meta/failure_relationship");
+    assert_eq!(relationship, vec![-1, 1, -1]);
+    let root: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(path.join("zarr.json")).unwrap()).unwrap();
+    assert_eq!(root["attributes"]["task"], "pickplace");
+    assert_eq!(
+        root["attributes"]["entities"],
+        serde_json::json!(["gripper", "cylinder", "bowl"])
+    );
+    assert_eq!(root["attributes"]["fps"], 10);
+
+    let store = EpisodeStore::open(&path).expect("open");
+    let labels = store.labels(1).expect("labels");
+    assert!(!labels.success);
+    assert_eq!((labels.failure_step, labels.failure_relationship), (2, 1));
+}
+
+#[test]
+fn empty_store_round_trips() {
+    let scratch = Scratch::new("empty");
+    for format in FORMATS {
+        let layout = full_layout(format);
+        let path = scratch.path(&format!("{format:?}"));
+        write_store(&path, &layout, &[]);
+        let store = EpisodeStore::open(&path).expect("open");
+        assert!(store.is_empty());
+        assert_eq!(store.frames(), 0);
+        assert!(matches!(
+            store.episode(0),
+            Err(DataError::OutOfRange { .. })
+        ));
+        let summary = store.summary().to_string();
+        assert!(summary.contains("episodes       0"), "{summary}");
+    }
+}
+
+/// One way of breaking an episode.
+type Damage = Box<dyn Fn(&mut rafail_data::Episode)>;
+
+#[test]
+fn writer_refuses_episodes_that_do_not_fit() {
+    let scratch = Scratch::new("writer-checks");
+    let layout = full_layout(ZarrFormat::V3);
+    let mut writer = StoreWriter::create(&scratch.path("store"), layout.clone()).expect("create");
+    let good = episode(&layout, 1, 4, false);
+    let cases: Vec<(&str, Damage)> = vec![
+        (
+            "point_cloud",
+            Box::new(|e| {
+                e.point_cloud.pop();
+            }),
+        ),
+        ("point_cloud", Box::new(|e| e.point_cloud[3][1] = f32::NAN)),
+        ("point_entity", Box::new(|e| e.point_entity[2] = 3)),
+        ("state", Box::new(|e| e.state[0][7] = f32::INFINITY)),
+        ("img", Box::new(|e| e.img = None)),
+        ("depth", Box::new(|e| e.depth.as_mut().unwrap().push(0.0))),
+        ("importance", Box::new(|e| e.importance = None)),
+        ("failure_step", Box::new(|e| e.failure_step = 4)),
+        (
+            "failure_relationship",
+            Box::new(|e| {
+                e.success = false;
+                e.failure_relationship = 3;
+            }),
+        ),
+        ("success", Box::new(|e| e.failure_step = 1)),
+        (
+            "steps",
+            Box::new(|e| {
+                *e = rafail_data::Episode {
+                    steps: 0,
+                    ..e.clone()
+                };
+            }),
+        ),
+    ];
+    for (field, damage) in cases {
+        let mut bad = good.clone();
+        damage(&mut bad);
+        let err = writer.append(&bad).expect_err(field);
+        assert!(
+            matches!(&err, DataError::InvalidEpisode { field: f, .. } if f == field),
+            "{field}: {err}"
+        );
+        assert!(err.to_string().contains(field), "{err}");
+    }
+    // Refused episodes leave the writer usable.
+    writer.append(&good).expect("good episode");
+    writer.finish().expect("finish");
+    let store = EpisodeStore::open(&scratch.path("store")).expect("open");
+    assert_eq!(store.episode(0).expect("episode"), good);
+}
+
+#[test]
+fn writer_refuses_bad_layouts_and_existing_stores() {
+    let scratch = Scratch::new("writer-layout");
+    let good = full_layout(ZarrFormat::V3);
+    let path = scratch.path("store");
+    write_store(&path, &good, &[]);
+    let err = StoreWriter::create(&path, good.clone()).expect_err("non-empty dir");
+    assert!(err.to_string().contains("not empty"), "{err}");
+
+    let mut duplicate = good.clone();
+    duplicate.entities[2] = "gripper".into();
+    let mut no_relationships = good.clone();
+    no_relationships.relationships = 0;
+    let mut fps = good.clone();
+    fps.fps = f32::NAN;
+    for (field, layout) in [
+        ("entities", duplicate),
+        ("relationships", no_relationships),
+        ("fps", fps),
+    ] {
+        let err = StoreWriter::create(&scratch.path(field), layout).expect_err(field);
+        assert!(
+            matches!(&err, DataError::InvalidLayout { field: f, .. } if f == field),
+            "{err}"
+        );
+    }
+}
+
+#[test]
+fn summary_counts_episodes_and_points() {
+    let scratch = Scratch::new("summary");
+    let layout = minimal_layout(ZarrFormat::V2);
+    let path = scratch.path("store");
+    let mut episodes = small_episodes(&layout);
+    // Episode 0: every point of every frame on entity 1 (cylinder).
+    episodes[0].point_entity.iter_mut().for_each(|e| *e = 1);
+    write_store(&path, &layout, &episodes);
+    let store = EpisodeStore::open(&path).expect("open");
+    let summary = store.summary();
+    assert_eq!(summary.episodes, 3);
+    assert_eq!(summary.frames, 12);
+    assert_eq!((summary.length_min, summary.length_max), (3, 5));
+    assert!((summary.length_mean - 4.0).abs() < 1e-9);
+    assert_eq!(summary.successes, 2);
+    assert!((summary.success_rate - 2.0 / 3.0).abs() < 1e-9);
+    assert_eq!(summary.failures.len(), 1);
+    assert_eq!(summary.failures[0].episode, 1);
+    assert_eq!(summary.failures[0].failure_step, 2);
+
+    let mut counts = [0usize; 4];
+    for e in episodes.iter().flat_map(|e| &e.point_entity) {
+        counts[usize::from(*e).min(3)] += 1;
+    }
+    for (i, entity) in summary.entity_points.iter().enumerate() {
+        assert_eq!(entity.name, ENTITIES[i]);
+        assert!((entity.mean_per_frame - counts[i] as f64 / 12.0).abs() < 1e-9);
+    }
+    assert!((summary.background_points - counts[3] as f64 / 12.0).abs() < 1e-9);
+    let text = summary.to_string();
+    for needle in ["pickplace", "zarr v2", "cylinder", "background", "66.7%"] {
+        assert!(text.contains(needle), "{needle} not in\n{text}");
+    }
+}
