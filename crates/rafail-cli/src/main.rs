@@ -37,32 +37,7 @@ enum Command {
     ///
     /// With one task, writes DIR/demos.zarr and DIR/rollouts.zarr; with several (the default is
     /// every compiled task), DIR/<task>/demos.zarr and DIR/<task>/rollouts.zarr.
-    Sim {
-        /// Task(s) to simulate: names, comma-separated or repeated, or `all`.
-        #[arg(long = "task", default_value = "all")]
-        tasks: Vec<String>,
-        /// Successful demonstrations per task.
-        #[arg(long, default_value_t = 12)]
-        demos: usize,
-        /// Rollouts with induced variations per task.
-        #[arg(long, default_value_t = 60)]
-        rollouts: usize,
-        /// Seed of the whole run; same seed, same bytes.
-        #[arg(long, default_value_t = 7)]
-        seed: u64,
-        /// Output directory.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Scenario file (TOML) with variation parameters; missing fields take the defaults.
-        #[arg(long)]
-        scenario: Option<PathBuf>,
-        /// Print the scenario (the default one, or --scenario's) as TOML and exit.
-        #[arg(long)]
-        print_scenario: bool,
-        /// Worker threads (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
-    },
+    Sim(sim::SimArgs),
     /// Work with episode stores.
     Data {
         #[command(subcommand)]
@@ -108,25 +83,7 @@ fn main() -> ExitCode {
         Command::Spec {
             command: SpecCommand::Check { files },
         } => tasks::check_specs(&files),
-        Command::Sim {
-            tasks,
-            demos,
-            rollouts,
-            seed,
-            out,
-            scenario,
-            print_scenario,
-            threads,
-        } => sim::run(sim::SimArgs {
-            tasks,
-            demos,
-            rollouts,
-            seed,
-            out,
-            scenario,
-            print_scenario,
-            threads,
-        }),
+        Command::Sim(args) => sim::run(args),
         Command::Data {
             command:
                 DataCommand::Inspect {

@@ -10,14 +10,31 @@ use rafail_sim::generate::{Counts, StoreStats, generate};
 use rafail_sim::scenario::Scenario;
 
 /// Options of `rafail sim`.
+#[derive(Debug, clap::Args)]
 pub struct SimArgs {
+    /// Task(s) to simulate: names, comma-separated or repeated, or `all`.
+    #[arg(long = "task", default_value = "all")]
     pub tasks: Vec<String>,
+    /// Successful demonstrations per task.
+    #[arg(long, default_value_t = 12)]
     pub demos: usize,
+    /// Rollouts with induced variations per task.
+    #[arg(long, default_value_t = 60)]
     pub rollouts: usize,
+    /// Seed of the whole run; same seed, same bytes.
+    #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Output directory.
+    #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Scenario file (TOML) with variation parameters; missing fields take the defaults.
+    #[arg(long)]
     pub scenario: Option<PathBuf>,
+    /// Print the scenario (the default one, or --scenario's) as TOML and exit.
+    #[arg(long)]
     pub print_scenario: bool,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
     pub threads: Option<usize>,
 }
 

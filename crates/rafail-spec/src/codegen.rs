@@ -3,8 +3,10 @@
 //!
 //! Per task a module named after the task holds `const` capacities (which size the runtime's
 //! types at compile time), `static` entity and relationship tables, the [`TaskTable`] and a
-//! `const` check of it. Beside them: `TASKS` (every compiled task) and `compiled` (capacities
-//! over all compiled tasks).
+//! `const` check of it, and the runtime engine instantiated with those capacities (`Detector`,
+//! `Encoder`, `Observation`, `TickReport`). Beside them: `TASKS` (every compiled task),
+//! `compiled` (capacities over all compiled tasks) and the `with_task!` macro (dispatch on a
+//! task name).
 //!
 //! [`TaskTable`]: firmware_like_runtime::tables::TaskTable
 
@@ -37,6 +39,7 @@ pub fn render_tables(specs: &[TaskSpec], source_dir: &str) -> String {
         tasks.join(", ")
     );
     render_compiled(&mut out, specs);
+    render_dispatch(&mut out, specs);
     out
 }
 
@@ -216,6 +219,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
             "    /// {doc}\n    pub const {const_name}: [usize; {len}] = {widths:?};"
         );
     }
+    render_engine(out);
 
     let _ = writeln!(
         out,
@@ -296,6 +300,69 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
         alpha = spec.detection.alpha as f32,
         gate = gate_variant(spec.detection.gate_mode),
         tolerance = spec.training.progress_tolerance as f32,
+    );
+}
+
+/// The engine instantiated with the task's capacities: parameter counts (computed by the
+/// runtime's own `const fn`s, so the layout has one definition) and type aliases.
+fn render_engine(out: &mut String) {
+    let _ = writeln!(
+        out,
+        "    /// Parameters of the DGCNN encoder (floats).
+    pub const ENCODER_PARAMS: usize = crate::runtime::layout::encoder_params(&ENCODER_WIDTHS, SHARED_WIDTH, LATENT_DIM);
+    /// Parameters of one relationship's RND, normalisation included (floats).
+    pub const RND_PARAMS: usize = crate::runtime::layout::rnd_params(LATENT_DIM, &RND_WIDTHS, RND_OUTPUT_DIM, FILM_WIDTH);
+    /// Parameters of the auxiliary estimator, normalisation included (floats).
+    pub const AUX_PARAMS: usize = crate::runtime::layout::aux_params(ENTITIES, RELATIONSHIPS, &AUX_WIDTHS);
+
+    /// The detector engine sized for this task (`Detector::init` / `Detector::boxed` with [`TASK`]).
+    pub type Detector = crate::runtime::engine::Detector<
+        ENTITIES, RELATIONSHIPS, OBSERVATION_POINTS, POINTS_PER_PAIR, KNN_K, MAX_ENCODER_WIDTH,
+        ENCODER_CONCAT_WIDTH, SHARED_WIDTH, LATENT_DIM, ENCODER_PARAMS, RND_PARAMS, AUX_PARAMS,
+    >;
+    /// The relationship encoder alone, sized for this task.
+    pub type Encoder = crate::runtime::encoder::Encoder<
+        POINTS_PER_PAIR, KNN_K, MAX_ENCODER_WIDTH, ENCODER_CONCAT_WIDTH, SHARED_WIDTH, LATENT_DIM,
+        ENCODER_PARAMS,
+    >;
+    /// One tick's input for this task.
+    pub type Observation = crate::runtime::observation::Observation<OBSERVATION_POINTS, RELATIONSHIPS>;
+    /// One tick's report for this task.
+    pub type TickReport = crate::runtime::report::TickReport<RELATIONSHIPS>;"
+    );
+}
+
+/// `with_task!(name, m => body, _ => otherwise)`: `body` with `m` bound to the module of the
+/// compiled task called `name`, so code generic over tasks can use `m::Detector`, `m::TASK`...
+fn render_dispatch(out: &mut String, specs: &[TaskSpec]) {
+    let _ = writeln!(
+        out,
+        "/// Runs `$body` with `$task` naming the module of the compiled task called `$name` (a `&str`),
+/// or evaluates `$otherwise` when no compiled task has that name:
+/// `with_task!(name, t => t::Detector::boxed(&t::TASK), _ => ...)`.
+#[macro_export]
+macro_rules! with_task {{
+    ($name:expr, $task:ident => $body:expr, _ => $otherwise:expr $(,)?) => {{
+        match $name {{"
+    );
+    for spec in specs {
+        let _ = writeln!(
+            out,
+            "            {:?} => {{
+                #[allow(unused_imports)]
+                use $crate::{} as $task;
+                $body
+            }}",
+            spec.name, spec.name
+        );
+    }
+    let _ = writeln!(
+        out,
+        "            _ => $otherwise,
+        }}
+    }};
+}}
+"
     );
 }
 

@@ -1,0 +1,130 @@
+//! The alarm decision (METHOD.md 1.4-1.5): per relationship a gate, weight or no-gate rule
+//! against its conformal threshold, the attribution of the tick's firing, and the episode latch.
+
+use crate::report::{Alarm, RelationshipReport};
+use crate::tables::GateMode;
+
+/// Whether relationship `k` fires, and its ratio (decision statistic over threshold).
+///
+/// - `Gate`: fires when `importance > theta_imp` and `score > threshold`; ratio
+///   `score / threshold`.
+/// - `Weight`: fires when `importance * score > threshold`; ratio
+///   `importance * score / threshold`.
+/// - `None`: fires when `score > threshold`; ratio `score / threshold`.
+///
+/// A NaN score never fires. Thresholds are positive (the bundle loader refuses others).
+pub fn decide(
+    mode: GateMode,
+    theta_imp: f32,
+    importance: f32,
+    score: f32,
+    threshold: f32,
+) -> (bool, f32) {
+    match mode {
+        GateMode::Gate => (
+            importance > theta_imp && score > threshold,
+            score / threshold,
+        ),
+        GateMode::Weight => {
+            let statistic = importance * score;
+            (statistic > threshold, statistic / threshold)
+        }
+        GateMode::None => (score > threshold, score / threshold),
+    }
+}
+
+/// The relationship the tick's alarm is attributed to: the highest ratio among those that
+/// fired, the lowest index on a tie.
+pub fn attribute(relationships: &[RelationshipReport]) -> Option<u8> {
+    let mut best: Option<(usize, f32)> = None;
+    for (k, rel) in relationships.iter().enumerate() {
+        if rel.fired && best.is_none_or(|(_, ratio)| rel.ratio > ratio) {
+            best = Some((k, rel.ratio));
+        }
+    }
+    best.map(|(k, _)| k as u8)
+}
+
+/// The episode's alarm: set by the first tick that fires, kept until [`Latch::reset`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Latch {
+    alarm: Option<Alarm>,
+}
+
+impl Latch {
+    /// Records a tick; returns the (possibly just set) alarm.
+    pub fn update(
+        &mut self,
+        tick: u64,
+        seq: u64,
+        fired: Option<u8>,
+        relationships: &[RelationshipReport],
+    ) -> Option<Alarm> {
+        if let (None, Some(k)) = (self.alarm, fired) {
+            self.alarm = Some(Alarm {
+                tick,
+                seq,
+                relationship: k,
+                ratio: relationships[usize::from(k)].ratio,
+            });
+        }
+        self.alarm
+    }
+
+    /// The latched alarm.
+    pub fn alarm(&self) -> Option<Alarm> {
+        self.alarm
+    }
+
+    /// Clears the alarm (between episodes).
+    pub fn reset(&mut self) {
+        self.alarm = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn modes_follow_method_1_4() {
+        // Gate: both conditions.
+        assert_eq!(decide(GateMode::Gate, 0.5, 0.6, 2.0, 1.0), (true, 2.0));
+        assert!(!decide(GateMode::Gate, 0.5, 0.5, 2.0, 1.0).0);
+        assert!(!decide(GateMode::Gate, 0.5, 0.9, 1.0, 1.0).0);
+        // Weight: the product.
+        assert_eq!(decide(GateMode::Weight, 0.5, 0.25, 2.0, 0.4), (true, 1.25));
+        assert!(!decide(GateMode::Weight, 0.5, 0.9, 1.0, 1.0).0);
+        // None: importance ignored.
+        assert!(decide(GateMode::None, 0.5, 0.0, 1.5, 1.0).0);
+        assert!(!decide(GateMode::None, 0.5, 1.0, f32::NAN, 1.0).0);
+    }
+
+    #[test]
+    fn attribution_takes_the_highest_ratio_and_the_latch_keeps_the_first() {
+        let rel = |fired, ratio| RelationshipReport {
+            observed: true,
+            fired,
+            ratio,
+            ..RelationshipReport::default()
+        };
+        let tick = [
+            rel(true, 1.5),
+            rel(false, 9.0),
+            rel(true, 2.5),
+            rel(true, 2.5),
+        ];
+        assert_eq!(attribute(&tick), Some(2));
+        assert_eq!(attribute(&[rel(false, 3.0)]), None);
+        let mut latch = Latch::default();
+        assert_eq!(latch.update(1, 10, None, &tick), None);
+        let alarm = latch.update(2, 11, Some(2), &tick).unwrap();
+        assert_eq!(
+            (alarm.tick, alarm.seq, alarm.relationship, alarm.ratio),
+            (2, 11, 2, 2.5)
+        );
+        assert_eq!(latch.update(3, 12, Some(0), &tick), Some(alarm));
+        latch.reset();
+        assert_eq!(latch.alarm(), None);
+    }
+}

@@ -1,0 +1,642 @@
+//! The detector: one compiled task's complete per-tick computation (METHOD.md section 1), sized
+//! by const parameters and allocation-free after start-up.
+//!
+//! # Instantiation
+//! Stable Rust has no arithmetic on const parameters in types, so every size the storage needs
+//! is its own parameter; the root crate's `build.rs` instantiates the engine once per compiled
+//! task (`rafail::pickplace::Detector` is `Detector<ENTITIES, RELATIONSHIPS, ...>` with that
+//! task's capacities). [`Detector::init`] checks that the parameters match the task table, so a
+//! mismatched pairing fails at start-up, not during a tick.
+//!
+//! # Memory
+//! A detector holds all weights and buffers, a few MiB for the shipped tasks (pickplace and
+//! uprighting 2.4 MiB, pouring 3.4 MiB), so it never lives on the stack. [`Detector::init`] initialises it in place in any
+//! `MaybeUninit` slot without a stack temporary:
+//!
+//! ```text
+//! // no heap: a static in .bss (zero-initialised memory, nothing copied)
+//! static mut SLOT: MaybeUninit<pickplace::Detector> = MaybeUninit::uninit();
+//! let detector = pickplace::Detector::init(unsafe { &mut *addr_of_mut!(SLOT) }, &pickplace::TASK)?;
+//! // with std: one allocation at start-up
+//! let mut detector = pickplace::Detector::boxed(&pickplace::TASK)?;
+//! ```
+//!
+//! # A tick
+//! [`Detector::evaluate`] takes the newest observation (or none) and the scheduler slot and
+//! returns the tick's [`TickReport`]:
+//!
+//! 1. Stale input: no observation, or one whose `seq` is not above the last evaluated one. The
+//!    tick is reported [`TickStatus::Stale`], nothing is evaluated, the latched alarm is kept.
+//! 2. The points are validated and grouped by entity ([`crate::pair`]); an entity below
+//!    `min_points_per_entity` is unobserved.
+//! 3. Importance and progress: the policy's (finite values clamped into `[0, 1]`), with the
+//!    auxiliary estimator ([`crate::estimator`]) filling in what is missing or non-finite.
+//! 4. Per relationship with both entities observed: pair cloud, DGCNN latent
+//!    ([`crate::encoder`]), FiLM-RND score ([`crate::rnd`]), decision ([`crate::decision`]).
+//! 5. The firing relationship (highest ratio) and the episode latch.
+//!
+//! One thread, relationships in spec order, a fixed operation order: the same observations
+//! give the same reports. [`Detector::reset`] starts a new episode.
+
+use core::mem::MaybeUninit;
+
+use crate::bundle::{self, BundleError, Name, Reader, Section, Shape};
+use crate::decision::{self, Latch};
+use crate::encoder::Encoder;
+use crate::estimator::{self, AuxScratch};
+use crate::kernels::SimdLevel;
+use crate::layout::{self, AuxLayout, CapacityError, EncoderLayout, RndLayout, Widths};
+use crate::observation::Observation;
+use crate::pair::Scene;
+use crate::plan::Plan;
+use crate::report::{InputReport, RelationshipReport, Source, TickReport, TickStatus, TickTiming};
+use crate::rnd::{self, RndScratch};
+use crate::schedule::{Engine, Slot};
+use crate::tables::{GateMode, TaskTable};
+
+/// Episode counters since the last [`Detector::reset`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EpisodeStats {
+    /// Ticks seen.
+    pub ticks: u64,
+    /// Ticks evaluated.
+    pub evaluated: u64,
+    /// Stale ticks.
+    pub stale: u64,
+    /// Relationship evaluations skipped for an unobserved entity.
+    pub unobserved_relationships: u64,
+    /// Points dropped (non-finite or unknown entity).
+    pub dropped_points: u64,
+}
+
+/// Why the detector could not be set up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InitError {
+    /// A const parameter does not fit the task table.
+    Capacity(CapacityError),
+    /// The task table has no valid network layout (a generator bug).
+    Layout,
+}
+
+impl core::fmt::Display for InitError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            InitError::Capacity(e) => write!(f, "detector type does not fit the task: {e}"),
+            InitError::Layout => f.write_str("task table has no valid network layout"),
+        }
+    }
+}
+
+impl From<CapacityError> for InitError {
+    fn from(e: CapacityError) -> Self {
+        InitError::Capacity(e)
+    }
+}
+
+/// State that is not plain numbers (written explicitly by [`Detector::init`]).
+#[derive(Debug)]
+struct State<const R: usize> {
+    task: &'static TaskTable,
+    rnd_layout: RndLayout,
+    aux_layout: AuxLayout,
+    gate_mode: GateMode,
+    theta_imp: f32,
+    loaded: bool,
+    last_seq: Option<u64>,
+    latch: Latch,
+    report: TickReport<R>,
+    episode: EpisodeStats,
+}
+
+/// The detector of one task. Const parameters: `E` entities, `R` relationships, `N`
+/// observation points, `P` points per pair cloud, `K` kNN neighbours, `WMAX` widest EdgeConv
+/// layer, `CAT` concatenated EdgeConv width, `S` shared width, `L` latent size, `ENC` encoder
+/// parameters, `RND` parameters of one relationship's RND, `AUX` estimator parameters. Use the
+/// generated alias (`rafail::<task>::Detector`) rather than spelling them.
+#[derive(Debug)]
+pub struct Detector<
+    const E: usize,
+    const R: usize,
+    const N: usize,
+    const P: usize,
+    const K: usize,
+    const WMAX: usize,
+    const CAT: usize,
+    const S: usize,
+    const L: usize,
+    const ENC: usize,
+    const RND: usize,
+    const AUX: usize,
+> {
+    // Plain numbers (valid when all-zero):
+    encoder: Encoder<P, K, WMAX, CAT, S, L, ENC>,
+    rnd: [[f32; RND]; R],
+    aux: [f32; AUX],
+    thresholds: [f32; R],
+    scene: Scene<N, E, P>,
+    rnd_scratch: RndScratch,
+    aux_scratch: AuxScratch,
+    // References, options and enums, written by `init`:
+    state: State<R>,
+}
+
+impl<
+    const E: usize,
+    const R: usize,
+    const N: usize,
+    const P: usize,
+    const K: usize,
+    const WMAX: usize,
+    const CAT: usize,
+    const S: usize,
+    const L: usize,
+    const ENC: usize,
+    const RND: usize,
+    const AUX: usize,
+> Detector<E, R, N, P, K, WMAX, CAT, S, L, ENC, RND, AUX>
+{
+    fn layouts(task: &TaskTable) -> Result<(EncoderLayout, RndLayout, AuxLayout), InitError> {
+        let b = &task.budget;
+        let encoder = EncoderLayout::new(b.encoder_widths, b.shared_width, b.latent_dim)
+            .ok_or(InitError::Layout)?;
+        let rnd = RndLayout::new(
+            b.latent_dim,
+            &Widths::new(b.rnd_widths).ok_or(InitError::Layout)?,
+            b.rnd_output_dim,
+            b.film_width,
+        );
+        let aux = AuxLayout::new(
+            task.entities.len(),
+            task.relationships.len(),
+            &Widths::new(b.aux_widths).ok_or(InitError::Layout)?,
+        );
+        Ok((encoder, rnd, aux))
+    }
+
+    /// Checks that the const parameters hold `task`.
+    pub fn check(task: &TaskTable) -> Result<(), InitError> {
+        let (encoder, rnd, aux) = Self::layouts(task)?;
+        let b = &task.budget;
+        layout::exactly("ENTITIES", task.entities.len(), E)?;
+        layout::exactly("RELATIONSHIPS", task.relationships.len(), R)?;
+        layout::at_least("OBSERVATION_POINTS", b.observation_points, N)?;
+        layout::at_least(
+            "OBSERVATION_POINTS (u16 indices)",
+            N,
+            usize::from(u16::MAX) + 1,
+        )?;
+        layout::exactly("POINTS_PER_PAIR", b.points_per_pair(), P)?;
+        layout::exactly("RND_PARAMS", rnd.total, RND)?;
+        layout::exactly("AUX_PARAMS", aux.total, AUX)?;
+        Encoder::<P, K, WMAX, CAT, S, L, ENC>::check(&encoder, b.knn_k)?;
+        Ok(())
+    }
+
+    /// Initialises a detector for `task` in place (no model loaded yet), without a temporary on
+    /// the stack; see the module docs for where to put the slot.
+    pub fn init<'s>(
+        slot: &'s mut MaybeUninit<Self>,
+        task: &'static TaskTable,
+    ) -> Result<&'s mut Self, InitError> {
+        Self::check(task)?;
+        let (encoder, rnd_layout, aux_layout) = Self::layouts(task)?;
+        let ptr = slot.as_mut_ptr();
+        // SAFETY: `ptr` is valid for writes of one `Self`. Every field except `state` is plain
+        // numbers (floats, integers, `repr(u8)` enums with a zero variant, arrays and structs
+        // of those), for which all-zero bytes are a valid value; `state` is then written as a
+        // whole before any reference to `Self` exists.
+        unsafe {
+            ptr.write_bytes(0, 1);
+            core::ptr::addr_of_mut!((*ptr).state).write(State {
+                task,
+                rnd_layout,
+                aux_layout,
+                gate_mode: task.detection.gate_mode,
+                theta_imp: task.detection.theta_imp,
+                loaded: false,
+                last_seq: None,
+                latch: Latch::default(),
+                report: TickReport::default(),
+                episode: EpisodeStats::default(),
+            });
+        }
+        // SAFETY: every field is initialised (above).
+        let detector = unsafe { slot.assume_init_mut() };
+        detector.encoder.configure(encoder, task.budget.knn_k)?;
+        detector.encoder.set_simd_level(SimdLevel::detect());
+        Ok(detector)
+    }
+
+    /// A heap-allocated detector for `task` (no model loaded yet): one allocation.
+    #[cfg(feature = "std")]
+    pub fn boxed(task: &'static TaskTable) -> Result<std::boxed::Box<Self>, InitError> {
+        let mut slot = std::boxed::Box::<Self>::new_uninit();
+        Self::init(&mut slot, task)?;
+        // SAFETY: `init` succeeded, so the slot is initialised.
+        Ok(unsafe { slot.assume_init() })
+    }
+
+    /// The compiled task.
+    pub fn task(&self) -> &'static TaskTable {
+        self.state.task
+    }
+
+    /// Whether a model bundle is loaded.
+    pub fn is_loaded(&self) -> bool {
+        self.state.loaded
+    }
+
+    /// The instruction set of the encoder's hot loops (detected at init).
+    pub fn simd_level(&self) -> SimdLevel {
+        self.encoder.simd_level()
+    }
+
+    /// Forces an instruction set; `false` (no change) when this CPU lacks it.
+    pub fn set_simd_level(&mut self, level: SimdLevel) -> bool {
+        self.encoder.set_simd_level(level)
+    }
+
+    /// Loads a model bundle (see [`crate::bundle`] for the checks) into the detector's storage.
+    /// No allocation. On `Err` the detector has no model (ticks report
+    /// [`TickStatus::NoModel`]) until a bundle loads.
+    pub fn load(&mut self, bytes: &[u8]) -> Result<(), BundleError> {
+        self.state.loaded = false;
+        self.load_payload(bundle::payload(bytes)?)?;
+        self.state.loaded = true;
+        Ok(())
+    }
+
+    /// Loads an owned bundle (`std`; encodes it once, then [`Detector::load`]).
+    #[cfg(feature = "std")]
+    pub fn load_bundle(&mut self, bundle: &bundle::Bundle) -> Result<(), BundleError> {
+        self.load(&bundle.to_bytes())
+    }
+
+    fn load_payload(&mut self, payload: &[u8]) -> Result<(), BundleError> {
+        let task = self.state.task;
+        let b = &task.budget;
+        let mut r = Reader::new(payload);
+        let name: &str = r.take()?;
+        if name != task.name {
+            return Err(BundleError::WrongTask {
+                expected: task.name,
+                found: Name::new(name),
+            });
+        }
+        let hash: u64 = r.take()?;
+        if hash != task.spec_hash {
+            return Err(BundleError::SpecHash {
+                expected: task.spec_hash,
+                found: hash,
+            });
+        }
+        let scalar = |r: &mut Reader<'_>, shape: Shape, expected: usize| {
+            let found: u32 = r.take()?;
+            if found as usize != expected {
+                return Err(BundleError::Shape {
+                    shape,
+                    expected: expected as u64,
+                    found: u64::from(found),
+                });
+            }
+            Ok(())
+        };
+        let list = |r: &mut Reader<'_>, count: Shape, item: fn(u8) -> Shape, expected: &[usize]| {
+            let n = r.len()?;
+            if n != expected.len() {
+                return Err(BundleError::Shape {
+                    shape: count,
+                    expected: expected.len() as u64,
+                    found: n as u64,
+                });
+            }
+            for (i, &want) in expected.iter().enumerate() {
+                let found: u32 = r.take()?;
+                if found as usize != want {
+                    return Err(BundleError::Shape {
+                        shape: item(i as u8),
+                        expected: want as u64,
+                        found: u64::from(found),
+                    });
+                }
+            }
+            Ok(())
+        };
+        scalar(&mut r, Shape::Entities, task.entities.len())?;
+        scalar(&mut r, Shape::Relationships, task.relationships.len())?;
+        scalar(&mut r, Shape::PointsPerPair, b.points_per_pair())?;
+        scalar(&mut r, Shape::KnnK, b.knn_k)?;
+        list(
+            &mut r,
+            Shape::EncoderLayers,
+            Shape::EncoderWidth,
+            b.encoder_widths,
+        )?;
+        scalar(&mut r, Shape::SharedWidth, b.shared_width)?;
+        scalar(&mut r, Shape::LatentDim, b.latent_dim)?;
+        list(&mut r, Shape::RndLayers, Shape::RndWidth, b.rnd_widths)?;
+        scalar(&mut r, Shape::RndOutputDim, b.rnd_output_dim)?;
+        scalar(&mut r, Shape::FilmWidth, b.film_width)?;
+        list(&mut r, Shape::AuxLayers, Shape::AuxWidth, b.aux_widths)?;
+
+        let code: u8 = r.take()?;
+        let theta_imp: f32 = r.take()?;
+        if !(theta_imp > 0.0 && theta_imp < 1.0) {
+            return Err(BundleError::BadValue {
+                section: Section::ThetaImp,
+                index: 0,
+            });
+        }
+        if bundle::gate_mode_from_code(code) != Some(task.detection.gate_mode)
+            || theta_imp != task.detection.theta_imp
+        {
+            return Err(BundleError::DetectionMismatch);
+        }
+
+        let count = |r: &mut Reader<'_>, shape: Shape, expected: usize| {
+            let n = r.len()?;
+            if n != expected {
+                return Err(BundleError::Shape {
+                    shape,
+                    expected: expected as u64,
+                    found: n as u64,
+                });
+            }
+            Ok(())
+        };
+        count(&mut r, Shape::Thresholds, R)?;
+        let thresholds = &mut self.thresholds;
+        r.floats(
+            R,
+            |k, v| {
+                if !(v.is_finite() && v > 0.0) {
+                    return Err(crate::plan::ValueDefect::NotPositive);
+                }
+                thresholds[k] = v;
+                Ok(())
+            },
+            Section::Thresholds,
+        )?;
+
+        let encoder_plan = Plan::encoder(self.encoder.layout());
+        count(&mut r, Shape::EncoderParams, encoder_plan.len())?;
+        stream(
+            &mut r,
+            &encoder_plan,
+            self.encoder.storage_mut(),
+            Section::Encoder,
+        )?;
+
+        count(&mut r, Shape::RndBlocks, R)?;
+        let rnd_plan = Plan::rnd(&self.state.rnd_layout);
+        for (k, storage) in self.rnd.iter_mut().enumerate() {
+            count(&mut r, Shape::RndParams(k as u8), rnd_plan.len())?;
+            stream(&mut r, &rnd_plan, storage, Section::Rnd(k as u8))?;
+        }
+
+        let aux_plan = Plan::aux(&self.state.aux_layout);
+        count(&mut r, Shape::AuxParams, aux_plan.len())?;
+        stream(&mut r, &aux_plan, &mut self.aux, Section::Estimator)?;
+
+        if r.remaining() != 0 {
+            return Err(BundleError::TrailingBytes {
+                count: r.remaining() as u64,
+            });
+        }
+        self.state.gate_mode = task.detection.gate_mode;
+        self.state.theta_imp = theta_imp;
+        Ok(())
+    }
+
+    /// Starts a new episode: clears the latched alarm, the last sequence number, the report and
+    /// the episode counters. The model stays loaded.
+    pub fn reset(&mut self) {
+        self.state.latch.reset();
+        self.state.last_seq = None;
+        self.state.report = TickReport::default();
+        self.state.episode = EpisodeStats::default();
+    }
+
+    /// The latest report.
+    pub fn report(&self) -> &TickReport<R> {
+        &self.state.report
+    }
+
+    /// The episode's latched alarm.
+    pub fn alarm(&self) -> Option<crate::report::Alarm> {
+        self.state.latch.alarm()
+    }
+
+    /// Episode counters.
+    pub fn episode_stats(&self) -> &EpisodeStats {
+        &self.state.episode
+    }
+
+    /// Evaluates one tick: `observation` is the newest one (or none this period), `slot` the
+    /// scheduler slot. Timing fields stay zero except the release time (a
+    /// [`Runner`](crate::schedule::Runner) fills them). Never panics on bad input; see
+    /// [`crate::observation`] for how bad values are treated.
+    pub fn evaluate(
+        &mut self,
+        observation: Option<&Observation<N, R>>,
+        slot: Slot,
+    ) -> &TickReport<R> {
+        let alarm = self.state.latch.alarm();
+        let report = &mut self.state.report;
+        *report = TickReport {
+            tick: slot.tick,
+            seq: self.state.last_seq.unwrap_or(0),
+            alarm,
+            timing: TickTiming {
+                release_ns: slot.release_ns,
+                ..TickTiming::default()
+            },
+            ..TickReport::default()
+        };
+        for (rel, &threshold) in report.relationships.iter_mut().zip(&self.thresholds) {
+            rel.threshold = threshold;
+        }
+        self.state.episode.ticks += 1;
+        if !self.state.loaded {
+            report.status = TickStatus::NoModel;
+            return &self.state.report;
+        }
+        let observation = match observation {
+            Some(o) if self.state.last_seq.is_none_or(|last| o.seq > last) => o,
+            other => {
+                report.status = TickStatus::Stale;
+                if let Some(o) = other {
+                    report.seq = o.seq;
+                }
+                self.state.episode.stale += 1;
+                return &self.state.report;
+            }
+        };
+        self.state.last_seq = Some(observation.seq);
+        report.seq = observation.seq;
+        report.status = TickStatus::Evaluated;
+        self.state.episode.evaluated += 1;
+
+        let task = self.state.task;
+        let mut input = InputReport::default();
+        self.scene.ingest(
+            &observation.points,
+            task.budget.min_points_per_entity,
+            &mut input,
+        );
+        self.state.episode.dropped_points += u64::from(input.non_finite + input.unknown_entity);
+
+        // Importance and progress: the policy's, the estimator filling what is missing.
+        let mut importance = [0.0_f32; R];
+        let mut need_estimator = false;
+        match &observation.importance {
+            Some(policy) => {
+                for (out, &v) in importance.iter_mut().zip(policy) {
+                    if v.is_finite() {
+                        let clamped = v.clamp(0.0, 1.0);
+                        input.importance_clamped += u8::from(clamped != v);
+                        *out = clamped;
+                    } else {
+                        input.importance_rejected += 1;
+                        *out = f32::NAN;
+                        need_estimator = true;
+                    }
+                }
+            }
+            None => need_estimator = true,
+        }
+        let mut progress = match observation.progress {
+            Some(v) if v.is_finite() => {
+                let clamped = v.clamp(0.0, 1.0);
+                input.progress_clamped = clamped != v;
+                Some(clamped)
+            }
+            Some(_) => {
+                input.progress_rejected = true;
+                None
+            }
+            None => None,
+        };
+        need_estimator |= progress.is_none();
+        report.importance_source = match (&observation.importance, input.importance_rejected) {
+            (None, _) => Source::Estimator,
+            (Some(_), 0) => Source::Policy,
+            (Some(_), _) => Source::Mixed,
+        };
+        report.progress_source = if progress.is_some() {
+            Source::Policy
+        } else {
+            Source::Estimator
+        };
+        if need_estimator {
+            let mut summaries = [crate::pair::EntitySummary::default(); E];
+            for (e, s) in summaries.iter_mut().enumerate() {
+                *s = *self.scene.summary(e);
+            }
+            let (estimate, rejected) = estimator::estimate(
+                &self.state.aux_layout,
+                &self.aux,
+                &summaries,
+                task.budget.observation_points,
+                &observation.ee_pose,
+                observation.gripper,
+                &mut self.aux_scratch,
+            );
+            input.state_rejected = rejected;
+            for (out, &v) in importance.iter_mut().zip(&estimate.importance) {
+                if observation.importance.is_none() || out.is_nan() {
+                    *out = v;
+                }
+            }
+            progress = progress.or(Some(estimate.progress));
+        }
+        let progress = progress.unwrap_or(0.0);
+        report.progress = progress;
+
+        let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
+        for (k, rel) in task.relationships.iter().enumerate() {
+            let (a, b) = (usize::from(rel.a), usize::from(rel.b));
+            let out: &mut RelationshipReport = &mut report.relationships[k];
+            out.importance = importance[k];
+            if !(self.scene.observed(a) && self.scene.observed(b)) {
+                input.unobserved_relationships += 1;
+                continue;
+            }
+            out.observed = true;
+            self.scene.pair_cloud(a, b, self.encoder.cloud_mut());
+            let z = self.encoder.forward();
+            out.score = rnd::score(
+                &self.state.rnd_layout,
+                &self.rnd[k],
+                z,
+                progress,
+                &mut self.rnd_scratch,
+            );
+            let (fired, ratio) =
+                decision::decide(mode, theta_imp, out.importance, out.score, out.threshold);
+            out.fired = fired;
+            out.ratio = ratio;
+        }
+        self.state.episode.unobserved_relationships += u64::from(input.unobserved_relationships);
+        report.input = input;
+        report.fired = decision::attribute(&report.relationships);
+        report.alarm = self.state.latch.update(
+            slot.tick,
+            observation.seq,
+            report.fired,
+            &report.relationships,
+        );
+        &self.state.report
+    }
+}
+
+/// Streams `plan`'s values from the reader into `storage`.
+fn stream(
+    r: &mut Reader<'_>,
+    plan: &Plan,
+    storage: &mut [f32],
+    section: Section,
+) -> Result<(), BundleError> {
+    let mut base = 0;
+    for segment in plan.segments() {
+        let len = segment.len();
+        r.floats(len, |k, v| segment.place(storage, k, v), section)
+            .map_err(|e| match e {
+                BundleError::BadValue { section, index } => BundleError::BadValue {
+                    section,
+                    index: base as u32 + index,
+                },
+                other => other,
+            })?;
+        base += len;
+    }
+    Ok(())
+}
+
+impl<
+    const E: usize,
+    const R: usize,
+    const N: usize,
+    const P: usize,
+    const K: usize,
+    const WMAX: usize,
+    const CAT: usize,
+    const S: usize,
+    const L: usize,
+    const ENC: usize,
+    const RND: usize,
+    const AUX: usize,
+> Engine for Detector<E, R, N, P, K, WMAX, CAT, S, L, ENC, RND, AUX>
+{
+    type Input = Observation<N, R>;
+    type Report = TickReport<R>;
+
+    fn evaluate(&mut self, input: Option<&Self::Input>, slot: Slot) {
+        Detector::evaluate(self, input, slot);
+    }
+
+    fn finish(&mut self, timing: TickTiming) -> &Self::Report {
+        self.state.report.timing = timing;
+        &self.state.report
+    }
+}

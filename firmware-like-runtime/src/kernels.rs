@@ -1,0 +1,1026 @@
+//! The numeric kernels: a register-tiled matrix product, neighbour selection, small helpers,
+//! and the instruction-set dispatch of the hot loops.
+//!
+//! # Determinism
+//! Every output element of a matrix product is one fixed sequence of operations:
+//! `acc = bias (or 0); for c in 0..c_in (ascending) { acc = acc + x[c] * w[c] }`. Tiling,
+//! vector width and remainders never change it, so results do not depend on the shapes of the
+//! register tiles. What the [`SimdLevel`] decides is how one step rounds:
+//!
+//! - [`SimdLevel::Portable`]: a separate multiply and add (two roundings). Rust never fuses or
+//!   reassociates floating-point operations on its own, so this is exact IEEE-754 semantics
+//!   whatever vectors the compiler picks (SSE2 on x86-64, NEON on aarch64).
+//! - [`SimdLevel::Avx2`] and [`SimdLevel::Avx512`]: a fused multiply-add (one rounding), about
+//!   twice the throughput. The two give bit-identical results (FMA is exactly rounded).
+//!
+//! The level is chosen once (detected, or forced) and fixed, so replays on one machine are
+//! byte-identical; between a fused and an unfused level results differ by rounding only. Every
+//! other loop (norms, activations, the small MLPs) uses separate multiply and add at every level.
+//!
+//! # Vectorisation
+//! The portable tile is plain Rust over fixed-size arrays (`[[f32; CB]; RB]` accumulators over
+//! contiguous weight rows) that LLVM keeps in vector registers. The fused tiles are the one place
+//! with intrinsics: stable `no_std` Rust has no other way to a vector FMA (`f32::mul_add` needs
+//! `std` and is scalar). The whole encoder forward is compiled once per level
+//! (`#[target_feature]` wrappers in [`crate::encoder`]) and selected at run time by `cpuid`.
+
+use crate::limits;
+
+/// The instruction set the encoder's hot loops run with.
+///
+/// `repr(u8)` with `Portable = 0`: engine storage holding a level is valid when all-zero.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum SimdLevel {
+    /// The target's baseline (SSE2 on x86-64, NEON on aarch64).
+    Portable = 0,
+    /// x86-64 with AVX2 and FMA (256-bit vectors, fused multiply-add).
+    Avx2 = 1,
+    /// x86-64 with AVX-512F (512-bit vectors, fused multiply-add).
+    Avx512 = 2,
+}
+
+impl SimdLevel {
+    /// Every level, slowest first.
+    pub const ALL: [SimdLevel; 3] = [SimdLevel::Portable, SimdLevel::Avx2, SimdLevel::Avx512];
+
+    /// The best level this CPU supports.
+    pub fn detect() -> SimdLevel {
+        if SimdLevel::Avx512.is_supported() {
+            SimdLevel::Avx512
+        } else if SimdLevel::Avx2.is_supported() {
+            SimdLevel::Avx2
+        } else {
+            SimdLevel::Portable
+        }
+    }
+
+    /// Whether this CPU (and its operating system, which must save the wide registers) supports
+    /// the level.
+    pub fn is_supported(self) -> bool {
+        match self {
+            SimdLevel::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            SimdLevel::Avx2 => x86::has_avx2(),
+            #[cfg(target_arch = "x86_64")]
+            SimdLevel::Avx512 => x86::has_avx512f(),
+            #[cfg(not(target_arch = "x86_64"))]
+            SimdLevel::Avx2 | SimdLevel::Avx512 => false,
+        }
+    }
+
+    /// Name for reports and bench labels.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            SimdLevel::Portable => "portable",
+            SimdLevel::Avx2 => "avx2",
+            SimdLevel::Avx512 => "avx512",
+        }
+    }
+}
+
+/// Feature detection without `std` (`is_x86_feature_detected!` needs it): `cpuid` for the CPU,
+/// `xgetbv` for the operating system's register saving.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use core::arch::x86_64::{__cpuid, __cpuid_count, _xgetbv};
+
+    /// XCR0 bits, or 0 when the OS has not enabled `xgetbv` (then no wide registers are saved).
+    fn xcr0() -> u64 {
+        let leaf1 = __cpuid(1);
+        let osxsave = leaf1.ecx & (1 << 27) != 0;
+        if !osxsave {
+            return 0;
+        }
+        // SAFETY: CPUID.1:ECX.OSXSAVE (checked above) means the OS enabled XSAVE and `xgetbv`
+        // with ECX = 0 is a valid instruction on this CPU.
+        unsafe { _xgetbv(0) }
+    }
+
+    fn leaf7_ebx() -> u32 {
+        if __cpuid(0).eax < 7 {
+            return 0;
+        }
+        __cpuid_count(7, 0).ebx
+    }
+
+    pub(super) fn has_avx2() -> bool {
+        let ecx = __cpuid(1).ecx;
+        let (avx, fma) = (ecx & (1 << 28) != 0, ecx & (1 << 12) != 0);
+        // XMM and YMM state saved by the OS.
+        avx && fma && xcr0() & 0b110 == 0b110 && leaf7_ebx() & (1 << 5) != 0
+    }
+
+    pub(super) fn has_avx512f() -> bool {
+        // XMM, YMM, opmask, ZMM_Hi256 and Hi16_ZMM state saved by the OS.
+        has_avx2() && xcr0() & 0xe6 == 0xe6 && leaf7_ebx() & (1 << 16) != 0
+    }
+}
+
+/// A row-major matrix view: `rows` rows of `cols` values, row `r` at `data[r * stride..]`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Mat<'a> {
+    pub data: &'a [f32],
+    pub stride: usize,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl<'a> Mat<'a> {
+    #[inline(always)]
+    pub fn row(&self, r: usize) -> &'a [f32] {
+        &self.data[r * self.stride..][..self.cols]
+    }
+
+    /// Rows `from..from + rows`.
+    #[inline(always)]
+    pub fn rows(&self, from: usize, rows: usize) -> Mat<'a> {
+        Mat {
+            data: &self.data[from * self.stride..],
+            stride: self.stride,
+            rows,
+            cols: self.cols,
+        }
+    }
+}
+
+/// Columns per weight panel. Matrices that [`gemm`] multiplies by are stored panel-major:
+/// columns in panels of `PANEL`, each panel a contiguous `rows x width` block (`width = PANEL`
+/// except for a last, narrower panel). A panel is then read with a 128-byte stride, which keeps
+/// it in L1 (row-major rows of 1 KiB would alias to a few cache sets) and lets the prefetcher
+/// stream it. Every tile width divides `PANEL`.
+pub(crate) const PANEL: usize = 32;
+
+/// Where element `(row, col)` of a panel-major `rows x cols` matrix lives.
+#[inline(always)]
+pub(crate) const fn panel_index(row: usize, col: usize, rows: usize, cols: usize) -> usize {
+    let p = col / PANEL;
+    let start = p * PANEL;
+    let width = if cols - start < PANEL {
+        cols - start
+    } else {
+        PANEL
+    };
+    start * rows + row * width + (col - start)
+}
+
+/// A panel-major matrix (see [`PANEL`]).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Panels<'a> {
+    pub data: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
+}
+
+/// One `RB x CB` register tile of a matrix product, and one scalar step: the instruction-set
+/// specific part of [`gemm`].
+pub(crate) trait TileKernel<const RB: usize, const CB: usize>: Copy {
+    /// `RB` rows packed channel-major (`xp[c][r]` is row `r`, channel `c`) times columns
+    /// `0..CB` of `panel` (row `c` at `c * stride`), starting from `bias` (or zero).
+    fn tile(
+        self,
+        xp: &[[f32; RB]],
+        panel: &[f32],
+        stride: usize,
+        bias: Option<&[f32]>,
+    ) -> [[f32; CB]; RB];
+
+    /// One accumulation step `acc + x * w`, rounded like [`TileKernel::tile`].
+    fn step(self, acc: f32, x: f32, w: f32) -> f32;
+}
+
+/// The instruction-set specific compaction of the neighbour selection.
+pub(crate) trait Compare: Copy {
+    /// Writes the entries `l` of `block` with `block[l] <= t`, in order, as `(block[l],
+    /// base + l)` to the front of `keys` and `index` (each at least 16 long; entries past the
+    /// returned count may be overwritten); returns how many.
+    fn compact_le(
+        self,
+        block: &[f32; 16],
+        base: u32,
+        t: f32,
+        keys: &mut [f32],
+        index: &mut [u32],
+    ) -> usize;
+
+    /// The rank of each of the first `n` values in `(value, position)` order into `rank[..n]`:
+    /// `#{d : v_d < v_c} + #{d < c : v_d == v_c}`. `v` holds [`RANK_LIMIT`] values, +inf past
+    /// `n`.
+    #[inline(always)]
+    fn ranks(self, v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
+        for (c, (r, &vc)) in rank.iter_mut().zip(v).enumerate().take(n) {
+            let mut count = 0_u32;
+            for (d, &vd) in v[..n].iter().enumerate() {
+                count += u32::from((vd < vc) | ((vd == vc) & (d < c)));
+            }
+            *r = count;
+        }
+    }
+}
+
+/// Always store, advance only for a kept entry: no branch to mispredict.
+#[inline(always)]
+fn compact_le_scalar(
+    block: &[f32; 16],
+    base: u32,
+    t: f32,
+    keys: &mut [f32],
+    index: &mut [u32],
+) -> usize {
+    let (keys, index) = (&mut keys[..16], &mut index[..16]);
+    let mut count = 0;
+    for (l, &v) in block.iter().enumerate() {
+        keys[count] = v;
+        index[count] = base + l as u32;
+        // count <= l here, so the writes stay in the 16 entries.
+        count += usize::from(v <= t);
+    }
+    count
+}
+
+/// Separate multiply and add, vectorised by the compiler.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct MulAdd;
+
+impl<const RB: usize, const CB: usize> TileKernel<RB, CB> for MulAdd {
+    #[inline(always)]
+    fn tile(
+        self,
+        xp: &[[f32; RB]],
+        panel: &[f32],
+        stride: usize,
+        bias: Option<&[f32]>,
+    ) -> [[f32; CB]; RB] {
+        let mut acc = [[0.0_f32; CB]; RB];
+        if let Some(bias) = bias {
+            let bias: &[f32; CB] = bias[..CB].try_into().expect("CB columns");
+            acc.fill(*bias);
+        }
+        for (c, xs) in xp.iter().enumerate() {
+            let wrow: &[f32; CB] = panel[c * stride..][..CB].try_into().expect("CB columns");
+            for r in 0..RB {
+                let xv = xs[r];
+                let acc = &mut acc[r];
+                for l in 0..CB {
+                    acc[l] += xv * wrow[l];
+                }
+            }
+        }
+        acc
+    }
+
+    #[inline(always)]
+    fn step(self, acc: f32, x: f32, w: f32) -> f32 {
+        acc + x * w
+    }
+}
+
+impl Compare for MulAdd {
+    #[inline(always)]
+    fn compact_le(
+        self,
+        block: &[f32; 16],
+        base: u32,
+        t: f32,
+        keys: &mut [f32],
+        index: &mut [u32],
+    ) -> usize {
+        compact_le_scalar(block, base, t, keys, index)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use fused::{Fma256, Fma512};
+
+/// The fused tiles (x86-64). Each kernel is a zero-sized token that can only be made where its
+/// instruction set is known to be present, so the safe trait methods can call the
+/// `#[target_feature]` functions.
+#[cfg(target_arch = "x86_64")]
+mod fused {
+    use super::RANK_LIMIT;
+    use super::{Compare, TileKernel};
+    use core::arch::x86_64::{
+        __m256, __m512, _CMP_EQ_OQ, _CMP_LE_OQ, _CMP_LT_OQ, _mm_cvtss_f32, _mm_fmadd_ss,
+        _mm_set_ss, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm256_setzero_ps,
+        _mm256_storeu_ps, _mm512_add_epi32, _mm512_cmp_ps_mask, _mm512_fmadd_ps, _mm512_loadu_ps,
+        _mm512_maskz_compress_epi32, _mm512_maskz_compress_ps, _mm512_set_epi32, _mm512_set1_epi32,
+        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps, _mm512_storeu_si512,
+    };
+
+    /// AVX2 + FMA tiles of 16 columns (two 256-bit vectors per row).
+    #[derive(Clone, Copy, Debug)]
+    pub(crate) struct Fma256(());
+
+    /// AVX-512F tiles of 32 columns (two 512-bit vectors per row).
+    #[derive(Clone, Copy, Debug)]
+    pub(crate) struct Fma512(());
+
+    impl Fma256 {
+        /// # Safety
+        /// The CPU must support AVX2 and FMA ([`super::SimdLevel::Avx2`] is supported).
+        pub(crate) const unsafe fn new_unchecked() -> Fma256 {
+            Fma256(())
+        }
+    }
+
+    impl Fma512 {
+        /// # Safety
+        /// The CPU must support AVX-512F ([`super::SimdLevel::Avx512`] is supported).
+        pub(crate) const unsafe fn new_unchecked() -> Fma512 {
+            Fma512(())
+        }
+    }
+
+    /// The panel rows a tile reads: `c * stride .. c * stride + width` for every `c < cin`.
+    #[inline(always)]
+    fn check_panel(panel: &[f32], stride: usize, cin: usize, width: usize) {
+        assert!(
+            cin == 0 || (cin - 1) * stride + width <= panel.len(),
+            "panel bounds"
+        );
+    }
+
+    impl<const RB: usize> TileKernel<RB, 16> for Fma256 {
+        #[inline(always)]
+        fn tile(
+            self,
+            xp: &[[f32; RB]],
+            panel: &[f32],
+            stride: usize,
+            bias: Option<&[f32]>,
+        ) -> [[f32; 16]; RB] {
+            // SAFETY: an `Fma256` exists only when AVX2 and FMA are supported.
+            unsafe { tile256::<RB>(xp, panel, stride, bias) }
+        }
+
+        #[inline(always)]
+        fn step(self, acc: f32, x: f32, w: f32) -> f32 {
+            // SAFETY: as above; FMA is supported.
+            unsafe { step_fma(acc, x, w) }
+        }
+    }
+
+    impl<const RB: usize> TileKernel<RB, 32> for Fma512 {
+        #[inline(always)]
+        fn tile(
+            self,
+            xp: &[[f32; RB]],
+            panel: &[f32],
+            stride: usize,
+            bias: Option<&[f32]>,
+        ) -> [[f32; 32]; RB] {
+            // SAFETY: an `Fma512` exists only when AVX-512F is supported.
+            unsafe { tile512::<RB, 2, 32>(xp, panel, stride, bias) }
+        }
+
+        #[inline(always)]
+        fn step(self, acc: f32, x: f32, w: f32) -> f32 {
+            // SAFETY: as above; AVX-512F implies FMA.
+            unsafe { step_fma(acc, x, w) }
+        }
+    }
+
+    impl<const RB: usize> TileKernel<RB, 16> for Fma512 {
+        #[inline(always)]
+        fn tile(
+            self,
+            xp: &[[f32; RB]],
+            panel: &[f32],
+            stride: usize,
+            bias: Option<&[f32]>,
+        ) -> [[f32; 16]; RB] {
+            // SAFETY: an `Fma512` exists only when AVX-512F is supported.
+            unsafe { tile512::<RB, 1, 16>(xp, panel, stride, bias) }
+        }
+
+        #[inline(always)]
+        fn step(self, acc: f32, x: f32, w: f32) -> f32 {
+            // SAFETY: as above; AVX-512F implies FMA.
+            unsafe { step_fma(acc, x, w) }
+        }
+    }
+
+    impl Compare for Fma256 {
+        #[inline(always)]
+        fn compact_le(
+            self,
+            block: &[f32; 16],
+            base: u32,
+            t: f32,
+            keys: &mut [f32],
+            index: &mut [u32],
+        ) -> usize {
+            super::compact_le_scalar(block, base, t, keys, index)
+        }
+    }
+
+    impl Compare for Fma512 {
+        #[inline(always)]
+        fn compact_le(
+            self,
+            block: &[f32; 16],
+            base: u32,
+            t: f32,
+            keys: &mut [f32],
+            index: &mut [u32],
+        ) -> usize {
+            // SAFETY: an `Fma512` exists only when AVX-512F is supported.
+            unsafe { compact_le512(block, base, t, keys, index) }
+        }
+
+        #[inline(always)]
+        fn ranks(self, v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
+            // SAFETY: as above.
+            unsafe { ranks512(v, n, rank) }
+        }
+    }
+
+    /// Ranks by mask population counts: per value, one compare per 16 values for `<` and one
+    /// for `==`, the latter restricted to the positions before it.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn ranks512(v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
+        const BLOCKS: usize = RANK_LIMIT / 16;
+        // SAFETY: `v` holds RANK_LIMIT = 16 * BLOCKS values; unaligned loads.
+        let lanes: [__m512; BLOCKS] =
+            core::array::from_fn(|b| unsafe { _mm512_loadu_ps(v.as_ptr().add(16 * b)) });
+        let used = n.div_ceil(16);
+        for (c, (r, &vc)) in rank.iter_mut().zip(v).enumerate().take(n) {
+            let x = _mm512_set1_ps(vc);
+            let mut count = 0;
+            for (b, &lane) in lanes.iter().enumerate().take(used) {
+                let lt = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(lane, x);
+                let eq = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(lane, x);
+                // Positions 16 b + l before c.
+                let shift = c.saturating_sub(16 * b).min(16);
+                let before = ((1_u32 << shift) - 1) as u16;
+                count += lt.count_ones() + (eq & before).count_ones();
+            }
+            *r = count;
+        }
+    }
+
+    /// `vcompressps`: the kept lanes packed to the front of a register, stored whole.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn compact_le512(
+        block: &[f32; 16],
+        base: u32,
+        t: f32,
+        keys: &mut [f32],
+        index: &mut [u32],
+    ) -> usize {
+        let (keys, index) = (&mut keys[..16], &mut index[..16]);
+        // SAFETY: `block`, `keys` and `index` hold 16 values each; unaligned loads and stores.
+        unsafe {
+            let v = _mm512_loadu_ps(block.as_ptr());
+            let mask = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(v, _mm512_set1_ps(t));
+            let lanes = _mm512_add_epi32(
+                _mm512_set1_epi32(base as i32),
+                _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+            );
+            _mm512_storeu_ps(keys.as_mut_ptr(), _mm512_maskz_compress_ps(mask, v));
+            _mm512_storeu_si512(
+                index.as_mut_ptr().cast(),
+                _mm512_maskz_compress_epi32(mask, lanes),
+            );
+            mask.count_ones() as usize
+        }
+    }
+
+    #[target_feature(enable = "fma")]
+    #[inline]
+    fn step_fma(acc: f32, x: f32, w: f32) -> f32 {
+        _mm_cvtss_f32(_mm_fmadd_ss(_mm_set_ss(x), _mm_set_ss(w), _mm_set_ss(acc)))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn tile256<const RB: usize>(
+        xp: &[[f32; RB]],
+        panel: &[f32],
+        stride: usize,
+        bias: Option<&[f32]>,
+    ) -> [[f32; 16]; RB] {
+        check_panel(panel, stride, xp.len(), 16);
+        let init = match bias {
+            Some(bias) => {
+                let bias = &bias[..16];
+                // SAFETY: `bias` has 16 values; unaligned loads.
+                unsafe {
+                    [
+                        _mm256_loadu_ps(bias.as_ptr()),
+                        _mm256_loadu_ps(bias.as_ptr().add(8)),
+                    ]
+                }
+            }
+            None => [_mm256_setzero_ps(); 2],
+        };
+        let mut acc: [[__m256; 2]; RB] = [init; RB];
+        for (c, xs) in xp.iter().enumerate() {
+            // SAFETY: `check_panel` above: `c * stride + 16 <= panel.len()` for
+            // every `c < xp.len()`.
+            let w = unsafe {
+                let p = panel.as_ptr().add(c * stride);
+                [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))]
+            };
+            for r in 0..RB {
+                let xv = _mm256_set1_ps(xs[r]);
+                acc[r][0] = _mm256_fmadd_ps(xv, w[0], acc[r][0]);
+                acc[r][1] = _mm256_fmadd_ps(xv, w[1], acc[r][1]);
+            }
+        }
+        let mut out = [[0.0_f32; 16]; RB];
+        for (out, acc) in out.iter_mut().zip(&acc) {
+            // SAFETY: `out` rows hold 16 values.
+            unsafe {
+                _mm256_storeu_ps(out.as_mut_ptr(), acc[0]);
+                _mm256_storeu_ps(out.as_mut_ptr().add(8), acc[1]);
+            }
+        }
+        out
+    }
+
+    /// `NV` 512-bit vectors per row, `CB = 16 NV` columns.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn tile512<const RB: usize, const NV: usize, const CB: usize>(
+        xp: &[[f32; RB]],
+        panel: &[f32],
+        stride: usize,
+        bias: Option<&[f32]>,
+    ) -> [[f32; CB]; RB] {
+        const { assert!(CB == 16 * NV) };
+        check_panel(panel, stride, xp.len(), CB);
+        let init: [__m512; NV] = match bias {
+            Some(bias) => {
+                let bias = &bias[..CB];
+                // SAFETY: `bias` has CB = 16 NV values; unaligned loads.
+                core::array::from_fn(|q| unsafe { _mm512_loadu_ps(bias.as_ptr().add(16 * q)) })
+            }
+            None => [_mm512_setzero_ps(); NV],
+        };
+        let mut acc: [[__m512; NV]; RB] = [init; RB];
+        for (c, xs) in xp.iter().enumerate() {
+            // SAFETY: `check_panel` above: `c * stride + CB <= panel.len()` for every
+            // `c < xp.len()`.
+            let w: [__m512; NV] = core::array::from_fn(|q| unsafe {
+                _mm512_loadu_ps(panel.as_ptr().add(c * stride + 16 * q))
+            });
+            for r in 0..RB {
+                let xv = _mm512_set1_ps(xs[r]);
+                for q in 0..NV {
+                    acc[r][q] = _mm512_fmadd_ps(xv, w[q], acc[r][q]);
+                }
+            }
+        }
+        let mut out = [[0.0_f32; CB]; RB];
+        for (out, acc) in out.iter_mut().zip(&acc) {
+            for (q, &v) in acc.iter().enumerate() {
+                // SAFETY: `out` rows hold CB = 16 NV values.
+                unsafe { _mm512_storeu_ps(out.as_mut_ptr().add(16 * q), v) };
+            }
+        }
+        out
+    }
+}
+
+/// `y[r][o] = bias[o] + sum_c x[r][c] * w[c][o]` for every row of `x` and column of the
+/// panel-major `w` (`x.cols == w.rows`), handed to `epilogue(r, o0, &y[r][o0..o0 + n])` piece by
+/// piece; every element is handed over exactly once, and for each column the rows arrive in
+/// ascending order.
+///
+/// Blocks of `RB` rows of `x` are first packed channel-major into `pack` (at least
+/// `x.rows * x.cols` values), so a tile reads its `RB` inputs of a channel from one place. Loop
+/// order: `CB` columns of a panel outermost, so they (`c_in x CB`) stay in L1 while all row
+/// blocks stream past; inside, tiles of `RB` rows by `CB` columns accumulate in registers.
+/// Remaining rows and columns take the same operation order one at a time, so the tiling never
+/// changes a value. `CB` divides [`PANEL`].
+#[inline(always)]
+pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
+    kernel: T,
+    x: Mat<'_>,
+    w: Panels<'_>,
+    bias: Option<&[f32]>,
+    pack: &mut [f32],
+    mut epilogue: impl FnMut(usize, usize, &[f32]),
+) where
+    T: TileKernel<RB, CB> + TileKernel<1, CB>,
+{
+    const { assert!(PANEL.is_multiple_of(CB)) };
+    let cin = x.cols;
+    assert_eq!(w.rows, cin, "inner dimensions");
+    let blocks = x.rows / RB;
+    let packed = &mut pack[..blocks * RB * cin];
+    for b in 0..blocks {
+        let block = &mut packed[b * RB * cin..][..RB * cin];
+        for r in 0..RB {
+            for (c, &v) in x.row(b * RB + r).iter().enumerate() {
+                block[c * RB + r] = v;
+            }
+        }
+    }
+    let (packed, _) = packed.as_chunks::<RB>();
+    let mut start = 0;
+    while start < w.cols {
+        let width = PANEL.min(w.cols - start);
+        let panel = &w.data[start * cin..][..width * cin];
+        let mut sub = 0;
+        while sub + CB <= width {
+            let o0 = start + sub;
+            let cols = &panel[sub..];
+            let bias = bias.map(|bias| &bias[o0..o0 + CB]);
+            for b in 0..blocks {
+                let xp = &packed[b * cin..][..cin];
+                let acc = TileKernel::<RB, CB>::tile(kernel, xp, cols, width, bias);
+                for (r, acc) in acc.iter().enumerate() {
+                    epilogue(b * RB + r, o0, acc);
+                }
+            }
+            for r in blocks * RB..x.rows {
+                let (xp, _) = x.row(r).as_chunks::<1>();
+                let acc = TileKernel::<1, CB>::tile(kernel, xp, cols, width, bias);
+                epilogue(r, o0, &acc[0]);
+            }
+            sub += CB;
+        }
+        if sub < width {
+            // Fewer than CB columns left in the last panel: one element at a time.
+            let mut out = [0.0_f32; CB];
+            let out = &mut out[..width - sub];
+            for r in 0..x.rows {
+                let xr = x.row(r);
+                for (t, out) in out.iter_mut().enumerate() {
+                    let mut acc = bias.map_or(0.0, |bias| bias[start + sub + t]);
+                    for (c, &xv) in xr.iter().enumerate() {
+                        let wv = panel[c * width + sub + t];
+                        acc = TileKernel::<1, CB>::step(kernel, acc, xv, wv);
+                    }
+                    *out = acc;
+                }
+                epilogue(r, start + sub, out);
+            }
+        }
+        start += width;
+    }
+}
+
+/// `y = bias + sum_c x[c] * w[c][..]` for one input vector (`w` is `[x.len()][y.len()]`),
+/// in the same operation order as [`gemm`].
+pub(crate) fn affine(x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    let n = y.len();
+    y.copy_from_slice(&bias[..n]);
+    for (&xv, wrow) in x.iter().zip(w.chunks_exact(n)) {
+        for (y, &w) in y.iter_mut().zip(wrow) {
+            *y += xv * w;
+        }
+    }
+}
+
+/// LeakyReLU with negative slope 0.2 (the DGCNN activation); strictly increasing.
+#[inline(always)]
+pub(crate) fn leaky(x: f32) -> f32 {
+    if x > 0.0 { x } else { 0.2 * x }
+}
+
+/// ReLU.
+#[inline(always)]
+pub(crate) fn relu(x: f32) -> f32 {
+    if x > 0.0 { x } else { 0.0 }
+}
+
+/// The logistic sigmoid.
+pub(crate) fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + libm::expf(-x))
+}
+
+/// The larger of two values without `f32::max`'s NaN handling (which costs a compare and a
+/// blend per lane); inputs here are finite.
+#[inline(always)]
+pub(crate) fn fast_max(a: f32, b: f32) -> f32 {
+    if b > a { b } else { a }
+}
+
+/// The smaller of two values, like [`fast_max`].
+#[inline(always)]
+pub(crate) fn fast_min(a: f32, b: f32) -> f32 {
+    if b < a { b } else { a }
+}
+
+/// Most candidates [`select_smallest`] ranks by counting; with more (many equal keys, e.g.
+/// repeated padding points) it falls back to an insertion list, linear in the candidates.
+pub(crate) const RANK_LIMIT: usize = 64;
+
+/// Keys per block of the candidate scan (a bit mask per block).
+const SCAN_BLOCK: usize = 16;
+
+/// Indices of the `K` smallest `keys` into `out`, ascending by `(key, index)`: exact selection,
+/// ties broken by the lower index. `K <= keys.len()`, `K <= MAX_KNN_K`; `cand_key` and
+/// `cand_idx` are scratch of at least `keys.len()` entries.
+///
+/// Instead of a sort, mostly branch-free vector passes:
+/// 1. Threshold: view the keys as rows of `2K` and take each column's minimum; the `K`-th
+///    smallest of these minima, `t`, is at or above `K` distinct keys (one per column), so the
+///    `K` smallest keys all satisfy `key <= t`. For random keys about 1.3 K keys pass.
+/// 2. Candidates: the keys `<= t` and their indices compacted in index order, 16 keys at a time
+///    without a branch (`vcompressps` on AVX-512).
+/// 3. Ranks by counting: the rank of candidate `c`, `#{d : key_d < key_c} + #{d < c : key_d ==
+///    key_c}`, is its position in `(key, index)` order, so ranks below `K` go straight to their
+///    output slot (population counts of compare masks on AVX-512).
+///
+/// Keys are finite in practice; a NaN key never panics, it only leaves the chosen set
+/// unspecified (every output is still an index below `keys.len()`).
+#[inline(always)]
+pub(crate) fn select_smallest<const K: usize>(
+    kernel: impl Compare,
+    keys: &[f32],
+    cand_key: &mut [f32],
+    cand_idx: &mut [u32],
+    out: &mut [u16; K],
+) {
+    let n = keys.len();
+    debug_assert!(K >= 1 && K <= n && K <= limits::MAX_KNN_K);
+    // A block's compaction writes 16 entries from the running count, which is at most the
+    // block's start: every write stays below `n`.
+    assert!(
+        cand_key.len() >= n && cand_idx.len() >= n,
+        "candidate scratch"
+    );
+    const MAX_COLS: usize = 2 * limits::MAX_KNN_K;
+    let cols = 2 * K;
+    let mut minima = [f32::INFINITY; MAX_COLS];
+    {
+        let minima = &mut minima[..cols];
+        let mut b = 0;
+        while b + cols <= n {
+            for (m, &v) in minima.iter_mut().zip(&keys[b..b + cols]) {
+                *m = fast_min(*m, v);
+            }
+            b += cols;
+        }
+        for (m, &v) in minima.iter_mut().zip(&keys[b..]) {
+            *m = fast_min(*m, v);
+        }
+    }
+    // Empty columns (n < 2K) and the unused lanes hold +inf and rank last.
+    // t = the K-th smallest minimum: the largest minimum with fewer than K minima below it
+    // (ties need no order here, only the value). Masked, then a tree of maxima.
+    let mut minima_ranks = [0_u32; MAX_COLS];
+    for &vd in &minima[..cols] {
+        for (r, &vc) in minima_ranks[..cols].iter_mut().zip(&minima[..cols]) {
+            *r += u32::from(vd < vc);
+        }
+    }
+    let mut chosen = [f32::NEG_INFINITY; MAX_COLS];
+    for ((c, &m), &rank) in chosen.iter_mut().zip(&minima).zip(&minima_ranks).take(cols) {
+        *c = if rank < K as u32 {
+            m
+        } else {
+            f32::NEG_INFINITY
+        };
+    }
+    let t = max_tree(&mut chosen);
+
+    let mut count = 0;
+    let (blocks, rest) = keys.as_chunks::<SCAN_BLOCK>();
+    for (b, block) in blocks.iter().enumerate() {
+        count += kernel.compact_le(
+            block,
+            (b * SCAN_BLOCK) as u32,
+            t,
+            &mut cand_key[count..],
+            &mut cand_idx[count..],
+        );
+    }
+    let base = blocks.len() * SCAN_BLOCK;
+    for (l, &v) in rest.iter().enumerate() {
+        cand_key[count] = v;
+        cand_idx[count] = (base + l) as u32;
+        count += usize::from(v <= t);
+    }
+
+    for (q, o) in out.iter_mut().enumerate() {
+        *o = q as u16;
+    }
+    if count <= RANK_LIMIT {
+        let mut values = [f32::INFINITY; RANK_LIMIT];
+        values[..count].copy_from_slice(&cand_key[..count]);
+        let mut cand_ranks = [0_u32; RANK_LIMIT];
+        kernel.ranks(&values, count, &mut cand_ranks);
+        // One spare slot absorbs every rank >= K without a branch.
+        let mut slots = [0_u16; limits::MAX_KNN_K + 1];
+        slots[..K].copy_from_slice(out);
+        for (&rank, &idx) in cand_ranks[..count].iter().zip(&cand_idx[..count]) {
+            slots[(rank as usize).min(K)] = idx as u16;
+        }
+        out.copy_from_slice(&slots[..K]);
+    } else {
+        let mut best = [f32::INFINITY; limits::MAX_KNN_K];
+        let mut index = [0_u16; limits::MAX_KNN_K];
+        let mut len = 0;
+        for (&key, &idx) in cand_key[..count].iter().zip(&cand_idx[..count]) {
+            if len < K || key < best[K - 1] {
+                insert(&mut best, &mut index, len, K, key, idx as u16);
+                len = (len + 1).min(K);
+            }
+        }
+        out.copy_from_slice(&index[..K]);
+    }
+}
+
+/// The largest value of `v` by a tree of pairwise maxima (vectorisable, unlike a running max).
+#[inline(always)]
+fn max_tree<const N: usize>(v: &mut [f32; N]) -> f32 {
+    let mut width = N / 2;
+    while width >= 1 {
+        let (lo, hi) = v.split_at_mut(width);
+        for (a, &b) in lo.iter_mut().zip(&hi[..width]) {
+            *a = fast_max(*a, b);
+        }
+        width /= 2;
+    }
+    v[0]
+}
+
+/// Inserts `(key, idx)` into the sorted prefix `best[..len]` (growing it up to `k`, dropping
+/// the last entry when full), after any equal keys.
+#[inline(always)]
+fn insert(
+    best: &mut [f32; limits::MAX_KNN_K],
+    index: &mut [u16; limits::MAX_KNN_K],
+    len: usize,
+    k: usize,
+    key: f32,
+    idx: u16,
+) {
+    // Position: first held entry strictly greater than the key.
+    let mut pos = len;
+    while pos > 0 && best[pos - 1] > key {
+        pos -= 1;
+    }
+    let last = if len < k { len } else { k - 1 };
+    let mut q = last;
+    while q > pos {
+        best[q] = best[q - 1];
+        index[q] = index[q - 1];
+        q -= 1;
+    }
+    if pos <= last {
+        best[pos] = key;
+        index[pos] = idx;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::prng::SplitMix64;
+    use std::vec::Vec;
+
+    type Sink<'a> = dyn FnMut(usize, usize, &[f32]) + 'a;
+
+    fn check_selection_with<const K: usize>(kernel: impl Compare, keys: &[f32]) {
+        let n = keys.len();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| keys[a].total_cmp(&keys[b]).then(a.cmp(&b)));
+        let (mut ck, mut ci) = (std::vec![0.0; n], std::vec![0u32; n]);
+        let mut got = [0u16; K];
+        select_smallest::<K>(kernel, keys, &mut ck, &mut ci, &mut got);
+        let want: Vec<u16> = order[..K].iter().map(|&i| i as u16).collect();
+        assert_eq!(&got[..], &want[..], "keys {keys:?}");
+    }
+
+    /// Every compaction kernel this CPU has.
+    fn check_selection<const K: usize>(keys: &[f32]) {
+        check_selection_with::<K>(MulAdd, keys);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if SimdLevel::Avx2.is_supported() {
+                // SAFETY: support checked just above.
+                check_selection_with::<K>(unsafe { Fma256::new_unchecked() }, keys);
+            }
+            if SimdLevel::Avx512.is_supported() {
+                // SAFETY: support checked just above.
+                check_selection_with::<K>(unsafe { Fma512::new_unchecked() }, keys);
+            }
+        }
+    }
+
+    #[test]
+    fn selection_matches_a_full_sort_with_index_ties() {
+        let mut rng = SplitMix64::new(3);
+        for trial in 0..300 {
+            let n = 32 + (trial % 300);
+            // Continuous keys, keys with few distinct values (ties everywhere, both the ranking
+            // and the insertion path), and all-equal keys.
+            let distinct = [0, 7, 2, 1][trial % 4];
+            let keys: Vec<f32> = (0..n)
+                .map(|_| match distinct {
+                    0 => rng.next_signed(),
+                    d => rng.below(d) as f32 - 3.0,
+                })
+                .collect();
+            check_selection::<1>(&keys);
+            check_selection::<3>(&keys);
+            check_selection::<16>(&keys);
+            check_selection::<32>(&keys);
+        }
+        // Fewer keys than a block of K, and exactly K.
+        check_selection::<16>(&[3.0; 16]);
+        check_selection::<4>(&[3.0, 1.0, 2.0, 1.0, 0.5]);
+    }
+
+    #[test]
+    fn selection_survives_nan_keys() {
+        let mut keys = std::vec![1.0_f32; 64];
+        keys[3] = f32::NAN;
+        keys[40] = f32::NAN;
+        let (mut ck, mut ci) = (std::vec![0.0; 64], std::vec![0u32; 64]);
+        let mut got = [0u16; 16];
+        select_smallest::<16>(MulAdd, &keys, &mut ck, &mut ci, &mut got);
+        assert!(got.iter().all(|&i| i < 64));
+        keys.fill(f32::NAN);
+        select_smallest::<16>(MulAdd, &keys, &mut ck, &mut ci, &mut got);
+        assert!(got.iter().all(|&i| i < 64));
+    }
+
+    #[test]
+    fn gemm_tiles_do_not_change_values() {
+        let mut rng = SplitMix64::new(9);
+        let (rows, cin, cout) = (13, 7, 77);
+        let x: Vec<f32> = (0..rows * cin).map(|_| rng.next_signed()).collect();
+        let w: Vec<f32> = (0..cin * cout).map(|_| rng.next_signed()).collect();
+        let bias: Vec<f32> = (0..cout).map(|_| rng.next_signed()).collect();
+        let xm = Mat {
+            data: &x,
+            stride: cin,
+            rows,
+            cols: cin,
+        };
+        let mut wp = std::vec![0.0; cin * cout];
+        for c in 0..cin {
+            for o in 0..cout {
+                wp[panel_index(c, o, cin, cout)] = w[c * cout + o];
+            }
+        }
+        let wm = Panels {
+            data: &wp,
+            rows: cin,
+            cols: cout,
+        };
+        // Every element exactly once; the product as a dense `rows x cout` matrix.
+        let run = |product: &mut dyn FnMut(&mut Sink<'_>)| {
+            let mut out = std::vec![f32::NAN; rows * cout];
+            let mut seen = std::vec![0u8; rows * cout];
+            product(&mut |r, o0, v: &[f32]| {
+                for (t, &v) in v.iter().enumerate() {
+                    out[r * cout + o0 + t] = v;
+                    seen[r * cout + o0 + t] += 1;
+                }
+            });
+            assert!(seen.iter().all(|&s| s == 1));
+            out
+        };
+        let mut pack = std::vec![0.0; rows * cin];
+        let a = run(&mut |e| gemm::<4, 16, _>(MulAdd, xm, wm, Some(&bias), &mut pack, e));
+        let b = run(&mut |e| gemm::<1, 1, _>(MulAdd, xm, wm, Some(&bias), &mut pack, e));
+        let c = run(&mut |e| gemm::<3, 16, _>(MulAdd, xm, wm, Some(&bias), &mut pack, e));
+        assert_eq!(a, b);
+        assert_eq!(a, c);
+        #[cfg(target_arch = "x86_64")]
+        {
+            // The fused tiles agree with each other bitwise, and with the unfused ones closely.
+            let mut fused = std::vec::Vec::new();
+            if SimdLevel::Avx2.is_supported() {
+                // SAFETY: support checked just above.
+                let k = unsafe { Fma256::new_unchecked() };
+                fused.push(run(&mut |e| {
+                    gemm::<6, 16, _>(k, xm, wm, Some(&bias), &mut pack, e);
+                }));
+            }
+            if SimdLevel::Avx512.is_supported() {
+                // SAFETY: support checked just above.
+                let k = unsafe { Fma512::new_unchecked() };
+                fused.push(run(&mut |e| {
+                    gemm::<8, 32, _>(k, xm, wm, Some(&bias), &mut pack, e);
+                }));
+            }
+            for f in &fused {
+                assert_eq!(f, &fused[0]);
+                for (f, a) in f.iter().zip(&a) {
+                    assert!((f - a).abs() <= 1e-5, "{f} vs {a}");
+                }
+            }
+        }
+        let mut y = std::vec![0.0; cout];
+        affine(&x[..cin], &w, &bias, &mut y);
+        assert_eq!(&y[..], &a[..cout]);
+    }
+
+    #[test]
+    fn the_detected_level_is_supported() {
+        assert!(SimdLevel::detect().is_supported());
+        assert!(SimdLevel::Portable.is_supported());
+    }
+}

@@ -1,0 +1,256 @@
+//! Model bundles: a written bundle loads and round-trips, and every refusal case of issue 4 is
+//! refused with its own error (and a message that names the problem), leaving the detector
+//! without a model.
+
+#![cfg(rafail_task_pickplace)]
+
+use rafail::pickplace as t;
+use rafail::runtime::bundle::{self, Bundle, BundleError, Section, Shape};
+use rafail::runtime::report::TickStatus;
+use rafail::runtime::{Slot, synthetic};
+
+fn fresh() -> Box<t::Detector> {
+    t::Detector::boxed(&t::TASK).unwrap()
+}
+
+/// Loads `bytes` into a detector that had a good model; returns the error and checks that the
+/// detector then reports no model.
+fn refused(bytes: &[u8]) -> BundleError {
+    let mut det = fresh();
+    det.load_bundle(&Bundle::random(&t::TASK, 1)).unwrap();
+    let err = det.load(bytes).expect_err("must be refused");
+    assert!(!det.is_loaded());
+    let obs = t::Observation::new(1, 0);
+    assert_eq!(
+        det.evaluate(Some(&obs), Slot::default()).status,
+        TickStatus::NoModel
+    );
+    assert!(!err.to_string().is_empty());
+    err
+}
+
+fn with(f: impl FnOnce(&mut Bundle)) -> Vec<u8> {
+    let mut bundle = Bundle::random(&t::TASK, 1);
+    f(&mut bundle);
+    bundle.to_bytes()
+}
+
+#[test]
+fn a_written_bundle_round_trips_and_loads() {
+    let bundle = Bundle::random(&t::TASK, 9);
+    let bytes = bundle.to_bytes();
+    assert_eq!(&bytes[..8], b"RAFAILMB");
+    assert_eq!(Bundle::from_bytes(&bytes).unwrap(), bundle);
+    assert_eq!(Bundle::random(&t::TASK, 9), bundle, "seeded");
+    assert_ne!(Bundle::random(&t::TASK, 10), bundle);
+    let (enc, rnd, aux) = bundle.expected_params().unwrap();
+    assert_eq!(
+        (enc, rnd, aux),
+        (t::ENCODER_PARAMS, t::RND_PARAMS, t::AUX_PARAMS)
+    );
+    assert_eq!(bundle.encoder.len(), t::ENCODER_PARAMS);
+    let mut det = fresh();
+    det.load(&bytes).unwrap();
+    assert!(det.is_loaded());
+
+    // Via a file, as training will hand it over.
+    let path = std::env::temp_dir().join(format!("rafail-bundle-{}.bin", std::process::id()));
+    bundle.write_file(&path).unwrap();
+    let read = std::fs::read(&path).unwrap();
+    std::fs::remove_file(&path).unwrap();
+    det.load(&read).unwrap();
+    let mut obs = Box::new(t::Observation::default());
+    synthetic::fill(
+        &mut obs,
+        &t::TASK,
+        &synthetic::SceneSpec::full(&t::TASK),
+        1,
+        1,
+        0,
+    );
+    assert_eq!(
+        det.evaluate(Some(&obs), Slot::default()).status,
+        TickStatus::Evaluated
+    );
+}
+
+#[test]
+fn another_task_or_spec_is_refused() {
+    let err = refused(&with(|b| b.task = "uprighting".into()));
+    assert!(
+        matches!(err, BundleError::WrongTask { expected: "pickplace", found } if found.as_str() == "uprighting")
+    );
+    assert!(err.to_string().contains("`uprighting`"));
+    let err = refused(&with(|b| b.spec_hash ^= 1));
+    assert_eq!(
+        err,
+        BundleError::SpecHash {
+            expected: t::SPEC_HASH,
+            found: t::SPEC_HASH ^ 1
+        }
+    );
+}
+
+#[test]
+fn a_wrong_version_bad_magic_damage_or_truncation_is_refused() {
+    let good = Bundle::random(&t::TASK, 1).to_bytes();
+    let mut bytes = good.clone();
+    bytes[8] = 2;
+    assert_eq!(
+        refused(&bytes),
+        BundleError::UnsupportedVersion {
+            found: 2,
+            supported: bundle::FORMAT_VERSION
+        }
+    );
+    let mut bytes = good.clone();
+    bytes[0] = b'X';
+    assert_eq!(refused(&bytes), BundleError::BadMagic);
+    let mut bytes = good.clone();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x40;
+    assert!(matches!(refused(&bytes), BundleError::Checksum { .. }));
+    assert!(matches!(
+        refused(&good[..good.len() - 10]),
+        BundleError::Truncated { .. }
+    ));
+    assert!(matches!(
+        refused(&good[..12]),
+        BundleError::Truncated {
+            needed: 20,
+            found: 12
+        }
+    ));
+    let mut bytes = good.clone();
+    bytes.push(0);
+    assert_eq!(refused(&bytes), BundleError::TrailingBytes { count: 1 });
+    assert_eq!(
+        Bundle::from_bytes(&bytes).unwrap_err(),
+        BundleError::TrailingBytes { count: 1 }
+    );
+}
+
+#[test]
+fn shapes_that_do_not_fit_the_compiled_capacities_are_refused() {
+    let err = refused(&with(|b| b.shapes.encoder_widths[2] = 96));
+    assert_eq!(
+        err,
+        BundleError::Shape {
+            shape: Shape::EncoderWidth(2),
+            expected: 128,
+            found: 96
+        }
+    );
+    assert!(err.to_string().contains("encoder_widths[2] is 96"));
+    assert!(matches!(
+        refused(&with(|b| b.shapes.encoder_widths.push(64))),
+        BundleError::Shape {
+            shape: Shape::EncoderLayers,
+            expected: 3,
+            found: 4
+        }
+    ));
+    assert!(matches!(
+        refused(&with(|b| b.shapes.knn_k = 8)),
+        BundleError::Shape {
+            shape: Shape::KnnK,
+            expected: 16,
+            found: 8
+        }
+    ));
+    assert!(matches!(
+        refused(&with(|b| b.shapes.points_per_pair = 512)),
+        BundleError::Shape {
+            shape: Shape::PointsPerPair,
+            ..
+        }
+    ));
+    assert!(matches!(
+        refused(&with(|b| b.shapes.rnd_widths[0] = 64)),
+        BundleError::Shape {
+            shape: Shape::RndWidth(0),
+            ..
+        }
+    ));
+    assert!(matches!(
+        refused(&with(|b| b.thresholds.push(1.0))),
+        BundleError::Shape {
+            shape: Shape::Thresholds,
+            expected: 3,
+            found: 4
+        }
+    ));
+    assert!(matches!(
+        refused(&with(|b| {
+            b.encoder.pop();
+        })),
+        BundleError::Shape {
+            shape: Shape::EncoderParams,
+            ..
+        }
+    ));
+    assert!(matches!(
+        refused(&with(|b| {
+            b.rnd[1].params.pop();
+        })),
+        BundleError::Shape {
+            shape: Shape::RndParams(1),
+            ..
+        }
+    ));
+    assert!(matches!(
+        refused(&with(|b| b.estimator.push(0.0))),
+        BundleError::Shape {
+            shape: Shape::AuxParams,
+            ..
+        }
+    ));
+}
+
+#[test]
+fn unusable_values_and_other_detection_settings_are_refused() {
+    assert_eq!(
+        refused(&with(|b| b.encoder[12345] = f32::NAN)),
+        BundleError::BadValue {
+            section: Section::Encoder,
+            index: 12345
+        }
+    );
+    // A zero latent standard deviation of relationship 2 (the block starts with mean, std).
+    assert_eq!(
+        refused(&with(|b| b.rnd[2].params[t::LATENT_DIM + 5] = 0.0)),
+        BundleError::BadValue {
+            section: Section::Rnd(2),
+            index: t::LATENT_DIM as u32 + 5
+        }
+    );
+    assert_eq!(
+        refused(&with(|b| b.thresholds[1] = -1.0)),
+        BundleError::BadValue {
+            section: Section::Thresholds,
+            index: 1
+        }
+    );
+    assert!(matches!(
+        refused(&with(|b| b.estimator[3] = f32::INFINITY)),
+        BundleError::BadValue {
+            section: Section::Estimator,
+            index: 3
+        }
+    ));
+    assert_eq!(
+        refused(&with(|b| b.gate_mode = 1)),
+        BundleError::DetectionMismatch
+    );
+    assert_eq!(
+        refused(&with(|b| b.theta_imp = 0.6)),
+        BundleError::DetectionMismatch
+    );
+    assert!(matches!(
+        refused(&with(|b| b.theta_imp = 1.5)),
+        BundleError::BadValue {
+            section: Section::ThetaImp,
+            ..
+        }
+    ));
+}

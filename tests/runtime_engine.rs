@@ -1,0 +1,247 @@
+//! The detector engine on the compiled tasks: full ticks, the alarm latch and its attribution,
+//! stale input, reset, bad input, and byte-identical replays.
+
+use rafail::runtime::bundle::Bundle;
+use rafail::runtime::clock::{MockClock, StdClock};
+use rafail::runtime::report::{Source, TickStatus};
+use rafail::runtime::synthetic::{self, SceneSpec};
+use rafail::runtime::{Runner, Slot};
+
+fn slot(tick: u64) -> Slot {
+    Slot {
+        tick,
+        release_ns: tick * 100_000_000,
+    }
+}
+
+#[test]
+fn every_compiled_task_evaluates_a_full_tick() {
+    for name in rafail::compiled::TASK_NAMES {
+        rafail::with_task!(name, t => {
+            let mut detector = t::Detector::boxed(&t::TASK).unwrap();
+            let mut obs = Box::new(t::Observation::default());
+            let spec = SceneSpec::full(&t::TASK);
+            synthetic::fill(&mut obs, &t::TASK, &spec, 7, 1, 0);
+            assert_eq!(obs.points.len(), t::OBSERVATION_POINTS);
+            // No model yet: nothing evaluated.
+            assert_eq!(detector.evaluate(Some(&obs), slot(0)).status, TickStatus::NoModel);
+            detector.load_bundle(&Bundle::random(&t::TASK, 3)).unwrap();
+            let report = *detector.evaluate(Some(&obs), slot(1));
+            assert_eq!(report.status, TickStatus::Evaluated, "{name}");
+            assert_eq!(report.input.accepted as usize, t::ENTITIES * spec.points_per_entity);
+            assert_eq!(report.input.unobserved_relationships, 0);
+            assert_eq!(report.importance_source, Source::Policy);
+            assert_eq!(report.progress, 0.5);
+            for rel in &report.relationships {
+                assert!(rel.observed && rel.score.is_finite() && rel.score > 0.0, "{name}: {rel:?}");
+                assert_eq!(rel.importance, 0.9);
+                assert_eq!(rel.threshold, 1.0);
+            }
+            let mut buf = [0u8; 1024];
+            let bytes = report.encode(&mut buf).unwrap();
+            assert_eq!(t::TickReport::decode(bytes).unwrap(), report);
+        }, _ => unreachable!("{name} is compiled"));
+    }
+    assert!(rafail::with_task!("no-such-task", t => Some(t::NAME), _ => None).is_none());
+}
+
+#[cfg(rafail_task_pickplace)]
+mod pickplace_episodes {
+    use super::*;
+    use rafail::pickplace as t;
+
+    fn detector(thresholds: Option<[f32; t::RELATIONSHIPS]>) -> Box<t::Detector> {
+        let mut bundle = Bundle::random(&t::TASK, 11);
+        if let Some(th) = thresholds {
+            bundle.thresholds = th.to_vec();
+        }
+        let mut detector = t::Detector::boxed(&t::TASK).unwrap();
+        detector.load_bundle(&bundle).unwrap();
+        detector
+    }
+
+    fn observation(seq: u64, importance: f32) -> Box<t::Observation> {
+        let mut obs = Box::new(t::Observation::default());
+        let spec = SceneSpec {
+            importance: Some(importance),
+            ..SceneSpec::full(&t::TASK)
+        };
+        synthetic::fill(&mut obs, &t::TASK, &spec, 5, seq, seq * 100_000_000);
+        obs
+    }
+
+    #[test]
+    fn the_alarm_latches_names_the_highest_ratio_and_survives_stale_ticks() {
+        // Measure the scores of one observation, then set thresholds so that relationships 0
+        // and 2 are over theirs (2 by the larger ratio) and 1 is under.
+        let obs = observation(1, 0.9);
+        let scores = detector(None)
+            .evaluate(Some(&obs), slot(0))
+            .relationships
+            .map(|r| r.score);
+        let thresholds = [scores[0] / 1.5, scores[1] * 2.0, scores[2] / 3.0];
+        let mut det = detector(Some(thresholds));
+
+        // Importance below theta_imp: over threshold but gated.
+        let report = *det.evaluate(Some(&observation(1, 0.3)), slot(0));
+        assert_eq!(report.fired, None);
+        assert!(report.relationships[2].ratio > 1.0 && !report.relationships[2].fired);
+        assert_eq!(report.alarm, None);
+
+        let report = *det.evaluate(Some(&obs_with_seq(&obs, 2)), slot(1));
+        assert!(report.relationships[0].fired && !report.relationships[1].fired);
+        assert_eq!(report.fired, Some(2));
+        let alarm = report.alarm.expect("latched");
+        assert_eq!((alarm.tick, alarm.seq, alarm.relationship), (1, 2, 2));
+        assert!((alarm.ratio - 3.0).abs() < 1e-3, "{}", alarm.ratio);
+
+        // Stale: the same observation again, and none at all. The alarm stays.
+        let report = *det.evaluate(Some(&obs_with_seq(&obs, 2)), slot(2));
+        assert_eq!(report.status, TickStatus::Stale);
+        assert_eq!(report.alarm, Some(alarm));
+        assert!(report.relationships.iter().all(|r| !r.observed && !r.fired));
+        let report = *det.evaluate(None, slot(3));
+        assert_eq!(
+            (report.status, report.seq, report.alarm),
+            (TickStatus::Stale, 2, Some(alarm))
+        );
+
+        // A later quiet tick does not clear it either.
+        let report = *det.evaluate(Some(&observation(3, 0.1)), slot(4));
+        assert_eq!((report.fired, report.alarm), (None, Some(alarm)));
+        assert_eq!(det.episode_stats().stale, 2);
+
+        // Reset starts a new episode; a lower seq is accepted again.
+        det.reset();
+        assert_eq!(det.alarm(), None);
+        let report = *det.evaluate(Some(&observation(1, 0.1)), slot(0));
+        assert_eq!((report.status, report.alarm), (TickStatus::Evaluated, None));
+    }
+
+    fn obs_with_seq(obs: &t::Observation, seq: u64) -> t::Observation {
+        let mut o = obs.clone();
+        o.seq = seq;
+        o
+    }
+
+    #[test]
+    fn bad_input_is_dropped_counted_clamped_or_estimated_and_never_panics() {
+        let mut det = detector(None);
+        let mut obs = observation(1, 0.9);
+        obs.points[0].xyz[1] = f32::NAN;
+        obs.points[1].xyz[2] = f32::INFINITY;
+        obs.points[2].entity = 7; // beyond the task's three entities, not background
+        obs.importance = Some([1.7, f32::NAN, -0.2]);
+        obs.progress = Some(1.3);
+        let report = *det.evaluate(Some(&obs), slot(0));
+        assert_eq!(report.status, TickStatus::Evaluated);
+        assert_eq!(
+            (report.input.non_finite, report.input.unknown_entity),
+            (2, 1)
+        );
+        assert_eq!(
+            report.input.accepted,
+            report.input.points - 3 - report.input.background
+        );
+        // Finite values outside [0, 1] are clamped, the NaN one comes from the estimator.
+        assert_eq!(report.input.importance_clamped, 2);
+        assert_eq!(report.input.importance_rejected, 1);
+        assert_eq!(report.relationships[0].importance, 1.0);
+        assert_eq!(report.relationships[2].importance, 0.0);
+        let estimated = report.relationships[1].importance;
+        assert!(estimated > 0.0 && estimated < 1.0, "{estimated}");
+        assert_eq!(report.importance_source, Source::Mixed);
+        assert!(report.input.progress_clamped);
+        assert_eq!(
+            (report.progress, report.progress_source),
+            (1.0, Source::Policy)
+        );
+
+        // NaN progress and robot state: estimator progress, state counted.
+        let mut obs = observation(2, 0.9);
+        obs.progress = Some(f32::NAN);
+        obs.gripper = f32::INFINITY;
+        let report = *det.evaluate(Some(&obs), slot(1));
+        assert!(report.input.progress_rejected && report.input.state_rejected);
+        assert_eq!(report.progress_source, Source::Estimator);
+        assert!(report.progress > 0.0 && report.progress < 1.0);
+
+        // An empty observation, and one with only background and NaN points.
+        let mut empty = Box::new(t::Observation::new(3, 0));
+        let report = *det.evaluate(Some(&empty), slot(2));
+        assert_eq!(report.status, TickStatus::Evaluated);
+        assert_eq!(report.input.unobserved_entities, 0b111);
+        assert_eq!(
+            report.input.unobserved_relationships as usize,
+            t::RELATIONSHIPS
+        );
+        assert!(report.relationships.iter().all(|r| !r.observed && !r.fired));
+        assert_eq!(report.importance_source, Source::Estimator);
+        empty.clear(4, 0);
+        empty.push_point([0.0; 3], 255).unwrap();
+        empty.push_point([f32::NAN; 3], 0).unwrap();
+        let report = *det.evaluate(Some(&empty), slot(3));
+        assert_eq!((report.input.background, report.input.non_finite), (1, 1));
+
+        // The bowl below min_points_per_entity: only gripper-cylinder is evaluated.
+        let mut obs = observation(5, 0.9);
+        let bowl = t::TASK.entity_index("bowl").unwrap() as u8;
+        let mut kept = 0;
+        obs.points.retain(|p| {
+            p.entity != bowl || {
+                kept += 1;
+                kept < t::MIN_POINTS_PER_ENTITY
+            }
+        });
+        let report = *det.evaluate(Some(&obs), slot(4));
+        assert_eq!(report.input.unobserved_entities, 1 << bowl);
+        assert_eq!(report.input.unobserved_relationships, 2);
+        let observed: Vec<bool> = report.relationships.iter().map(|r| r.observed).collect();
+        assert_eq!(observed, [true, false, false]);
+        assert_eq!(det.episode_stats().unobserved_relationships, 3 + 3 + 2);
+    }
+
+    /// One episode through the loop on a mock clock; every report postcard-encoded.
+    fn replay(det: &mut t::Detector) -> Vec<Vec<u8>> {
+        let mut runner = Runner::for_task(MockClock::new(0), &t::TASK);
+        let mut out = Vec::new();
+        let mut buf = [0u8; t::TickReport::MAX_ENCODED_LEN];
+        for seq in 1..=6_u64 {
+            let mut obs = observation(seq, if seq % 2 == 0 { 0.9 } else { 0.2 });
+            if seq == 3 {
+                obs.importance = None; // the estimator's turn
+            }
+            let input = if seq == 4 { None } else { Some(&*obs) };
+            let report = runner.tick(det, input);
+            out.push(report.encode(&mut buf).unwrap().to_vec());
+        }
+        assert_eq!(runner.stats().ticks, 6);
+        out
+    }
+
+    #[test]
+    fn replaying_the_same_observations_gives_byte_identical_reports() {
+        let mut det = detector(None);
+        let first = replay(&mut det);
+        det.reset();
+        let second = replay(&mut det);
+        let third = replay(&mut detector(None));
+        assert_eq!(first, second);
+        assert_eq!(first, third);
+        // Not vacuous: the reports differ from tick to tick.
+        assert_ne!(first[0], first[1]);
+        let stale = t::TickReport::decode(&first[3]).unwrap();
+        assert_eq!(stale.status, TickStatus::Stale);
+        assert_eq!(stale.timing.release_ns, 3 * t::PERIOD_NS);
+    }
+
+    #[test]
+    fn the_std_clock_loop_records_real_timing() {
+        let mut det = detector(None);
+        let mut runner = Runner::new(StdClock::new(), 1_000_000, 500_000);
+        let obs = observation(1, 0.9);
+        let report = *runner.tick(&mut *det, Some(&obs));
+        assert!(report.timing.end_ns > report.timing.start_ns);
+        assert_eq!(runner.stats().ticks, 1);
+    }
+}
