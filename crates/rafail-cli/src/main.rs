@@ -9,6 +9,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod run;
 mod sim;
 mod tasks;
 
@@ -38,10 +39,34 @@ enum Command {
     /// With one task, writes DIR/demos.zarr and DIR/rollouts.zarr; with several (the default is
     /// every compiled task), DIR/<task>/demos.zarr and DIR/<task>/rollouts.zarr.
     Sim(sim::SimArgs),
+    /// Replay stored episodes through the detector (logical clock at the task rate) and print
+    /// per-tick reports and each episode's verdict.
+    Run(run::RunArgs),
+    /// Model bundles.
+    Model {
+        #[command(subcommand)]
+        command: ModelCommand,
+    },
     /// Work with episode stores.
     Data {
         #[command(subcommand)]
         command: DataCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum ModelCommand {
+    /// Write a bundle with seeded random, untrained weights (to try `rafail run` before training).
+    Random {
+        /// Task (compiled) the bundle is for.
+        #[arg(long)]
+        task: String,
+        /// Seed of the weights.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -84,6 +109,10 @@ fn main() -> ExitCode {
             command: SpecCommand::Check { files },
         } => tasks::check_specs(&files),
         Command::Sim(args) => sim::run(args),
+        Command::Run(args) => run::run(&args),
+        Command::Model {
+            command: ModelCommand::Random { task, seed, out },
+        } => run::random_model(&task, seed, &out),
         Command::Data {
             command:
                 DataCommand::Inspect {

@@ -246,3 +246,137 @@ fn sim_prints_the_default_scenario_and_rejects_a_bad_one() {
         "{stderr}"
     );
 }
+
+#[test]
+fn run_replays_a_store_through_a_bundle_and_refuses_bad_bundles() {
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-run");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    std::fs::write(tmp.join("small.toml"), SMALL_SCENARIO).unwrap();
+    let ok = |args: &[&str]| {
+        let output = rafail(args, &tmp);
+        assert!(
+            output.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        output
+    };
+    ok(&[
+        "sim",
+        "--task",
+        "pickplace",
+        "--demos",
+        "1",
+        "--rollouts",
+        "0",
+        "--scenario",
+        "small.toml",
+        "--out",
+        "store",
+    ]);
+    ok(&[
+        "model",
+        "random",
+        "--task",
+        "pickplace",
+        "--seed",
+        "4",
+        "--out",
+        "pp.rafail",
+    ]);
+    ok(&[
+        "model",
+        "random",
+        "--task",
+        "pouring",
+        "--seed",
+        "4",
+        "--out",
+        "po.rafail",
+    ]);
+
+    let jsonl = |labels: &str| {
+        let output = ok(&[
+            "run",
+            "--model",
+            "pp.rafail",
+            "--data",
+            "store/demos.zarr",
+            "--format",
+            "jsonl",
+            "--labels",
+            labels,
+        ]);
+        (
+            String::from_utf8(output.stdout).unwrap(),
+            String::from_utf8(output.stderr).unwrap(),
+        )
+    };
+    let (first, verdict) = jsonl("estimator");
+    let (second, _) = jsonl("estimator");
+    assert_eq!(first, second, "replay is deterministic");
+    let ticks: Vec<serde_json::Value> = first
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(ticks.len() > 50);
+    assert!(ticks.iter().all(|t| t["report"]["status"] == "Evaluated"
+        && t["report"]["relationships"].as_array().unwrap().len() == 3));
+    assert!(verdict.starts_with("episode 0: "), "{verdict}");
+    let (with_store_labels, _) = jsonl("store");
+    assert!(with_store_labels.contains("\"importance_source\":\"Policy\""));
+
+    let table = String::from_utf8(
+        ok(&[
+            "run",
+            "--model",
+            "pp.rafail",
+            "--data",
+            "store/demos.zarr",
+            "--episode",
+            "0",
+        ])
+        .stdout,
+    )
+    .unwrap();
+    assert!(
+        table.contains("gripper-cylinder") && table.contains("episode 0: "),
+        "{table}"
+    );
+
+    // A bundle of another task, a damaged bundle, a missing episode.
+    let wrong = rafail(
+        &["run", "--model", "po.rafail", "--data", "store/demos.zarr"],
+        &tmp,
+    );
+    assert!(!wrong.status.success());
+    assert!(
+        String::from_utf8_lossy(&wrong.stderr).contains("pouring"),
+        "{}",
+        String::from_utf8_lossy(&wrong.stderr)
+    );
+    let mut bytes = std::fs::read(tmp.join("pp.rafail")).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0xff;
+    std::fs::write(tmp.join("bad.rafail"), bytes).unwrap();
+    let bad = rafail(
+        &["run", "--model", "bad.rafail", "--data", "store/demos.zarr"],
+        &tmp,
+    );
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("bad.rafail"));
+    let missing = rafail(
+        &[
+            "run",
+            "--model",
+            "pp.rafail",
+            "--data",
+            "store/demos.zarr",
+            "--episode",
+            "9",
+        ],
+        &tmp,
+    );
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("episode 9 does not exist"));
+}

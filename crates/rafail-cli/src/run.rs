@@ -1,0 +1,171 @@
+//! `rafail run` (replay stored episodes through the detector on a logical 10 Hz clock) and
+//! `rafail model random` (a seeded, untrained bundle to try the pipeline before training).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use rafail::runtime::bundle::Bundle;
+use rafail::runtime::observation::EePose;
+use rafail::runtime::schedule::Slot;
+use rafail_data::EpisodeStore;
+
+/// Options of `rafail run`.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// Model bundle (`.rafail` file: magic, version, task, spec hash, weights, CRC).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Episode store (zarr) of the bundle's task.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Replay only this episode (default: all).
+    #[arg(long)]
+    pub episode: Option<usize>,
+    /// Per-tick output: `table` (readable) or `jsonl` (one JSON TickReport per line).
+    #[arg(long, default_value = "table", value_parser = ["table", "jsonl"])]
+    pub format: String,
+    /// Where importance and progress come from: `estimator` (the bundle's auxiliary estimator,
+    /// as with a policy without auxiliary heads) or `store` (the store's data/importance and
+    /// data/progress, standing in for a policy's heads).
+    #[arg(long, default_value = "estimator", value_parser = ["estimator", "store"])]
+    pub labels: String,
+}
+
+fn fail(message: &str) -> ExitCode {
+    eprintln!("error: {message}");
+    ExitCode::FAILURE
+}
+
+/// Runs `rafail run`.
+pub fn run(args: &RunArgs) -> ExitCode {
+    let bytes = match std::fs::read(&args.model) {
+        Ok(bytes) => bytes,
+        Err(e) => return fail(&format!("{}: cannot read: {e}", args.model.display())),
+    };
+    let bundle = match Bundle::from_bytes(&bytes) {
+        Ok(bundle) => bundle,
+        Err(e) => return fail(&format!("{}: {e}", args.model.display())),
+    };
+    let task_name = bundle.task.clone();
+    rafail::with_task!(task_name.as_str(), t => {
+        let mut detector = match t::Detector::boxed(&t::TASK) {
+            Ok(detector) => detector,
+            Err(e) => return fail(&e.to_string()),
+        };
+        if let Err(e) = detector.load(&bytes) {
+            return fail(&format!("{}: {e}", args.model.display()));
+        }
+        let store = match EpisodeStore::open_for_task(&args.data, &t::TASK) {
+            Ok(store) => store,
+            Err(e) => return fail(&e.to_string()),
+        };
+        let episodes: Vec<usize> = match args.episode {
+            Some(e) if e < store.len() => vec![e],
+            Some(e) => return fail(&format!("{}: episode {e} does not exist (the store has {})", args.data.display(), store.len())),
+            None => (0..store.len()).collect(),
+        };
+        let use_store = args.labels == "store";
+        let names: Vec<&str> = t::TASK.relationships.iter().map(|r| r.name).collect();
+        let mut observation = Box::new(t::Observation::default());
+        let mut alarms = 0;
+        for episode in episodes {
+            let range = store.episode_range(episode);
+            let steps = range.len();
+            let loaded = store.points(range.clone()).and_then(|points| {
+                Ok((points, store.states(range.clone())?, store.progress(range.clone())?, store.importance(range.clone())?))
+            });
+            let ((points, entities), states, progress, importance) = match loaded {
+                Ok(data) => data,
+                Err(e) => return fail(&e.to_string()),
+            };
+            if use_store && (progress.is_none() || importance.is_none()) {
+                return fail(&format!("{}: --labels store needs data/progress and data/importance", args.data.display()));
+            }
+            let n = points.len() / steps.max(1);
+            let r = t::RELATIONSHIPS;
+            detector.reset();
+            if args.format == "table" {
+                println!("episode {episode} ({steps} steps)");
+                println!("  tick  status     progress  {}", names.iter().map(|n| format!("{n:>22}")).collect::<String>());
+            }
+            for step in 0..steps {
+                // Logical clock: one period per step, as recorded at the task's rate.
+                let stamp = step as u64 * t::PERIOD_NS;
+                observation.clear(step as u64 + 1, stamp);
+                for (xyz, &entity) in points[step * n..(step + 1) * n].iter().zip(&entities[step * n..(step + 1) * n]) {
+                    if observation.push_point(*xyz, entity).is_err() {
+                        break;
+                    }
+                }
+                let s = states[step];
+                observation.ee_pose = EePose { position: [s[0], s[1], s[2]], orientation: [s[3], s[4], s[5], s[6]] };
+                observation.gripper = s[7];
+                if use_store {
+                    observation.progress = progress.as_ref().map(|p| p[step]);
+                    let mut row = [0.0; t::RELATIONSHIPS];
+                    if let Some(imp) = importance.as_ref() {
+                        row.copy_from_slice(&imp[step * r..(step + 1) * r]);
+                    }
+                    observation.importance = Some(row);
+                }
+                let report = detector.evaluate(Some(&observation), Slot { tick: step as u64, release_ns: stamp });
+                if args.format == "jsonl" {
+                    match serde_json::to_string(report) {
+                        Ok(line) => println!("{{\"episode\":{episode},\"report\":{line}}}"),
+                        Err(e) => return fail(&format!("cannot encode report: {e}")),
+                    }
+                } else {
+                    let cells: String = report
+                        .relationships
+                        .iter()
+                        .map(|rel| {
+                            let mark = if rel.fired { '!' } else if rel.observed { ' ' } else { '-' };
+                            format!("{:>9.3}/{:<9.3}{mark}{:>2}", rel.score, rel.threshold, "")
+                        })
+                        .collect();
+                    println!("  {:>4}  {:<9}  {:>8.3}  {cells}", report.tick, format!("{:?}", report.status), report.progress);
+                }
+            }
+            let verdict = match detector.alarm() {
+                Some(alarm) => {
+                    alarms += 1;
+                    format!(
+                        "FAILURE at step {} (relationship {}, score/threshold {:.2})",
+                        alarm.tick,
+                        names.get(usize::from(alarm.relationship)).copied().unwrap_or("?"),
+                        alarm.ratio
+                    )
+                }
+                None => "no alarm".to_owned(),
+            };
+            if args.format == "jsonl" {
+                eprintln!("episode {episode}: {verdict}");
+            } else {
+                println!("episode {episode}: {verdict}");
+            }
+        }
+        if args.format == "table" {
+            println!("{alarms} episode(s) with an alarm");
+        }
+        ExitCode::SUCCESS
+    }, _ => fail(&format!(
+        "{}: the bundle is for task `{task_name}`, which is not compiled into this build (compiled: {})",
+        args.model.display(),
+        rafail::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+    )))
+}
+
+/// Runs `rafail model random`: writes a bundle with seeded random (untrained) weights.
+pub fn random_model(task: &str, seed: u64, out: &Path) -> ExitCode {
+    let Some(table) = rafail::task(task) else {
+        return fail(&format!("task `{task}` is not compiled into this build"));
+    };
+    if let Err(e) = Bundle::random(table, seed).write_file(out) {
+        return fail(&format!("{}: cannot write: {e}", out.display()));
+    }
+    println!(
+        "wrote {} (task {task}, seed {seed}; random untrained weights, for trying the pipeline)",
+        out.display()
+    );
+    ExitCode::SUCCESS
+}
