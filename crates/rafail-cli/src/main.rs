@@ -101,6 +101,12 @@ enum SpecCommand {
     },
 }
 
+/// Prints `error: <message>` to stderr; the exit status of a failed command.
+pub(crate) fn fail(message: &str) -> ExitCode {
+    eprintln!("error: {message}");
+    ExitCode::FAILURE
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {

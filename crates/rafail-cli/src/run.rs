@@ -4,6 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use crate::fail;
+
 use rafail::runtime::bundle::Bundle;
 use rafail::runtime::observation::EePose;
 use rafail::runtime::schedule::Slot;
@@ -29,11 +31,6 @@ pub struct RunArgs {
     /// data/progress, standing in for a policy's heads).
     #[arg(long, default_value = "estimator", value_parser = ["estimator", "store"])]
     pub labels: String,
-}
-
-fn fail(message: &str) -> ExitCode {
-    eprintln!("error: {message}");
-    ExitCode::FAILURE
 }
 
 /// Runs `rafail run`.

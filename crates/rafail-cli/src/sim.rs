@@ -2,6 +2,8 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
+use crate::fail;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -206,9 +208,4 @@ pub fn inspect(
         println!("wrote {} (episode {episode}, step {step})", png.display());
     }
     ExitCode::SUCCESS
-}
-
-fn fail(message: &str) -> ExitCode {
-    eprintln!("error: {message}");
-    ExitCode::FAILURE
 }

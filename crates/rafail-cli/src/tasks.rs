@@ -14,11 +14,10 @@ pub fn list(only: Option<&str>) -> ExitCode {
             Some(task) => vec![task],
             None => {
                 let names: Vec<&str> = rafail::TASKS.iter().map(|t| t.name).collect();
-                eprintln!(
-                    "error: task `{name}` is not compiled into this build (compiled: {}); rebuild with RAFAIL_TASKS unset or naming it",
+                return crate::fail(&format!(
+                    "task `{name}` is not compiled into this build (compiled: {}); rebuild with RAFAIL_TASKS unset or naming it",
                     names.join(", ")
-                );
-                return ExitCode::FAILURE;
+                ));
             }
         },
     };

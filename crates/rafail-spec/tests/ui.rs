@@ -9,6 +9,15 @@ fn ui_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/ui")
 }
 
+/// All errors, one per line, as `build.rs` prints them.
+fn joined(errors: &[rafail_spec::SpecError]) -> String {
+    errors
+        .iter()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
 fn cases() -> Vec<PathBuf> {
     let mut cases: Vec<PathBuf> = std::fs::read_dir(ui_dir())
         .expect("tests/ui exists")
@@ -74,16 +83,8 @@ fn shipped_specs_are_valid() {
         .iter()
         .map(|f| (f.display().to_string(), std::fs::read_to_string(f).unwrap()))
         .collect();
-    let specs = rafail_spec::parse_sources(&sources).unwrap_or_else(|errors| {
-        panic!(
-            "{}",
-            errors
-                .iter()
-                .map(ToString::to_string)
-                .collect::<Vec<_>>()
-                .join("\n")
-        )
-    });
+    let specs =
+        rafail_spec::parse_sources(&sources).unwrap_or_else(|errors| panic!("{}", joined(&errors)));
     let names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(names, ["pickplace", "pouring", "uprighting"]);
 }
@@ -99,16 +100,8 @@ fn the_schema_readme_example_is_valid() {
         .nth(1)
         .and_then(|rest| rest.split("```").next())
         .expect("task-specs/README.md has a ```toml example");
-    let spec = rafail_spec::parse_spec("README example", example).unwrap_or_else(|errors| {
-        panic!(
-            "{}",
-            errors
-                .iter()
-                .map(ToString::to_string)
-                .collect::<Vec<_>>()
-                .join("\n")
-        )
-    });
+    let spec = rafail_spec::parse_spec("README example", example)
+        .unwrap_or_else(|errors| panic!("{}", joined(&errors)));
     assert_eq!(spec.relationships.len(), 1);
     assert_eq!(spec.budget.knn_k, rafail_spec::defaults::KNN_K);
 }
