@@ -1,7 +1,7 @@
 //! Model bundles: one versioned file with everything a detector needs, checked against the
 //! compiled task before a single weight is used.
 //!
-//! # File format (version 1)
+//! # File format (version 2)
 //!
 //! | offset | size | content |
 //! |---|---|---|
@@ -18,8 +18,11 @@
 //! gate mode (`u8`: 0 gate, 1 weight, 2 none); `theta_imp` (`f32`); the thresholds (sequence of
 //! `R` `f32`); the encoder parameters (sequence of `f32`); per relationship its RND parameters,
 //! normalisation included (a sequence of `R` sequences of `f32`); the estimator's parameters,
-//! normalisation included (sequence of `f32`). Parameter order within each block: see
-//! [`crate::layout`]. The header is fixed-size so that a reader rejects another version before
+//! normalisation included (sequence of `f32`); the calibration record (target `alpha` `f32`,
+//! achieved `alpha` `f32`, calibration episodes `u32`, method `u8`: 0 split, 1 cross-fit, and the
+//! `u64` hash of the demonstration store the model was trained and calibrated on: tools use it
+//! to refuse evaluating on the same episodes; the detector reads and ignores it). Version 2
+//! added the calibration record. Parameter order within each block: see [`crate::layout`]. The header is fixed-size so that a reader rejects another version before
 //! interpreting any payload.
 //!
 //! # Loading
@@ -41,7 +44,7 @@ use crate::tables::GateMode;
 /// File magic.
 pub const MAGIC: [u8; 8] = *b"RAFAILMB";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
 /// Bytes before the payload.
 pub const HEADER_LEN: usize = 20;
 
@@ -458,7 +461,7 @@ impl<'a> Reader<'a> {
 }
 
 #[cfg(feature = "std")]
-pub use owned::{Bundle, RndBlock, Shapes};
+pub use owned::{Bundle, Calibration, RndBlock, Shapes};
 
 #[cfg(feature = "std")]
 mod owned {
@@ -580,6 +583,24 @@ mod owned {
         pub rnd: Vec<RndBlock>,
         /// Estimator parameters in bundle order (normalisation first).
         pub estimator: Vec<f32>,
+        /// How the thresholds were calibrated.
+        pub calibration: Calibration,
+    }
+
+    /// How a bundle's thresholds were calibrated (the payload's last record).
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct Calibration {
+        /// Target miscoverage: the spec's `alpha` (share of successful episodes allowed to alarm).
+        pub alpha: f32,
+        /// The smallest `alpha` the finite-sample quantile could honour with this many episodes,
+        /// `max(alpha, 1 / (n + 1))`.
+        pub achieved_alpha: f32,
+        /// Calibration episodes (one maximum score each).
+        pub episodes: u32,
+        /// 0 split (held-out demonstrations), 1 cross-fit (every demonstration held out once).
+        pub method: u8,
+        /// Hash of the demonstration store used for training and calibration (0 unknown).
+        pub data_hash: u64,
     }
 
     /// Glorot-uniform weights, small biases, identity normalisation: a network that runs and
@@ -623,6 +644,13 @@ mod owned {
                 encoder: std::vec![0.0; encoder.total],
                 rnd: std::vec![RndBlock { params: block }; relationships],
                 estimator,
+                calibration: Calibration {
+                    alpha: task.detection.alpha,
+                    achieved_alpha: 1.0,
+                    episodes: 0,
+                    method: 0,
+                    data_hash: 0,
+                },
             }
         }
 

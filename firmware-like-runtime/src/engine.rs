@@ -398,6 +398,13 @@ impl<
         count(&mut r, Shape::AuxParams, aux_plan.len())?;
         stream(&mut r, &aux_plan, &mut self.aux, Section::Estimator)?;
 
+        // The calibration record documents the thresholds; the detector does not need it.
+        let _alpha: f32 = r.take()?;
+        let _achieved_alpha: f32 = r.take()?;
+        let _episodes: u32 = r.take()?;
+        let _method: u8 = r.take()?;
+        let _data_hash: u64 = r.take()?;
+
         if r.remaining() != 0 {
             return Err(BundleError::TrailingBytes {
                 count: r.remaining() as u64,

@@ -55,7 +55,30 @@ pub struct Scene<const N: usize, const E: usize, const P: usize> {
     min_points: u32,
 }
 
+impl<const N: usize, const E: usize, const P: usize> Default for Scene<N, E, P> {
+    fn default() -> Self {
+        Scene::new()
+    }
+}
+
 impl<const N: usize, const E: usize, const P: usize> Scene<N, E, P> {
+    /// An empty scene (what training and tools use to build exactly the runtime's pair clouds).
+    pub const fn new() -> Self {
+        Scene {
+            order: [0; N],
+            start: [0; E],
+            count: [0; E],
+            samples: [[0; P]; E],
+            summary: [EntitySummary {
+                count: 0,
+                centroid: [0.0; 3],
+                extent: [0.0; 3],
+            }; E],
+            xyz: [[0.0; 3]; N],
+            min_points: 0,
+        }
+    }
+
     /// Groups, validates, summarises and samples the points of one tick (at most `N` are read);
     /// counts what was dropped in `input`. `min_points` is the task's `min_points_per_entity`.
     pub fn ingest(&mut self, points: &[ObservedPoint], min_points: usize, input: &mut InputReport) {

@@ -1,17 +1,21 @@
 //! `rafail`: the command-line front end of RAFAIL.
 //!
 //! Subcommands: `tasks` (the tasks compiled into this build), `spec check` (validate spec files
-//! with the same rules and messages as the build), `sim` (generate the simulated benchmark) and
-//! `data inspect` (summarise and draw an episode store).
+//! with the same rules and messages as the build), `sim` (generate the simulated benchmark),
+//! `data inspect` (summarise and draw an episode store), `annotate` (window preferences),
+//! `train` (the offline pipeline to a model bundle), `run` (replay a store through the
+//! detector) and `model random`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod annotate;
 mod run;
 mod sim;
 mod tasks;
+mod train;
 
 /// Relationship-aware failure detection for robot manipulation.
 #[derive(Debug, Parser)]
@@ -39,6 +43,13 @@ enum Command {
     /// With one task, writes DIR/demos.zarr and DIR/rollouts.zarr; with several (the default is
     /// every compiled task), DIR/<task>/demos.zarr and DIR/<task>/rollouts.zarr.
     Sim(sim::SimArgs),
+    /// Draw window pairs from a demonstration store and label which window makes each
+    /// relationship more important and which shows further progress (prefs.jsonl).
+    Annotate(annotate::AnnotateArgs),
+    /// Train the labelers, the relationship encoder, the RND scorers and the estimator on
+    /// successful demonstrations, calibrate the thresholds, and write the model bundle and a
+    /// training report.
+    Train(train::TrainArgs),
     /// Replay stored episodes through the detector (logical clock at the task rate) and print
     /// per-tick reports and each episode's verdict.
     Run(run::RunArgs),
@@ -115,6 +126,8 @@ fn main() -> ExitCode {
             command: SpecCommand::Check { files },
         } => tasks::check_specs(&files),
         Command::Sim(args) => sim::run(args),
+        Command::Annotate(args) => annotate::run(&args),
+        Command::Train(args) => train::run(&args),
         Command::Run(args) => run::run(&args),
         Command::Model {
             command: ModelCommand::Random { task, seed, out },

@@ -1,0 +1,154 @@
+//! `train.toml`: every training hyperparameter, with defaults (what `rafail train` uses without
+//! `--config`). Unknown fields are errors. `rafail train --print-config` writes the defaults.
+
+use rafail_labelers::{ImportanceConfig, ProgressConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::fit::{EncoderConfig, EstimatorConfig, RndConfig};
+
+/// The whole training configuration.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Seed of every random draw (same seed, same bundle on the same machine).
+    pub seed: u64,
+    /// Training / calibration split of the demonstrations.
+    pub split: SplitConfig,
+    /// Preference annotation when no `--prefs` file is given (oracle on ground truth).
+    pub annotation: AnnotationConfig,
+    /// Importance labeler.
+    pub importance: ImportanceConfig,
+    /// Progress labeler.
+    pub progress: ProgressConfig,
+    /// Relationship encoder.
+    pub encoder: EncoderConfig,
+    /// FiLM-RND scorers.
+    pub rnd: RndConfig,
+    /// Auxiliary estimator.
+    pub estimator: EstimatorConfig,
+}
+
+/// How demonstrations are split.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SplitConfig {
+    /// Demonstrations held out for conformal calibration (the rest train the encoder, the RND
+    /// scorers and the estimator; the labelers see every demonstration). With `n` held out the
+    /// finite-sample quantile exists for `alpha >= 1 / (n + 1)`; below that the largest
+    /// calibration score is used and the report states the achieved alpha.
+    pub calibration_episodes: usize,
+}
+
+impl Default for SplitConfig {
+    fn default() -> Self {
+        SplitConfig {
+            calibration_episodes: 3,
+        }
+    }
+}
+
+/// Oracle annotation settings (see `rafail_annotate::OracleConfig`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AnnotationConfig {
+    /// Window pairs to draw.
+    pub pairs: usize,
+    /// Window importances closer than this are equal.
+    pub importance_margin: f32,
+    /// Window progresses closer than this are equal.
+    pub progress_margin: f32,
+    /// Probability that a strict label is wrong.
+    pub error_rate: f64,
+    /// Probability that a strict label is made a tie.
+    pub tie_rate: f64,
+}
+
+impl Default for AnnotationConfig {
+    fn default() -> Self {
+        let oracle = rafail_annotate::OracleConfig::default();
+        AnnotationConfig {
+            pairs: 600,
+            importance_margin: oracle.importance_margin,
+            progress_margin: oracle.progress_margin,
+            error_rate: oracle.error_rate,
+            tie_rate: oracle.tie_rate,
+        }
+    }
+}
+
+impl AnnotationConfig {
+    /// The oracle's settings.
+    pub fn oracle(&self) -> rafail_annotate::OracleConfig {
+        rafail_annotate::OracleConfig {
+            importance_margin: self.importance_margin,
+            progress_margin: self.progress_margin,
+            error_rate: self.error_rate,
+            tie_rate: self.tie_rate,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses a `train.toml`.
+    pub fn from_toml(text: &str) -> Result<TrainConfig, String> {
+        let config: TrainConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The configuration as TOML (`--print-config`).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("the config always serialises")
+    }
+
+    /// Checks the values that the loops cannot run with.
+    pub fn validate(&self) -> Result<(), String> {
+        self.importance.validate()?;
+        self.progress.validate()?;
+        let positive = [
+            ("encoder.anchors", self.encoder.anchors),
+            ("rnd.batch", self.rnd.batch),
+            ("estimator.batch", self.estimator.batch),
+            ("annotation.pairs", self.annotation.pairs),
+            (
+                "split.calibration_episodes",
+                self.split.calibration_episodes,
+            ),
+        ];
+        for (name, value) in positive {
+            if value == 0 {
+                return Err(format!("{name} must be at least 1"));
+            }
+        }
+        let rates = [
+            ("encoder.learning_rate", self.encoder.learning_rate),
+            ("rnd.learning_rate", self.rnd.learning_rate),
+            ("estimator.learning_rate", self.estimator.learning_rate),
+        ];
+        for (name, value) in rates {
+            if !(value > 0.0 && value.is_finite()) {
+                return Err(format!("{name} must be a positive number (got {value})"));
+            }
+        }
+        if !(self.encoder.jitter_m >= 0.0 && self.encoder.yaw_deg >= 0.0) {
+            return Err("encoder.jitter_m and encoder.yaw_deg must be >= 0".into());
+        }
+        self.annotation.oracle().validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_and_unknown_fields_are_refused() {
+        let config = TrainConfig::default();
+        let text = config.to_toml();
+        assert_eq!(TrainConfig::from_toml(&text).unwrap(), config);
+        let err = TrainConfig::from_toml("[encoder]\nstep = 3\n").unwrap_err();
+        assert!(err.contains("unknown field `step`"), "{err}");
+        let err = TrainConfig::from_toml("[rnd]\nlearning_rate = -1.0\n").unwrap_err();
+        assert!(err.contains("rnd.learning_rate"), "{err}");
+    }
+}

@@ -1,0 +1,228 @@
+//! The relationship encoder in burn: the runtime's DGCNN (see
+//! `firmware_like_runtime::encoder` for the network) with trainable BatchNorm, its
+//! importance-weighted triplet loss (METHOD.md 2.D), and the export of its weights, BatchNorm
+//! folded, in bundle order.
+//!
+//! The EdgeConv layers use the exact decomposition the runtime uses: the pre-activation of edge
+//! `(i, j)` is `A_i + B_j + b` with `A = X (W_a - W_b)^T`, `B = X W_b^T`; BatchNorm (statistics
+//! over every edge) and LeakyReLU(0.2) follow, then the maximum over the `k` neighbours. This is
+//! the same function as convolving `[x_i, x_j - x_i]`, at a fraction of the memory.
+
+use burn::module::Module;
+use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::leaky_relu;
+use burn::tensor::module::linear;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use firmware_like_runtime::bundle::Shapes;
+use firmware_like_runtime::layout::{EncoderLayout, PAIR_FEATURES};
+
+/// LeakyReLU slope of the DGCNN.
+pub const LEAKY_SLOPE: f64 = 0.2;
+
+/// One EdgeConv layer: the dense map of the edge feature and its BatchNorm.
+#[derive(Module, Debug)]
+pub struct EdgeConv {
+    /// `2 c_in -> c_out` (burn stores the weight `[in, out]`).
+    pub linear: Linear,
+    /// BatchNorm over the edges' pre-activations.
+    pub norm: BatchNorm,
+}
+
+/// The DGCNN pair encoder.
+#[derive(Module, Debug)]
+pub struct PairEncoder {
+    /// EdgeConv layers in order.
+    pub edges: Vec<EdgeConv>,
+    /// Shared 1x1 layer over the concatenated EdgeConv outputs.
+    pub shared: Linear,
+    /// Its BatchNorm.
+    pub shared_norm: BatchNorm,
+    /// `[max-pool, mean-pool] -> latent`.
+    pub latent: Linear,
+    /// Neighbours per point (the point itself included).
+    pub k: usize,
+}
+
+impl PairEncoder {
+    /// A freshly initialised encoder of the bundle shapes `shapes`.
+    pub fn new(shapes: &Shapes, device: &Device) -> PairEncoder {
+        let mut c_in = PAIR_FEATURES;
+        let mut edges = Vec::new();
+        for &w in &shapes.encoder_widths {
+            let w = w as usize;
+            edges.push(EdgeConv {
+                linear: LinearConfig::new(2 * c_in, w).init(device),
+                norm: BatchNormConfig::new(w).init(device),
+            });
+            c_in = w;
+        }
+        let concat: usize = shapes.encoder_widths.iter().map(|&w| w as usize).sum();
+        let shared = shapes.shared_width as usize;
+        PairEncoder {
+            edges,
+            shared: LinearConfig::new(concat, shared).init(device),
+            shared_norm: BatchNormConfig::new(shared).init(device),
+            latent: LinearConfig::new(2 * shared, shapes.latent_dim as usize).init(device),
+            k: shapes.knn_k as usize,
+        }
+    }
+
+    /// Latents `[B, L]` (unit length) of pair clouds `[B, P, PAIR_FEATURES]`.
+    pub fn forward(&self, clouds: Tensor<3>) -> Tensor<2> {
+        let [batch, points, _] = clouds.dims();
+        let mut x = clouds;
+        let mut outputs = Vec::with_capacity(self.edges.len());
+        for edge in &self.edges {
+            let neighbours = knn(&x, self.k.min(points));
+            x = edge.forward(x, neighbours);
+            outputs.push(x.clone());
+        }
+        let h = Tensor::cat(outputs, 2);
+        let h = self.shared.forward(h).swap_dims(1, 2); // [B, S, P]
+        let h = leaky_relu(self.shared_norm.forward(h), LEAKY_SLOPE);
+        let pooled = Tensor::cat(vec![h.clone().max_dim(2), h.mean_dim(2)], 1);
+        let [_, two_s, _] = pooled.dims();
+        let z = self.latent.forward(pooled.reshape([batch, two_s]));
+        let norm = z.clone().square().sum_dim(1).sqrt().clamp_min(1e-12);
+        z / norm
+    }
+
+    /// The weights in bundle order with BatchNorm folded (see `firmware_like_runtime::layout`).
+    pub fn export(&self, layout: &EncoderLayout) -> Vec<f32> {
+        let mut out = vec![0.0_f32; layout.total];
+        for (edge, place) in self.edges.iter().zip(layout.edge_layers()) {
+            let (w, b) = fold(&edge.linear, Some(&edge.norm));
+            out[place.weight..place.bias].copy_from_slice(&w);
+            out[place.bias..place.bias + place.c_out].copy_from_slice(&b);
+        }
+        let (w, b) = fold(&self.shared, Some(&self.shared_norm));
+        out[layout.shared.weight..layout.shared.bias].copy_from_slice(&w);
+        out[layout.shared.bias..layout.shared.end()].copy_from_slice(&b);
+        let (w, b) = fold(&self.latent, None);
+        out[layout.latent.weight..layout.latent.bias].copy_from_slice(&w);
+        out[layout.latent.bias..layout.latent.end()].copy_from_slice(&b);
+        out
+    }
+}
+
+impl EdgeConv {
+    /// `[B, P, C] -> [B, P, C_out]` over the neighbour indices `[B, P, k]`.
+    fn forward(&self, x: Tensor<3>, neighbours: Tensor<3, Int>) -> Tensor<3> {
+        let [batch, points, c_in] = x.dims();
+        let k = neighbours.dims()[2];
+        let weight = self.linear.weight.val(); // [2 c_in, c_out]
+        let c_out = weight.dims()[1];
+        let w_a = weight.clone().narrow(0, 0, c_in);
+        let w_b = weight.narrow(0, c_in, c_in);
+        let a = linear(x.clone(), w_a - w_b.clone(), None); // [B, P, O]
+        let b = linear(x, w_b, None); // [B, P, O]
+        let index = neighbours
+            .reshape([batch, points * k, 1])
+            .expand([batch, points * k, c_out]);
+        let gathered = b.gather(1, index).reshape([batch, points, k, c_out]);
+        let mut u = a.unsqueeze_dim::<4>(2) + gathered;
+        if let Some(bias) = &self.linear.bias {
+            u = u + bias.val().reshape([1, 1, 1, c_out]);
+        }
+        // BatchNorm wants channels on axis 1: [B, O, k, P].
+        let u = leaky_relu(self.norm.forward(u.swap_dims(1, 3)), LEAKY_SLOPE);
+        u.max_dim(2).reshape([batch, c_out, points]).swap_dims(1, 2)
+    }
+}
+
+/// Indices `[B, P, k]` of each point's `k` nearest points by squared distance over all
+/// channels (the point itself included), as the runtime ranks them.
+pub fn knn(x: &Tensor<3>, k: usize) -> Tensor<3, Int> {
+    let x = x.clone().detach();
+    let inner = x.clone().matmul(x.clone().swap_dims(1, 2)); // [B, P, P]
+    let norms = x.square().sum_dim(2).swap_dims(1, 2); // [B, 1, P]
+    let key = norms - inner * 2.0;
+    let (_, index) = key.neg().topk_with_indices(k, 2);
+    index
+}
+
+/// A dense layer's weight `[out][in]` and bias with an optional BatchNorm (inference
+/// statistics) folded in: `s = gamma / sqrt(var + eps)`, `W' = diag(s) W`, `b' = s (b - mu) + beta`.
+pub fn fold(layer: &Linear, norm: Option<&BatchNorm>) -> (Vec<f32>, Vec<f32>) {
+    let weight = floats(layer.weight.val()); // [in][out]
+    let [fan_in, fan_out] = layer.weight.val().dims();
+    let bias = layer
+        .bias
+        .as_ref()
+        .map(|b| floats(b.val()))
+        .unwrap_or_else(|| vec![0.0; fan_out]);
+    let (scale, shift): (Vec<f32>, Vec<f32>) = match norm {
+        None => (vec![1.0; fan_out], bias),
+        Some(bn) => {
+            let gamma = floats(bn.gamma.val());
+            let beta = floats(bn.beta.val());
+            let mean = floats(bn.running_mean.value());
+            let var = floats(bn.running_var.value());
+            (0..fan_out)
+                .map(|o| {
+                    let s = (f64::from(gamma[o]) / (f64::from(var[o]) + bn.epsilon).sqrt()) as f32;
+                    (s, s * (bias[o] - mean[o]) + beta[o])
+                })
+                .unzip()
+        }
+    };
+    let mut w = vec![0.0_f32; fan_in * fan_out];
+    for o in 0..fan_out {
+        for i in 0..fan_in {
+            w[o * fan_in + i] = scale[o] * weight[i * fan_out + o];
+        }
+    }
+    (w, shift)
+}
+
+/// The values of a tensor as `f32`.
+pub fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32 tensor data")
+}
+
+/// A `[B, P, PAIR_FEATURES]` tensor of `clouds` (each `P * PAIR_FEATURES` values).
+pub fn cloud_batch(clouds: &[&[f32]], points: usize, device: &Device) -> Tensor<3> {
+    let mut data = Vec::with_capacity(clouds.len() * points * PAIR_FEATURES);
+    for c in clouds {
+        data.extend_from_slice(c);
+    }
+    Tensor::from_data(
+        TensorData::new(data, [clouds.len(), points, PAIR_FEATURES]),
+        device,
+    )
+}
+
+/// The importance-weighted triplet loss of the paper (section III-D) on cosine distances
+/// `d(u, v) = 1 - u.v` of unit latents:
+/// `mean_j max(0, a+ d(z_a, z_+) - a-_j d(z_a, z-_j) + margin)`, `a+ = max(r_a, r_+)`,
+/// `a-_j = max(r_a, r-_j)`, averaged over anchors and the `J` negatives.
+///
+/// Shapes: `anchor`, `positive` `[B, L]`, `negatives` `[B, J, L]`; importances `r_anchor`,
+/// `r_positive` `[B]`, `r_negatives` `[B, J]`.
+pub fn triplet_loss(
+    anchor: Tensor<2>,
+    positive: Tensor<2>,
+    negatives: Tensor<3>,
+    r_anchor: Tensor<1>,
+    r_positive: Tensor<1>,
+    r_negatives: Tensor<2>,
+    margin: f32,
+) -> Tensor<1> {
+    let [batch, j, _] = negatives.dims();
+    let d_pos = (anchor.clone() * positive).sum_dim(1).neg() + 1.0; // [B, 1]
+    let d_neg = (anchor.unsqueeze_dim::<3>(1) * negatives)
+        .sum_dim(2)
+        .reshape([batch, j])
+        .neg()
+        + 1.0; // [B, J]
+    let a_pos = r_anchor.clone().max_pair(r_positive).reshape([batch, 1]);
+    let a_neg = r_anchor
+        .reshape([batch, 1])
+        .expand([batch, j])
+        .max_pair(r_negatives);
+    let hinge = (d_pos * a_pos - d_neg * a_neg + margin).clamp_min(0.0);
+    hinge.mean()
+}

@@ -1,0 +1,548 @@
+//! The optimisation loops of the relationship encoder (triplet mining, METHOD.md 2.D), the
+//! per-relationship FiLM-RND scorers (2.E) and the auxiliary estimator, on demonstration data
+//! labelled by the labelers.
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use firmware_like_runtime::bundle::Shapes;
+use firmware_like_runtime::layout::PAIR_FEATURES;
+use rafail_labelers::{LossCurve, TrainStep};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use crate::data::EpisodeData;
+use crate::encoder::{PairEncoder, cloud_batch, floats, triplet_loss};
+use crate::rnd::{Estimator, FilmPredictor, Mlp, Rnd, column_stats};
+
+/// Frame-wise labels of one episode from the labelers.
+#[derive(Clone, Debug)]
+pub struct FrameLabels {
+    /// Progress per frame.
+    pub progress: Vec<f32>,
+    /// Importance `[frame][relationship]`.
+    pub importance: Vec<f32>,
+}
+
+/// Encoder training settings (`[encoder]` of train.toml).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncoderConfig {
+    /// Optimisation steps.
+    pub steps: usize,
+    /// Anchors per step (each brings one positive and three negatives: 5 clouds).
+    pub anchors: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Triplet margin `m_rel`.
+    pub margin: f32,
+    /// Augmentation: each cloud is rotated about the vertical axis by a uniform angle in
+    /// `[-yaw_deg, yaw_deg]` (relationships are invariant to the robot's yaw around them).
+    pub yaw_deg: f32,
+    /// Augmentation: Gaussian jitter of every point, metres (depth noise).
+    pub jitter_m: f32,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        EncoderConfig {
+            steps: 150,
+            anchors: 8,
+            learning_rate: 1e-3,
+            margin: 0.2,
+            yaw_deg: 10.0,
+            jitter_m: 0.002,
+        }
+    }
+}
+
+/// RND training settings (`[rnd]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RndConfig {
+    /// Optimisation steps per relationship.
+    pub steps: usize,
+    /// Latents per step.
+    pub batch: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Floor of the latent standard deviations used for normalisation.
+    pub std_floor: f32,
+}
+
+impl Default for RndConfig {
+    fn default() -> Self {
+        RndConfig {
+            steps: 1500,
+            batch: 128,
+            learning_rate: 1e-3,
+            std_floor: 1e-3,
+        }
+    }
+}
+
+/// Estimator training settings (`[estimator]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// Optimisation steps.
+    pub steps: usize,
+    /// Frames per step.
+    pub batch: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Floor of the feature standard deviations.
+    pub std_floor: f32,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            steps: 1500,
+            batch: 128,
+            learning_rate: 2e-3,
+            std_floor: 1e-3,
+        }
+    }
+}
+
+/// One sample: episode (index into the training slice), frame, relationship.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Sample {
+    demo: usize,
+    frame: usize,
+    rel: usize,
+}
+
+/// Frames per (demo, relationship, progress bin) where the relationship is observed.
+struct BinIndex {
+    bins: usize,
+    relationships: usize,
+    /// `[demo][rel][bin] -> frames`.
+    frames: Vec<Vec<Vec<Vec<usize>>>>,
+    bin_of: Vec<Vec<usize>>,
+}
+
+impl BinIndex {
+    fn new(demos: &[EpisodeData], labels: &[FrameLabels], tolerance: f32) -> BinIndex {
+        let bins = (1.0 / tolerance).ceil().max(1.0) as usize;
+        let relationships = demos.first().map_or(0, |d| d.relationships);
+        let mut frames = vec![vec![vec![Vec::new(); bins]; relationships]; demos.len()];
+        let mut bin_of = Vec::new();
+        for (d, (demo, label)) in demos.iter().zip(labels).enumerate() {
+            let of: Vec<usize> = label
+                .progress
+                .iter()
+                .map(|&p| ((p / tolerance).floor().max(0.0) as usize).min(bins - 1))
+                .collect();
+            for (t, &b) in of.iter().enumerate() {
+                for k in 0..relationships {
+                    if demo.is_observed(t, k) {
+                        frames[d][k][b].push(t);
+                    }
+                }
+            }
+            bin_of.push(of);
+        }
+        BinIndex {
+            bins,
+            relationships,
+            frames,
+            bin_of,
+        }
+    }
+
+    fn pick(
+        &self,
+        rng: &mut ChaCha8Rng,
+        demo: usize,
+        rel: usize,
+        same_bin: Option<usize>,
+        other_bin: Option<usize>,
+    ) -> Option<usize> {
+        let candidates: Vec<&Vec<usize>> = (0..self.bins)
+            .filter(|&b| same_bin.is_none_or(|s| s == b) && other_bin.is_none_or(|o| o != b))
+            .map(|b| &self.frames[demo][rel][b])
+            .filter(|f| !f.is_empty())
+            .collect();
+        let total: usize = candidates.iter().map(|f| f.len()).sum();
+        if total == 0 {
+            return None;
+        }
+        let mut at = rng.random_range(0..total);
+        for f in candidates {
+            if at < f.len() {
+                return Some(f[at]);
+            }
+            at -= f.len();
+        }
+        None
+    }
+
+    /// An anchor with its positive and three negatives (the paper's table), or `None` when this
+    /// draw has no valid set.
+    fn draw(&self, rng: &mut ChaCha8Rng, demos: &[EpisodeData]) -> Option<[Sample; 5]> {
+        let n = demos.len();
+        let d = rng.random_range(0..n);
+        let t = rng.random_range(0..demos[d].frames);
+        let k = rng.random_range(0..self.relationships);
+        if !demos[d].is_observed(t, k) || n < 2 {
+            return None;
+        }
+        let bin = self.bin_of[d][t];
+        let other = |rng: &mut ChaCha8Rng| {
+            let o = rng.random_range(0..n - 1);
+            if o >= d { o + 1 } else { o }
+        };
+        // Positive: same relationship, same progress, other demonstration.
+        let dp = other(rng);
+        let tp = self.pick(rng, dp, k, Some(bin), None)?;
+        // Negative 1: other relationship, same demonstration, same frame.
+        let others: Vec<usize> = (0..self.relationships)
+            .filter(|&j| j != k && demos[d].is_observed(t, j))
+            .collect();
+        if others.is_empty() {
+            return None;
+        }
+        let k1 = others[rng.random_range(0..others.len())];
+        // Negative 2: same relationship, other progress, same demonstration.
+        let t2 = self.pick(rng, d, k, None, Some(bin))?;
+        // Negative 3: same relationship, other progress, other demonstration.
+        let d3 = other(rng);
+        let t3 = self.pick(rng, d3, k, None, Some(bin))?;
+        Some([
+            Sample {
+                demo: d,
+                frame: t,
+                rel: k,
+            },
+            Sample {
+                demo: dp,
+                frame: tp,
+                rel: k,
+            },
+            Sample {
+                demo: d,
+                frame: t,
+                rel: k1,
+            },
+            Sample {
+                demo: d,
+                frame: t2,
+                rel: k,
+            },
+            Sample {
+                demo: d3,
+                frame: t3,
+                rel: k,
+            },
+        ])
+    }
+}
+
+/// Rotates a cloud about the vertical axis through its centroid (the clouds are centred) and
+/// jitters every point.
+fn augment(cloud: &mut [f32], rng: &mut ChaCha8Rng, config: &EncoderConfig) {
+    let angle = (config.yaw_deg.to_radians()) * (2.0 * rng.random::<f32>() - 1.0);
+    let (s, c) = angle.sin_cos();
+    let jitter = Normal::new(0.0_f32, config.jitter_m.max(0.0)).expect("finite jitter");
+    for p in cloud.chunks_exact_mut(PAIR_FEATURES) {
+        let (x, y) = (p[0], p[1]);
+        p[0] = c * x - s * y;
+        p[1] = s * x + c * y;
+        if config.jitter_m > 0.0 {
+            for v in &mut p[..3] {
+                *v += jitter.sample(rng);
+            }
+        }
+    }
+}
+
+/// Trains the relationship encoder with the importance-weighted triplet loss.
+pub fn train_encoder(
+    device: &Device,
+    shapes: &Shapes,
+    demos: &[EpisodeData],
+    labels: &[FrameLabels],
+    tolerance: f32,
+    config: &EncoderConfig,
+    seed: u64,
+    on_step: &mut dyn FnMut(TrainStep),
+) -> Result<(PairEncoder, LossCurve), String> {
+    if demos.len() < 2 {
+        return Err(format!(
+            "the encoder's triplets need at least 2 training demonstrations (got {})",
+            demos.len()
+        ));
+    }
+    let ad = device.clone().autodiff();
+    ad.seed(seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4c0_de00);
+    let index = BinIndex::new(demos, labels, tolerance);
+    let mut encoder = PairEncoder::new(shapes, &ad);
+    let mut optim = AdamConfig::new().init();
+    let points = shapes.points_per_pair as usize;
+    let mut curve = LossCurve {
+        name: "encoder".into(),
+        total: Vec::new(),
+        components: Vec::new(),
+    };
+    for step in 0..config.steps {
+        let mut sets = Vec::with_capacity(config.anchors);
+        let mut tries = 0;
+        while sets.len() < config.anchors {
+            tries += 1;
+            if tries > 1000 * config.anchors.max(1) {
+                return Err(
+                    "cannot find triplets: the demonstrations need the same progress \
+                            bins in two demos and another observed relationship per frame \
+                            (is the progress labeler degenerate?)"
+                        .into(),
+                );
+            }
+            if let Some(set) = index.draw(&mut rng, demos) {
+                sets.push(set);
+            }
+        }
+        // Cloud order: role-major (all anchors, all positives, negatives 1..3).
+        let mut clouds: Vec<Vec<f32>> = Vec::with_capacity(5 * sets.len());
+        let mut importance = Vec::with_capacity(5 * sets.len());
+        for role in 0..5 {
+            for set in &sets {
+                let s = set[role];
+                let mut cloud = demos[s.demo].cloud(s.frame, s.rel).to_vec();
+                augment(&mut cloud, &mut rng, config);
+                clouds.push(cloud);
+                importance.push(labels[s.demo].importance[s.frame * index.relationships + s.rel]);
+            }
+        }
+        let refs: Vec<&[f32]> = clouds.iter().map(Vec::as_slice).collect();
+        let z = encoder.forward(cloud_batch(&refs, points, &ad));
+        let b = sets.len();
+        let latent = z.dims()[1];
+        let r = Tensor::<1>::from_data(TensorData::new(importance, [5 * b]), &ad);
+        let anchor = z.clone().narrow(0, 0, b);
+        let positive = z.clone().narrow(0, b, b);
+        let negatives = z
+            .narrow(0, 2 * b, 3 * b)
+            .reshape([3, b, latent])
+            .swap_dims(0, 1);
+        let r_neg = r
+            .clone()
+            .narrow(0, 2 * b, 3 * b)
+            .reshape([3, b])
+            .swap_dims(0, 1);
+        let loss = triplet_loss(
+            anchor,
+            positive,
+            negatives,
+            r.clone().narrow(0, 0, b),
+            r.narrow(0, b, b),
+            r_neg,
+            config.margin,
+        );
+        let value = floats(loss.clone())[0];
+        let grads = GradientsParams::from_grads(loss.backward(), &encoder);
+        encoder = optim.step(config.learning_rate, encoder, grads);
+        curve.total.push(value);
+        on_step(TrainStep {
+            step: step + 1,
+            total_steps: config.steps,
+            loss: value,
+        });
+    }
+    Ok((encoder.valid(), curve))
+}
+
+/// Latents `[frame][relationship][L]` of an episode (zeros where unobserved), computed with the
+/// encoder in inference mode.
+pub fn embed(encoder: &PairEncoder, demo: &EpisodeData, device: &Device) -> Vec<f32> {
+    let latent = encoder.latent.weight.val().dims()[1];
+    let r = demo.relationships;
+    let mut out = vec![0.0_f32; demo.frames * r * latent];
+    let todo: Vec<(usize, usize)> = (0..demo.frames)
+        .flat_map(|t| (0..r).map(move |k| (t, k)))
+        .filter(|&(t, k)| demo.is_observed(t, k))
+        .collect();
+    for chunk in todo.chunks(64) {
+        let refs: Vec<&[f32]> = chunk.iter().map(|&(t, k)| demo.cloud(t, k)).collect();
+        let z = floats(encoder.forward(cloud_batch(&refs, demo.points, device)));
+        for (i, &(t, k)) in chunk.iter().enumerate() {
+            let at = (t * r + k) * latent;
+            out[at..at + latent].copy_from_slice(&z[i * latent..(i + 1) * latent]);
+        }
+    }
+    out
+}
+
+/// Trains one FiLM-RND per relationship on the training latents and their progress labels.
+/// `latents[d]` is [`embed`]'s output for `demos[d]`.
+#[allow(clippy::too_many_arguments)]
+pub fn train_rnds(
+    device: &Device,
+    shapes: &Shapes,
+    demos: &[EpisodeData],
+    latents: &[Vec<f32>],
+    labels: &[FrameLabels],
+    config: &RndConfig,
+    seed: u64,
+    on_step: &mut dyn FnMut(TrainStep),
+) -> Result<(Vec<Rnd>, LossCurve), String> {
+    let latent = shapes.latent_dim as usize;
+    let r = shapes.relationships as usize;
+    let widths: Vec<usize> = shapes.rnd_widths.iter().map(|&w| w as usize).collect();
+    let output = shapes.rnd_output_dim as usize;
+    let ad = device.clone().autodiff();
+    ad.seed(seed ^ 0x52_4e44);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0052_4e44);
+    let mut curve = LossCurve {
+        name: "rnd".into(),
+        total: vec![0.0; config.steps],
+        components: Vec::new(),
+    };
+    let mut rnds = Vec::with_capacity(r);
+    for k in 0..r {
+        let mut z = Vec::new();
+        let mut p = Vec::new();
+        for ((demo, lat), label) in demos.iter().zip(latents).zip(labels) {
+            for t in 0..demo.frames {
+                if demo.is_observed(t, k) {
+                    z.extend_from_slice(&lat[(t * r + k) * latent..][..latent]);
+                    p.push(label.progress[t]);
+                }
+            }
+        }
+        let n = p.len();
+        if n == 0 {
+            return Err(format!(
+                "relationship {k} is never observed in the training demonstrations"
+            ));
+        }
+        let (mean, std) = column_stats(&z, latent, config.std_floor);
+        let target = Mlp::new(latent, &widths, output, device);
+        let mut predictor =
+            FilmPredictor::new(latent, &widths, output, shapes.film_width as usize, &ad);
+        let scaffold = Rnd {
+            mean,
+            std,
+            target,
+            predictor: FilmPredictor::new(
+                latent,
+                &widths,
+                output,
+                shapes.film_width as usize,
+                device,
+            ),
+        };
+        // The target's outputs are fixed: compute them once, without autodiff.
+        let all_z = Tensor::<2>::from_data(TensorData::new(z.clone(), [n, latent]), device);
+        let u_all = floats(scaffold.normalise(all_z.clone()));
+        let t_all = floats(scaffold.target.forward(scaffold.normalise(all_z)));
+        let mut optim = AdamConfig::new().init();
+        for step in 0..config.steps {
+            let batch: Vec<usize> = (0..config.batch.min(n))
+                .map(|_| rng.random_range(0..n))
+                .collect();
+            let gather = |src: &[f32], width: usize| -> Vec<f32> {
+                batch
+                    .iter()
+                    .flat_map(|&i| src[i * width..(i + 1) * width].iter().copied())
+                    .collect()
+            };
+            let b = batch.len();
+            let u =
+                Tensor::<2>::from_data(TensorData::new(gather(&u_all, latent), [b, latent]), &ad);
+            let t =
+                Tensor::<2>::from_data(TensorData::new(gather(&t_all, output), [b, output]), &ad);
+            let prog = Tensor::<2>::from_data(TensorData::new(gather(&p, 1), [b, 1]), &ad);
+            let loss = crate::rnd::rnd_score(t, predictor.forward(u, prog)).mean();
+            let value = floats(loss.clone())[0];
+            let grads = GradientsParams::from_grads(loss.backward(), &predictor);
+            predictor = optim.step(config.learning_rate, predictor, grads);
+            curve.total[step] += value / r as f32;
+            on_step(TrainStep {
+                step: k * config.steps + step + 1,
+                total_steps: r * config.steps,
+                loss: value,
+            });
+        }
+        rnds.push(Rnd {
+            predictor: predictor.valid(),
+            ..scaffold
+        });
+    }
+    Ok((rnds, curve))
+}
+
+/// Trains the auxiliary estimator with MSE on the labelers' frame-wise outputs.
+pub fn train_estimator(
+    device: &Device,
+    shapes: &Shapes,
+    demos: &[EpisodeData],
+    labels: &[FrameLabels],
+    config: &EstimatorConfig,
+    seed: u64,
+    on_step: &mut dyn FnMut(TrainStep),
+) -> Result<(Estimator, LossCurve), String> {
+    let r = shapes.relationships as usize;
+    let d = firmware_like_runtime::layout::aux_inputs(shapes.entities as usize);
+    let widths: Vec<usize> = shapes.aux_widths.iter().map(|&w| w as usize).collect();
+    let mut x = Vec::new();
+    let mut y = Vec::new();
+    for (demo, label) in demos.iter().zip(labels) {
+        x.extend_from_slice(&demo.features);
+        for t in 0..demo.frames {
+            y.extend_from_slice(&label.importance[t * r..(t + 1) * r]);
+            y.push(label.progress[t]);
+        }
+    }
+    let n = y.len() / (r + 1);
+    if n == 0 {
+        return Err("no training frames for the estimator".into());
+    }
+    let (mean, std) = column_stats(&x, d, config.std_floor);
+    let ad = device.clone().autodiff();
+    ad.seed(seed ^ 0xa0c5);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00a0_c5e5);
+    let mut net = Estimator {
+        mean,
+        std,
+        mlp: Mlp::new(d, &widths, r + 1, &ad),
+    };
+    let mut optim = AdamConfig::new().init();
+    let mut curve = LossCurve {
+        name: "estimator".into(),
+        total: Vec::new(),
+        components: Vec::new(),
+    };
+    for step in 0..config.steps {
+        let batch: Vec<usize> = (0..config.batch.min(n))
+            .map(|_| rng.random_range(0..n))
+            .collect();
+        let b = batch.len();
+        let gx: Vec<f32> = batch
+            .iter()
+            .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
+            .collect();
+        let gy: Vec<f32> = batch
+            .iter()
+            .flat_map(|&i| y[i * (r + 1)..(i + 1) * (r + 1)].iter().copied())
+            .collect();
+        let xs = Tensor::<2>::from_data(TensorData::new(gx, [b, d]), &ad);
+        let ys = Tensor::<2>::from_data(TensorData::new(gy, [b, r + 1]), &ad);
+        let loss = (net.forward(xs) - ys).square().mean();
+        let value = floats(loss.clone())[0];
+        let grads = GradientsParams::from_grads(loss.backward(), &net.mlp);
+        net.mlp = optim.step(config.learning_rate, net.mlp, grads);
+        curve.total.push(value);
+        on_step(TrainStep {
+            step: step + 1,
+            total_steps: config.steps,
+            loss: value,
+        });
+    }
+    net.mlp = net.mlp.valid();
+    Ok((net, curve))
+}

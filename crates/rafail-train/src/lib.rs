@@ -1,0 +1,29 @@
+//! RAFAIL's offline training (paper section III, METHOD.md section 2): everything the detector
+//! needs, learned from successful demonstrations only, written as the runtime's model bundle.
+//!
+//! Modules:
+//! - [`pipeline`]: `rafail train` end to end, and who sees which demonstrations;
+//! - [`config`]: `train.toml`, every hyperparameter with its default;
+//! - [`data`]: pair clouds and estimator features built with the runtime's own code;
+//! - [`encoder`]: the DGCNN in burn, the triplet loss, BatchNorm folding and export;
+//! - [`rnd`]: the FiLM-RND scorer and the estimator MLP in burn, and their export;
+//! - [`fit`]: the optimisation loops (triplet mining, RND, estimator);
+//! - [`replay`]: episodes through the runtime detector (calibration, parity checks);
+//! - [`conformal`]: the split-CP quantile;
+//! - [`report`]: `training-report/` (loss curves, labeler quality, calibration).
+//!
+//! The labelers are `rafail_labelers`, the preference annotation `rafail_annotate`.
+
+pub mod config;
+pub mod conformal;
+pub mod data;
+pub mod encoder;
+pub mod fit;
+pub mod pipeline;
+pub mod replay;
+pub mod report;
+pub mod rnd;
+
+pub use config::TrainConfig;
+pub use pipeline::{Preferences, Stage, Trained, TrainingReport, train};
+pub use report::write_report;

@@ -1,0 +1,85 @@
+//! Replaying an episode through the runtime detector (native engine, logical 10 Hz clock):
+//! the per-step scores, importances and progress exactly as the robot would compute them. Used
+//! for calibration (so thresholds are calibrated on the deployed arithmetic) and for the
+//! parity checks between burn and the runtime.
+
+use firmware_like_runtime::bundle::Bundle;
+use firmware_like_runtime::observation::EePose;
+use firmware_like_runtime::schedule::Slot;
+use firmware_like_runtime::tables::TaskTable;
+
+use crate::data::EpisodeData;
+
+/// What the detector reported at one step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepRecord {
+    /// Progress the detector used.
+    pub progress: f32,
+    /// Per relationship: observed this step.
+    pub observed: Vec<bool>,
+    /// Per relationship: RND score (0 when unobserved).
+    pub score: Vec<f32>,
+    /// Per relationship: importance the detector used.
+    pub importance: Vec<f32>,
+    /// Per relationship: fired this step.
+    pub fired: Vec<bool>,
+    /// The episode's latched alarm, if any, after this step: (step, relationship).
+    pub alarm: Option<(u64, u8)>,
+}
+
+/// Labels to put into the observations instead of letting the estimator predict them.
+#[derive(Clone, Copy, Debug)]
+pub struct GivenLabels<'a> {
+    /// Progress per frame.
+    pub progress: &'a [f32],
+    /// Importance `[frame][relationship]`.
+    pub importance: &'a [f32],
+}
+
+/// Runs `episode` through a detector loaded with `bundle`; with `labels`, the observations carry
+/// them (as a policy with auxiliary heads would), otherwise the bundle's estimator supplies them.
+pub fn replay(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    episode: &EpisodeData,
+    labels: Option<GivenLabels<'_>>,
+) -> Result<Vec<StepRecord>, String> {
+    rafail::with_task!(task.name, t => {
+        let mut detector = t::Detector::boxed(&t::TASK).map_err(|e| e.to_string())?;
+        detector.load_bundle(bundle).map_err(|e| format!("bundle refused: {e}"))?;
+        let mut observation = Box::new(t::Observation::default());
+        let n = episode.points_per_frame();
+        let r = t::RELATIONSHIPS;
+        let mut out = Vec::with_capacity(episode.frames);
+        for step in 0..episode.frames {
+            let stamp = step as u64 * t::PERIOD_NS;
+            observation.clear(step as u64 + 1, stamp);
+            let points = &episode.raw_points[step * n..(step + 1) * n];
+            let entities = &episode.raw_entities[step * n..(step + 1) * n];
+            for (xyz, &entity) in points.iter().zip(entities) {
+                if observation.push_point(*xyz, entity).is_err() {
+                    break;
+                }
+            }
+            let s = episode.states[step];
+            observation.ee_pose = EePose { position: [s[0], s[1], s[2]], orientation: [s[3], s[4], s[5], s[6]] };
+            observation.gripper = s[7];
+            if let Some(given) = labels {
+                observation.progress = Some(given.progress[step]);
+                let mut row = [0.0_f32; t::RELATIONSHIPS];
+                row.copy_from_slice(&given.importance[step * r..(step + 1) * r]);
+                observation.importance = Some(row);
+            }
+            let report = detector.evaluate(Some(&observation), Slot { tick: step as u64, release_ns: stamp });
+            out.push(StepRecord {
+                progress: report.progress,
+                observed: report.relationships.iter().map(|x| x.observed).collect(),
+                score: report.relationships.iter().map(|x| x.score).collect(),
+                importance: report.relationships.iter().map(|x| x.importance).collect(),
+                fired: report.relationships.iter().map(|x| x.fired).collect(),
+                alarm: report.alarm.map(|a| (a.tick, a.relationship)),
+            });
+        }
+        Ok(out)
+    }, _ => Err(format!("task `{}` is not compiled into this build", task.name)))
+}

@@ -1,0 +1,184 @@
+//! `training-report/`: the loss curves as SVG, `report.json` (everything the run measured) and
+//! a short `report.md` for people.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use plotters::prelude::*;
+use rafail_labelers::LossCurve;
+
+use crate::pipeline::TrainingReport;
+
+/// Writes the report into `dir` (created if missing).
+pub fn write_report(dir: &Path, report: &TrainingReport) -> Result<(), String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    for curve in &report.curves {
+        let path = dir.join(format!("loss_{}.svg", curve.name.replace(' ', "_")));
+        plot_curve(&path, curve).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    let json = serde_json::to_string_pretty(report).map_err(|e| e.to_string())?;
+    let path = dir.join("report.json");
+    std::fs::write(&path, json).map_err(|e| format!("{}: {e}", path.display()))?;
+    let path = dir.join("report.md");
+    std::fs::write(&path, markdown(report)).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(())
+}
+
+/// Mean of the first and last tenth of a series (how much a loss went down).
+pub fn first_last(values: &[f32]) -> (f32, f32) {
+    let n = (values.len() / 10).max(1).min(values.len());
+    let mean = |xs: &[f32]| xs.iter().sum::<f32>() / xs.len().max(1) as f32;
+    (mean(&values[..n]), mean(&values[values.len() - n..]))
+}
+
+fn markdown(report: &TrainingReport) -> String {
+    let mut md = String::new();
+    let _ = writeln!(md, "# Training report: {}\n", report.task);
+    let _ = writeln!(
+        md,
+        "Store `{}` (fingerprint `{:016x}`): training episodes {:?}, calibration episodes {:?}, {} preference pairs.\n",
+        report.data,
+        report.data_hash,
+        report.training_episodes,
+        report.calibration_episodes,
+        report.preference_pairs
+    );
+    let _ = writeln!(md, "## Time per stage\n\n| stage | seconds |\n|---|---:|");
+    for (stage, s) in &report.seconds {
+        let _ = writeln!(md, "| {stage} | {s:.1} |");
+    }
+    let total: f64 = report.seconds.iter().map(|(_, s)| s).sum();
+    let _ = writeln!(md, "| total | {total:.1} |\n");
+    let _ = writeln!(
+        md,
+        "## Losses (mean of the first and last tenth of the steps)\n\n| model | first | last | curve |\n|---|---:|---:|---|"
+    );
+    for curve in &report.curves {
+        let (first, last) = first_last(&curve.total);
+        let _ = writeln!(
+            md,
+            "| {} | {first:.4} | {last:.4} | loss_{}.svg |",
+            curve.name,
+            curve.name.replace(' ', "_")
+        );
+    }
+    if let Some(q) = &report.quality {
+        let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len().max(1) as f64;
+        let _ = writeln!(md, "\n## Labels against ground truth\n");
+        let _ = writeln!(
+            md,
+            "- progress labeler: Spearman mean {:.3}, min {:.3} over {} demonstrations",
+            mean(&q.progress_spearman),
+            q.progress_spearman
+                .iter()
+                .cloned()
+                .fold(f64::INFINITY, f64::min),
+            q.progress_spearman.len()
+        );
+        let _ = writeln!(
+            md,
+            "- importance labeler: same side of theta_imp as the truth {:?}",
+            q.importance_accuracy
+                .iter()
+                .map(|a| format!("{:.1}%", 100.0 * a))
+                .collect::<Vec<_>>()
+        );
+        let _ = writeln!(
+            md,
+            "- estimator on the calibration demonstrations: progress Spearman {:?}, importance side accuracy {:?}",
+            q.estimator_progress_spearman
+                .iter()
+                .map(|s| format!("{s:.3}"))
+                .collect::<Vec<_>>(),
+            q.estimator_importance_accuracy
+                .iter()
+                .map(|a| format!("{:.1}%", 100.0 * a))
+                .collect::<Vec<_>>()
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\n## Calibration (split conformal, alpha {} target, {} achieved)\n\n| relationship | threshold | rank | episode maxima | note |\n|---|---:|---:|---|---|",
+        report.alpha, report.achieved_alpha
+    );
+    for c in &report.calibration {
+        let note = match (c.clamped, c.ungated_fallback) {
+            (true, true) => {
+                "too few episodes for alpha: largest used; never gated in: ungated maxima"
+            }
+            (true, false) => "too few episodes for alpha: largest used",
+            (false, true) => "never gated in: ungated maxima",
+            (false, false) => "",
+        };
+        let _ = writeln!(
+            md,
+            "| {} | {:.5} | {} | {:?} | {note} |",
+            c.name, c.threshold, c.rank, c.episode_maxima
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\n## Configuration\n\n```toml\n{}```",
+        report.config.to_toml()
+    );
+    md
+}
+
+fn plot_curve(path: &Path, curve: &LossCurve) -> Result<(), Box<dyn std::error::Error>> {
+    let root = SVGBackend::new(path, (720, 420)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut series: Vec<(String, &[f32])> = vec![("total".to_string(), &curve.total)];
+    for (name, values) in &curve.components {
+        series.push((name.clone(), values));
+    }
+    let steps = curve.total.len().max(2);
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for (_, values) in &series {
+        for &v in values.iter().filter(|v| v.is_finite()) {
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+    }
+    if !(lo.is_finite() && hi.is_finite()) {
+        lo = 0.0;
+        hi = 1.0;
+    }
+    if hi - lo < 1e-6 {
+        hi = lo + 1e-6;
+    }
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("{} loss", curve.name), ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0..steps, lo..hi)?;
+    chart
+        .configure_mesh()
+        .x_desc("step")
+        .y_desc("loss")
+        .draw()?;
+    let palette = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+    for (i, (name, values)) in series.iter().enumerate() {
+        let colour = palette[i % palette.len()];
+        // Smooth with a moving average so the trend is visible through minibatch noise.
+        let window = (values.len() / 50).max(1);
+        let smoothed: Vec<(usize, f32)> = (0..values.len())
+            .map(|s| {
+                let from = s.saturating_sub(window - 1);
+                let slice = &values[from..=s];
+                (s, slice.iter().sum::<f32>() / slice.len() as f32)
+            })
+            .collect();
+        chart
+            .draw_series(LineSeries::new(smoothed, colour.stroke_width(2)))?
+            .label(name.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
