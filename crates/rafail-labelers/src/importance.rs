@@ -23,6 +23,13 @@ use crate::train_util::{self, FrameBank};
 use crate::{LossCurve, TrainStep};
 
 /// Importance labeler settings (`[importance]` of train.toml).
+///
+/// Defaults are sized for one CPU core (about 17 s of training for 12 demonstrations): a
+/// width-8 ResNet with four single-block stages on 48x48 inputs (96x96 frames area-halved) and a
+/// stride-2 stem; 300 steps of 16 comparisons. `tau_imp = 0.1` makes a score difference of
+/// 0.3 in the right direction cost about 0.05; `m_tie = 0.05` tolerates small differences on
+/// ties, weighted like strict pairs (`lambda_tie = 1`). No brightness jitter: rendered
+/// simulator frames have constant lighting (enable it for real cameras).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ImportanceConfig {
@@ -207,12 +214,13 @@ pub fn train_importance(
         return Err("importance labeler: the task has no relationships".into());
     }
     train_util::check_inputs(episodes, prefs, Some(relationships))?;
-    let ad = train_util::autodiff_device(device, seed);
+    let ad = train_util::autodiff_device(device);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x1a2b_3c4d);
     let used = train_util::referenced(prefs, episodes.len());
     let bank = FrameBank::new(&ad, episodes, used, config.cnn.input_size);
 
-    let mut net = ImportanceNet::new(config, relationships, &ad);
+    let mut net =
+        train_util::seeded_init(&ad, seed, || ImportanceNet::new(config, relationships, &ad));
     let mut optim = AdamConfig::new()
         .with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0)))
         .init();

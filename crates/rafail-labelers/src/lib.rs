@@ -17,6 +17,8 @@
 //! The device is a runtime choice ([`device`]); training enables autodiff on it internally,
 //! labelling runs without autodiff.
 
+#![warn(missing_docs)]
+
 pub mod filter;
 pub mod images;
 pub mod importance;

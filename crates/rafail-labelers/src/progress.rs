@@ -29,6 +29,14 @@ use crate::train_util::{self, FrameBank};
 use crate::{LossCurve, TrainStep};
 
 /// Progress labeler settings (`[progress]` of train.toml).
+///
+/// Defaults are sized for one CPU core (about 40 s of training for 12 demonstrations): a
+/// width-8 ResNet with three single-block stages on 48x48 inputs, stride-2 stem and max pool
+/// (12x12 after the stem); a BiLSTM of 32 units per direction; 120 steps of 4 whole episodes.
+/// `tau_prog = 0.05` and `m_same = 0.03` match the scale of window progress differences
+/// (neighbouring windows of a 100-frame episode differ by about 0.01-0.04); `gamma = 4` leaves
+/// increments up to four uniform steps free (short phases move fast) with a light
+/// `lambda_jump = 0.05`. A learning rate of 1e-3 (2e-3 was measurably worse).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ProgressConfig {
@@ -73,17 +81,17 @@ impl Default for ProgressConfig {
     fn default() -> Self {
         ProgressConfig {
             cnn: CnnConfig {
-                input_size: 32,
+                input_size: 48,
                 width: 8,
-                blocks: vec![1, 1, 1, 1],
-                stem_stride: 1,
+                blocks: vec![1, 1, 1],
+                stem_stride: 2,
                 stem_pool: true,
             },
             lstm_hidden: 32,
             head_hidden: 32,
             steps: 120,
             episodes_per_step: 4,
-            learning_rate: 2e-3,
+            learning_rate: 1e-3,
             tau_prog: 0.05,
             m_same: 0.03,
             gamma: 4.0,
@@ -292,10 +300,10 @@ pub fn train_progress(
             episodes[e].frames
         ));
     }
-    let ad = train_util::autodiff_device(device, seed);
+    let ad = train_util::autodiff_device(device);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5e9_7ab1);
     let bank = FrameBank::new(&ad, episodes, used, config.cnn.input_size);
-    let mut net = ProgressNet::new(config, &ad);
+    let mut net = train_util::seeded_init(&ad, seed, || ProgressNet::new(config, &ad));
     let mut optim = AdamConfig::new()
         .with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0)))
         .init();

@@ -32,7 +32,7 @@ impl Default for CnnConfig {
     fn default() -> Self {
         CnnConfig {
             input_size: 48,
-            width: 16,
+            width: 8,
             blocks: vec![1, 1, 1, 1],
             stem_stride: 2,
             stem_pool: false,

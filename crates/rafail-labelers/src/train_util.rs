@@ -1,6 +1,9 @@
 //! What both trainers share: input checks, the preprocessed frame bank on the device, window
 //! gathering, brightness jitter and the learning-rate schedule.
 
+use std::sync::Mutex;
+
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, TensorData};
 use rafail_annotate::{Preference, WINDOW_LEN, Window};
 use rand::Rng;
@@ -173,11 +176,32 @@ pub(crate) fn learning_rate(lr: f64, step: usize, steps: usize) -> f64 {
     lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos()))
 }
 
-/// The training device: `device` with autodiff, seeded.
-pub(crate) fn autodiff_device(device: &Device, seed: u64) -> Device {
-    let ad = device.clone().autodiff();
-    ad.seed(seed);
-    ad
+/// The training device: `device` with autodiff.
+pub(crate) fn autodiff_device(device: &Device) -> Device {
+    device.clone().autodiff()
+}
+
+/// Forces every (lazily initialised) float parameter to draw its value now.
+struct Materialize;
+
+impl ModuleVisitor for Materialize {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
+/// Serialises seeded initialisations: burn's CPU generator is global, so two trainings
+/// initialising at once (parallel tests) would interleave their draws.
+static INIT: Mutex<()> = Mutex::new(());
+
+/// Builds a module with `init` on `device` seeded with `seed` and draws all its parameters
+/// before returning, so the initial weights depend on the seed alone.
+pub(crate) fn seeded_init<M: Module>(device: &Device, seed: u64, init: impl FnOnce() -> M) -> M {
+    let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    let module = init();
+    module.visit(&mut Materialize);
+    module
 }
 
 /// Checks a positive count field.

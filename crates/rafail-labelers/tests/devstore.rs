@@ -64,7 +64,10 @@ fn train_on_store() {
         Err(_) => Overrides::default(),
     };
     let only = std::env::var("RAFAIL_LABELERS_ONLY").unwrap_or_default();
-    let data = common::read_store(std::path::Path::new(&path));
+    let mut data = common::read_store(std::path::Path::new(&path));
+    if let Ok(fraction) = std::env::var("RAFAIL_LABELERS_PAUSE") {
+        common::with_pauses(&mut data, fraction.parse().unwrap(), 4);
+    }
     let n = data.images.len();
     assert!(n >= 4, "need at least 4 demonstrations");
     let train: Vec<usize> = (0..n - 3).collect();

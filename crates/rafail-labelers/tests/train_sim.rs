@@ -1,6 +1,8 @@
 //! Both labelers trained on a small simulated pickplace store with oracle preferences: the
 //! losses go down and the progress labeler ranks the frames of held-out demonstrations like the
-//! ground truth. Sizes are small so that the debug-profile test stays fast.
+//! ground truth. Every episode gets a pause (a held frame) so that progress is not simply
+//! normalised time, which the untrained model already gives. Sizes are small so that the
+//! debug-profile test stays fast.
 
 mod common;
 
@@ -15,7 +17,11 @@ const HELD_OUT: [usize; 2] = [6, 7];
 
 fn data() -> &'static common::Data {
     static DATA: OnceLock<common::Data> = OnceLock::new();
-    DATA.get_or_init(|| common::simulated(8, 11, "train-sim"))
+    DATA.get_or_init(|| {
+        let mut data = common::simulated(8, 11, "train-sim");
+        common::with_pauses(&mut data, 0.3, 4);
+        data
+    })
 }
 
 #[test]
@@ -36,6 +42,7 @@ fn importance_training_lowers_the_losses() {
         ..ImportanceConfig::default()
     };
     let dev = device("cpu").unwrap();
+    let t = std::time::Instant::now();
     let mut steps = 0;
     let (labeler, curve) = train_importance(
         &dev,
@@ -47,6 +54,7 @@ fn importance_training_lowers_the_losses() {
         &mut |s| steps = s.step,
     )
     .unwrap();
+    eprintln!("importance trained in {:.1} s", t.elapsed().as_secs_f32());
     assert_eq!(steps, 60);
     assert_eq!(curve.total.len(), 60);
     let (first, last) = common::first_last(&curve.total, 10);
@@ -70,17 +78,25 @@ fn progress_ranks_held_out_frames() {
     let data = data();
     let prefs = common::oracle(data, &TRAIN, 400, 9);
     let config = ProgressConfig {
-        steps: 60,
+        cnn: CnnConfig {
+            input_size: 32,
+            ..ProgressConfig::default().cnn
+        },
+        steps: 50,
+        episodes_per_step: 3,
+        refilter_every: 25,
         ..ProgressConfig::default()
     };
     let dev = device("cpu").unwrap();
+    let t = std::time::Instant::now();
     let (labeler, curve) =
         train_progress(&dev, &data.images, &prefs, &config, 3, &mut |_| {}).unwrap();
+    eprintln!("progress trained in {:.1} s", t.elapsed().as_secs_f32());
     let (first, last) = common::first_last(&curve.total, 10);
-    assert!(last < first, "total {first} -> {last}");
+    assert!(last < 0.8 * first, "total {first} -> {last}");
     let rank = &curve.components[0].1;
     let (first, last) = common::first_last(rank, 10);
-    assert!(last < first, "rank {first} -> {last}");
+    assert!(last < 0.8 * first, "rank {first} -> {last}");
 
     let (mut predicted, mut truth) = (Vec::new(), Vec::new());
     for e in HELD_OUT {
@@ -95,6 +111,16 @@ fn progress_ranks_held_out_frames() {
     // Pooled over the held-out demonstrations, so it measures the alignment across episodes,
     // not only the (built-in) monotonicity within one.
     let rho = spearman(&predicted, &truth);
-    eprintln!("held-out pooled Spearman {rho:.4}");
+    let time: Vec<f32> = HELD_OUT
+        .iter()
+        .flat_map(|&e| {
+            let t = data.images[e].frames;
+            (0..t).map(move |i| i as f32 / (t - 1) as f32)
+        })
+        .collect();
+    eprintln!(
+        "held-out pooled Spearman {rho:.4} (normalised time: {:.4})",
+        spearman(&time, &truth)
+    );
     assert!(rho > 0.9, "Spearman {rho}");
 }

@@ -4,9 +4,15 @@
 //! folded, in bundle order.
 //!
 //! The EdgeConv layers use the exact decomposition the runtime uses: the pre-activation of edge
-//! `(i, j)` is `A_i + B_j + b` with `A = X (W_a - W_b)^T`, `B = X W_b^T`; BatchNorm (statistics
-//! over every edge) and LeakyReLU(0.2) follow, then the maximum over the `k` neighbours. This is
-//! the same function as convolving `[x_i, x_j - x_i]`, at a fraction of the memory.
+//! `(i, j)` is `A_i + B_j + b` with `A = X (W_a - W_b)^T`, `B = X W_b^T`, so the maximum over
+//! the `k` neighbours is `A_i + b + max_j B_j`. BatchNorm comes after that maximum, with its
+//! statistics over the points (not the `k` times more edges) and a positive scale `|gamma|`;
+//! then LeakyReLU(0.2). A positive affine map and LeakyReLU are increasing, so
+//! `act(s (A_i + b + max_j B_j) + c) = max_j act(s (A_i + B_j + b) + c)`: the network is exactly
+//! the runtime's `max_j LeakyReLU(BN(W [x_i, x_j - x_i]))` with BatchNorm folded into `W`. What
+//! differs from DGCNN's reference training is only which batch statistics BatchNorm sees; the
+//! benefit is that no per-edge tensor is normalised, activated or back-propagated through (the
+//! per-edge form spent most of a training step on those elementwise passes).
 
 use burn::module::Module;
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
@@ -77,12 +83,15 @@ impl PairEncoder {
             x = edge.forward(x, neighbours);
             outputs.push(x.clone());
         }
-        let h = Tensor::cat(outputs, 2);
-        let h = self.shared.forward(h).swap_dims(1, 2); // [B, S, P]
-        let h = leaky_relu(self.shared_norm.forward(h), LEAKY_SLOPE);
-        let pooled = Tensor::cat(vec![h.clone().max_dim(2), h.mean_dim(2)], 1);
-        let [_, two_s, _] = pooled.dims();
-        let z = self.latent.forward(pooled.reshape([batch, two_s]));
+        let h = self.shared.forward(Tensor::cat(outputs, 2)); // [B, P, S]
+        let s = h.dims()[2];
+        let h = leaky_relu(
+            channel_norm(&self.shared_norm, h.reshape([batch * points, s]), false),
+            LEAKY_SLOPE,
+        )
+        .reshape([batch, points, s]);
+        let pooled = Tensor::cat(vec![h.clone().max_dim(1), h.mean_dim(1)], 2);
+        let z = self.latent.forward(pooled.reshape([batch, 2 * s]));
         let norm = z.clone().square().sum_dim(1).sqrt().clamp_min(1e-12);
         z / norm
     }
@@ -91,11 +100,11 @@ impl PairEncoder {
     pub fn export(&self, layout: &EncoderLayout) -> Vec<f32> {
         let mut out = vec![0.0_f32; layout.total];
         for (edge, place) in self.edges.iter().zip(layout.edge_layers()) {
-            let (w, b) = fold(&edge.linear, Some(&edge.norm));
+            let (w, b) = fold(&edge.linear, Some((&edge.norm, true)));
             out[place.weight..place.bias].copy_from_slice(&w);
             out[place.bias..place.bias + place.c_out].copy_from_slice(&b);
         }
-        let (w, b) = fold(&self.shared, Some(&self.shared_norm));
+        let (w, b) = fold(&self.shared, Some((&self.shared_norm, false)));
         out[layout.shared.weight..layout.shared.bias].copy_from_slice(&w);
         out[layout.shared.bias..layout.shared.end()].copy_from_slice(&b);
         let (w, b) = fold(&self.latent, None);
@@ -115,35 +124,105 @@ impl EdgeConv {
         let w_a = weight.clone().narrow(0, 0, c_in);
         let w_b = weight.narrow(0, c_in, c_in);
         let a = linear(x.clone(), w_a - w_b.clone(), None); // [B, P, O]
-        let b = linear(x, w_b, None); // [B, P, O]
-        let index = neighbours
-            .reshape([batch, points * k, 1])
-            .expand([batch, points * k, c_out]);
-        let gathered = b.gather(1, index).reshape([batch, points, k, c_out]);
-        let mut u = a.unsqueeze_dim::<4>(2) + gathered;
+        let b = linear(x, w_b, None).reshape([batch * points, c_out]);
+        // Row indices into the flattened batch: one index per edge, not per edge and channel.
+        let device = neighbours.device();
+        let offsets = (Tensor::<1, Int>::arange(0..batch as i64, &device) * points as i64)
+            .reshape([batch, 1, 1]);
+        let rows = (neighbours + offsets).reshape([batch * points * k]);
+        // The neighbour maximum first, BatchNorm (positive scale) after it: see the module docs.
+        let nearest = b
+            .select(0, rows)
+            .reshape([batch, points, k, c_out])
+            .max_dim(2)
+            .reshape([batch, points, c_out]);
+        let mut u = a + nearest;
         if let Some(bias) = &self.linear.bias {
-            u = u + bias.val().reshape([1, 1, 1, c_out]);
+            u = u + bias.val().reshape([1, 1, c_out]);
         }
-        // BatchNorm wants channels on axis 1: [B, O, k, P].
-        let u = leaky_relu(self.norm.forward(u.swap_dims(1, 3)), LEAKY_SLOPE);
-        u.max_dim(2).reshape([batch, c_out, points]).swap_dims(1, 2)
+        let u = channel_norm(&self.norm, u.reshape([batch * points, c_out]), true);
+        leaky_relu(u, LEAKY_SLOPE).reshape([batch, points, c_out])
+    }
+}
+
+/// BatchNorm over rows `[M, C]` (channels last): batch statistics and a running-average update
+/// on an autodiff device (training), the running statistics otherwise; the biased batch
+/// variance in both places, which is what folding assumes. With `positive_scale` the scale is
+/// `|gamma|`.
+pub fn channel_norm(norm: &BatchNorm, x: Tensor<2>, positive_scale: bool) -> Tensor<2> {
+    let c = x.dims()[1];
+    let gamma = scale(norm, positive_scale).reshape([1, c]);
+    let beta = norm.beta.val().reshape([1, c]);
+    let training = x.device().is_autodiff() && norm.training.is_enabled();
+    let (mean, var) = if training {
+        let mean = x.clone().mean_dim(0);
+        let var = (x.clone() - mean.clone()).square().mean_dim(0);
+        let m = norm.momentum;
+        let device = x.device();
+        let old_mean = norm.running_mean.value_sync().to_device(&device);
+        let old_var = norm.running_var.value_sync().to_device(&device);
+        norm.running_mean.update(
+            (old_mean * (1.0 - m) + mean.clone().detach().reshape([c]) * m).detach(),
+        );
+        norm.running_var
+            .update((old_var * (1.0 - m) + var.clone().detach().reshape([c]) * m).detach());
+        (mean, var)
+    } else {
+        let device = x.device();
+        (
+            norm.running_mean.value().to_device(&device).reshape([1, c]),
+            norm.running_var.value().to_device(&device).reshape([1, c]),
+        )
+    };
+    (x - mean) / (var + norm.epsilon).sqrt() * gamma + beta
+}
+
+/// The BatchNorm scale: `|gamma|` for the EdgeConv layers (see the module docs), `gamma`
+/// otherwise.
+fn scale(norm: &BatchNorm, positive: bool) -> Tensor<1> {
+    if positive {
+        norm.gamma.val().abs()
+    } else {
+        norm.gamma.val()
     }
 }
 
 /// Indices `[B, P, k]` of each point's `k` nearest points by squared distance over all
-/// channels (the point itself included), as the runtime ranks them.
+/// channels (the point itself included), ties broken by the lower index, as the runtime ranks
+/// them. The key matrix `|x_j|^2 - 2 x_i . x_j` is one batched matrix product; the selection
+/// runs on the host (a partial selection per row: burn's top-k sorts every row in full, which
+/// was the largest single cost of a training step). No gradient flows through the indices.
 pub fn knn(x: &Tensor<3>, k: usize) -> Tensor<3, Int> {
+    let [batch, points, _] = x.dims();
+    let device = x.device();
     let x = x.clone().detach();
     let inner = x.clone().matmul(x.clone().swap_dims(1, 2)); // [B, P, P]
     let norms = x.square().sum_dim(2).swap_dims(1, 2); // [B, 1, P]
-    let key = norms - inner * 2.0;
-    let (_, index) = key.neg().topk_with_indices(k, 2);
-    index
+    let keys = floats(norms - inner * 2.0);
+    let mut index = vec![0_i64; batch * points * k];
+    let mut order: Vec<u32> = Vec::with_capacity(points);
+    for (row, out) in keys.chunks_exact(points).zip(index.chunks_exact_mut(k)) {
+        order.clear();
+        order.extend(0..points as u32);
+        let by_key = |a: &u32, b: &u32| {
+            row[*a as usize]
+                .total_cmp(&row[*b as usize])
+                .then(a.cmp(b))
+        };
+        if k < points {
+            order.select_nth_unstable_by(k - 1, by_key);
+        }
+        for (o, &j) in out.iter_mut().zip(&order[..k]) {
+            *o = i64::from(j);
+        }
+    }
+    Tensor::from_data(TensorData::new(index, [batch, points, k]), &device)
 }
 
 /// A dense layer's weight `[out][in]` and bias with an optional BatchNorm (inference
-/// statistics) folded in: `s = gamma / sqrt(var + eps)`, `W' = diag(s) W`, `b' = s (b - mu) + beta`.
-pub fn fold(layer: &Linear, norm: Option<&BatchNorm>) -> (Vec<f32>, Vec<f32>) {
+/// statistics; `true`: positive scale `|gamma|`) folded in: `s = gamma / sqrt(var + eps)`,
+/// `W' = diag(s) W`, `b' = s (b - mu) + beta`.
+pub fn fold(layer: &Linear, norm: Option<(&BatchNorm, bool)>) -> (Vec<f32>, Vec<f32>) {
     let weight = floats(layer.weight.val()); // [in][out]
     let [fan_in, fan_out] = layer.weight.val().dims();
     let bias = layer
@@ -153,8 +232,8 @@ pub fn fold(layer: &Linear, norm: Option<&BatchNorm>) -> (Vec<f32>, Vec<f32>) {
         .unwrap_or_else(|| vec![0.0; fan_out]);
     let (scale, shift): (Vec<f32>, Vec<f32>) = match norm {
         None => (vec![1.0; fan_out], bias),
-        Some(bn) => {
-            let gamma = floats(bn.gamma.val());
+        Some((bn, positive)) => {
+            let gamma = floats(scale(bn, positive));
             let beta = floats(bn.beta.val());
             let mean = floats(bn.running_mean.value());
             let var = floats(bn.running_var.value());

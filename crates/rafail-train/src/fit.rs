@@ -48,7 +48,7 @@ pub struct EncoderConfig {
 impl Default for EncoderConfig {
     fn default() -> Self {
         EncoderConfig {
-            steps: 150,
+            steps: 100,
             anchors: 8,
             learning_rate: 1e-3,
             margin: 0.2,
@@ -75,8 +75,8 @@ pub struct RndConfig {
 impl Default for RndConfig {
     fn default() -> Self {
         RndConfig {
-            steps: 1500,
-            batch: 128,
+            steps: 400,
+            batch: 256,
             learning_rate: 1e-3,
             std_floor: 1e-3,
         }
@@ -377,8 +377,16 @@ pub fn embed(encoder: &PairEncoder, demo: &EpisodeData, device: &Device) -> Vec<
     out
 }
 
+/// All relationships' predictors, trained together (one optimiser step updates every one, each
+/// on its own relationship's minibatch; the losses are independent, so this equals training
+/// them one after the other at a fraction of the per-step overhead).
+#[derive(Module, Debug)]
+struct Predictors {
+    nets: Vec<FilmPredictor>,
+}
+
 /// Trains one FiLM-RND per relationship on the training latents and their progress labels.
-/// `latents[d]` is [`embed`]'s output for `demos[d]`.
+/// `latents[d]` is the `[frame][relationship][L]` latent array of `demos[d]`.
 #[allow(clippy::too_many_arguments)]
 pub fn train_rnds(
     device: &Device,
@@ -394,15 +402,19 @@ pub fn train_rnds(
     let r = shapes.relationships as usize;
     let widths: Vec<usize> = shapes.rnd_widths.iter().map(|&w| w as usize).collect();
     let output = shapes.rnd_output_dim as usize;
+    let film = shapes.film_width as usize;
     let ad = device.clone().autodiff();
     ad.seed(seed ^ 0x52_4e44);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0052_4e44);
     let mut curve = LossCurve {
         name: "rnd".into(),
-        total: vec![0.0; config.steps],
+        total: Vec::with_capacity(config.steps),
         components: Vec::new(),
     };
-    let mut rnds = Vec::with_capacity(r);
+    // Per relationship: the scaffold (normalisation, frozen target), normalised latents, the
+    // target's outputs on them (fixed, computed once without autodiff) and the progress labels.
+    let mut scaffolds = Vec::with_capacity(r);
+    let mut data = Vec::with_capacity(r);
     for k in 0..r {
         let mut z = Vec::new();
         let mut p = Vec::new();
@@ -421,30 +433,29 @@ pub fn train_rnds(
             ));
         }
         let (mean, std) = column_stats(&z, latent, config.std_floor);
-        let target = Mlp::new(latent, &widths, output, device);
-        let mut predictor =
-            FilmPredictor::new(latent, &widths, output, shapes.film_width as usize, &ad);
         let scaffold = Rnd {
             mean,
             std,
-            target,
-            predictor: FilmPredictor::new(
-                latent,
-                &widths,
-                output,
-                shapes.film_width as usize,
-                device,
-            ),
+            target: Mlp::new(latent, &widths, output, device),
+            predictor: FilmPredictor::new(latent, &widths, output, film, device),
         };
-        // The target's outputs are fixed: compute them once, without autodiff.
-        let all_z = Tensor::<2>::from_data(TensorData::new(z.clone(), [n, latent]), device);
-        let u_all = floats(scaffold.normalise(all_z.clone()));
-        let t_all = floats(scaffold.target.forward(scaffold.normalise(all_z)));
-        let mut optim = AdamConfig::new().init();
-        for step in 0..config.steps {
-            let batch: Vec<usize> = (0..config.batch.min(n))
-                .map(|_| rng.random_range(0..n))
-                .collect();
+        let all_z = Tensor::<2>::from_data(TensorData::new(z, [n, latent]), device);
+        let u = scaffold.normalise(all_z);
+        let t = floats(scaffold.target.forward(u.clone()));
+        data.push((floats(u), t, p));
+        scaffolds.push(scaffold);
+    }
+    let mut predictors = Predictors {
+        nets: (0..r)
+            .map(|_| FilmPredictor::new(latent, &widths, output, film, &ad))
+            .collect(),
+    };
+    let mut optim = AdamConfig::new().init();
+    for step in 0..config.steps {
+        let mut loss: Option<Tensor<1>> = None;
+        for (net, (u_all, t_all, p)) in predictors.nets.iter().zip(&data) {
+            let n = p.len();
+            let batch: Vec<usize> = (0..config.batch.min(n)).map(|_| rng.random_range(0..n)).collect();
             let gather = |src: &[f32], width: usize| -> Vec<f32> {
                 batch
                     .iter()
@@ -452,28 +463,68 @@ pub fn train_rnds(
                     .collect()
             };
             let b = batch.len();
-            let u =
-                Tensor::<2>::from_data(TensorData::new(gather(&u_all, latent), [b, latent]), &ad);
-            let t =
-                Tensor::<2>::from_data(TensorData::new(gather(&t_all, output), [b, output]), &ad);
-            let prog = Tensor::<2>::from_data(TensorData::new(gather(&p, 1), [b, 1]), &ad);
-            let loss = crate::rnd::rnd_score(t, predictor.forward(u, prog)).mean();
-            let value = floats(loss.clone())[0];
-            let grads = GradientsParams::from_grads(loss.backward(), &predictor);
-            predictor = optim.step(config.learning_rate, predictor, grads);
-            curve.total[step] += value / r as f32;
-            on_step(TrainStep {
-                step: k * config.steps + step + 1,
-                total_steps: r * config.steps,
-                loss: value,
+            let u = Tensor::<2>::from_data(TensorData::new(gather(u_all, latent), [b, latent]), &ad);
+            let t = Tensor::<2>::from_data(TensorData::new(gather(t_all, output), [b, output]), &ad);
+            let prog = Tensor::<2>::from_data(TensorData::new(gather(p, 1), [b, 1]), &ad);
+            let l = crate::rnd::rnd_score(t, net.forward(u, prog)).mean();
+            loss = Some(match loss {
+                None => l,
+                Some(sum) => sum + l,
             });
         }
-        rnds.push(Rnd {
-            predictor: predictor.valid(),
-            ..scaffold
+        let loss = loss.expect("at least one relationship");
+        let value = floats(loss.clone())[0] / r as f32;
+        let grads = GradientsParams::from_grads(loss.backward(), &predictors);
+        predictors = optim.step(config.learning_rate, predictors, grads);
+        curve.total.push(value);
+        on_step(TrainStep {
+            step: step + 1,
+            total_steps: config.steps,
+            loss: value,
         });
     }
+    let predictors = predictors.valid();
+    let rnds = scaffolds
+        .into_iter()
+        .zip(predictors.nets)
+        .map(|(scaffold, predictor)| Rnd {
+            predictor,
+            ..scaffold
+        })
+        .collect();
     Ok((rnds, curve))
+}
+
+/// Latents `[frame][relationship][L]` of an episode (zeros where unobserved) computed by the
+/// runtime's own encoder with the exported `weights` (bundle order): the latents the detector
+/// will see, and much faster than burn's inference path (the parity test shows they agree).
+pub fn embed_native(
+    task: &'static firmware_like_runtime::tables::TaskTable,
+    weights: &[f32],
+    demo: &EpisodeData,
+) -> Result<Vec<f32>, String> {
+    let shapes = Shapes::of(task);
+    let layout = shapes.encoder_layout().expect("valid task table");
+    let latent = shapes.latent_dim as usize;
+    let r = demo.relationships;
+    rafail::with_task!(task.name, t => {
+        let mut encoder = t::Encoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("{e:?}"))?;
+        encoder.set_weights(weights).map_err(|e| format!("{e:?}"))?;
+        let mut out = vec![0.0_f32; demo.frames * r * latent];
+        for f in 0..demo.frames {
+            for k in 0..r {
+                if !demo.is_observed(f, k) {
+                    continue;
+                }
+                for (row, chunk) in encoder.cloud_mut().iter_mut().zip(demo.cloud(f, k).chunks_exact(PAIR_FEATURES)) {
+                    row.copy_from_slice(chunk);
+                }
+                let at = (f * r + k) * latent;
+                out[at..at + latent].copy_from_slice(encoder.forward());
+            }
+        }
+        Ok(out)
+    }, _ => Err(format!("task `{}` is not compiled into this build", task.name)))
 }
 
 /// Trains the auxiliary estimator with MSE on the labelers' frame-wise outputs.

@@ -25,7 +25,7 @@ use crate::config::TrainConfig;
 use crate::conformal::{gated_score, split_quantile};
 use crate::data::{EpisodeData, load_episode, store_hash};
 use crate::encoder::PairEncoder;
-use crate::fit::{FrameLabels, embed, train_encoder, train_estimator, train_rnds};
+use crate::fit::{FrameLabels, embed_native, train_encoder, train_estimator, train_rnds};
 use crate::replay::replay;
 use crate::rnd::{Estimator, Rnd};
 
@@ -347,10 +347,11 @@ pub fn train(
     lap(Stage::Encoder, &mut seconds);
 
     on_event(Stage::Rnd, None);
-    let latents: Vec<Vec<f32>> = train_demos
+    let weights = encoder.export(&shapes.encoder_layout().expect("valid task table"));
+    let latents = train_demos
         .iter()
-        .map(|d| embed(&encoder, d, device))
-        .collect();
+        .map(|d| embed_native(task, &weights, d))
+        .collect::<Result<Vec<_>, _>>()?;
     let (rnds, rnd_curve) = train_rnds(
         device,
         &shapes,

@@ -52,6 +52,7 @@ pub fn read_store(path: &Path) -> Data {
 pub fn simulated(demos: usize, seed: u64, name: &str) -> Data {
     let dir = std::env::temp_dir().join(format!("rafail-labelers-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
+    let t = std::time::Instant::now();
     rafail_sim::generate::generate(
         rafail::task("pickplace").unwrap(),
         &rafail_sim::scenario::Scenario::default(),
@@ -62,8 +63,35 @@ pub fn simulated(demos: usize, seed: u64, name: &str) -> Data {
     )
     .unwrap();
     let data = read_store(&dir.join("demos.zarr"));
+    eprintln!(
+        "simulated {demos} demonstrations in {:.1} s",
+        t.elapsed().as_secs_f32()
+    );
     let _ = std::fs::remove_dir_all(&dir);
     data
+}
+
+/// Inserts, in every episode, a pause: frame `at` held for `len` more frames (`at` and `len`
+/// drawn per episode from `seed`: `at` in the middle half, `len` a `fraction` of the episode).
+/// Ground truth stands still during the pause, so progress is no longer close to normalised
+/// time and a labeler has to see that nothing moves.
+pub fn with_pauses(data: &mut Data, fraction: f32, seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let r = data.relationships;
+    for e in 0..data.images.len() {
+        let img = &mut data.images[e];
+        let t = img.frames;
+        let at = rng.random_range(t / 4..3 * t / 4);
+        let len = ((t as f32 * fraction * rng.random_range(0.5..1.5)) as usize).max(1);
+        let frame = img.height * img.width * 3;
+        let held: Vec<u8> = img.rgb[at * frame..(at + 1) * frame].repeat(len);
+        img.rgb.splice((at + 1) * frame..(at + 1) * frame, held);
+        img.frames += len;
+        let p = data.progress[e][at];
+        data.progress[e].splice(at + 1..at + 1, std::iter::repeat_n(p, len));
+        let imp: Vec<f32> = data.importance[e][at * r..(at + 1) * r].repeat(len);
+        data.importance[e].splice((at + 1) * r..(at + 1) * r, imp);
+    }
 }
 
 fn window_mean(values: &[f32], stride: usize, col: usize, start: usize) -> f32 {

@@ -1,0 +1,83 @@
+//! `rafail_train::train` end to end on a small simulated store with a quick configuration:
+//! every loss goes down, the bundle loads into the detector and replays, the thresholds come
+//! from the calibration episodes, and the report files are written.
+
+use burn::tensor::Device;
+use firmware_like_runtime::bundle::Bundle;
+use rafail_train::report::first_last;
+use rafail_train::{Preferences, TrainConfig, train, write_report};
+
+fn quick_config() -> TrainConfig {
+    let mut config = TrainConfig::default();
+    config.annotation.pairs = 200;
+    config.importance.steps = 40;
+    config.progress.steps = 40;
+    config.encoder.steps = 16;
+    config.encoder.anchors = 4;
+    config.rnd.steps = 150;
+    config.estimator.steps = 300;
+    config.split.calibration_episodes = 2;
+    config
+}
+
+#[test]
+fn small_store_trains_calibrates_and_replays() {
+    let task = rafail::task("pickplace").unwrap();
+    let dir = std::env::temp_dir().join(format!("rafail-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    rafail_sim::generate::generate(
+        task,
+        &rafail_sim::scenario::Scenario::default(),
+        rafail_sim::generate::Counts { demos: 5, rollouts: 0 },
+        5,
+        &dir,
+        &|| {},
+    )
+    .unwrap();
+    let data = dir.join("demos.zarr");
+    let config = quick_config();
+    let mut stages = Vec::new();
+    let trained = train(task, &data, Preferences::Oracle, &config, &Device::flex(), &mut |stage, step| {
+        if step.is_none() {
+            stages.push(stage);
+        }
+    })
+    .unwrap();
+    assert_eq!(stages, rafail_train::Stage::ALL.to_vec());
+    let report = &trained.report;
+    for curve in &report.curves {
+        let (first, last) = first_last(&curve.total);
+        println!("{}: {first:.5} -> {last:.5}", curve.name);
+        assert!(last < first, "{} loss did not go down: {first} -> {last}", curve.name);
+    }
+    assert_eq!(report.calibration_episodes.len(), 2);
+    assert_eq!(report.training_episodes.len(), 3);
+    // Two calibration episodes allow alpha >= 1/3 only: the largest maximum is the threshold.
+    assert_eq!(report.achieved_alpha, 1.0 / 3.0);
+    for (c, &t) in report.calibration.iter().zip(&trained.bundle.thresholds) {
+        assert_eq!(c.episode_maxima.len(), 2);
+        assert!(c.clamped);
+        let max = c.episode_maxima.iter().cloned().fold(0.0, f32::max);
+        assert_eq!(t, max.max(f32::MIN_POSITIVE), "{}", c.name);
+    }
+    // The bundle file round-trips and loads into the compiled detector.
+    let bytes = trained.bundle.to_bytes();
+    assert_eq!(Bundle::from_bytes(&bytes).unwrap(), trained.bundle);
+    let mut detector = rafail::pickplace::Detector::boxed(&rafail::pickplace::TASK).unwrap();
+    detector.load(&bytes).unwrap();
+    assert_eq!(trained.bundle.calibration.episodes, 2);
+    assert_ne!(trained.bundle.calibration.data_hash, 0);
+    // Calibration episodes replay below their own thresholds (the threshold is their maximum).
+    let store = rafail_data::EpisodeStore::open_for_task(&data, task).unwrap();
+    for &e in &report.calibration_episodes {
+        let episode = rafail_train::data::load_episode(task, &store, e).unwrap();
+        let steps = rafail_train::replay::replay(task, &trained.bundle, &episode, None).unwrap();
+        assert!(steps.iter().all(|s| s.alarm.is_none()), "calibration episode {e} alarmed");
+    }
+    let out = dir.join("training-report");
+    write_report(&out, report).unwrap();
+    for file in ["report.md", "report.json", "loss_encoder.svg", "loss_progress.svg", "loss_importance.svg", "loss_rnd.svg", "loss_estimator.svg"] {
+        assert!(out.join(file).is_file(), "{file} missing");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
