@@ -161,9 +161,8 @@ pub fn channel_norm(norm: &BatchNorm, x: Tensor<2>, positive_scale: bool) -> Ten
         let device = x.device();
         let old_mean = norm.running_mean.value_sync().to_device(&device);
         let old_var = norm.running_var.value_sync().to_device(&device);
-        norm.running_mean.update(
-            (old_mean * (1.0 - m) + mean.clone().detach().reshape([c]) * m).detach(),
-        );
+        norm.running_mean
+            .update((old_mean * (1.0 - m) + mean.clone().detach().reshape([c]) * m).detach());
         norm.running_var
             .update((old_var * (1.0 - m) + var.clone().detach().reshape([c]) * m).detach());
         (mean, var)
@@ -204,11 +203,8 @@ pub fn knn(x: &Tensor<3>, k: usize) -> Tensor<3, Int> {
     for (row, out) in keys.chunks_exact(points).zip(index.chunks_exact_mut(k)) {
         order.clear();
         order.extend(0..points as u32);
-        let by_key = |a: &u32, b: &u32| {
-            row[*a as usize]
-                .total_cmp(&row[*b as usize])
-                .then(a.cmp(b))
-        };
+        let by_key =
+            |a: &u32, b: &u32| row[*a as usize].total_cmp(&row[*b as usize]).then(a.cmp(b));
         if k < points {
             order.select_nth_unstable_by(k - 1, by_key);
         }
@@ -304,4 +300,61 @@ pub fn triplet_loss(
         .max_pair(r_negatives);
     let hinge = (d_pos * a_pos - d_neg * a_neg + margin).clamp_min(0.0);
     hinge.mean()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t2(rows: &[&[f32]], device: &Device) -> Tensor<2> {
+        let width = rows[0].len();
+        let data: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+        Tensor::from_data(TensorData::new(data, [rows.len(), width]), device)
+    }
+
+    #[test]
+    fn triplet_loss_matches_hand_computation() {
+        let device = Device::flex();
+        // One anchor; cosine distances: positive 1 - 0.6 = 0.4; negatives 1 - 0 = 1, 1 - 0.8 =
+        // 0.2, 1 - (-1) = 2.
+        let anchor = t2(&[&[1.0, 0.0]], &device);
+        let positive = t2(&[&[0.6, 0.8]], &device);
+        let negatives = t2(&[&[0.0, 1.0], &[0.8, 0.6], &[-1.0, 0.0]], &device).reshape([1, 3, 2]);
+        let r_anchor = Tensor::<1>::from_floats([0.5], &device);
+        let r_positive = Tensor::<1>::from_floats([0.9], &device);
+        let r_negatives = t2(&[&[0.2, 0.7, 1.0]], &device);
+        let loss = triplet_loss(
+            anchor,
+            positive,
+            negatives,
+            r_anchor,
+            r_positive,
+            r_negatives,
+            0.2,
+        );
+        // a+ = 0.9; a- = (0.5, 0.7, 1.0); hinge_j = max(0, 0.9*0.4 - a-_j d-_j + 0.2):
+        // j1: 0.36 - 0.5 + 0.2 = 0.06; j2: 0.36 - 0.14 + 0.2 = 0.42; j3: 0.36 - 2 + 0.2 < 0 -> 0.
+        let expected = (0.06 + 0.42 + 0.0) / 3.0;
+        let value = floats(loss)[0];
+        assert!((value - expected).abs() < 1e-6, "{value} vs {expected}");
+    }
+
+    #[test]
+    fn knn_ranks_like_the_runtime() {
+        let device = Device::flex();
+        // Points on a line with a duplicate: ties go to the lower index, self first.
+        let xs = [0.0_f32, 1.0, 0.0, 3.0, 1.5];
+        let data: Vec<f32> = xs.iter().flat_map(|&x| [x, 0.0, 0.0, 1.0, 0.0]).collect();
+        let x = Tensor::<3>::from_data(TensorData::new(data, [1, 5, PAIR_FEATURES]), &device);
+        let index: Vec<i64> = knn(&x, 3).into_data().convert::<i64>().to_vec().unwrap();
+        let cloud: Vec<f32> = xs.iter().flat_map(|&x| [x, 0.0, 0.0, 1.0, 0.0]).collect();
+        let reference = firmware_like_runtime::reference::knn(&cloud, 5, PAIR_FEATURES, 3);
+        for (i, row) in index.chunks_exact(3).enumerate() {
+            let mut mine: Vec<u16> = row.iter().map(|&j| j as u16).collect();
+            let mut theirs = reference[i].clone();
+            mine.sort_unstable();
+            theirs.sort_unstable();
+            assert_eq!(mine, theirs, "point {i}");
+        }
+    }
 }

@@ -455,7 +455,9 @@ pub fn train_rnds(
         let mut loss: Option<Tensor<1>> = None;
         for (net, (u_all, t_all, p)) in predictors.nets.iter().zip(&data) {
             let n = p.len();
-            let batch: Vec<usize> = (0..config.batch.min(n)).map(|_| rng.random_range(0..n)).collect();
+            let batch: Vec<usize> = (0..config.batch.min(n))
+                .map(|_| rng.random_range(0..n))
+                .collect();
             let gather = |src: &[f32], width: usize| -> Vec<f32> {
                 batch
                     .iter()
@@ -463,8 +465,10 @@ pub fn train_rnds(
                     .collect()
             };
             let b = batch.len();
-            let u = Tensor::<2>::from_data(TensorData::new(gather(u_all, latent), [b, latent]), &ad);
-            let t = Tensor::<2>::from_data(TensorData::new(gather(t_all, output), [b, output]), &ad);
+            let u =
+                Tensor::<2>::from_data(TensorData::new(gather(u_all, latent), [b, latent]), &ad);
+            let t =
+                Tensor::<2>::from_data(TensorData::new(gather(t_all, output), [b, output]), &ad);
             let prog = Tensor::<2>::from_data(TensorData::new(gather(p, 1), [b, 1]), &ad);
             let l = crate::rnd::rnd_score(t, net.forward(u, prog)).mean();
             loss = Some(match loss {

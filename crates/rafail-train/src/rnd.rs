@@ -225,3 +225,46 @@ pub fn column_stats(rows: &[f32], width: usize, floor: f32) -> (Vec<f32>, Vec<f3
         .collect();
     (mean.iter().map(|&m| m as f32).collect(), std)
 }
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::TensorData;
+
+    use super::*;
+
+    #[test]
+    fn rnd_score_is_the_mean_squared_difference() {
+        let device = Device::flex();
+        let target = Tensor::<2>::from_data(
+            TensorData::new(vec![1.0_f32, 2.0, 0.0, 0.0], [2, 2]),
+            &device,
+        );
+        let prediction = Tensor::<2>::from_data(
+            TensorData::new(vec![0.0_f32, 0.0, 3.0, -1.0], [2, 2]),
+            &device,
+        );
+        let s = crate::encoder::floats(rnd_score(target, prediction));
+        // (1 + 4) / 2 = 2.5; (9 + 1) / 2 = 5.
+        assert_eq!(s, vec![2.5, 5.0]);
+    }
+
+    #[test]
+    fn film_starts_as_identity_modulation() {
+        let device = Device::flex();
+        let predictor = FilmPredictor::new(4, &[3, 2], 2, 5, &device);
+        let p = Tensor::<2>::from_data(TensorData::new(vec![0.3_f32], [1, 1]), &device);
+        let film = crate::encoder::floats(
+            predictor
+                .film_out
+                .forward(relu(predictor.film_hidden.forward(p))),
+        );
+        assert_eq!(film, vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn column_stats_floor_constant_columns() {
+        let (mean, std) = column_stats(&[1.0, 5.0, 3.0, 5.0], 2, 1e-3);
+        assert_eq!(mean, vec![2.0, 5.0]);
+        assert_eq!(std, vec![1.0, 1e-3]);
+    }
+}

@@ -28,7 +28,10 @@ fn small_store_trains_calibrates_and_replays() {
     rafail_sim::generate::generate(
         task,
         &rafail_sim::scenario::Scenario::default(),
-        rafail_sim::generate::Counts { demos: 5, rollouts: 0 },
+        rafail_sim::generate::Counts {
+            demos: 5,
+            rollouts: 0,
+        },
         5,
         &dir,
         &|| {},
@@ -37,18 +40,29 @@ fn small_store_trains_calibrates_and_replays() {
     let data = dir.join("demos.zarr");
     let config = quick_config();
     let mut stages = Vec::new();
-    let trained = train(task, &data, Preferences::Oracle, &config, &Device::flex(), &mut |stage, step| {
-        if step.is_none() {
-            stages.push(stage);
-        }
-    })
+    let trained = train(
+        task,
+        &data,
+        Preferences::Oracle,
+        &config,
+        &Device::flex(),
+        &mut |stage, step| {
+            if step.is_none() {
+                stages.push(stage);
+            }
+        },
+    )
     .unwrap();
     assert_eq!(stages, rafail_train::Stage::ALL.to_vec());
     let report = &trained.report;
     for curve in &report.curves {
         let (first, last) = first_last(&curve.total);
         println!("{}: {first:.5} -> {last:.5}", curve.name);
-        assert!(last < first, "{} loss did not go down: {first} -> {last}", curve.name);
+        assert!(
+            last < first,
+            "{} loss did not go down: {first} -> {last}",
+            curve.name
+        );
     }
     assert_eq!(report.calibration_episodes.len(), 2);
     assert_eq!(report.training_episodes.len(), 3);
@@ -72,11 +86,22 @@ fn small_store_trains_calibrates_and_replays() {
     for &e in &report.calibration_episodes {
         let episode = rafail_train::data::load_episode(task, &store, e).unwrap();
         let steps = rafail_train::replay::replay(task, &trained.bundle, &episode, None).unwrap();
-        assert!(steps.iter().all(|s| s.alarm.is_none()), "calibration episode {e} alarmed");
+        assert!(
+            steps.iter().all(|s| s.alarm.is_none()),
+            "calibration episode {e} alarmed"
+        );
     }
     let out = dir.join("training-report");
     write_report(&out, report).unwrap();
-    for file in ["report.md", "report.json", "loss_encoder.svg", "loss_progress.svg", "loss_importance.svg", "loss_rnd.svg", "loss_estimator.svg"] {
+    for file in [
+        "report.md",
+        "report.json",
+        "loss_encoder.svg",
+        "loss_progress.svg",
+        "loss_importance.svg",
+        "loss_rnd.svg",
+        "loss_estimator.svg",
+    ] {
         assert!(out.join(file).is_file(), "{file} missing");
     }
     let _ = std::fs::remove_dir_all(&dir);
