@@ -346,7 +346,11 @@ mod tests {
         let xs = [0.0_f32, 1.0, 0.0, 3.0, 1.5];
         let data: Vec<f32> = xs.iter().flat_map(|&x| [x, 0.0, 0.0, 1.0, 0.0]).collect();
         let x = Tensor::<3>::from_data(TensorData::new(data, [1, 5, PAIR_FEATURES]), &device);
-        let index: Vec<i64> = knn(&x, 3).into_data().convert::<i64>().to_vec().unwrap();
+        let index: Vec<i64> = knn(&x, 3)
+            .into_data()
+            .convert::<i64>()
+            .try_to_vec()
+            .unwrap();
         let cloud: Vec<f32> = xs.iter().flat_map(|&x| [x, 0.0, 0.0, 1.0, 0.0]).collect();
         let reference = firmware_like_runtime::reference::knn(&cloud, 5, PAIR_FEATURES, 3);
         for (i, row) in index.chunks_exact(3).enumerate() {
