@@ -161,7 +161,10 @@ fn native_runtime_equals_burn_forward() {
                     .map(|c| c.try_into().unwrap())
                     .collect();
                 let burn_z = &latents[d][(t * r + k) * latent..][..latent];
-                worst_naive = worst_naive.max(max_abs(burn_z, &naive.forward(&cloud)));
+                // The naive reference is slow (full sorts, edge features): a subset.
+                if t % 27 == 0 {
+                    worst_naive = worst_naive.max(max_abs(burn_z, &naive.forward(&cloud)));
+                }
                 fast.cloud_mut().copy_from_slice(&cloud);
                 worst_fast = worst_fast.max(max_abs(burn_z, fast.forward()));
                 compared += 1;
