@@ -261,6 +261,7 @@ fn augment(cloud: &mut [f32], rng: &mut ChaCha8Rng, config: &EncoderConfig) {
 }
 
 /// Trains the relationship encoder with the importance-weighted triplet loss.
+#[allow(clippy::too_many_arguments)]
 pub fn train_encoder(
     device: &Device,
     shapes: &Shapes,
