@@ -14,6 +14,10 @@
 //!
 //! The labelers are `rafail_labelers`, the preference annotation `rafail_annotate`.
 
+// Loops over relationship and frame indices address several parallel arrays at once (scores,
+// importances, counts); index loops say that more plainly than zipped iterators.
+#![allow(clippy::needless_range_loop)]
+
 pub mod config;
 pub mod conformal;
 pub mod data;
