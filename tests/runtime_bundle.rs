@@ -95,11 +95,11 @@ fn another_task_or_spec_is_refused() {
 fn a_wrong_version_bad_magic_damage_or_truncation_is_refused() {
     let good = Bundle::random(&t::TASK, 1).to_bytes();
     let mut bytes = good.clone();
-    bytes[8] = 2;
+    bytes[8] = bundle::FORMAT_VERSION as u8 + 1;
     assert_eq!(
         refused(&bytes),
         BundleError::UnsupportedVersion {
-            found: 2,
+            found: bundle::FORMAT_VERSION + 1,
             supported: bundle::FORMAT_VERSION
         }
     );
