@@ -47,7 +47,6 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
 }
 
 #[test]
-#[ignore = "slow in debug builds and its RND/estimator half not yet seen to pass: run with --ignored (issue 5 note)"]
 fn native_runtime_equals_burn_forward() {
     let task = rafail::task("pickplace").unwrap();
     let dir = std::env::temp_dir().join(format!("rafail-parity-{}", std::process::id()));
@@ -148,6 +147,8 @@ fn native_runtime_equals_burn_forward() {
         rafail::pickplace::Encoder::boxed(shapes.encoder_layout().unwrap(), shapes.knn_k as usize)
             .unwrap();
     fast.set_weights(&bundle.encoder).unwrap();
+    // The detector's instruction set, so that part 2 sees the detector's own latents.
+    fast.set_simd_level(firmware_like_runtime::SimdLevel::detect());
     let (mut worst_naive, mut worst_fast, mut compared) = (0.0_f32, 0.0_f32, 0);
     let latent = shapes.latent_dim as usize;
     for (d, demo) in demos.iter().enumerate() {
@@ -196,11 +197,16 @@ fn native_runtime_equals_burn_forward() {
                 if t % 3 != 0 {
                     continue;
                 }
+                // The runtime's own latent, so that only the RND is compared (RND scores
+                // amplify the encoder's 1e-5 differences where target and predictor agree).
+                let cloud: Vec<[f32; 5]> = demo
+                    .cloud(t, k)
+                    .chunks_exact(5)
+                    .map(|c| c.try_into().unwrap())
+                    .collect();
+                fast.cloud_mut().copy_from_slice(&cloud);
                 let z = Tensor::<2>::from_data(
-                    TensorData::new(
-                        latents[d][(t * r + k) * latent..][..latent].to_vec(),
-                        [1, latent],
-                    ),
+                    TensorData::new(fast.forward().to_vec(), [1, latent]),
                     &device,
                 );
                 let p = Tensor::<2>::from_data(
