@@ -21,7 +21,6 @@ fn quick_config() -> TrainConfig {
 }
 
 #[test]
-#[ignore = "not yet seen to pass in CI's time budget: run with --ignored (issue 5 note)"]
 fn small_store_trains_calibrates_and_replays() {
     let task = rafail::task("pickplace").unwrap();
     let dir = std::env::temp_dir().join(format!("rafail-train-{}", std::process::id()));
@@ -66,7 +65,7 @@ fn small_store_trains_calibrates_and_replays() {
         );
     }
     assert_eq!(report.calibration_episodes.len(), 2);
-    assert_eq!(report.training_episodes.len(), 2);
+    assert_eq!(report.training_episodes.len(), 3);
     // Two calibration episodes allow alpha >= 1/3 only: the largest maximum is the threshold.
     assert_eq!(report.achieved_alpha, 1.0 / 3.0);
     for (c, &t) in report.calibration.iter().zip(&trained.bundle.thresholds) {
