@@ -4,7 +4,9 @@
 //! parity checks between burn and the runtime.
 
 use firmware_like_runtime::bundle::Bundle;
-use firmware_like_runtime::observation::EePose;
+use firmware_like_runtime::networks::Networks;
+use firmware_like_runtime::observation::{EePose, Observation};
+use firmware_like_runtime::report::TickStatus;
 use firmware_like_runtime::schedule::Slot;
 use firmware_like_runtime::tables::TaskTable;
 
@@ -44,33 +46,77 @@ pub fn replay(
     episode: &EpisodeData,
     labels: Option<GivenLabels<'_>>,
 ) -> Result<Vec<StepRecord>, String> {
+    replay_on(task, bundle, episode, labels, None)
+}
+
+/// [`replay`] with the networks computed by `networks` (an onnxruntime backend, say) through
+/// `Detector::evaluate_with`; the bundle still gives the thresholds.
+pub fn replay_with(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    episode: &EpisodeData,
+    labels: Option<GivenLabels<'_>>,
+    networks: &mut dyn Networks,
+) -> Result<Vec<StepRecord>, String> {
+    replay_on(task, bundle, episode, labels, Some(networks))
+}
+
+/// Writes step `step` of `episode` into `observation` (sequence number `step + 1`, time stamp on
+/// the task's period): its points, the robot state and, with `labels`, the policy's importance
+/// and progress. Points beyond the observation's capacity are dropped, as a bounded input
+/// would.
+pub fn fill_observation<const N: usize, const R: usize>(
+    observation: &mut Observation<N, R>,
+    episode: &EpisodeData,
+    step: usize,
+    period_ns: u64,
+    labels: Option<GivenLabels<'_>>,
+) {
+    let n = episode.points_per_frame();
+    observation.clear(step as u64 + 1, step as u64 * period_ns);
+    let points = &episode.raw_points[step * n..(step + 1) * n];
+    let entities = &episode.raw_entities[step * n..(step + 1) * n];
+    for (xyz, &entity) in points.iter().zip(entities) {
+        if observation.push_point(*xyz, entity).is_err() {
+            break;
+        }
+    }
+    let s = episode.states[step];
+    observation.ee_pose = EePose {
+        position: [s[0], s[1], s[2]],
+        orientation: [s[3], s[4], s[5], s[6]],
+    };
+    observation.gripper = s[7];
+    if let Some(given) = labels {
+        observation.progress = Some(given.progress[step]);
+        let mut row = [0.0_f32; R];
+        row.copy_from_slice(&given.importance[step * R..(step + 1) * R]);
+        observation.importance = Some(row);
+    }
+}
+
+fn replay_on(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    episode: &EpisodeData,
+    labels: Option<GivenLabels<'_>>,
+    mut networks: Option<&mut dyn Networks>,
+) -> Result<Vec<StepRecord>, String> {
     rafail::with_task!(task.name, t => {
         let mut detector = t::Detector::boxed(&t::TASK).map_err(|e| e.to_string())?;
         detector.load_bundle(bundle).map_err(|e| format!("bundle refused: {e}"))?;
         let mut observation = Box::new(t::Observation::default());
-        let n = episode.points_per_frame();
-        let r = t::RELATIONSHIPS;
         let mut out = Vec::with_capacity(episode.frames);
         for step in 0..episode.frames {
-            let stamp = step as u64 * t::PERIOD_NS;
-            observation.clear(step as u64 + 1, stamp);
-            let points = &episode.raw_points[step * n..(step + 1) * n];
-            let entities = &episode.raw_entities[step * n..(step + 1) * n];
-            for (xyz, &entity) in points.iter().zip(entities) {
-                if observation.push_point(*xyz, entity).is_err() {
-                    break;
-                }
+            fill_observation(&mut observation, episode, step, t::PERIOD_NS, labels);
+            let slot = Slot { tick: step as u64, release_ns: step as u64 * t::PERIOD_NS };
+            let report = match networks.as_deref_mut() {
+                None => detector.evaluate(Some(&observation), slot),
+                Some(networks) => detector.evaluate_with(Some(&observation), slot, networks),
+            };
+            if report.status == TickStatus::InferenceFailed {
+                return Err(format!("step {step}: network inference failed"));
             }
-            let s = episode.states[step];
-            observation.ee_pose = EePose { position: [s[0], s[1], s[2]], orientation: [s[3], s[4], s[5], s[6]] };
-            observation.gripper = s[7];
-            if let Some(given) = labels {
-                observation.progress = Some(given.progress[step]);
-                let mut row = [0.0_f32; t::RELATIONSHIPS];
-                row.copy_from_slice(&given.importance[step * r..(step + 1) * r]);
-                observation.importance = Some(row);
-            }
-            let report = detector.evaluate(Some(&observation), Slot { tick: step as u64, release_ns: stamp });
             out.push(StepRecord {
                 progress: report.progress,
                 observed: report.relationships.iter().map(|x| x.observed).collect(),
