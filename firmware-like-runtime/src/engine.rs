@@ -45,7 +45,11 @@ use crate::decision::{self, Latch};
 use crate::encoder::Encoder;
 use crate::estimator::{self, AuxScratch};
 use crate::kernels::SimdLevel;
-use crate::layout::{self, AuxLayout, CapacityError, EncoderLayout, RndLayout, Widths};
+use crate::layout::{
+    self, AuxLayout, CapacityError, EncoderLayout, MAX_AUX_INPUTS, RndLayout, Widths,
+};
+use crate::limits::MAX_RELATIONSHIPS;
+use crate::networks::{NativeOnly, Networks};
 use crate::observation::Observation;
 use crate::pair::Scene;
 use crate::plan::Plan;
@@ -448,6 +452,28 @@ impl<
         observation: Option<&Observation<N, R>>,
         slot: Slot,
     ) -> &TickReport<R> {
+        self.tick(observation, slot, None::<&mut NativeOnly>)
+    }
+
+    /// [`Detector::evaluate`] with the tick's network calls (encoder, RND scores, estimator)
+    /// made by `networks` instead of the engine's kernels; the loaded bundle still supplies
+    /// the thresholds and detection settings, and everything else is the engine's (see
+    /// [`crate::networks`]). A failed call ends the tick as [`TickStatus::InferenceFailed`].
+    pub fn evaluate_with<X: Networks + ?Sized>(
+        &mut self,
+        observation: Option<&Observation<N, R>>,
+        slot: Slot,
+        networks: &mut X,
+    ) -> &TickReport<R> {
+        self.tick(observation, slot, Some(networks))
+    }
+
+    fn tick<X: Networks + ?Sized>(
+        &mut self,
+        observation: Option<&Observation<N, R>>,
+        slot: Slot,
+        mut external: Option<&mut X>,
+    ) -> &TickReport<R> {
         let alarm = self.state.latch.alarm();
         let report = &mut self.state.report;
         *report = TickReport {
@@ -540,15 +566,41 @@ impl<
             for (e, s) in summaries.iter_mut().enumerate() {
                 *s = *self.scene.summary(e);
             }
-            let (estimate, rejected) = estimator::estimate(
-                &self.state.aux_layout,
-                &self.aux,
-                &summaries,
-                task.budget.observation_points,
-                &observation.ee_pose,
-                observation.gripper,
-                &mut self.aux_scratch,
-            );
+            let (estimate, rejected) = match external.as_deref_mut() {
+                None => estimator::estimate(
+                    &self.state.aux_layout,
+                    &self.aux,
+                    &summaries,
+                    task.budget.observation_points,
+                    &observation.ee_pose,
+                    observation.gripper,
+                    &mut self.aux_scratch,
+                ),
+                Some(networks) => {
+                    let d = self.state.aux_layout.inputs;
+                    let mut features = [0.0_f32; MAX_AUX_INPUTS];
+                    let rejected = estimator::features(
+                        &summaries,
+                        task.budget.observation_points,
+                        &observation.ee_pose,
+                        observation.gripper,
+                        &mut features[..d],
+                    );
+                    let mut out = [0.0_f32; MAX_RELATIONSHIPS + 1];
+                    if networks
+                        .estimate(&features[..d], &mut out[..R + 1])
+                        .is_err()
+                    {
+                        return self.inference_failed(input);
+                    }
+                    let mut estimate = estimator::Estimate {
+                        importance: [0.0; MAX_RELATIONSHIPS],
+                        progress: out[R],
+                    };
+                    estimate.importance[..R].copy_from_slice(&out[..R]);
+                    (estimate, rejected)
+                }
+            };
             input.state_rejected = rejected;
             for (out, &v) in importance.iter_mut().zip(&estimate.importance) {
                 if observation.importance.is_none() || out.is_nan() {
@@ -571,14 +623,29 @@ impl<
             }
             out.observed = true;
             self.scene.pair_cloud(a, b, self.encoder.cloud_mut());
-            let z = self.encoder.forward();
-            out.score = rnd::score(
-                &self.state.rnd_layout,
-                &self.rnd[k],
-                z,
-                progress,
-                &mut self.rnd_scratch,
-            );
+            match external.as_deref_mut() {
+                None => {
+                    let z = self.encoder.forward();
+                    out.score = rnd::score(
+                        &self.state.rnd_layout,
+                        &self.rnd[k],
+                        z,
+                        progress,
+                        &mut self.rnd_scratch,
+                    );
+                }
+                Some(networks) => {
+                    let mut z = [0.0_f32; L];
+                    let latent = &mut z[..self.state.rnd_layout.latent];
+                    let score = networks
+                        .encode(self.encoder.cloud(), latent)
+                        .and_then(|()| networks.score(k, latent, progress));
+                    match score {
+                        Ok(score) => out.score = score,
+                        Err(_) => return self.inference_failed(input),
+                    }
+                }
+            }
             let (fired, ratio) =
                 decision::decide(mode, theta_imp, out.importance, out.score, out.threshold);
             out.fired = fired;
@@ -593,6 +660,36 @@ impl<
             report.fired,
             &report.relationships,
         );
+        &self.state.report
+    }
+}
+
+impl<
+    const E: usize,
+    const R: usize,
+    const N: usize,
+    const P: usize,
+    const K: usize,
+    const WMAX: usize,
+    const CAT: usize,
+    const S: usize,
+    const L: usize,
+    const ENC: usize,
+    const RND: usize,
+    const AUX: usize,
+> Detector<E, R, N, P, K, WMAX, CAT, S, L, ENC, RND, AUX>
+{
+    /// Ends the current tick after a failed external network call: no decision, the latch kept.
+    fn inference_failed(&mut self, input: InputReport) -> &TickReport<R> {
+        let report = &mut self.state.report;
+        report.status = TickStatus::InferenceFailed;
+        report.input = input;
+        for rel in &mut report.relationships {
+            rel.fired = false;
+            rel.ratio = 0.0;
+        }
+        report.fired = None;
+        report.alarm = self.state.latch.alarm();
         &self.state.report
     }
 }

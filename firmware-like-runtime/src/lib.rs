@@ -16,6 +16,8 @@
 //!   dispatch.
 //! - [`rnd`]: the per-relationship FiLM-conditioned RND scorer; [`estimator`]: the auxiliary
 //!   importance/progress estimator; [`decision`]: gate, attribution, latch.
+//! - [`networks`]: the seam to external network backends (onnxruntime) that keep the
+//!   engine's per-tick logic.
 //! - [`report`]: the per-tick report (postcard-encodable without allocation).
 //! - [`engine`]: the detector that ties them together.
 //! - [`layout`]: parameter counts and orders; [`bundle`]: the versioned model-bundle file and
@@ -43,6 +45,7 @@ pub mod estimator;
 pub mod kernels;
 pub mod layout;
 pub mod limits;
+pub mod networks;
 pub mod observation;
 pub mod pair;
 pub(crate) mod plan;
@@ -60,6 +63,7 @@ pub use bundle::BundleError;
 pub use clock::{Clock, MockClock};
 pub use engine::{Detector, InitError};
 pub use kernels::SimdLevel;
+pub use networks::{InferenceError, Networks};
 pub use observation::{EePose, Observation, ObservedPoint};
 pub use plan::ValueDefect;
 pub use report::{Alarm, RelationshipReport, TickReport, TickStatus};

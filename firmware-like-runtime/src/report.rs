@@ -19,6 +19,9 @@ pub enum TickStatus {
     /// No new observation this period (none given, or its `seq` was not above the last
     /// evaluated one): nothing was evaluated, the latched alarm is kept.
     Stale,
+    /// An external network backend failed during the tick ([`crate::engine::Detector::evaluate_with`]):
+    /// the tick's scores are incomplete and not decided on, the latched alarm is kept.
+    InferenceFailed,
 }
 
 /// Where an importance or progress value came from.

@@ -8,6 +8,7 @@ use crate::fail;
 
 use rafail::runtime::bundle::Bundle;
 use rafail::runtime::observation::EePose;
+use rafail::runtime::report::TickStatus;
 use rafail::runtime::schedule::Slot;
 use rafail_data::EpisodeStore;
 
@@ -31,6 +32,14 @@ pub struct RunArgs {
     /// data/progress, standing in for a policy's heads).
     #[arg(long, default_value = "estimator", value_parser = ["estimator", "store"])]
     pub labels: String,
+    /// Who computes the networks: `native` (the no-allocation engine) or `ort` (the bundle
+    /// exported to ONNX and run by onnxruntime; needs `bash scripts/setup-onnxruntime.sh`).
+    /// Everything else (sampling, gating, latch) is the engine's either way.
+    #[arg(long, default_value = "native", value_parser = ["native", "ort"])]
+    pub backend: String,
+    /// onnxruntime intra-op threads (`--backend ort`).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
 }
 
 /// Runs `rafail run`.
@@ -52,6 +61,15 @@ pub fn run(args: &RunArgs) -> ExitCode {
         if let Err(e) = detector.load(&bytes) {
             return fail(&format!("{}: {e}", args.model.display()));
         }
+        let mut onnx = if args.backend == "ort" {
+            let options = rafail_ort::OrtOptions { intra_threads: args.threads, ..Default::default() };
+            match rafail_ort::OrtNetworks::from_bundle(&t::TASK, &bundle, &options) {
+                Ok(networks) => Some(networks),
+                Err(e) => return fail(&format!("{}: {e}", args.model.display())),
+            }
+        } else {
+            None
+        };
         let store = match EpisodeStore::open_for_task(&args.data, &t::TASK) {
             Ok(store) => store,
             Err(e) => return fail(&e.to_string()),
@@ -105,7 +123,18 @@ pub fn run(args: &RunArgs) -> ExitCode {
                     }
                     observation.importance = Some(row);
                 }
-                let report = detector.evaluate(Some(&observation), Slot { tick: step as u64, release_ns: stamp });
+                let slot = Slot { tick: step as u64, release_ns: stamp };
+                let report = match onnx.as_mut() {
+                    None => detector.evaluate(Some(&observation), slot),
+                    Some(networks) => {
+                        let report = detector.evaluate_with(Some(&observation), slot, networks);
+                        if report.status == TickStatus::InferenceFailed {
+                            let why = networks.last_error().map(ToString::to_string).unwrap_or_default();
+                            return fail(&format!("episode {episode} step {step}: {why}"));
+                        }
+                        report
+                    }
+                };
                 if args.format == "jsonl" {
                     match serde_json::to_string(report) {
                         Ok(line) => println!("{{\"episode\":{episode},\"report\":{line}}}"),

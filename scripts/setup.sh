@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# Everything the tests need beyond the Rust toolchain, idempotent: the Python test packages in
+# `.venv` and onnxruntime's shared library in `.onnxruntime/` (both git-ignored).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup-python.sh
+bash scripts/setup-onnxruntime.sh
