@@ -111,9 +111,12 @@ fn external_networks_compute_what_the_engine_decides_on() {
 
     // Policy estimates given: encode + score per relationship, in spec order; scores below the
     // thresholds except relationship 1, which fires and latches the alarm.
-    let mut net = Scripted::default();
-    net.scores = [0.5; t::RELATIONSHIPS];
-    net.scores[1] = 3.0;
+    let mut scores = [0.5; t::RELATIONSHIPS];
+    scores[1] = 3.0;
+    let mut net = Scripted {
+        scores,
+        ..Scripted::default()
+    };
     let report = *detector.evaluate_with(Some(&observation(1, true)), slot(0), &mut net);
     assert_eq!(report.status, TickStatus::Evaluated);
     let expected: Vec<String> = (0..t::RELATIONSHIPS)
@@ -147,20 +150,25 @@ fn a_failed_call_ends_the_tick_without_a_decision_and_the_next_tick_recovers() {
     detector.load_bundle(&bundle).unwrap();
 
     // Relationship 0 fires and latches on tick 0.
-    let mut net = Scripted::default();
-    net.scores[0] = 5.0;
+    let mut scores = [0.0; t::RELATIONSHIPS];
+    scores[0] = 5.0;
+    let mut net = Scripted {
+        scores,
+        ..Scripted::default()
+    };
     let alarm = detector
         .evaluate_with(Some(&observation(1, true)), slot(0), &mut net)
         .alarm
         .expect("latched");
 
-    // Tick 1: the second relationship's score fails (call 3: encode 0, score 0, encode 1, score 1).
+    // The encoder's first call fails, then the second relationship's score (call 3: encode 0,
+    // score 0, encode 1, score 1).
     for fail_at in [0, 3] {
         let mut net = Scripted {
             fail_at: Some(fail_at),
+            scores: [9.0; t::RELATIONSHIPS],
             ..Scripted::default()
         };
-        net.scores = [9.0; t::RELATIONSHIPS];
         let seq = 2 + fail_at as u64;
         let report = *detector.evaluate_with(Some(&observation(seq, true)), slot(seq), &mut net);
         assert_eq!(report.status, TickStatus::InferenceFailed);

@@ -126,7 +126,12 @@ pub(crate) fn model(layout: &EncoderLayout, points: usize, k: usize, weights: &[
     }
 
     let edge_refs: Vec<&str> = edge_outputs.iter().map(String::as_str).collect();
-    let concat = g.op("Concat", "edge_concat", &edge_refs, &[("axis", Attr::Int(1))]);
+    let concat = g.op(
+        "Concat",
+        "edge_concat",
+        &edge_refs,
+        &[("axis", Attr::Int(1))],
+    );
     let shared = layout.shared;
     let h = g.dense(
         "shared",

@@ -5,11 +5,11 @@
 //! parameter counts, values: what the runtime's loader refuses, it refuses) and builds:
 //!
 //! - `encoder.onnx`: `cloud` `[1, P, 5]` to `latent` `[1, L]`, the DGCNN with its dynamic kNN
-//!   (TopK + Gather) in the decomposed EdgeConv form ([`encoder`](crate::encoder) module);
+//!   (TopK + Gather) in the decomposed EdgeConv form (the `encoder` module; [`encoder_model`]);
 //! - `rnd_<relationship>.onnx` per relationship: `latent` `[1, L]` and `progress` `[1, 1]` to
-//!   `score` `[1]` (the `rnd` module);
+//!   `score` `[1]` (the `rnd` module; [`rnd_model`]);
 //! - `aux.onnx`: the raw estimator `features` `[1, D]` to `estimate` `[1, R + 1]`, the
-//!   importances in spec order then the progress (the `aux` module);
+//!   importances in spec order then the progress (the `aux` module; [`aux_model`]);
 //! - `manifest.json` ([`Manifest`]).
 //!
 //! Models use IR version [`IR_VERSION`] and opset [`OPSET`] of the default domain, float32
@@ -86,6 +86,47 @@ pub fn rnd_file_name(relationship: &str) -> String {
     format!("rnd_{safe}.onnx")
 }
 
+/// The encoder model alone, for a network `layout` outside any compiled task (benches,
+/// experiments): `points` points, `k` neighbours, bundle-order `weights`. [`export`] is the
+/// checked path; this one does not check values.
+///
+/// # Panics
+/// When `weights` does not hold `layout.total` values or `k` is not in `1..=points`.
+pub fn encoder_model(layout: &EncoderLayout, points: usize, k: usize, weights: &[f32]) -> Vec<u8> {
+    assert_eq!(
+        weights.len(),
+        layout.total,
+        "encoder weights for the layout"
+    );
+    assert!((1..=points).contains(&k), "k = {k} for {points} points");
+    encoder::model(layout, points, k, weights)
+}
+
+/// One RND model alone, for a `layout` outside any compiled task: bundle-order `params` of
+/// the relationship called `name` (used in the model's documentation only). Unchecked, like
+/// [`encoder_model`].
+///
+/// # Panics
+/// When `params` does not hold `layout.total` values.
+pub fn rnd_model(layout: &RndLayout, name: &str, params: &[f32]) -> Vec<u8> {
+    assert_eq!(params.len(), layout.total, "RND parameters for the layout");
+    rnd::model(layout, name, params)
+}
+
+/// The estimator model alone, for a `layout` outside any compiled task. Unchecked, like
+/// [`encoder_model`].
+///
+/// # Panics
+/// When `params` does not hold `layout.total` values.
+pub fn aux_model(layout: &AuxLayout, params: &[f32]) -> Vec<u8> {
+    assert_eq!(
+        params.len(),
+        layout.total,
+        "estimator parameters for the layout"
+    );
+    aux::model(layout, params)
+}
+
 /// The exported models (serialised `ModelProto`s) and their manifest.
 #[derive(Clone, Debug)]
 pub struct Exported {
@@ -119,7 +160,10 @@ impl Exported {
             files.push((rnd.file.clone(), rnd.model.clone()));
         }
         files.push((AUX_FILE.to_string(), self.aux.clone()));
-        files.push((MANIFEST_FILE.to_string(), self.manifest.to_json().into_bytes()));
+        files.push((
+            MANIFEST_FILE.to_string(),
+            self.manifest.to_json().into_bytes(),
+        ));
         files
     }
 
@@ -363,11 +407,7 @@ fn check_shapes(task: &TaskTable, found: &Shapes) -> Result<(), ExportError> {
         }
     };
     scalar("entities", expected.entities, found.entities)?;
-    scalar(
-        "relationships",
-        expected.relationships,
-        found.relationships,
-    )?;
+    scalar("relationships", expected.relationships, found.relationships)?;
     scalar(
         "points per pair",
         expected.points_per_pair,
@@ -444,7 +484,7 @@ fn check(task: &'static TaskTable, bundle: &Bundle) -> Result<Layouts, ExportErr
             found: bundle.gate_mode,
         });
     }
-    // Bitwise, as the loader compares: NaN never passes.
+    // Compared exactly, as the loader does (so NaN never passes).
     if bundle.theta_imp != task.detection.theta_imp {
         return Err(ExportError::ThetaImp {
             expected: task.detection.theta_imp,

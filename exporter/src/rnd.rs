@@ -65,7 +65,14 @@ pub(crate) fn model(layout: &RndLayout, name: &str, params: &[f32]) -> Vec<u8> {
     );
 
     // Predictor and score.
-    let q = mlp(&mut g, "predictor", &layout.predictor, params, &u, Some(&film));
+    let q = mlp(
+        &mut g,
+        "predictor",
+        &layout.predictor,
+        params,
+        &u,
+        Some(&film),
+    );
     let d = g.op("Sub", "score.diff", &[&t, &q], &[]);
     let d2 = g.op("Mul", "score.sq", &[&d, &d], &[]);
     g.node(

@@ -100,7 +100,10 @@ fn check_model(
             Some(n as usize * width),
             "{name}"
         );
-        assert!(inits.insert(name.clone(), t.clone()).is_none(), "{name} twice");
+        assert!(
+            inits.insert(name.clone(), t.clone()).is_none(),
+            "{name} twice"
+        );
     }
     let mut defined: HashSet<String> = inits.keys().cloned().collect();
     defined.extend(inputs.iter().map(|i| i.0.clone()));
@@ -113,11 +116,18 @@ fn check_model(
             assert!(defined.contains(input), "{name} reads undefined `{input}`");
         }
         for output in &node.output {
-            assert!(defined.insert(output.clone()), "{name} redefines `{output}`");
+            assert!(
+                defined.insert(output.clone()),
+                "{name} redefines `{output}`"
+            );
         }
     }
     for output in outputs {
-        assert!(defined.contains(&output.0), "output {} not produced", output.0);
+        assert!(
+            defined.contains(&output.0),
+            "output {} not produced",
+            output.0
+        );
     }
     inits
 }
@@ -187,11 +197,7 @@ fn every_task_exports_models_with_the_promised_signatures_and_weights() {
         }
         let exported = export(task, &bundle).unwrap_or_else(|e| panic!("{}: {e}", task.name));
         let b = &task.budget;
-        let (p, l, r) = (
-            b.points_per_pair(),
-            b.latent_dim,
-            task.relationships.len(),
-        );
+        let (p, l, r) = (b.points_per_pair(), b.latent_dim, task.relationships.len());
 
         // Encoder.
         let model = decode(&exported.encoder);
@@ -221,7 +227,10 @@ fn every_task_exports_models_with_the_promised_signatures_and_weights() {
             let (c_in, c_out) = (layer.c_in, layer.c_out);
             let a = floats(&inits[&format!("edge{li}.a_weight")]);
             let bw = floats(&inits[&format!("edge{li}.b_weight")]);
-            assert_eq!(inits[&format!("edge{li}.a_weight")].dims, [c_out as i64, c_in as i64]);
+            assert_eq!(
+                inits[&format!("edge{li}.a_weight")].dims,
+                [c_out as i64, c_in as i64]
+            );
             let w = &bundle.encoder[layer.weight..layer.bias];
             for o in 0..c_out {
                 for c in 0..c_in {
@@ -261,10 +270,7 @@ fn every_task_exports_models_with_the_promised_signatures_and_weights() {
             );
             assert_eq!(float_count(&inits), rnd.total, "{}", info.name);
             let params = &bundle.rnd[k].params;
-            assert_eq!(
-                floats(&inits["norm.mean"]),
-                &params[rnd.mean..rnd.mean + l]
-            );
+            assert_eq!(floats(&inits["norm.mean"]), &params[rnd.mean..rnd.mean + l]);
             let inv: Vec<u32> = params[rnd.std..rnd.std + l]
                 .iter()
                 .map(|s| (1.0 / s).to_bits())
@@ -290,7 +296,10 @@ fn every_task_exports_models_with_the_promised_signatures_and_weights() {
                 assert_eq!(ints(&inits[&format!("{g}.ends")]), [(at + width) as i64]);
                 let bt = format!("predictor.{h}.beta");
                 assert_eq!(ints(&inits[&format!("{bt}.starts")]), [(at + width) as i64]);
-                assert_eq!(ints(&inits[&format!("{bt}.ends")]), [(at + 2 * width) as i64]);
+                assert_eq!(
+                    ints(&inits[&format!("{bt}.ends")]),
+                    [(at + 2 * width) as i64]
+                );
                 at += 2 * width;
             }
             assert_eq!(at, rnd.film_out.fan_out);
@@ -310,10 +319,7 @@ fn every_task_exports_models_with_the_promised_signatures_and_weights() {
             .map(|s| 1.0 / s)
             .collect();
         assert_eq!(floats(&inits["norm.inv_std"]), inv);
-        assert_eq!(
-            op_types(&model).last().map(String::as_str),
-            Some("Sigmoid")
-        );
+        assert_eq!(op_types(&model).last().map(String::as_str), Some("Sigmoid"));
     }
 }
 
@@ -365,19 +371,26 @@ fn the_manifest_describes_the_export_and_round_trips() {
     assert_eq!(files.last().map(String::as_str), Some(MANIFEST_FILE));
     assert_eq!(m.models[0].role, ModelRole::Encoder);
     assert_eq!(m.models[0].inputs[0].shape, [1, 256, 5]);
-    assert_eq!(m.models[1].relationship.as_deref(), Some("gripper-cylinder"));
+    assert_eq!(
+        m.models[1].relationship.as_deref(),
+        Some("gripper-cylinder")
+    );
     assert_eq!(m.models[1].inputs[1].name, RND_PROGRESS_INPUT);
     assert_eq!(m.models[4].role, ModelRole::Aux);
     assert_eq!(m.models[4].outputs[0].shape, [1, 4]);
-    assert!(m.models.iter().all(|e| e
-        .inputs
-        .iter()
-        .chain(&e.outputs)
-        .all(|t| t.dtype == "float32")));
+    assert!(m.models.iter().all(|e| {
+        e.inputs
+            .iter()
+            .chain(&e.outputs)
+            .all(|t| t.dtype == "float32")
+    }));
 
     let json = m.to_json();
     assert!(json.ends_with("}\n"));
-    assert!(json.contains("\n  \"spec_hash\": \"0x"), "pretty JSON: {json}");
+    assert!(
+        json.contains("\n  \"spec_hash\": \"0x"),
+        "pretty JSON: {json}"
+    );
     assert_eq!(&Manifest::from_json(&json).unwrap(), m);
 }
 
@@ -418,7 +431,10 @@ fn file_names_are_sanitised() {
 fn exports_are_deterministic() {
     let task = pickplace();
     let bundle = Bundle::random(task, 5);
-    let (a, b) = (export(task, &bundle).unwrap(), export(task, &bundle).unwrap());
+    let (a, b) = (
+        export(task, &bundle).unwrap(),
+        export(task, &bundle).unwrap(),
+    );
     assert_eq!(a.files(), b.files());
     let other = export(task, &Bundle::random(task, 6)).unwrap();
     assert_ne!(a.encoder, other.encoder);
@@ -447,7 +463,11 @@ fn bad_bundles_are_refused_with_their_errors() {
             found: "pouring".into()
         }
     );
-    assert!(e.to_string().contains("for task `pouring`, not `pickplace`"), "{e}");
+    assert!(
+        e.to_string()
+            .contains("for task `pouring`, not `pickplace`"),
+        "{e}"
+    );
 
     let mut b = good.clone();
     b.spec_hash ^= 1;
@@ -459,20 +479,32 @@ fn bad_bundles_are_refused_with_their_errors() {
             found: task.spec_hash ^ 1
         }
     );
-    assert!(e.to_string().contains("retrain, or build with the spec"), "{e}");
+    assert!(
+        e.to_string().contains("retrain, or build with the spec"),
+        "{e}"
+    );
 
     let mut b = good.clone();
     b.shapes.encoder_widths[1] = 32;
     let e = refusal(task, &b);
     assert!(
-        matches!(e, ExportError::Shape { field: "encoder_widths", .. }),
+        matches!(
+            e,
+            ExportError::Shape {
+                field: "encoder_widths",
+                ..
+            }
+        ),
         "{e:?}"
     );
     assert!(e.to_string().contains("[64, 32, 128]"), "{e}");
 
     let mut b = good.clone();
     b.gate_mode = 7;
-    assert!(matches!(refusal(task, &b), ExportError::GateMode { found: 7, .. }));
+    assert!(matches!(
+        refusal(task, &b),
+        ExportError::GateMode { found: 7, .. }
+    ));
     let mut b = good.clone();
     b.theta_imp = f32::NAN;
     assert!(matches!(refusal(task, &b), ExportError::ThetaImp { .. }));
@@ -514,7 +546,11 @@ fn bad_bundles_are_refused_with_their_errors() {
             index: 123
         }
     );
-    assert!(e.to_string().contains("value 123 of the encoder parameters"), "{e}");
+    assert!(
+        e.to_string()
+            .contains("value 123 of the encoder parameters"),
+        "{e}"
+    );
     let mut b = good.clone();
     b.rnd[2].params[rnd.target.layers()[0].weight] = f32::INFINITY;
     let e = refusal(task, &b);
@@ -573,4 +609,31 @@ fn bad_bundles_are_refused_with_their_errors() {
     ));
     let e: Box<dyn std::error::Error> = Box::new(refusal(task, &b));
     assert!(e.to_string().contains("must be positive"));
+}
+
+#[test]
+fn the_standalone_builders_make_the_models_export_makes() {
+    let task = pickplace();
+    let bundle = Bundle::random(task, 4);
+    let exported = export(task, &bundle).unwrap();
+    let (enc, rnd, aux) = layouts(task);
+    let b = &task.budget;
+    assert_eq!(
+        encoder_model(&enc, b.points_per_pair(), b.knn_k, &bundle.encoder),
+        exported.encoder
+    );
+    let name = task.relationships[1].name;
+    assert_eq!(
+        rnd_model(&rnd, name, &bundle.rnd[1].params),
+        exported.rnds[1].model
+    );
+    assert_eq!(aux_model(&aux, &bundle.estimator), exported.aux);
+    // Another cloud size than any task's.
+    let model = decode(&encoder_model(&enc, 64, 8, &bundle.encoder));
+    let inits = check_model(
+        &model,
+        &[float(ENCODER_INPUT, &[1, 64, 5])],
+        &[float(ENCODER_OUTPUT, &[1, b.latent_dim])],
+    );
+    assert_eq!(ints(&inits["edge2.k"]), [8]);
 }

@@ -191,7 +191,11 @@ fn naive_rnd(layout: &RndLayout, params: &[f32], z: &[f32], progress: f32) -> f3
         .collect();
     let film = dense(params, &layout.film_out, &hidden);
     let q = mlp(params, &layout.predictor, &u, Some(&film));
-    t.iter().zip(&q).map(|(t, q)| (t - q) * (t - q)).sum::<f32>() / t.len() as f32
+    t.iter()
+        .zip(&q)
+        .map(|(t, q)| (t - q) * (t - q))
+        .sum::<f32>()
+        / t.len() as f32
 }
 
 /// The estimator's outputs from raw features, as `firmware_like_runtime::estimator` documents.
@@ -273,8 +277,8 @@ fn exported_models_pass_the_onnx_checker_and_match_the_runtime() {
     for (i, &task) in rafail::TASKS.iter().enumerate() {
         let seed = 11 + i as u64;
         let bundle = bundle(task, seed);
-        let exported = rafail_exporter::export(task, &bundle)
-            .unwrap_or_else(|e| panic!("{}: {e}", task.name));
+        let exported =
+            rafail_exporter::export(task, &bundle).unwrap_or_else(|e| panic!("{}: {e}", task.name));
         let dir = root.join(task.name);
         let written = exported.write_dir(&dir).unwrap();
         models += written.len() - 1;
@@ -299,7 +303,10 @@ fn exported_models_pass_the_onnx_checker_and_match_the_runtime() {
         .count();
     assert_eq!(ok_models, models, "one ok line per model:\n{stdout}");
     // Per task: encoder vs the naive and the fast encoder, each RND score, the estimator.
-    let numeric = stdout.lines().filter(|l| l.contains("max abs error")).count();
+    let numeric = stdout
+        .lines()
+        .filter(|l| l.contains("max abs error"))
+        .count();
     let expected: usize = rafail::TASKS
         .iter()
         .map(|t| 3 + t.relationships.len())

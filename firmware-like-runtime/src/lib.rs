@@ -23,6 +23,7 @@
 //! - [`layout`]: parameter counts and orders; [`bundle`]: the versioned model-bundle file and
 //!   its loader.
 //! - [`clock`], [`schedule`]: clocks, the fixed-rate loop, deadline accounting, overrun policy.
+//! - [`hash`]: FNV-1a 64 (spec hashes, store fingerprints, cache keys).
 //! - [`prng`]: the small deterministic generator behind sampling and random test bundles;
 //!   [`synthetic`]: synthetic observations for tests, benches and smoke runs.
 //! - `reference` (`std`): naive implementations the fast paths are tested against.
@@ -42,6 +43,7 @@ pub mod decision;
 pub mod encoder;
 pub mod engine;
 pub mod estimator;
+pub mod hash;
 pub mod kernels;
 pub mod layout;
 pub mod limits;

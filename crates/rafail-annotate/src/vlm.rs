@@ -284,14 +284,7 @@ pub fn chat_url(endpoint: &str) -> String {
 }
 
 /// FNV-1a, 64 bits: the cache key of a request body.
-pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    let mut hash = 0xcbf2_9ce4_8422_2325u64;
-    for &byte in bytes {
-        hash ^= u64::from(byte);
-        hash = hash.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    hash
-}
+pub use firmware_like_runtime::hash::fnv1a64;
 
 /// The first JSON object in `text`: the whole text, else the inside of a ```` ``` ```` fence,
 /// else the first balanced `{...}` that parses (preferring one with an `importance` key).

@@ -4,7 +4,7 @@
 //! with the same rules and messages as the build), `sim` (generate the simulated benchmark),
 //! `data inspect` (summarise and draw an episode store), `annotate` (window preferences),
 //! `train` (the offline pipeline to a model bundle), `run` (replay a store through the
-//! detector) and `model random`.
+//! detector, natively or in onnxruntime), `export` (a bundle to ONNX models) and `model random`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,6 +12,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod annotate;
+mod export;
 mod run;
 mod sim;
 mod tasks;
@@ -53,6 +54,9 @@ enum Command {
     /// Replay stored episodes through the detector (logical clock at the task rate) and print
     /// per-tick reports and each episode's verdict.
     Run(run::RunArgs),
+    /// Export a model bundle to ONNX: encoder.onnx, rnd_<relationship>.onnx per relationship,
+    /// aux.onnx and manifest.json in DIR.
+    Export(export::ExportArgs),
     /// Model bundles.
     Model {
         #[command(subcommand)]
@@ -129,6 +133,7 @@ fn main() -> ExitCode {
         Command::Annotate(args) => annotate::run(&args),
         Command::Train(args) => train::run(&args),
         Command::Run(args) => run::run(&args),
+        Command::Export(args) => export::run(&args),
         Command::Model {
             command: ModelCommand::Random { task, seed, out },
         } => run::random_model(&task, seed, &out),

@@ -380,3 +380,115 @@ fn run_replays_a_store_through_a_bundle_and_refuses_bad_bundles() {
     );
     assert!(String::from_utf8_lossy(&missing.stderr).contains("episode 9 does not exist"));
 }
+
+#[test]
+fn export_writes_the_onnx_models_and_run_on_onnxruntime_decides_as_native() {
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-export");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    std::fs::write(tmp.join("small.toml"), SMALL_SCENARIO).unwrap();
+    let run = |args: &[&str]| rafail(args, &tmp);
+    let ok = |args: &[&str]| {
+        let output = run(args);
+        assert!(
+            output.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        output
+    };
+    ok(&[
+        "model",
+        "random",
+        "--task",
+        "pickplace",
+        "--seed",
+        "6",
+        "--out",
+        "pp.rafail",
+    ]);
+    let out = ok(&["export", "--model", "pp.rafail", "--out", "onnx"]);
+    let printed = String::from_utf8(out.stdout).unwrap();
+    for file in [
+        "encoder.onnx",
+        "rnd_gripper-cylinder.onnx",
+        "rnd_gripper-bowl.onnx",
+        "rnd_cylinder-bowl.onnx",
+        "aux.onnx",
+        "manifest.json",
+    ] {
+        assert!(tmp.join("onnx").join(file).is_file(), "{file} missing");
+        assert!(printed.contains(file), "{printed}");
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.join("onnx/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["task"], "pickplace");
+    assert_eq!(manifest["opset"], 17);
+
+    // A damaged bundle is refused by export too.
+    let mut bytes = std::fs::read(tmp.join("pp.rafail")).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(tmp.join("bad.rafail"), &bytes).unwrap();
+    let refused = run(&["export", "--model", "bad.rafail", "--out", "bad"]);
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("checksum"));
+
+    if !rafail_ort::library_available() {
+        assert!(
+            std::env::var_os("RAFAIL_REQUIRE_ORT").is_none(),
+            "RAFAIL_REQUIRE_ORT is set but there is no onnxruntime library; run `{}`",
+            rafail_ort::SETUP
+        );
+        return;
+    }
+    ok(&[
+        "sim",
+        "--task",
+        "pickplace",
+        "--demos",
+        "1",
+        "--rollouts",
+        "0",
+        "--scenario",
+        "small.toml",
+        "--out",
+        "store",
+    ]);
+    let decisions = |backend: &str| {
+        let out = ok(&[
+            "run",
+            "--model",
+            "pp.rafail",
+            "--data",
+            "store/demos.zarr",
+            "--format",
+            "jsonl",
+            "--backend",
+            backend,
+        ]);
+        let ticks: Vec<(serde_json::Value, serde_json::Value)> = String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                let fired: Vec<_> = v["report"]["relationships"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|r| r["fired"].clone())
+                    .collect();
+                (
+                    serde_json::Value::Array(fired),
+                    v["report"]["alarm"].clone(),
+                )
+            })
+            .collect();
+        (ticks, String::from_utf8(out.stderr).unwrap())
+    };
+    let (native, native_verdict) = decisions("native");
+    let (onnx, onnx_verdict) = decisions("ort");
+    assert!(native.len() > 50);
+    assert_eq!(native, onnx, "per-tick decisions");
+    assert_eq!(native_verdict, onnx_verdict);
+}

@@ -96,7 +96,10 @@ fn native_latents(
     }, _ => panic!("task {} not compiled", task.name))
 }
 
-fn decisions(steps: &[StepRecord]) -> Vec<(Vec<bool>, Option<(u64, u8)>)> {
+/// Per step: which relationships fired, and the latched alarm (step, relationship).
+type Decisions = Vec<(Vec<bool>, Option<(u64, u8)>)>;
+
+fn decisions(steps: &[StepRecord]) -> Decisions {
     steps.iter().map(|s| (s.fired.clone(), s.alarm)).collect()
 }
 
@@ -110,7 +113,6 @@ fn onnxruntime_equals_the_native_runtime() {
         let mut bundle = Bundle::random(task, 17);
         let mut networks = OrtNetworks::from_bundle(task, &bundle, &OrtOptions::default())
             .unwrap_or_else(|e| panic!("{}: {e}", task.name));
-
         // 1. Encoder latents.
         let recorded = native_latents(task, &bundle, &episode);
         assert!(
@@ -127,7 +129,6 @@ fn onnxruntime_equals_the_native_runtime() {
                 worst_latent = worst_latent.max((a - b).abs());
             }
         }
-
         // 2. Scores and decisions with the store's labels as the policy's, thresholds at the
         // median native score so that relationships both fire and stay quiet.
         let (progress, importance) = (
@@ -146,8 +147,13 @@ fn onnxruntime_equals_the_native_runtime() {
                 .map(|s| s.score[k])
                 .collect();
             scores.sort_by(f32::total_cmp);
-            if let Some(&median) = scores.get(scores.len() / 2) {
-                bundle.thresholds[k] = median.max(f32::MIN_POSITIVE);
+            // The middle of the widest gap between neighbouring scores in the middle half: no
+            // score lies within rounding distance of the threshold.
+            let n = scores.len();
+            if let Some(i) = (n / 4..(3 * n / 4).min(n.saturating_sub(1))).max_by(|&a, &b| {
+                (scores[a + 1] - scores[a]).total_cmp(&(scores[b + 1] - scores[b]))
+            }) {
+                bundle.thresholds[k] = (0.5 * (scores[i] + scores[i + 1])).max(f32::MIN_POSITIVE);
             }
         }
         let native = replay(task, &bundle, &episode, Some(labels)).unwrap();

@@ -72,14 +72,8 @@ pub fn spec_hash(spec: &TaskSpec) -> u64 {
     fnv1a64(canonical_text(spec).as_bytes())
 }
 
-/// FNV-1a, 64-bit.
-pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    const OFFSET_BASIS: u64 = 0xcbf2_9ce4_8422_2325;
-    const PRIME: u64 = 0x0000_0100_0000_01b3;
-    bytes.iter().fold(OFFSET_BASIS, |hash, &byte| {
-        (hash ^ u64::from(byte)).wrapping_mul(PRIME)
-    })
-}
+/// FNV-1a, 64-bit (the runtime's, so every hash in the project is the same function).
+pub use firmware_like_runtime::hash::fnv1a64;
 
 #[cfg(test)]
 mod tests {

@@ -160,7 +160,7 @@ fn load_with<const N: usize, const E: usize, const P: usize>(
 /// its robot states): the bundle records it for the demonstrations it was trained and
 /// calibrated on, so evaluation can refuse to test on those same episodes.
 pub fn store_hash(store: &EpisodeStore) -> Result<u64, String> {
-    let mut hash = Fnv::new();
+    let mut hash = firmware_like_runtime::hash::Fnv1a64::new();
     hash.write(store.layout().task.as_bytes());
     hash.write(&(store.len() as u64).to_le_bytes());
     for e in 0..store.len() {
@@ -176,24 +176,4 @@ pub fn store_hash(store: &EpisodeStore) -> Result<u64, String> {
         }
     }
     Ok(hash.finish())
-}
-
-/// FNV-1a, 64 bit.
-struct Fnv(u64);
-
-impl Fnv {
-    fn new() -> Fnv {
-        Fnv(0xcbf2_9ce4_8422_2325)
-    }
-
-    fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.0 ^= u64::from(b);
-            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-    }
-
-    fn finish(&self) -> u64 {
-        self.0
-    }
 }
