@@ -222,6 +222,9 @@ fn onnx(c: &mut Criterion) {
     let table = table(&rows);
     print!("{table}");
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/onnx-bench.md");
+    if let Some(dir) = path.parent() {
+        let _ = std::fs::create_dir_all(dir);
+    }
     match std::fs::write(&path, &table) {
         Ok(()) => println!("wrote {}", path.display()),
         Err(e) => eprintln!("cannot write {}: {e}", path.display()),
