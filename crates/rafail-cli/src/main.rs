@@ -4,7 +4,8 @@
 //! with the same rules and messages as the build), `sim` (generate the simulated benchmark),
 //! `data inspect` (summarise and draw an episode store), `annotate` (window preferences),
 //! `train` (the offline pipeline to a model bundle), `run` (replay a store through the
-//! detector, natively or in onnxruntime), `export` (a bundle to ONNX models) and `model random`.
+//! detector, natively or in onnxruntime), `export` (a bundle to ONNX models), `eval` (a bundle on rollouts: the paper's
+//! tables), `demo` (all of it on the built-in benchmark) and `model random`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,6 +13,8 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod annotate;
+mod demo;
+mod eval;
 mod export;
 mod run;
 mod sim;
@@ -57,6 +60,12 @@ enum Command {
     /// Export a model bundle to ONNX: encoder.onnx, rnd_<relationship>.onnx per relationship,
     /// aux.onnx and manifest.json in DIR.
     Export(export::ExportArgs),
+    /// Evaluate a bundle on a rollout store: per-episode verdicts, the paper's metrics (Acc.,
+    /// TPR, FPR, delay, attribution) for RAFAIL and its ablations, plots, report.md.
+    Eval(eval::EvalArgs),
+    /// The main job on the built-in default: simulate the benchmark for every compiled task,
+    /// train, export to ONNX, evaluate, print the overall table (`--quick` for a short run).
+    Demo(demo::DemoArgs),
     /// Model bundles.
     Model {
         #[command(subcommand)]
@@ -134,6 +143,8 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(&args),
         Command::Run(args) => run::run(&args),
         Command::Export(args) => export::run(&args),
+        Command::Eval(args) => eval::run(&args),
+        Command::Demo(args) => demo::run(&args),
         Command::Model {
             command: ModelCommand::Random { task, seed, out },
         } => run::random_model(&task, seed, &out),

@@ -492,3 +492,91 @@ fn export_writes_the_onnx_models_and_run_on_onnxruntime_decides_as_native() {
     assert_eq!(native, onnx, "per-tick decisions");
     assert_eq!(native_verdict, onnx_verdict);
 }
+
+#[test]
+fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
+    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-demo");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let run = |args: &[&str]| rafail(args, &tmp);
+    let out = run(&[
+        "demo",
+        "--quick",
+        "--task",
+        "pickplace",
+        "--rollouts",
+        "4",
+        "--out",
+        "demo",
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("Overall") && stdout.contains("RAFAIL (gate)"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("report: "), "{stdout}");
+    let report = tmp.join("demo/report");
+    for file in ["episodes.csv", "metrics.csv", "report.md"] {
+        assert!(report.join(file).is_file(), "{file} missing");
+    }
+    for file in [
+        "model.rfb",
+        "onnx/encoder.onnx",
+        "onnx/manifest.json",
+        "training-report/report.json",
+    ] {
+        assert!(
+            tmp.join("demo/pickplace").join(file).is_file(),
+            "{file} missing"
+        );
+    }
+    // metrics.csv agrees with the per-episode verdicts in episodes.csv.
+    let recomputed =
+        rafail_eval::recompute_from_episodes_csv(&report.join("episodes.csv")).unwrap();
+    let written = rafail_eval::report::read_metrics_csv(&report.join("metrics.csv")).unwrap();
+    assert!(!written.is_empty());
+    for (task, method, acc) in &written {
+        let (_, _, again) = recomputed
+            .iter()
+            .find(|(t, m, _)| t == task && m == method)
+            .unwrap_or_else(|| panic!("{task}/{method} not in episodes.csv"));
+        assert!(
+            (acc.is_nan() && again.is_nan()) || (acc - again).abs() < 1e-12,
+            "{task}/{method}: {acc} vs {again}"
+        );
+    }
+
+    // `rafail eval` on the rollouts writes a report; on the calibration demos it is refused.
+    let ok = run(&[
+        "eval",
+        "--model",
+        "demo/pickplace/model.rfb",
+        "--data",
+        "demo/pickplace/rollouts.zarr",
+        "--out",
+        "eval",
+    ]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(tmp.join("eval/metrics.csv").is_file());
+    let refused = run(&[
+        "eval",
+        "--model",
+        "demo/pickplace/model.rfb",
+        "--data",
+        "demo/pickplace/demos.zarr",
+        "--out",
+        "refused",
+    ]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("calibrated on this very store"), "{stderr}");
+}

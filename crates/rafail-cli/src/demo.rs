@@ -1,0 +1,304 @@
+//! `rafail demo`: the main job on the built-in default. Generates the simulated benchmark for
+//! every compiled task, trains each task's detector on its demonstrations (tasks in parallel),
+//! exports the bundles to ONNX, evaluates on the rollouts and writes one report; prints the
+//! overall table and the report's path.
+//!
+//! Layout under `--out`: `<task>/demos.zarr`, `<task>/rollouts.zarr`, `<task>/model.rfb`,
+//! `<task>/training-report/`, `<task>/onnx/`, and `report/` (the evaluation).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use rafail::runtime::tables::TaskTable;
+use rafail_sim::generate::{Counts, generate};
+use rafail_sim::scenario::Scenario;
+use rafail_train::{Preferences, TrainConfig};
+
+use crate::fail;
+
+/// Arguments of `rafail demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Output directory (replaced with `--force`).
+    #[arg(long, default_value = "rafail-demo")]
+    out: PathBuf,
+    /// A small run for tests and a first look (4 demonstrations and 6 rollouts per task, short
+    /// training): minutes instead of a quarter hour, numbers not meaningful.
+    #[arg(long)]
+    quick: bool,
+    /// Seed of the benchmark and of training.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Demonstrations per task (default 12, `--quick` 4).
+    #[arg(long)]
+    demos: Option<usize>,
+    /// Rollouts per task (default 60, `--quick` 6).
+    #[arg(long)]
+    rollouts: Option<usize>,
+    /// Only these tasks (repeatable; default: every compiled task).
+    #[arg(long = "task")]
+    tasks: Vec<String>,
+    /// Replace an existing output directory.
+    #[arg(long)]
+    force: bool,
+}
+
+/// Runs `rafail demo`.
+pub fn run(args: &DemoArgs) -> ExitCode {
+    match demo(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => fail(&e),
+    }
+}
+
+/// The quick training configuration: every stage runs, briefly.
+fn quick_config(seed: u64) -> TrainConfig {
+    let mut config = TrainConfig {
+        seed,
+        ..TrainConfig::default()
+    };
+    config.annotation.pairs = 150;
+    config.importance.steps = 30;
+    config.progress.steps = 30;
+    config.encoder.steps = 8;
+    config.encoder.anchors = 4;
+    config.rnd.steps = 100;
+    config.estimator.steps = 200;
+    config.split.calibration_episodes = 2;
+    config
+}
+
+fn bar(len: usize, prefix: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(prefix.to_string());
+    bar
+}
+
+/// Prints a line above the bar, or to stderr when the bar is hidden (no terminal).
+fn say(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
+struct Trained {
+    task: &'static TaskTable,
+    dir: PathBuf,
+    bundle: rafail::runtime::bundle::Bundle,
+    report: rafail_train::TrainingReport,
+}
+
+fn demo(args: &DemoArgs) -> Result<(), String> {
+    let started = Instant::now();
+    if args.out.exists() {
+        if !args.force {
+            return Err(format!(
+                "{} exists; pass --force to replace it",
+                args.out.display()
+            ));
+        }
+        std::fs::remove_dir_all(&args.out)
+            .map_err(|e| format!("{}: cannot remove: {e}", args.out.display()))?;
+    }
+    let counts = Counts {
+        demos: args.demos.unwrap_or(if args.quick { 4 } else { 12 }),
+        rollouts: args.rollouts.unwrap_or(if args.quick { 6 } else { 60 }),
+    };
+    let config = if args.quick {
+        quick_config(args.seed)
+    } else {
+        TrainConfig {
+            seed: args.seed,
+            ..TrainConfig::default()
+        }
+    };
+    let tasks: Vec<&'static TaskTable> = if args.tasks.is_empty() {
+        rafail::TASKS.to_vec()
+    } else {
+        args.tasks
+            .iter()
+            .map(|name| {
+                rafail::task(name).ok_or_else(|| {
+                    let names: Vec<&str> = rafail::TASKS.iter().map(|t| t.name).collect();
+                    format!(
+                        "task `{name}` is not compiled into this build (compiled: {})",
+                        names.join(", ")
+                    )
+                })
+            })
+            .collect::<Result<_, _>>()?
+    };
+
+    // 1. The benchmark.
+    let scenario = Scenario::default();
+    let sim = bar(tasks.len() * (counts.demos + counts.rollouts), "simulate");
+    for &task in &tasks {
+        let dir = args.out.join(task.name);
+        generate(task, &scenario, counts, args.seed, &dir, &|| sim.inc(1))
+            .map_err(|e| format!("{}: {e}", task.name))?;
+    }
+    sim.finish_and_clear();
+    eprintln!(
+        "simulated {} tasks ({} demonstrations, {} rollouts each) in {:.0} s",
+        tasks.len(),
+        counts.demos,
+        counts.rollouts,
+        started.elapsed().as_secs_f64()
+    );
+
+    // 2. Training, the tasks in parallel (burn's CPU backend uses one core per task).
+    let train_started = Instant::now();
+    let total_stages = tasks.len() * rafail_train::Stage::ALL.len();
+    let progress = bar(total_stages, "train");
+    let trained: Vec<Result<Trained, String>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = tasks
+            .iter()
+            .map(|&task| {
+                let (progress, config, out) = (&progress, &config, &args.out);
+                scope.spawn(move || -> Result<Trained, String> {
+                    let dir = out.join(task.name);
+                    let device = rafail_labelers::device("cpu")?;
+                    let trained = rafail_train::train(
+                        task,
+                        &dir.join("demos.zarr"),
+                        Preferences::Oracle,
+                        config,
+                        &device,
+                        &mut |stage, step| {
+                            if step.is_none() {
+                                progress.inc(1);
+                                progress.set_message(format!("{}: {}", task.name, stage.name()));
+                            }
+                        },
+                    )
+                    .map_err(|e| format!("{}: training: {e}", task.name))?;
+                    Ok(Trained {
+                        task,
+                        dir,
+                        bundle: trained.bundle,
+                        report: trained.report,
+                    })
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err("a training thread panicked".into()))
+            })
+            .collect()
+    });
+    progress.finish_and_clear();
+    let trained: Vec<Trained> = trained.into_iter().collect::<Result<_, _>>()?;
+    eprintln!(
+        "trained {} tasks in {:.0} s",
+        trained.len(),
+        train_started.elapsed().as_secs_f64()
+    );
+
+    // 3. Bundles, training reports and ONNX exports.
+    for t in &trained {
+        let bundle_path = t.dir.join("model.rfb");
+        t.bundle
+            .write_file(&bundle_path)
+            .map_err(|e| format!("{}: {e}", bundle_path.display()))?;
+        rafail_train::write_report(&t.dir.join("training-report"), &t.report)?;
+        let exported = rafail_exporter::export(t.task, &t.bundle)
+            .map_err(|e| format!("{}: export: {e}", t.task.name))?;
+        exported
+            .write_dir(&t.dir.join("onnx"))
+            .map_err(|e| format!("{}: {e}", t.dir.join("onnx").display()))?;
+    }
+
+    // 4. Evaluation on the rollouts (calibration data: the training split's held-out demos).
+    let eval_started = Instant::now();
+    let total: usize = counts.rollouts * trained.len();
+    let progress = bar(total, "evaluate");
+    let mut evals = Vec::with_capacity(trained.len());
+    for t in &trained {
+        let demos = t.dir.join("demos.zarr");
+        let calibration = rafail_eval::CalibrationData {
+            demos: &demos,
+            episodes: &t.report.calibration_episodes,
+            alpha: t.report.alpha,
+        };
+        progress.set_message(t.task.name.to_string());
+        let eval = rafail_eval::evaluate(
+            t.task,
+            &t.bundle,
+            &t.dir.join("rollouts.zarr"),
+            Some(calibration),
+            &mut |_, _| progress.inc(1),
+        )
+        .map_err(|e| format!("{}: evaluation: {e}", t.task.name))?;
+        evals.push(eval);
+    }
+    progress.finish_and_clear();
+    let report_dir = args.out.join("report");
+    rafail_eval::write_report(&report_dir, &evals)?;
+    say(
+        &progress,
+        format!("evaluated in {:.0} s", eval_started.elapsed().as_secs_f64()),
+    );
+
+    print_overall(&report_dir.join("metrics.csv"))?;
+    println!(
+        "report: {} (total {:.0} s)",
+        report_dir.join("report.md").display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Prints the `Overall` rows of `metrics.csv`: method, balanced accuracy, TPR, FPR.
+fn print_overall(metrics: &Path) -> Result<(), String> {
+    let text =
+        std::fs::read_to_string(metrics).map_err(|e| format!("{}: {e}", metrics.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or_else(|| format!("{}: no column `{name}`", metrics.display()))
+    };
+    let (task, method, acc, tpr, fpr) = (
+        col("task")?,
+        col("method")?,
+        col("balanced_accuracy")?,
+        col("tpr")?,
+        col("fpr")?,
+    );
+    println!("{:<28} {:>6} {:>6} {:>6}", "Overall", "Acc.", "TPR", "FPR");
+    for line in lines {
+        let cells: Vec<&str> = line.split(',').collect();
+        if cells.get(task) != Some(&"Overall") {
+            continue;
+        }
+        let num = |i: usize| {
+            cells
+                .get(i)
+                .and_then(|c| c.parse::<f64>().ok())
+                .map_or_else(|| "n/a".to_string(), |v| format!("{:.2}", v))
+        };
+        println!(
+            "{:<28} {:>6} {:>6} {:>6}",
+            cells.get(method).copied().unwrap_or("?"),
+            num(acc),
+            num(tpr),
+            num(fpr)
+        );
+    }
+    Ok(())
+}

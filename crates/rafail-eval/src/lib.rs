@@ -1,0 +1,25 @@
+//! RAFAIL's evaluation harness (METHOD.md section 4; the paper's Tables I and II): a trained
+//! model bundle on a labelled rollout store, the detector and its ablations as rows, the
+//! metrics per task and pooled, and the report.
+//!
+//! Modules:
+//! - [`mod@evaluate`]: replaying the rollouts through the runtime detector, the rows, the alpha
+//!   sweep, and the refusal of data the bundle was calibrated on;
+//! - [`method`]: rows ([`MethodEval`], [`Verdict`]), offline decision rules with the runtime's
+//!   decide/attribute/latch, split-conformal thresholds for a rule;
+//! - [`metrics`]: TPR, FPR, balanced accuracy, delay, attribution (pure functions);
+//! - [`report`]: `episodes.csv`, `metrics.csv`, `eval.json`, `report.md`;
+//! - [`plots`]: the SVG plots.
+
+pub mod evaluate;
+pub mod method;
+pub mod metrics;
+pub mod plots;
+pub mod report;
+
+pub use evaluate::{
+    CalibrationData, EpisodeTrace, EpisodeTruth, SweepPoint, TaskEval, TracePoint, evaluate,
+};
+pub use method::{MethodEval, Rule, Verdict};
+pub use metrics::Metrics;
+pub use report::{recompute_from_episodes_csv, write_report};

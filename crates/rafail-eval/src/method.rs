@@ -1,0 +1,330 @@
+//! Methods (the rows of the paper's tables) and the offline decision rules behind RAFAIL's
+//! ablations: a [`Rule`] (gate mode and importance threshold) applied to recorded per-step
+//! scores and importances with the runtime's own `decision::decide`, `decision::attribute` and
+//! `decision::Latch`, and split-conformal thresholds for a rule from calibration replays.
+//!
+//! A [`MethodEval`] is only a name, its hyperparameters and one [`Verdict`] per execution, so
+//! methods computed elsewhere (baselines with their own scores) are added as more rows.
+
+use firmware_like_runtime::decision::{self, Latch};
+use firmware_like_runtime::report::RelationshipReport;
+use firmware_like_runtime::tables::{GateMode, TaskTable};
+use rafail_train::conformal::{gated_score, split_quantile};
+use rafail_train::replay::StepRecord;
+use serde::Serialize;
+
+/// What one method said about one execution.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct Verdict {
+    /// The method alarmed during the execution.
+    pub predicted_failure: bool,
+    /// Step of the first alarm.
+    pub first_alarm_step: Option<usize>,
+    /// Relationship (spec order) the first alarm is attributed to; `None` for methods that do
+    /// not attribute.
+    pub firing_relationship: Option<usize>,
+}
+
+impl Verdict {
+    /// A latched alarm `(step, relationship)`, or none.
+    pub fn from_alarm(alarm: Option<(usize, usize)>) -> Verdict {
+        match alarm {
+            Some((step, k)) => Verdict {
+                predicted_failure: true,
+                first_alarm_step: Some(step),
+                firing_relationship: Some(k),
+            },
+            None => Verdict::default(),
+        }
+    }
+}
+
+/// One row of the tables: a method and its verdict on every execution of a task.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MethodEval {
+    /// Row name, e.g. `RAFAIL (gate)`.
+    pub name: String,
+    /// Hyperparameters shown in the report, `(name, value)`.
+    pub hyperparameters: Vec<(String, String)>,
+    /// One verdict per execution, in the order of [`TaskEval::episodes`](crate::TaskEval).
+    pub verdicts: Vec<Verdict>,
+}
+
+/// A per-relationship decision rule (METHOD.md 1.4): `mode` with importance threshold
+/// `theta_imp` (unused by `Weight` and `None`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Rule {
+    /// Gate, weight or no gate.
+    pub mode: GateMode,
+    /// Importance threshold of the gate.
+    pub theta_imp: f32,
+}
+
+impl Rule {
+    /// The rule the task's detector runs (the spec's gate mode and `theta_imp`).
+    pub fn detector(task: &TaskTable) -> Rule {
+        Rule {
+            mode: task.detection.gate_mode,
+            theta_imp: task.detection.theta_imp,
+        }
+    }
+
+    /// The score one step contributes to calibration under this rule.
+    pub fn gated(&self, importance: f32, score: f32) -> f32 {
+        gated_score(self.mode, self.theta_imp, importance, score)
+    }
+
+    /// `(fired, ratio)` of one relationship at one step, as the runtime decides it.
+    pub fn decide(&self, importance: f32, score: f32, threshold: f32) -> (bool, f32) {
+        decision::decide(self.mode, self.theta_imp, importance, score, threshold)
+    }
+
+    /// `(name, value)` pairs for the report.
+    pub fn describe(&self) -> Vec<(String, String)> {
+        let mut out = vec![("gate_mode".to_string(), self.mode.as_str().to_string())];
+        if self.mode == GateMode::Gate {
+            out.push(("theta_imp".to_string(), format!("{}", self.theta_imp)));
+        }
+        out
+    }
+}
+
+/// The episode verdict of `rule` with `thresholds` on recorded `steps`, with the detector's
+/// semantics: an unobserved relationship cannot fire, a step's alarm goes to the fired
+/// relationship with the highest ratio (lowest index on a tie) and the first alarm latches.
+pub fn latch(rule: Rule, thresholds: &[f32], steps: &[StepRecord]) -> Verdict {
+    let mut relationships = vec![RelationshipReport::default(); thresholds.len()];
+    let mut latch = Latch::default();
+    for (t, step) in steps.iter().enumerate() {
+        for (k, rel) in relationships.iter_mut().enumerate() {
+            *rel = RelationshipReport {
+                observed: step.observed[k],
+                score: step.score[k],
+                threshold: thresholds[k],
+                importance: step.importance[k],
+                ..RelationshipReport::default()
+            };
+            if rel.observed {
+                (rel.fired, rel.ratio) = rule.decide(rel.importance, rel.score, rel.threshold);
+            }
+        }
+        let fired = decision::attribute(&relationships);
+        if latch
+            .update(t as u64, t as u64 + 1, fired, &relationships)
+            .is_some()
+        {
+            break;
+        }
+    }
+    Verdict::from_alarm(
+        latch
+            .alarm()
+            .map(|a| (a.tick as usize, usize::from(a.relationship))),
+    )
+}
+
+/// The detector's own latched alarm in a replay (the last step's latch).
+pub fn detector_verdict(steps: &[StepRecord]) -> Verdict {
+    Verdict::from_alarm(
+        steps
+            .last()
+            .and_then(|s| s.alarm)
+            .map(|(tick, k)| (tick as usize, usize::from(k))),
+    )
+}
+
+/// Per relationship, each calibration episode's maximum of a rule's gated score and of the raw
+/// score, over the steps where the relationship was observed (as the pipeline calibrates).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Maxima {
+    /// `[relationship][episode]` maximum gated score.
+    pub gated: Vec<Vec<f32>>,
+    /// `[relationship][episode]` maximum raw score (the fallback when nothing passed the gate).
+    pub ungated: Vec<Vec<f32>>,
+}
+
+/// The calibration maxima of `rule` over replayed calibration episodes `demos`.
+pub fn episode_maxima(rule: Rule, relationships: usize, demos: &[Vec<StepRecord>]) -> Maxima {
+    let mut gated = vec![Vec::with_capacity(demos.len()); relationships];
+    let mut ungated = vec![Vec::with_capacity(demos.len()); relationships];
+    for steps in demos {
+        for k in 0..relationships {
+            let (mut g, mut u) = (0.0_f32, 0.0_f32);
+            for s in steps.iter().filter(|s| s.observed[k]) {
+                g = g.max(rule.gated(s.importance[k], s.score[k]));
+                u = u.max(s.score[k]);
+            }
+            gated[k].push(g);
+            ungated[k].push(u);
+        }
+    }
+    Maxima { gated, ungated }
+}
+
+/// Thresholds of a rule at one `alpha`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Thresholds {
+    /// Per relationship, positive.
+    pub thresholds: Vec<f32>,
+    /// Target miscoverage.
+    pub alpha: f32,
+    /// The miscoverage the thresholds guarantee (worst over relationships).
+    pub achieved_alpha: f32,
+    /// Per relationship: too few episodes for `alpha`, the largest maximum was used.
+    pub clamped: Vec<bool>,
+    /// Per relationship: no calibration step passed the gate, the raw maxima were used.
+    pub ungated_fallback: Vec<bool>,
+}
+
+/// Split-conformal thresholds from `maxima` at `alpha`, with the pipeline's semantics
+/// (`rafail_train::pipeline`): the finite-sample quantile of the gated maxima, clamped to the
+/// largest when `alpha < 1/(n+1)`; the raw maxima when the gated quantile is 0; never below
+/// `f32::MIN_POSITIVE` (the runtime refuses thresholds that are not positive).
+pub fn thresholds(maxima: &Maxima, alpha: f32) -> Result<Thresholds, String> {
+    let r = maxima.gated.len();
+    let mut out = Thresholds {
+        thresholds: Vec::with_capacity(r),
+        alpha,
+        achieved_alpha: alpha,
+        clamped: Vec::with_capacity(r),
+        ungated_fallback: Vec::with_capacity(r),
+    };
+    for k in 0..r {
+        let bad = || {
+            format!(
+                "relationship {k}: no calibration quantile at alpha {alpha} (no episodes, \
+                 non-finite scores or alpha outside (0, 1))"
+            )
+        };
+        let q = split_quantile(&maxima.gated[k], alpha).ok_or_else(bad)?;
+        let (q, fallback) = if q.threshold > 0.0 {
+            (q, false)
+        } else {
+            (
+                split_quantile(&maxima.ungated[k], alpha).ok_or_else(bad)?,
+                true,
+            )
+        };
+        out.achieved_alpha = out.achieved_alpha.max(q.achieved_alpha);
+        out.thresholds.push(q.threshold.max(f32::MIN_POSITIVE));
+        out.clamped.push(q.clamped);
+        out.ungated_fallback.push(fallback);
+    }
+    Ok(out)
+}
+
+/// A float list for the report, `[1.234e-3, ...]`.
+pub fn float_list(values: &[f32]) -> String {
+    let items: Vec<String> = values.iter().map(|v| format!("{v:.4e}")).collect();
+    format!("[{}]", items.join(", "))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(observed: &[bool], score: &[f32], importance: &[f32]) -> StepRecord {
+        StepRecord {
+            progress: 0.0,
+            observed: observed.to_vec(),
+            score: score.to_vec(),
+            importance: importance.to_vec(),
+            fired: vec![false; score.len()],
+            alarm: None,
+        }
+    }
+
+    const GATE: Rule = Rule {
+        mode: GateMode::Gate,
+        theta_imp: 0.5,
+    };
+
+    #[test]
+    fn latch_keeps_the_first_step_and_the_highest_ratio() {
+        let th = [1.0, 2.0];
+        let steps = vec![
+            // Over threshold but not important: no alarm.
+            step(&[true, true], &[3.0, 0.0], &[0.4, 0.9]),
+            // Unobserved relationships never fire, whatever the stored score.
+            step(&[false, true], &[9.0, 1.0], &[0.9, 0.9]),
+            // Both fire; ratios 1.5 and 2.0: relationship 1.
+            step(&[true, true], &[1.5, 4.0], &[0.9, 0.9]),
+            // Later firing of relationship 0 does not replace the latched alarm.
+            step(&[true, true], &[9.0, 0.0], &[0.9, 0.9]),
+        ];
+        let v = latch(GATE, &th, &steps);
+        assert_eq!(
+            v,
+            Verdict {
+                predicted_failure: true,
+                first_alarm_step: Some(2),
+                firing_relationship: Some(1)
+            }
+        );
+        // Equal ratios go to the lower index.
+        let tie = vec![step(&[true, true], &[2.0, 4.0], &[0.9, 0.9])];
+        assert_eq!(latch(GATE, &th, &tie).firing_relationship, Some(0));
+        // Weight: 0.4 * 3.0 = 1.2 > 1.0 fires at step 0.
+        let weight = Rule {
+            mode: GateMode::Weight,
+            ..GATE
+        };
+        assert_eq!(latch(weight, &th, &steps).first_alarm_step, Some(0));
+        // theta_imp = 0: importance 0.4 passes.
+        let open = Rule {
+            theta_imp: 0.0,
+            ..GATE
+        };
+        assert_eq!(latch(open, &th, &steps), Verdict::from_alarm(Some((0, 0))));
+        assert_eq!(latch(GATE, &th, &steps[..2]), Verdict::default());
+    }
+
+    #[test]
+    fn thresholds_follow_the_pipeline_semantics() {
+        // Relationship 0 gated maxima 0.1..0.4; relationship 1 never important.
+        let demos: Vec<Vec<StepRecord>> = (1..=4)
+            .map(|i| {
+                let s = i as f32 / 10.0;
+                vec![
+                    step(&[true, true], &[s, 5.0 * s], &[0.9, 0.1]),
+                    step(&[true, false], &[s / 2.0, 100.0], &[0.9, 0.9]),
+                ]
+            })
+            .collect();
+        let m = episode_maxima(GATE, 2, &demos);
+        assert_eq!(m.gated[0], vec![0.1, 0.2, 0.3, 0.4]);
+        assert_eq!(m.gated[1], vec![0.0; 4]);
+        // The unobserved step's 100.0 is not a calibration score.
+        assert_eq!(m.ungated[1], vec![0.5, 1.0, 1.5, 2.0]);
+        // n = 4, alpha = 0.4: rank ceil(5 * 0.6) = 3.
+        let t = thresholds(&m, 0.4).unwrap();
+        assert_eq!(t.thresholds, vec![0.3, 1.5]);
+        assert_eq!(t.ungated_fallback, vec![false, true]);
+        assert_eq!(t.clamped, vec![false, false]);
+        assert_eq!(t.achieved_alpha, 0.4);
+        // alpha = 0.1 < 1/5: clamped to the largest, achieved 0.2.
+        let t = thresholds(&m, 0.1).unwrap();
+        assert_eq!(t.thresholds, vec![0.4, 2.0]);
+        assert_eq!(t.clamped, vec![true, true]);
+        assert_eq!(t.achieved_alpha, 0.2);
+        // All-zero scores still give a positive threshold.
+        let zero = Maxima {
+            gated: vec![vec![0.0; 3]],
+            ungated: vec![vec![0.0; 3]],
+        };
+        assert_eq!(
+            thresholds(&zero, 0.25).unwrap().thresholds,
+            vec![f32::MIN_POSITIVE]
+        );
+        assert!(
+            thresholds(
+                &Maxima {
+                    gated: vec![vec![]],
+                    ungated: vec![vec![]]
+                },
+                0.1
+            )
+            .is_err()
+        );
+    }
+}

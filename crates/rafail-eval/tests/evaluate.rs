@@ -1,0 +1,275 @@
+//! The harness on a tiny simulated store (3 demonstrations, 4 rollouts of pickplace) with a
+//! seeded random bundle calibrated on the demonstrations: the refusals, the offline gate
+//! recomputation against the detector's latch, and evaluate + write_report end to end.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use firmware_like_runtime::bundle::Bundle;
+use firmware_like_runtime::tables::TaskTable;
+use rafail_data::EpisodeStore;
+use rafail_eval::evaluate::{
+    CalibrationData, GATE, THETA_IMP_ZERO, WEIGHT, evaluate, replay_calibration,
+};
+use rafail_eval::method::{Rule, detector_verdict, episode_maxima, latch, thresholds};
+use rafail_eval::report::read_metrics_csv;
+use rafail_eval::{recompute_from_episodes_csv, write_report};
+use rafail_train::data::{load_episode, store_hash};
+use rafail_train::replay::replay;
+
+const DEMO_EPISODES: [usize; 3] = [0, 1, 2];
+const ALPHA: f32 = 0.25;
+
+fn task() -> &'static TaskTable {
+    rafail::task("pickplace").expect("pickplace is compiled")
+}
+
+/// The simulated stores, generated once per test binary.
+fn stores() -> &'static PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("rafail-eval-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        rafail_sim::generate::generate(
+            task(),
+            &rafail_sim::scenario::Scenario::default(),
+            rafail_sim::generate::Counts {
+                demos: 3,
+                rollouts: 4,
+            },
+            5,
+            &dir,
+            &|| {},
+        )
+        .expect("simulated stores");
+        dir
+    })
+}
+
+fn demos() -> PathBuf {
+    stores().join("demos.zarr")
+}
+
+fn rollouts() -> PathBuf {
+    stores().join("rollouts.zarr")
+}
+
+fn hash_of(path: &Path) -> u64 {
+    store_hash(&EpisodeStore::open_for_task(path, task()).unwrap()).unwrap()
+}
+
+/// A random bundle whose thresholds are calibrated (detector rule, alpha 0.25) on the
+/// demonstrations, as training would leave it.
+fn calibrated_bundle() -> Bundle {
+    let mut bundle = Bundle::random(task(), 3);
+    bundle.calibration.data_hash = hash_of(&demos());
+    bundle.calibration.alpha = ALPHA;
+    let demos = demos();
+    let cal = CalibrationData {
+        demos: &demos,
+        episodes: &DEMO_EPISODES,
+        alpha: ALPHA,
+    };
+    let replays = replay_calibration(task(), &bundle, &cal, &mut |_, _| {}).unwrap();
+    let r = task().relationships.len();
+    let t = thresholds(&episode_maxima(Rule::detector(task()), r, &replays), ALPHA).unwrap();
+    bundle.thresholds = t.thresholds;
+    bundle.calibration.achieved_alpha = t.achieved_alpha;
+    bundle.calibration.episodes = DEMO_EPISODES.len() as u32;
+    bundle
+}
+
+#[test]
+fn refuses_data_the_bundle_was_calibrated_on() {
+    let rollouts = rollouts();
+    let mut bundle = Bundle::random(task(), 3);
+    bundle.calibration.data_hash = hash_of(&rollouts);
+    let err = evaluate(task(), &bundle, &rollouts, None, &mut |_, _| {}).unwrap_err();
+    assert!(err.contains("calibrated on this very store"), "{err}");
+
+    // Calibration demonstrations that are not the bundle's store.
+    bundle.calibration.data_hash = hash_of(&demos()) ^ 1;
+    let demos = demos();
+    let cal = CalibrationData {
+        demos: &demos,
+        episodes: &DEMO_EPISODES,
+        alpha: ALPHA,
+    };
+    let err = evaluate(task(), &bundle, &rollouts, Some(cal), &mut |_, _| {}).unwrap_err();
+    assert!(
+        err.contains("these are not the demonstrations the bundle was calibrated on"),
+        "{err}"
+    );
+    // A missing rollout store is an error, not a panic.
+    let err = evaluate(
+        task(),
+        &bundle,
+        &stores().join("missing.zarr"),
+        None,
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(err.contains("missing.zarr"), "{err}");
+}
+
+#[test]
+fn offline_gate_recomputation_equals_the_detector_latch() {
+    let store = EpisodeStore::open_for_task(&rollouts(), task()).unwrap();
+    let rule = Rule::detector(task());
+    let r = task().relationships.len();
+    let mut bundle = Bundle::random(task(), 3);
+    let episodes: Vec<_> = (0..store.len())
+        .map(|e| load_episode(task(), &store, e).unwrap())
+        .collect();
+    // Thresholds at the median gated-in score of the rollouts, so that alarms fire at various
+    // steps and relationships (a test setting, not a calibration).
+    let mut gated_in = vec![Vec::new(); r];
+    for ep in &episodes {
+        for s in replay(task(), &bundle, ep, None).unwrap() {
+            for k in (0..r).filter(|&k| s.observed[k] && s.importance[k] > rule.theta_imp) {
+                gated_in[k].push(s.score[k]);
+            }
+        }
+    }
+    bundle.thresholds = gated_in
+        .iter_mut()
+        .map(|xs| {
+            xs.sort_by(f32::total_cmp);
+            xs.get(xs.len() / 2).copied().unwrap_or(1.0).max(1e-6)
+        })
+        .collect();
+    let mut alarms = 0;
+    for ep in &episodes {
+        let steps = replay(task(), &bundle, ep, None).unwrap();
+        // Step by step, the rule decides what the detector decided.
+        for s in &steps {
+            for k in 0..r {
+                let fired = s.observed[k]
+                    && rule
+                        .decide(s.importance[k], s.score[k], bundle.thresholds[k])
+                        .0;
+                assert_eq!(fired, s.fired[k]);
+            }
+        }
+        let detector = detector_verdict(&steps);
+        assert_eq!(latch(rule, &bundle.thresholds, &steps), detector);
+        alarms += usize::from(detector.predicted_failure);
+    }
+    assert!(
+        alarms > 0,
+        "no alarm at all: the comparison would be vacuous"
+    );
+}
+
+#[test]
+fn evaluate_and_write_report_end_to_end() {
+    let bundle = calibrated_bundle();
+    let (demos, rollouts) = (demos(), rollouts());
+    let cal = CalibrationData {
+        demos: &demos,
+        episodes: &DEMO_EPISODES,
+        alpha: ALPHA,
+    };
+    let mut progress = Vec::new();
+    let eval = evaluate(task(), &bundle, &rollouts, Some(cal), &mut |done, total| {
+        progress.push((done, total));
+    })
+    .unwrap();
+    assert_eq!(progress.last(), Some(&(7, 7)));
+    let names: Vec<&str> = eval.methods.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(names, [GATE, WEIGHT, THETA_IMP_ZERO]);
+    assert_eq!(eval.episodes.len(), 4);
+    assert_eq!(eval.traces.len(), 4);
+    assert!(eval.methods.iter().all(|m| m.verdicts.len() == 4));
+    assert!(eval.gate_recomputation_mismatches.is_empty());
+    // The bundle's thresholds were calibrated on the same demonstrations at the same alpha.
+    assert_eq!(eval.gate_threshold_deviation, Some(0.0));
+    assert_eq!(eval.alpha_sweep.len(), 10);
+    assert_eq!(eval.calibration_episodes, 3);
+    let store = EpisodeStore::open_for_task(&rollouts, task()).unwrap();
+    for (e, truth) in eval.episodes.iter().enumerate() {
+        let labels = store.labels(e).unwrap();
+        assert_eq!(truth.success, labels.success);
+        assert_eq!(truth.length, store.episode_len(e));
+        assert_eq!(
+            truth.failure_step.map(|s| s as i64).unwrap_or(-1),
+            labels.failure_step
+        );
+    }
+    println!(
+        "rollouts: {} successful, {} failed; verdicts {:?}",
+        eval.episodes.iter().filter(|t| t.success).count(),
+        eval.episodes.iter().filter(|t| !t.success).count(),
+        eval.methods
+            .iter()
+            .map(|m| m.verdicts.iter().filter(|v| v.predicted_failure).count())
+            .collect::<Vec<_>>()
+    );
+
+    // Without calibration data only the detector's row, and the report says why.
+    let plain = evaluate(task(), &bundle, &rollouts, None, &mut |_, _| {}).unwrap();
+    assert_eq!(plain.methods.len(), 1);
+    assert_eq!(plain.methods[0].verdicts, eval.methods[0].verdicts);
+    assert!(plain.notes.iter().any(|n| n.contains("omitted")));
+    assert!(plain.alpha_sweep.is_empty());
+
+    let out = stores().join("report");
+    let _ = std::fs::remove_dir_all(&out);
+    let written = write_report(&out, std::slice::from_ref(&eval)).unwrap();
+    let mut expected = vec![
+        "episodes.csv".to_string(),
+        "metrics.csv".to_string(),
+        "eval.json".to_string(),
+        "report.md".to_string(),
+        "delay_pickplace.svg".to_string(),
+        "alpha_sweep_pickplace.svg".to_string(),
+    ];
+    for success in [false, true] {
+        if let Some(t) = eval.episodes.iter().find(|t| t.success == success) {
+            expected.push(format!("traces_pickplace_ep{}.svg", t.episode));
+        }
+    }
+    for name in &expected {
+        let path = out.join(name);
+        assert!(written.contains(&path), "{name} not reported as written");
+        let len = std::fs::metadata(&path).unwrap().len();
+        assert!(len > 0, "{name} is empty");
+    }
+    for path in written
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "svg"))
+    {
+        let svg = std::fs::read_to_string(path).unwrap();
+        assert!(svg.starts_with("<svg"), "{}", path.display());
+    }
+
+    let episodes_csv = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    assert_eq!(
+        episodes_csv.lines().next(),
+        Some(
+            "episode,task,success,method,predicted_failure,first_alarm_step,failure_step,firing_relationship,annotated_relationship"
+        )
+    );
+    assert_eq!(episodes_csv.lines().count(), 1 + 3 * 4);
+    let from_metrics = read_metrics_csv(&out.join("metrics.csv")).unwrap();
+    let recomputed = recompute_from_episodes_csv(&out.join("episodes.csv")).unwrap();
+    // Three methods on pickplace, and their Overall rows.
+    assert_eq!(from_metrics.len(), 6);
+    assert_eq!(recomputed.len(), from_metrics.len());
+    for (a, b) in from_metrics.iter().zip(&recomputed) {
+        assert_eq!((&a.0, &a.1), (&b.0, &b.1));
+        assert!(
+            (a.2.is_nan() && b.2.is_nan()) || (a.2 - b.2).abs() < 1e-12,
+            "{a:?} vs {b:?}"
+        );
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("| Method | pickplace Acc. | pickplace TPR | pickplace FPR | Overall Acc.")
+    );
+    for name in [GATE, WEIGHT, THETA_IMP_ZERO] {
+        assert!(md.contains(&format!("| {name} |")), "{name} row missing");
+    }
+    assert!(md.contains("![") && md.contains("delay_pickplace.svg"));
+    assert!(md.contains("PNG"));
+}
