@@ -244,6 +244,31 @@ impl BinIndex {
 
 /// Rotates a cloud about the vertical axis through its centroid (the clouds are centred) and
 /// jitters every point.
+/// Rows `batch` of the row-major `src` (`width` values per row) as a `[batch, width]` tensor.
+fn batch_rows(src: &[f32], width: usize, batch: &[usize], device: &Device) -> Tensor<2> {
+    let rows: Vec<f32> = batch
+        .iter()
+        .flat_map(|&i| src[i * width..(i + 1) * width].iter().copied())
+        .collect();
+    Tensor::<2>::from_data(TensorData::new(rows, [batch.len(), width]), device)
+}
+
+/// A finished optimisation step: its loss on the curve and to the caller's progress.
+fn record_step(
+    curve: &mut LossCurve,
+    on_step: &mut dyn FnMut(TrainStep),
+    step: usize,
+    total_steps: usize,
+    loss: f32,
+) {
+    curve.total.push(loss);
+    on_step(TrainStep {
+        step: step + 1,
+        total_steps,
+        loss,
+    });
+}
+
 fn augment(cloud: &mut [f32], rng: &mut ChaCha8Rng, config: &EncoderConfig) {
     let angle = (config.yaw_deg.to_radians()) * (2.0 * rng.random::<f32>() - 1.0);
     let (s, c) = angle.sin_cos();
@@ -347,12 +372,7 @@ pub fn train_encoder(
         let value = floats(loss.clone())[0];
         let grads = GradientsParams::from_grads(loss.backward(), &encoder);
         encoder = optim.step(config.learning_rate, encoder, grads);
-        curve.total.push(value);
-        on_step(TrainStep {
-            step: step + 1,
-            total_steps: config.steps,
-            loss: value,
-        });
+        record_step(&mut curve, on_step, step, config.steps, value);
     }
     Ok((encoder.valid(), curve))
 }
@@ -459,18 +479,9 @@ pub fn train_rnds(
             let batch: Vec<usize> = (0..config.batch.min(n))
                 .map(|_| rng.random_range(0..n))
                 .collect();
-            let gather = |src: &[f32], width: usize| -> Vec<f32> {
-                batch
-                    .iter()
-                    .flat_map(|&i| src[i * width..(i + 1) * width].iter().copied())
-                    .collect()
-            };
-            let b = batch.len();
-            let u =
-                Tensor::<2>::from_data(TensorData::new(gather(u_all, latent), [b, latent]), &ad);
-            let t =
-                Tensor::<2>::from_data(TensorData::new(gather(t_all, output), [b, output]), &ad);
-            let prog = Tensor::<2>::from_data(TensorData::new(gather(p, 1), [b, 1]), &ad);
+            let u = batch_rows(u_all, latent, &batch, &ad);
+            let t = batch_rows(t_all, output, &batch, &ad);
+            let prog = batch_rows(p, 1, &batch, &ad);
             let l = crate::rnd::rnd_score(t, net.forward(u, prog)).mean();
             loss = Some(match loss {
                 None => l,
@@ -481,12 +492,7 @@ pub fn train_rnds(
         let value = floats(loss.clone())[0] / r as f32;
         let grads = GradientsParams::from_grads(loss.backward(), &predictors);
         predictors = optim.step(config.learning_rate, predictors, grads);
-        curve.total.push(value);
-        on_step(TrainStep {
-            step: step + 1,
-            total_steps: config.steps,
-            loss: value,
-        });
+        record_step(&mut curve, on_step, step, config.steps, value);
     }
     let predictors = predictors.valid();
     let rnds = scaffolds
@@ -577,27 +583,13 @@ pub fn train_estimator(
         let batch: Vec<usize> = (0..config.batch.min(n))
             .map(|_| rng.random_range(0..n))
             .collect();
-        let b = batch.len();
-        let gx: Vec<f32> = batch
-            .iter()
-            .flat_map(|&i| x[i * d..(i + 1) * d].iter().copied())
-            .collect();
-        let gy: Vec<f32> = batch
-            .iter()
-            .flat_map(|&i| y[i * (r + 1)..(i + 1) * (r + 1)].iter().copied())
-            .collect();
-        let xs = Tensor::<2>::from_data(TensorData::new(gx, [b, d]), &ad);
-        let ys = Tensor::<2>::from_data(TensorData::new(gy, [b, r + 1]), &ad);
+        let xs = batch_rows(&x, d, &batch, &ad);
+        let ys = batch_rows(&y, r + 1, &batch, &ad);
         let loss = (net.forward(xs) - ys).square().mean();
         let value = floats(loss.clone())[0];
         let grads = GradientsParams::from_grads(loss.backward(), &net.mlp);
         net.mlp = optim.step(config.learning_rate, net.mlp, grads);
-        curve.total.push(value);
-        on_step(TrainStep {
-            step: step + 1,
-            total_steps: config.steps,
-            loss: value,
-        });
+        record_step(&mut curve, on_step, step, config.steps, value);
     }
     net.mlp = net.mlp.valid();
     Ok((net, curve))
