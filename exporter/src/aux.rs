@@ -23,32 +23,14 @@ pub(crate) fn model(layout: &AuxLayout, params: &[f32]) -> Vec<u8> {
         "Auxiliary estimator: raw features [1, D] to importances and progress [1, R + 1]",
     );
     let features = g.input(AUX_INPUT, &[1, d]);
-    let mean = g.floats("norm.mean", &[d], &params[layout.mean..layout.mean + d]);
-    let inv_std: Vec<f32> = params[layout.std..layout.std + d]
-        .iter()
-        .map(|&s| 1.0 / s)
-        .collect();
-    let inv_std = g.floats("norm.inv_std", &[d], &inv_std);
-    let centred = g.op("Sub", "norm.centred", &[&features, &mean], &[]);
-    let mut h = g.op("Mul", "norm", &[&centred, &inv_std], &[]);
-    let layers = layout.mlp.layers();
-    let last = layers.len() - 1;
-    for (l, layer) in layers.iter().enumerate() {
-        let p = format!("mlp.{l}");
-        h = g.dense(
-            &p,
-            &h,
-            layer.fan_in,
-            layer.fan_out,
-            &params[layer.weight..layer.bias],
-            Some(&params[layer.bias..layer.end()]),
-        );
-        if l < last {
-            h = g.op("Relu", &format!("{p}.act"), &[&h], &[]);
-        } else {
-            g.node("Sigmoid", "estimate", &[&h], &[AUX_OUTPUT], &[]);
-        }
-    }
-    g.output(AUX_OUTPUT, &[1, layers[last].fan_out]);
+    let normalised = g.normalise(
+        &features,
+        &params[layout.mean..layout.mean + d],
+        &params[layout.std..layout.std + d],
+    );
+    let logits = g.mlp("mlp", &layout.mlp, params, &normalised, None);
+    g.node("Sigmoid", "estimate", &[&logits], &[AUX_OUTPUT], &[]);
+    let outputs = layout.mlp.layers().last().map_or(0, |l| l.fan_out);
+    g.output(AUX_OUTPUT, &[1, outputs]);
     g.into_model("RAFAIL auxiliary importance and progress estimator")
 }

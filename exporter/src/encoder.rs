@@ -132,15 +132,7 @@ pub(crate) fn model(layout: &EncoderLayout, points: usize, k: usize, weights: &[
         &edge_refs,
         &[("axis", Attr::Int(1))],
     );
-    let shared = layout.shared;
-    let h = g.dense(
-        "shared",
-        &concat,
-        shared.fan_in,
-        shared.fan_out,
-        &weights[shared.weight..shared.bias],
-        Some(&weights[shared.bias..shared.end()]),
-    );
+    let h = g.dense("shared", &concat, layout.shared, weights);
     let h = g.op(
         "LeakyRelu",
         "shared.act",
@@ -152,16 +144,8 @@ pub(crate) fn model(layout: &EncoderLayout, points: usize, k: usize, weights: &[
     let mean = g.op("ReduceMean", "pool.mean", &[&h], &pool_attrs);
     let pooled = g.op("Concat", "pool", &[&max, &mean], &[("axis", Attr::Int(1))]);
 
-    let latent = layout.latent;
     // Not "latent": that is the graph output's name.
-    let z = g.dense(
-        "latent_layer",
-        &pooled,
-        latent.fan_in,
-        latent.fan_out,
-        &weights[latent.weight..latent.bias],
-        Some(&weights[latent.bias..latent.end()]),
-    );
+    let z = g.dense("latent_layer", &pooled, layout.latent, weights);
     let norm2 = g.op(
         "ReduceSumSquare",
         "normalize.norm2",
@@ -172,6 +156,6 @@ pub(crate) fn model(layout: &EncoderLayout, points: usize, k: usize, weights: &[
     let eps = g.floats("const.eps", &[], &[NORM_EPS]);
     let denom = g.op("Max", "normalize.denom", &[&norm, &eps], &[]);
     g.node("Div", "normalize", &[&z, &denom], &[ENCODER_OUTPUT], &[]);
-    g.output(ENCODER_OUTPUT, &[1, latent.fan_out]);
+    g.output(ENCODER_OUTPUT, &[1, layout.latent.fan_out]);
     g.into_model("RAFAIL relationship encoder (DGCNN, BatchNorm folded)")
 }

@@ -5,6 +5,7 @@
 //! The builders of [`crate::encoder`], [`crate::rnd`] and [`crate::aux`] only describe their
 //! network through it; everything about the protobuf encoding is here and in [`crate::proto`].
 
+use firmware_like_runtime::layout::{Dense, Mlp};
 use prost::Message;
 
 use crate::proto::attribute_proto::AttributeType;
@@ -116,24 +117,74 @@ impl Graph {
         self.node(op_type, name, inputs, &[name], attrs)
     }
 
-    /// `x W^T + b` with `W` `[fan_out][fan_in]` (bundle order) as a `Gemm` with `transB = 1`;
-    /// initializers `<name>.weight` and `<name>.bias` (no bias when `bias` is `None`).
-    pub(crate) fn dense(
+    /// The layer `layer` of the bundle-order `params` on `x`: `x W^T + b` with `W`
+    /// `[fan_out][fan_in]` as a `Gemm` with `transB = 1`; initializers `<name>.weight` and
+    /// `<name>.bias`.
+    pub(crate) fn dense(&mut self, name: &str, x: &str, layer: Dense, params: &[f32]) -> String {
+        let w = self.floats(
+            &format!("{name}.weight"),
+            &[layer.fan_out, layer.fan_in],
+            &params[layer.weight..layer.bias],
+        );
+        let b = self.floats(
+            &format!("{name}.bias"),
+            &[layer.fan_out],
+            &params[layer.bias..layer.end()],
+        );
+        self.op("Gemm", name, &[x, &w, &b], &[("transB", Attr::Int(1))])
+    }
+
+    /// `(x - mean) * (1 / std)` over `mean` and `std` (`n` values each) as the runtime computes
+    /// it: the reciprocal taken in f32 here, as the runtime's loader stores it.
+    pub(crate) fn normalise(&mut self, x: &str, mean: &[f32], std: &[f32]) -> String {
+        let n = mean.len();
+        let mean = self.floats("norm.mean", &[n], mean);
+        let inv_std: Vec<f32> = std.iter().map(|&s| 1.0 / s).collect();
+        let inv_std = self.floats("norm.inv_std", &[n], &inv_std);
+        let centred = self.op("Sub", "norm.centred", &[x, &mean], &[]);
+        self.op("Mul", "norm", &[&centred, &inv_std], &[])
+    }
+
+    /// The MLP `mlp` named `prefix` on `x`: hidden layers ReLU, FiLM-modulated when `film`
+    /// names the FiLM output (gamma then beta per hidden layer, the runtime's offsets), the
+    /// output layer linear. Returns the output's name.
+    pub(crate) fn mlp(
         &mut self,
-        name: &str,
+        prefix: &str,
+        mlp: &Mlp,
+        params: &[f32],
         x: &str,
-        fan_in: usize,
-        fan_out: usize,
-        weight: &[f32],
-        bias: Option<&[f32]>,
+        film: Option<&str>,
     ) -> String {
-        let w = self.floats(&format!("{name}.weight"), &[fan_out, fan_in], weight);
-        let mut inputs = vec![x.to_string(), w];
-        if let Some(bias) = bias {
-            inputs.push(self.floats(&format!("{name}.bias"), &[fan_out], bias));
+        let layers = mlp.layers();
+        let last = layers.len() - 1;
+        let mut h = x.to_string();
+        let mut film_at = 0;
+        for (l, &layer) in layers.iter().enumerate() {
+            let p = format!("{prefix}.{l}");
+            h = self.dense(&p, &h, layer, params);
+            if l == last {
+                break;
+            }
+            if let Some(film) = film {
+                let w = layer.fan_out;
+                let gamma = self.slice(&format!("{p}.gamma"), film, film_at, film_at + w);
+                let beta = self.slice(&format!("{p}.beta"), film, film_at + w, film_at + 2 * w);
+                film_at += 2 * w;
+                let scaled = self.op("Mul", &format!("{p}.scaled"), &[&gamma, &h], &[]);
+                h = self.op("Add", &format!("{p}.shifted"), &[&scaled, &beta], &[]);
+            }
+            h = self.op("Relu", &format!("{p}.act"), &[&h], &[]);
         }
-        let inputs: Vec<&str> = inputs.iter().map(String::as_str).collect();
-        self.op("Gemm", name, &inputs, &[("transB", Attr::Int(1))])
+        h
+    }
+
+    /// Columns `start..end` of the `[1, C]` value `x`.
+    fn slice(&mut self, name: &str, x: &str, start: usize, end: usize) -> String {
+        let starts = self.ints(&format!("{name}.starts"), &[1], &[start as i64]);
+        let ends = self.ints(&format!("{name}.ends"), &[1], &[end as i64]);
+        let axes = self.ints(&format!("{name}.axes"), &[1], &[1]);
+        self.op("Slice", name, &[x, &starts, &ends, &axes], &[])
     }
 
     /// The serialised model around this graph.

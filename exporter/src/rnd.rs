@@ -12,7 +12,7 @@
 //!
 //! `gamma_l` and `beta_l` are `Slice`s of the FiLM output at the runtime's offsets.
 
-use firmware_like_runtime::layout::{Mlp, RndLayout};
+use firmware_like_runtime::layout::RndLayout;
 
 use crate::graph::{Attr, Graph};
 use crate::{RND_LATENT_INPUT, RND_OUTPUT, RND_PROGRESS_INPUT};
@@ -31,48 +31,22 @@ pub(crate) fn model(layout: &RndLayout, name: &str, params: &[f32]) -> Vec<u8> {
     let progress = g.input(RND_PROGRESS_INPUT, &[1, 1]);
 
     // Normalisation, with the reciprocal the runtime's loader stores.
-    let mean = g.floats("norm.mean", &[n], &params[layout.mean..layout.mean + n]);
-    let inv_std: Vec<f32> = params[layout.std..layout.std + n]
-        .iter()
-        .map(|&s| 1.0 / s)
-        .collect();
-    let inv_std = g.floats("norm.inv_std", &[n], &inv_std);
-    let centred = g.op("Sub", "norm.centred", &[&latent, &mean], &[]);
-    let u = g.op("Mul", "norm", &[&centred, &inv_std], &[]);
+    let u = g.normalise(
+        &latent,
+        &params[layout.mean..layout.mean + n],
+        &params[layout.std..layout.std + n],
+    );
 
     // Target.
-    let t = mlp(&mut g, "target", &layout.target, params, &u, None);
+    let t = g.mlp("target", &layout.target, params, &u, None);
 
     // FiLM parameters from progress.
-    let fh = layout.film_hidden;
-    let film = g.dense(
-        "film.hidden",
-        &progress,
-        fh.fan_in,
-        fh.fan_out,
-        &params[fh.weight..fh.bias],
-        Some(&params[fh.bias..fh.end()]),
-    );
+    let film = g.dense("film.hidden", &progress, layout.film_hidden, params);
     let film = g.op("Relu", "film.hidden.act", &[&film], &[]);
-    let fo = layout.film_out;
-    let film = g.dense(
-        "film.out",
-        &film,
-        fo.fan_in,
-        fo.fan_out,
-        &params[fo.weight..fo.bias],
-        Some(&params[fo.bias..fo.end()]),
-    );
+    let film = g.dense("film.out", &film, layout.film_out, params);
 
     // Predictor and score.
-    let q = mlp(
-        &mut g,
-        "predictor",
-        &layout.predictor,
-        params,
-        &u,
-        Some(&film),
-    );
+    let q = g.mlp("predictor", &layout.predictor, params, &u, Some(&film));
     let d = g.op("Sub", "score.diff", &[&t, &q], &[]);
     let d2 = g.op("Mul", "score.sq", &[&d, &d], &[]);
     g.node(
@@ -84,52 +58,4 @@ pub(crate) fn model(layout: &RndLayout, name: &str, params: &[f32]) -> Vec<u8> {
     );
     g.output(RND_OUTPUT, &[1]);
     g.into_model(&format!("RAFAIL FiLM-RND scorer of relationship `{name}`"))
-}
-
-/// The MLP `prefix` on `x`: hidden layers ReLU, FiLM-modulated when `film` names the FiLM
-/// output (gamma then beta per hidden layer); the output layer linear.
-fn mlp(
-    g: &mut Graph,
-    prefix: &str,
-    mlp: &Mlp,
-    params: &[f32],
-    x: &str,
-    film: Option<&str>,
-) -> String {
-    let layers = mlp.layers();
-    let last = layers.len() - 1;
-    let mut h = x.to_string();
-    let mut film_at = 0;
-    for (l, layer) in layers.iter().enumerate() {
-        let p = format!("{prefix}.{l}");
-        h = g.dense(
-            &p,
-            &h,
-            layer.fan_in,
-            layer.fan_out,
-            &params[layer.weight..layer.bias],
-            Some(&params[layer.bias..layer.end()]),
-        );
-        if l == last {
-            break;
-        }
-        if let Some(film) = film {
-            let w = layer.fan_out;
-            let gamma = slice(g, &format!("{p}.gamma"), film, film_at, film_at + w);
-            let beta = slice(g, &format!("{p}.beta"), film, film_at + w, film_at + 2 * w);
-            film_at += 2 * w;
-            let scaled = g.op("Mul", &format!("{p}.scaled"), &[&gamma, &h], &[]);
-            h = g.op("Add", &format!("{p}.shifted"), &[&scaled, &beta], &[]);
-        }
-        h = g.op("Relu", &format!("{p}.act"), &[&h], &[]);
-    }
-    h
-}
-
-/// Columns `start..end` of the `[1, 2H]` value `x`.
-fn slice(g: &mut Graph, name: &str, x: &str, start: usize, end: usize) -> String {
-    let starts = g.ints(&format!("{name}.starts"), &[1], &[start as i64]);
-    let ends = g.ints(&format!("{name}.ends"), &[1], &[end as i64]);
-    let axes = g.ints(&format!("{name}.axes"), &[1], &[1]);
-    g.op("Slice", name, &[x, &starts, &ends, &axes], &[])
 }
