@@ -662,23 +662,7 @@ impl<
         );
         &self.state.report
     }
-}
 
-impl<
-    const E: usize,
-    const R: usize,
-    const N: usize,
-    const P: usize,
-    const K: usize,
-    const WMAX: usize,
-    const CAT: usize,
-    const S: usize,
-    const L: usize,
-    const ENC: usize,
-    const RND: usize,
-    const AUX: usize,
-> Detector<E, R, N, P, K, WMAX, CAT, S, L, ENC, RND, AUX>
-{
     /// Ends the current tick after a failed external network call: no decision, the latch kept.
     fn inference_failed(&mut self, input: InputReport) -> &TickReport<R> {
         let report = &mut self.state.report;
