@@ -13,10 +13,13 @@
 //! README). Needs onnxruntime's library (`bash scripts/setup-onnxruntime.sh`); without it the
 //! bench says so and measures nothing.
 
+mod common;
+
 use std::fmt::Write as _;
 use std::hint::black_box;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+use common::ms;
 use criterion::{Criterion, criterion_group, criterion_main};
 use rafail::runtime::bundle::Bundle;
 use rafail::runtime::encoder::Encoder;
@@ -27,20 +30,9 @@ use rafail::runtime::{SimdLevel, Slot};
 use rafail_ort::{OrtModel, OrtNetworks, OrtOptions};
 
 /// Median and worst of `runs` timed calls of `f`.
-fn timed(runs: usize, mut f: impl FnMut()) -> (Duration, Duration) {
-    let mut times: Vec<Duration> = (0..runs)
-        .map(|_| {
-            let start = Instant::now();
-            f();
-            start.elapsed()
-        })
-        .collect();
-    times.sort();
-    (times[runs / 2], times[runs - 1])
-}
-
-fn ms(d: Duration) -> f64 {
-    d.as_secs_f64() * 1e3
+fn timed(runs: usize, f: impl FnMut()) -> (Duration, Duration) {
+    let (median, _, worst) = common::timed(runs, f);
+    (median, worst)
 }
 
 /// One row of the table: native and ort (median, worst).

@@ -12,9 +12,12 @@
 //! on record. Setup (allocation, bundle loading, observation generation) is outside the timed
 //! loops. Quick run: `cargo bench --bench runtime -- --warm-up-time 1 --measurement-time 3`.
 
+mod common;
+
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
+use common::{ms, timed};
 use criterion::{Criterion, criterion_group, criterion_main};
 use rafail::runtime::bundle::Bundle;
 use rafail::runtime::encoder::Encoder;
@@ -24,24 +27,6 @@ use rafail::runtime::reference::NaiveEncoder;
 use rafail::runtime::schedule::DeadlineStats;
 use rafail::runtime::synthetic::{self, SceneSpec};
 use rafail::runtime::{SimdLevel, Slot};
-
-/// Median, p99 and worst of `runs` timed calls of `f`.
-fn timed(runs: usize, mut f: impl FnMut()) -> (Duration, Duration, Duration) {
-    let mut times: Vec<Duration> = (0..runs)
-        .map(|_| {
-            let start = Instant::now();
-            f();
-            start.elapsed()
-        })
-        .collect();
-    times.sort();
-    let p99 = times[((runs * 99).div_ceil(100)).min(runs) - 1];
-    (times[runs / 2], p99, times[runs - 1])
-}
-
-fn ms(d: Duration) -> f64 {
-    d.as_secs_f64() * 1e3
-}
 
 fn ticks(c: &mut Criterion) {
     for name in rafail::compiled::TASK_NAMES {
