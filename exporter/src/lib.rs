@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 
 use firmware_like_runtime::bundle::{self, Bundle, Shapes};
 use firmware_like_runtime::layout::{
-    AuxLayout, EncoderLayout, PAIR_FEATURES, RndLayout, Widths, aux_inputs,
+    AuxLayout, EncoderLayout, PAIR_FEATURES, RndLayout, aux_inputs,
 };
 use firmware_like_runtime::tables::{GateMode, TaskTable};
 
@@ -362,23 +362,18 @@ struct Layouts {
 }
 
 fn layouts(task: &TaskTable) -> Layouts {
-    let b = &task.budget;
     // A compiled task table is validated at build time: its widths always make layouts.
-    let widths = |xs: &[usize]| Widths::new(xs).expect("compiled task table: MLP depth in limits");
+    let shapes = Shapes::of(task);
     Layouts {
-        encoder: EncoderLayout::new(b.encoder_widths, b.shared_width, b.latent_dim)
+        encoder: shapes
+            .encoder_layout()
             .expect("compiled task table: EdgeConv layer count in limits"),
-        rnd: RndLayout::new(
-            b.latent_dim,
-            &widths(b.rnd_widths),
-            b.rnd_output_dim,
-            b.film_width,
-        ),
-        aux: AuxLayout::new(
-            task.entities.len(),
-            task.relationships.len(),
-            &widths(b.aux_widths),
-        ),
+        rnd: shapes
+            .rnd_layout()
+            .expect("compiled task table: MLP depth in limits"),
+        aux: shapes
+            .aux_layout()
+            .expect("compiled task table: MLP depth in limits"),
     }
 }
 

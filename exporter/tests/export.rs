@@ -5,8 +5,8 @@
 
 use std::collections::{HashMap, HashSet};
 
-use firmware_like_runtime::bundle::{self, Bundle};
-use firmware_like_runtime::layout::{AuxLayout, EncoderLayout, RndLayout, Widths, aux_inputs};
+use firmware_like_runtime::bundle::{self, Bundle, Shapes};
+use firmware_like_runtime::layout::{AuxLayout, EncoderLayout, RndLayout, aux_inputs};
 use firmware_like_runtime::tables::TaskTable;
 use prost::Message;
 use rafail_exporter::proto::tensor_proto::DataType;
@@ -19,20 +19,11 @@ fn pickplace() -> &'static TaskTable {
 }
 
 fn layouts(task: &TaskTable) -> (EncoderLayout, RndLayout, AuxLayout) {
-    let b = &task.budget;
+    let shapes = Shapes::of(task);
     (
-        EncoderLayout::new(b.encoder_widths, b.shared_width, b.latent_dim).unwrap(),
-        RndLayout::new(
-            b.latent_dim,
-            &Widths::new(b.rnd_widths).unwrap(),
-            b.rnd_output_dim,
-            b.film_width,
-        ),
-        AuxLayout::new(
-            task.entities.len(),
-            task.relationships.len(),
-            &Widths::new(b.aux_widths).unwrap(),
-        ),
+        shapes.encoder_layout().unwrap(),
+        shapes.rnd_layout().unwrap(),
+        shapes.aux_layout().unwrap(),
     )
 }
 

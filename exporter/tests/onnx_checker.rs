@@ -18,9 +18,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use firmware_like_runtime::bundle::Bundle;
+use firmware_like_runtime::bundle::{Bundle, Shapes};
 use firmware_like_runtime::layout::{
-    AuxLayout, Dense, EncoderLayout, Mlp, PAIR_FEATURES, RndLayout, Widths, aux_inputs,
+    AuxLayout, Dense, EncoderLayout, Mlp, PAIR_FEATURES, RndLayout, aux_inputs,
 };
 use firmware_like_runtime::prng::SplitMix64;
 use firmware_like_runtime::reference::NaiveEncoder;
@@ -79,20 +79,11 @@ fn python_with_onnx() -> Option<PathBuf> {
 }
 
 fn layouts(task: &TaskTable) -> (EncoderLayout, RndLayout, AuxLayout) {
-    let b = &task.budget;
+    let shapes = Shapes::of(task);
     (
-        EncoderLayout::new(b.encoder_widths, b.shared_width, b.latent_dim).unwrap(),
-        RndLayout::new(
-            b.latent_dim,
-            &Widths::new(b.rnd_widths).unwrap(),
-            b.rnd_output_dim,
-            b.film_width,
-        ),
-        AuxLayout::new(
-            task.entities.len(),
-            task.relationships.len(),
-            &Widths::new(b.aux_widths).unwrap(),
-        ),
+        shapes.encoder_layout().unwrap(),
+        shapes.rnd_layout().unwrap(),
+        shapes.aux_layout().unwrap(),
     )
 }
 
