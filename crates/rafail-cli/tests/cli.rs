@@ -16,6 +16,25 @@ fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
+/// A fresh, empty scratch directory `name` under the target's temp dir.
+fn scratch(name: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Runs `rafail args` in `cwd` and asserts that it succeeded (stderr in the message).
+fn rafail_ok(args: &[&str], cwd: &Path) -> Output {
+    let output = rafail(args, cwd);
+    assert!(
+        output.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
 #[test]
 fn tasks_lists_the_three_compiled_tasks() {
     let output = rafail(&["tasks"], &workspace());
@@ -156,9 +175,7 @@ fn tree_bytes(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
 
 #[test]
 fn sim_is_deterministic_and_its_stores_can_be_inspected() {
-    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-sim");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = scratch("cli-sim");
     let scenario = tmp.join("small.toml");
     std::fs::write(&scenario, SMALL_SCENARIO).unwrap();
     let run = |out: &str| {
@@ -249,19 +266,9 @@ fn sim_prints_the_default_scenario_and_rejects_a_bad_one() {
 
 #[test]
 fn run_replays_a_store_through_a_bundle_and_refuses_bad_bundles() {
-    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-run");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = scratch("cli-run");
     std::fs::write(tmp.join("small.toml"), SMALL_SCENARIO).unwrap();
-    let ok = |args: &[&str]| {
-        let output = rafail(args, &tmp);
-        assert!(
-            output.status.success(),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&output.stderr)
-        );
-        output
-    };
+    let ok = |args: &[&str]| rafail_ok(args, &tmp);
     ok(&[
         "sim",
         "--task",
@@ -383,20 +390,10 @@ fn run_replays_a_store_through_a_bundle_and_refuses_bad_bundles() {
 
 #[test]
 fn export_writes_the_onnx_models_and_run_on_onnxruntime_decides_as_native() {
-    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-export");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = scratch("cli-export");
     std::fs::write(tmp.join("small.toml"), SMALL_SCENARIO).unwrap();
     let run = |args: &[&str]| rafail(args, &tmp);
-    let ok = |args: &[&str]| {
-        let output = run(args);
-        assert!(
-            output.status.success(),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&output.stderr)
-        );
-        output
-    };
+    let ok = |args: &[&str]| rafail_ok(args, &tmp);
     ok(&[
         "model",
         "random",
@@ -495,9 +492,7 @@ fn export_writes_the_onnx_models_and_run_on_onnxruntime_decides_as_native() {
 
 #[test]
 fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
-    let tmp = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli-demo");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = scratch("cli-demo");
     let run = |args: &[&str]| rafail(args, &tmp);
     let out = run(&[
         "demo",
