@@ -6,7 +6,7 @@
 //! Layout under `--out`: `<task>/demos.zarr`, `<task>/rollouts.zarr`, `<task>/model.rfb`,
 //! `<task>/training-report/`, `<task>/onnx/`, and `report/` (the evaluation).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -252,7 +252,7 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         format!("evaluated in {:.0} s", eval_started.elapsed().as_secs_f64()),
     );
 
-    print_overall(&report_dir.join("metrics.csv"))?;
+    print_overall(&evals);
     println!(
         "report: {} (total {:.0} s)",
         report_dir.join("report.md").display(),
@@ -261,44 +261,16 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     Ok(())
 }
 
-/// Prints the `Overall` rows of `metrics.csv`: method, balanced accuracy, TPR, FPR.
-fn print_overall(metrics: &Path) -> Result<(), String> {
-    let text =
-        std::fs::read_to_string(metrics).map_err(|e| format!("{}: {e}", metrics.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .ok_or_else(|| format!("{}: no column `{name}`", metrics.display()))
-    };
-    let (task, method, acc, tpr, fpr) = (
-        col("task")?,
-        col("method")?,
-        col("balanced_accuracy")?,
-        col("tpr")?,
-        col("fpr")?,
-    );
+/// Prints the pooled (`Overall`) rows: method, balanced accuracy, TPR, FPR.
+fn print_overall(evals: &[rafail_eval::TaskEval]) {
     println!("{:<28} {:>6} {:>6} {:>6}", "Overall", "Acc.", "TPR", "FPR");
-    for line in lines {
-        let cells: Vec<&str> = line.split(',').collect();
-        if cells.get(task) != Some(&"Overall") {
-            continue;
-        }
-        let num = |i: usize| {
-            cells
-                .get(i)
-                .and_then(|c| c.parse::<f64>().ok())
-                .map_or_else(|| "n/a".to_string(), |v| format!("{:.2}", v))
-        };
+    for (method, m) in rafail_eval::metrics::overall(evals) {
+        let show = |v: f64| rafail_eval::metrics::show(v, 2);
         println!(
-            "{:<28} {:>6} {:>6} {:>6}",
-            cells.get(method).copied().unwrap_or("?"),
-            num(acc),
-            num(tpr),
-            num(fpr)
+            "{method:<28} {:>6} {:>6} {:>6}",
+            show(m.balanced_accuracy),
+            show(m.tpr),
+            show(m.fpr)
         );
     }
-    Ok(())
 }
