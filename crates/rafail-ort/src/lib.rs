@@ -28,7 +28,7 @@ use firmware_like_runtime::tables::TaskTable;
 use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::TensorRef;
-use rafail_exporter::Exported;
+use rafail_exporter::{AUX_FILE, ENCODER_FILE, Exported};
 
 /// The onnxruntime release `scripts/setup-onnxruntime.sh` pins.
 pub const ONNXRUNTIME_VERSION: &str = "1.23.2";
@@ -269,22 +269,14 @@ impl OrtNetworks {
     ) -> Result<OrtNetworks, OrtError> {
         let env = environment(options.library.as_deref())?;
         let threads = options.intra_threads.max(1);
-        let encoder = Model::load(env, "encoder.onnx", &exported.encoder, threads)?;
+        let encoder = Model::load(env, ENCODER_FILE, &exported.encoder, threads)?;
         let rnds = exported
             .rnds
             .iter()
             .map(|r| Model::load(env, &r.file, &r.model, threads))
             .collect::<Result<Vec<_>, _>>()?;
-        let aux = Model::load(env, "aux.onnx", &exported.aux, threads)?;
-        Ok(OrtNetworks {
-            encoder,
-            rnds,
-            aux,
-            points: task.budget.points_per_pair(),
-            latent: task.budget.latent_dim,
-            aux_inputs: firmware_like_runtime::layout::aux_inputs(task.entities.len()),
-            last_error: None,
-        })
+        let aux = Model::load(env, AUX_FILE, &exported.aux, threads)?;
+        Ok(OrtNetworks::assemble(task, encoder, rnds, aux))
     }
 
     /// Loads the models of an export directory (`rafail export --out DIR`): an unreadable or
@@ -303,7 +295,7 @@ impl OrtNetworks {
         let env = environment(options.library.as_deref())?;
         let threads = options.intra_threads.max(1);
         let named = |file: &str| dir.join(file).display().to_string();
-        let encoder = Model::load(env, &named("encoder.onnx"), &read("encoder.onnx")?, threads)?;
+        let encoder = Model::load(env, &named(ENCODER_FILE), &read(ENCODER_FILE)?, threads)?;
         let rnds = task
             .relationships
             .iter()
@@ -312,8 +304,18 @@ impl OrtNetworks {
                 Model::load(env, &named(&file), &read(&file)?, threads)
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let aux = Model::load(env, &named("aux.onnx"), &read("aux.onnx")?, threads)?;
-        Ok(OrtNetworks {
+        let aux = Model::load(env, &named(AUX_FILE), &read(AUX_FILE)?, threads)?;
+        Ok(OrtNetworks::assemble(task, encoder, rnds, aux))
+    }
+
+    /// The loaded models with `task`'s input sizes.
+    fn assemble(
+        task: &'static TaskTable,
+        encoder: Model,
+        rnds: Vec<Model>,
+        aux: Model,
+    ) -> OrtNetworks {
+        OrtNetworks {
             encoder,
             rnds,
             aux,
@@ -321,7 +323,7 @@ impl OrtNetworks {
             latent: task.budget.latent_dim,
             aux_inputs: firmware_like_runtime::layout::aux_inputs(task.entities.len()),
             last_error: None,
-        })
+        }
     }
 
     /// The error behind the last [`InferenceError`], with onnxruntime's message.
