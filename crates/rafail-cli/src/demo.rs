@@ -67,7 +67,7 @@ fn quick_config(seed: u64) -> TrainConfig {
     config.encoder.anchors = 4;
     config.rnd.steps = 100;
     config.estimator.steps = 200;
-    config.split.calibration_episodes = 2;
+    config.split.folds = 2;
     config
 }
 
@@ -221,17 +221,18 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
             .map_err(|e| format!("{}: {e}", t.dir.join("onnx").display()))?;
     }
 
-    // 4. Evaluation on the rollouts (calibration data: the training split's held-out demos).
+    // 4. Evaluation on the rollouts (the ablations recalibrated on training's held-out records).
     let eval_started = Instant::now();
     let total: usize = counts.rollouts * trained.len();
     let progress = bar(total, "evaluate");
     let mut evals = Vec::with_capacity(trained.len());
-    for t in &trained {
+    for (i, t) in trained.iter().enumerate() {
         let demos = t.dir.join("demos.zarr");
         let calibration = rafail_eval::CalibrationData {
             demos: &demos,
             episodes: &t.report.calibration_episodes,
             alpha: t.report.alpha,
+            heldout: Some(&t.report.calibration_traces),
         };
         progress.set_message(t.task.name.to_string());
         let eval = rafail_eval::evaluate(
@@ -239,7 +240,11 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
             &t.bundle,
             &t.dir.join("rollouts.zarr"),
             Some(calibration),
-            &mut |_, _| progress.inc(1),
+            // Rollouts only: the calibration records come from training.
+            &mut |done, total| {
+                let rollouts_done = done.saturating_sub(total.saturating_sub(counts.rollouts));
+                progress.set_position((i * counts.rollouts + rollouts_done) as u64);
+            },
         )
         .map_err(|e| format!("{}: evaluation: {e}", t.task.name))?;
         evals.push(eval);

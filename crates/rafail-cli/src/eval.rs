@@ -11,6 +11,7 @@ use std::process::ExitCode;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use rafail::runtime::bundle::Bundle;
+use rafail_train::replay::StepRecord;
 
 use crate::fail;
 
@@ -44,8 +45,20 @@ pub fn run(args: &EvalArgs) -> ExitCode {
     }
 }
 
-/// Calibration episodes, alpha and demo store path of a training report.
-fn training_report(path: &Path) -> Result<(Vec<usize>, f32, PathBuf), String> {
+/// What `rafail eval` needs from a training report.
+struct TrainingReport {
+    /// Calibration episode indices.
+    episodes: Vec<usize>,
+    /// Target alpha.
+    alpha: f32,
+    /// The demonstration store.
+    demos: PathBuf,
+    /// Held-out per-step records of the calibration episodes (`calibration_traces`; reports
+    /// written before cross-fitting have none).
+    heldout: Option<Vec<Vec<StepRecord>>>,
+}
+
+fn training_report(path: &Path) -> Result<TrainingReport, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let json: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -62,7 +75,19 @@ fn training_report(path: &Path) -> Result<(Vec<usize>, f32, PathBuf), String> {
         .collect::<Result<Vec<_>, _>>()?;
     let alpha = json["alpha"].as_f64().ok_or_else(|| bad("alpha"))? as f32;
     let data = json["data"].as_str().ok_or_else(|| bad("data"))?;
-    Ok((episodes, alpha, PathBuf::from(data)))
+    let heldout = match json.get("calibration_traces") {
+        None => None,
+        Some(traces) => Some(
+            serde_json::from_value(traces.clone())
+                .map_err(|e| format!("{}: `calibration_traces`: {e}", path.display()))?,
+        ),
+    };
+    Ok(TrainingReport {
+        episodes,
+        alpha,
+        demos: PathBuf::from(data),
+        heldout,
+    })
 }
 
 fn eval(args: &EvalArgs) -> Result<(), String> {
@@ -84,8 +109,11 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
             .join("training-report/report.json")
     });
     let calibration = if report_path.is_file() {
-        let (episodes, alpha, demos) = training_report(&report_path)?;
-        Some((episodes, alpha, args.demos.clone().unwrap_or(demos)))
+        let mut report = training_report(&report_path)?;
+        if let Some(demos) = &args.demos {
+            report.demos = demos.clone();
+        }
+        Some(report)
     } else {
         eprintln!(
             "no training report at {}: the ablation rows (recalibrated thresholds) are left out; \
@@ -109,10 +137,11 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
         &args.data,
         calibration
             .as_ref()
-            .map(|(episodes, alpha, demos)| rafail_eval::CalibrationData {
-                demos,
-                episodes,
-                alpha: *alpha,
+            .map(|report| rafail_eval::CalibrationData {
+                demos: &report.demos,
+                episodes: &report.episodes,
+                alpha: report.alpha,
+                heldout: report.heldout.as_deref(),
             }),
         &mut |_, _| progress.inc(1),
     )?;

@@ -81,6 +81,12 @@ fn train(args: &TrainArgs) -> Result<(), String> {
             out.display()
         ));
     }
+    // Before hours of training: the bundle's directory must be writable.
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| {
+            format!("{}: cannot create the output directory: {e}", parent.display())
+        })?;
+    }
     let task_name = match &args.task {
         Some(t) => t.clone(),
         None => rafail_data::EpisodeStore::open(data)
@@ -171,10 +177,21 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         .map(|c| format!("{} {:.4}", c.name, c.threshold))
         .collect();
     println!(
-        "trained {} on {} demonstrations ({} calibration) in {:.0} s: {}",
+        "trained {} on {} demonstrations ({} calibration, {}) in {:.0} s: {}",
         task.name,
-        r.training_episodes.len() + r.calibration_episodes.len(),
+        {
+            let mut used = r.training_episodes.clone();
+            used.extend(&r.calibration_episodes);
+            used.sort_unstable();
+            used.dedup();
+            used.len()
+        },
         r.calibration_episodes.len(),
+        match r.calibration_method {
+            rafail_train::config::CalibrationMethod::Split => "split".to_string(),
+            rafail_train::config::CalibrationMethod::CrossFit =>
+                format!("cross-fit, {} folds", r.folds.len()),
+        },
         started.elapsed().as_secs_f64(),
         out.display()
     );

@@ -561,7 +561,19 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
         "{}",
         String::from_utf8_lossy(&ok.stderr)
     );
-    assert!(tmp.join("eval/metrics.csv").is_file());
+    // The ablations are recalibrated from the training report's held-out records: `rafail eval`
+    // reading them from report.json gives the demo's rows for the task, digit for digit.
+    let rows = |path: &str| -> Vec<String> {
+        std::fs::read_to_string(tmp.join(path))
+            .unwrap_or_else(|e| panic!("{path}: {e}"))
+            .lines()
+            .filter(|line| line.starts_with("pickplace,"))
+            .map(str::to_string)
+            .collect()
+    };
+    let evaluated = rows("eval/metrics.csv");
+    assert!(evaluated.len() >= 3, "{evaluated:?}");
+    assert_eq!(evaluated, rows("demo/report/metrics.csv"));
     let refused = run(&[
         "eval",
         "--model",

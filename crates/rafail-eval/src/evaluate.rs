@@ -42,6 +42,11 @@ pub struct CalibrationData<'a> {
     pub episodes: &'a [usize],
     /// Target miscoverage of the ablations' thresholds.
     pub alpha: f32,
+    /// The held-out per-step records of `episodes` from training (the training report's
+    /// `calibration_traces`). Required for a cross-fitted bundle, whose deployed scorers trained
+    /// on every demonstration: replaying them would give in-sample scores. Without them (split
+    /// calibration) the episodes are replayed through the bundle.
+    pub heldout: Option<&'a [Vec<StepRecord>]>,
 }
 
 /// Ground truth of one rollout.
@@ -166,7 +171,7 @@ pub fn evaluate(
     let total = done_before + store.len();
     on_episode(0, total);
     let demos = match calibration {
-        Some(cal) => Some(replay_calibration(task, bundle, &cal, &mut |done, _| {
+        Some(cal) => Some(calibration_records(task, bundle, &cal, &mut |done, _| {
             on_episode(done, total);
         })?),
         None => None,
@@ -374,6 +379,14 @@ fn calibration_hyper(t: &Thresholds, cal: &CalibrationData<'_>) -> Vec<(String, 
             "calibration episodes".to_string(),
             format!("{:?}", cal.episodes),
         ),
+        (
+            "calibration scores".to_string(),
+            if cal.heldout.is_some() {
+                "held-out records of the training report".to_string()
+            } else {
+                "replayed through the bundle (split calibration)".to_string()
+            },
+        ),
         ("labels".to_string(), "bundle estimator".to_string()),
     ];
     let flagged = |flags: &[bool]| -> Vec<usize> {
@@ -400,6 +413,53 @@ fn calibration_hyper(t: &Thresholds, cal: &CalibrationData<'_>) -> Vec<(String, 
     }
     out
 }
+
+/// The calibration episodes' held-out records: `cal.heldout` when given, otherwise (split
+/// calibration only) [`replay_calibration`].
+pub fn calibration_records(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    cal: &CalibrationData<'_>,
+    on_episode: &mut dyn FnMut(usize, usize),
+) -> Result<Vec<Vec<StepRecord>>, String> {
+    let Some(records) = cal.heldout else {
+        if bundle.calibration.method == CROSS_FIT {
+            return Err(
+                "the bundle's thresholds were cross-fitted: its scorers trained on every \
+                 demonstration, so the ablations need the held-out records of its training \
+                 report (`calibration_traces` in report.json; pass --training-report)"
+                    .to_string(),
+            );
+        }
+        return replay_calibration(task, bundle, cal, on_episode);
+    };
+    if records.len() != cal.episodes.len() {
+        return Err(format!(
+            "{} held-out calibration records for {} calibration episodes",
+            records.len(),
+            cal.episodes.len()
+        ));
+    }
+    let r = task.relationships.len();
+    let width_ok = |s: &StepRecord| {
+        s.observed.len() == r && s.score.len() == r && s.importance.len() == r
+    };
+    if let Some(i) = records.iter().position(|steps| !steps.iter().all(width_ok)) {
+        return Err(format!(
+            "held-out record of calibration episode {} does not have {r} relationships per \
+             step (a report of another task?)",
+            cal.episodes[i]
+        ));
+    }
+    if !(cal.alpha > 0.0 && cal.alpha < 1.0) {
+        return Err(format!("calibration alpha {} is not in (0, 1)", cal.alpha));
+    }
+    on_episode(records.len(), records.len());
+    Ok(records.to_vec())
+}
+
+/// The bundle's calibration method code of cross-fitting (`Calibration::method`).
+pub const CROSS_FIT: u8 = 1;
 
 /// Replays the calibration demonstrations `cal.episodes` of `cal.demos` through the detector
 /// loaded with `bundle` (estimator labels), after checking that the store is the one the

@@ -69,6 +69,7 @@ fn calibrated_bundle() -> Bundle {
         demos: &demos,
         episodes: &DEMO_EPISODES,
         alpha: ALPHA,
+        heldout: None,
     };
     let replays = replay_calibration(task(), &bundle, &cal, &mut |_, _| {}).unwrap();
     let r = task().relationships.len();
@@ -94,6 +95,7 @@ fn refuses_data_the_bundle_was_calibrated_on() {
         demos: &demos,
         episodes: &DEMO_EPISODES,
         alpha: ALPHA,
+        heldout: None,
     };
     let err = evaluate(task(), &bundle, &rollouts, Some(cal), &mut |_, _| {}).unwrap_err();
     assert!(
@@ -169,6 +171,7 @@ fn evaluate_and_write_report_end_to_end() {
         demos: &demos,
         episodes: &DEMO_EPISODES,
         alpha: ALPHA,
+        heldout: None,
     };
     let mut progress = Vec::new();
     let eval = evaluate(task(), &bundle, &rollouts, Some(cal), &mut |done, total| {

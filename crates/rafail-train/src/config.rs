@@ -28,20 +28,39 @@ pub struct TrainConfig {
     pub estimator: EstimatorConfig,
 }
 
-/// How demonstrations are split.
+/// How the thresholds are calibrated (METHOD.md 2.F).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CalibrationMethod {
+    /// Hold out `calibration_episodes` demonstrations; the rest train the encoder, the RND
+    /// scorers and the estimator.
+    Split,
+    /// K-fold cross-fitting: every demonstration trains the encoder, the estimator and the
+    /// deployed RND scorers; each fold is scored by RND scorers trained on the other folds, so
+    /// every demonstration gives one held-out episode maximum (the CV+ / jackknife+ idea).
+    CrossFit,
+}
+
+/// How demonstrations are split between training and calibration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SplitConfig {
-    /// Demonstrations held out for conformal calibration (the rest train the encoder, the RND
-    /// scorers and the estimator; the labelers see every demonstration). With `n` held out the
-    /// finite-sample quantile exists for `alpha >= 1 / (n + 1)`; below that the largest
-    /// calibration score is used and the report states the achieved alpha.
+    /// `cross-fit` (default) or `split`.
+    pub method: CalibrationMethod,
+    /// Folds of `cross-fit` (each fold's RND scorers train on the other folds).
+    pub folds: usize,
+    /// Demonstrations held out by `split`. With `n` calibration episodes the finite-sample
+    /// quantile exists for `alpha >= 1 / (n + 1)`; below that the largest calibration score is
+    /// used and the report states the achieved alpha (cross-fitting gives `n` = every
+    /// demonstration).
     pub calibration_episodes: usize,
 }
 
 impl Default for SplitConfig {
     fn default() -> Self {
         SplitConfig {
+            method: CalibrationMethod::CrossFit,
+            folds: 4,
             calibration_episodes: 3,
         }
     }
@@ -115,6 +134,13 @@ impl TrainConfig {
                 self.split.calibration_episodes,
             ),
         ];
+        if self.split.method == CalibrationMethod::CrossFit && self.split.folds < 2 {
+            return Err(format!(
+                "split.folds must be at least 2 for cross-fit (got {}); use method = \"split\" \
+                 for a single held-out set",
+                self.split.folds
+            ));
+        }
         for (name, value) in positive {
             if value == 0 {
                 return Err(format!("{name} must be at least 1"));

@@ -2,10 +2,14 @@
 //! order (paper section III; METHOD.md section 2), from successful demonstrations only.
 //!
 //! Who sees which demonstrations: the labelers learn from preferences over every demonstration
-//! (they only produce labels); the encoder, the RND scorers and the estimator learn from the
-//! training split; the calibration split is scored by the runtime detector loaded with the
-//! finished networks (so thresholds are calibrated on the deployed arithmetic) and never trains
-//! anything.
+//! (they only produce labels). With `split.method = "cross-fit"` (the default) the encoder, the
+//! estimator and the deployed RND scorers learn from every successful demonstration, and the
+//! demonstrations are cut into K folds: each fold is scored by RND scorers trained on the other
+//! folds only, so every demonstration gives one held-out episode maximum. With `"split"` the
+//! networks learn from the training split and the calibration split is scored by the finished
+//! networks. Either way scores come from the runtime detector (so thresholds are calibrated on
+//! the deployed arithmetic), and the held-out per-step records go into the report, where
+//! `rafail eval` recalibrates its ablations from them.
 
 use std::path::Path;
 use std::time::Instant;
@@ -21,12 +25,12 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::config::TrainConfig;
+use crate::config::{CalibrationMethod, SplitConfig, TrainConfig};
 use crate::conformal::{gated_score, split_quantile};
 use crate::data::{EpisodeData, load_episode, store_hash};
 use crate::encoder::PairEncoder;
 use crate::fit::{FrameLabels, embed_native, train_encoder, train_estimator, train_rnds};
-use crate::replay::replay;
+use crate::replay::{StepRecord, replay};
 use crate::rnd::{Estimator, Rnd};
 
 /// The stages of a training run, in order.
@@ -46,7 +50,8 @@ pub enum Stage {
     Rnd,
     /// Auxiliary estimator.
     Estimator,
-    /// Conformal calibration.
+    /// Conformal calibration (with cross-fitting: training each fold's RND scorers, then
+    /// scoring the held-out folds).
     Calibrate,
 }
 
@@ -98,7 +103,8 @@ pub struct LabelerQuality {
     /// The same for the estimator on the calibration demonstrations (what the detector uses
     /// when the policy gives no labels): progress Spearman per episode.
     pub estimator_progress_spearman: Vec<f64>,
-    /// Estimator importance accuracy on the calibration demonstrations, per relationship.
+    /// Estimator importance accuracy on the calibration demonstrations, per relationship (with
+    /// cross-fitting the estimator trained on them too: in-sample).
     pub estimator_importance_accuracy: Vec<f64>,
 }
 
@@ -130,8 +136,16 @@ pub struct TrainingReport {
     pub data_hash: u64,
     /// Store episode indices of the training split.
     pub training_episodes: Vec<usize>,
-    /// Store episode indices of the calibration split.
+    /// Store episode indices whose held-out scores calibrate the thresholds (cross-fit: every
+    /// successful demonstration).
     pub calibration_episodes: Vec<usize>,
+    /// How: `split` or `cross-fit`.
+    pub calibration_method: CalibrationMethod,
+    /// Cross-fit folds (store episode indices); one fold, the calibration split, for `split`.
+    pub folds: Vec<Vec<usize>>,
+    /// Per calibration episode (order of `calibration_episodes`), its held-out per-step records
+    /// from the runtime detector: what `rafail eval` recalibrates the ablations from.
+    pub calibration_traces: Vec<Vec<StepRecord>>,
     /// Preference pairs used.
     pub preference_pairs: usize,
     /// Loss curves, one per trained model.
@@ -179,13 +193,24 @@ impl Networks {
         thresholds: Vec<f32>,
         calibration: Calibration,
     ) -> Bundle {
+        self.bundle_with(task, &self.rnds, thresholds, calibration)
+    }
+
+    /// [`Networks::bundle`] with other RND scorers (a cross-fit fold's).
+    pub fn bundle_with(
+        &self,
+        task: &TaskTable,
+        rnds: &[Rnd],
+        thresholds: Vec<f32>,
+        calibration: Calibration,
+    ) -> Bundle {
         let mut bundle = Bundle::zeroed(task);
         let shapes = &bundle.shapes;
         bundle.encoder = self
             .encoder
             .export(&shapes.encoder_layout().expect("valid task table"));
         let rnd_layout = shapes.rnd_layout().expect("valid task table");
-        for (block, rnd) in bundle.rnd.iter_mut().zip(&self.rnds) {
+        for (block, rnd) in bundle.rnd.iter_mut().zip(rnds) {
             block.params = rnd.export(&rnd_layout);
         }
         let aux = shapes.aux_layout().expect("valid task table");
@@ -227,17 +252,17 @@ pub fn train(
             successes.push(e);
         }
     }
-    let needed = config.split.calibration_episodes + 2;
-    if successes.len() < needed {
-        return Err(format!(
-            "{}: {} successful demonstrations; training needs at least {needed} (2 to train the \
-             encoder's cross-demonstration triplets, {} held out for calibration: \
-             split.calibration_episodes)",
+    let Split {
+        train: train_idx,
+        calibration: cal_idx,
+        folds,
+    } = split_demos(&successes, &config.split, config.seed).map_err(|e| {
+        format!(
+            "{}: {} successful demonstrations; {e}",
             data.display(),
-            successes.len(),
-            config.split.calibration_episodes
-        ));
-    }
+            successes.len()
+        )
+    })?;
     let mut episodes: Vec<EpisodeData> = Vec::with_capacity(store.len());
     for e in 0..store.len() {
         episodes.push(load_episode(task, &store, e)?);
@@ -262,12 +287,6 @@ pub fn train(
             }
         }
     }
-    let mut order = successes.clone();
-    order.shuffle(&mut ChaCha8Rng::seed_from_u64(config.seed ^ 0x5b11_u64));
-    let cut = order.len() - config.split.calibration_episodes;
-    let (mut train_idx, mut cal_idx) = (order[..cut].to_vec(), order[cut..].to_vec());
-    train_idx.sort_unstable();
-    cal_idx.sort_unstable();
     lap(Stage::Load, &mut seconds);
 
     on_event(Stage::Annotate, None);
@@ -383,27 +402,97 @@ pub fn train(
         estimator,
     };
     let alpha = task.detection.alpha;
-    let provisional = networks.bundle(
-        task,
-        vec![1.0; r],
-        Calibration {
-            alpha,
-            achieved_alpha: alpha,
-            episodes: cal_idx.len() as u32,
-            method: 0,
-            data_hash,
-        },
-    );
+    let method_code = match config.split.method {
+        CalibrationMethod::Split => 0,
+        CalibrationMethod::CrossFit => 1,
+    };
+    let provisional_calibration = Calibration {
+        alpha,
+        achieved_alpha: alpha,
+        episodes: cal_idx.len() as u32,
+        method: method_code,
+        data_hash,
+    };
+    // Held-out records of every calibration episode, in `cal_idx` order.
+    let mut records: Vec<Option<Vec<StepRecord>>> = vec![None; cal_idx.len()];
+    let position = |e: usize| cal_idx.iter().position(|&c| c == e).expect("fold member");
+    let mut replayed = 0;
+    match config.split.method {
+        CalibrationMethod::Split => {
+            let provisional = networks.bundle(task, vec![1.0; r], provisional_calibration);
+            for (i, &e) in cal_idx.iter().enumerate() {
+                records[i] = Some(replay(task, &provisional, &episodes[e], None)?);
+                replayed += 1;
+                on_event(
+                    Stage::Calibrate,
+                    Some(TrainStep {
+                        step: replayed,
+                        total_steps: cal_idx.len(),
+                        loss: 0.0,
+                    }),
+                );
+            }
+        }
+        CalibrationMethod::CrossFit => {
+            let fold_steps = config.rnd.steps;
+            let total = folds.len() * fold_steps + cal_idx.len();
+            for (f, fold) in folds.iter().enumerate() {
+                let keep: Vec<usize> = (0..train_idx.len())
+                    .filter(|&i| !fold.contains(&train_idx[i]))
+                    .collect();
+                let (fold_rnds, _) = train_rnds(
+                    device,
+                    &shapes,
+                    &keep.iter().map(|&i| train_demos[i].clone()).collect::<Vec<_>>(),
+                    &keep.iter().map(|&i| latents[i].clone()).collect::<Vec<_>>(),
+                    &keep.iter().map(|&i| train_labels[i].clone()).collect::<Vec<_>>(),
+                    &config.rnd,
+                    config.seed,
+                    &mut |s| {
+                        on_event(
+                            Stage::Calibrate,
+                            Some(TrainStep {
+                                step: f * fold_steps + s.step + replayed,
+                                total_steps: total,
+                                loss: s.loss,
+                            }),
+                        )
+                    },
+                )?;
+                let fold_bundle = networks.bundle_with(
+                    task,
+                    &fold_rnds,
+                    vec![1.0; r],
+                    provisional_calibration,
+                );
+                for &e in fold {
+                    records[position(e)] = Some(replay(task, &fold_bundle, &episodes[e], None)?);
+                    replayed += 1;
+                    on_event(
+                        Stage::Calibrate,
+                        Some(TrainStep {
+                            step: (f + 1) * fold_steps + replayed,
+                            total_steps: total,
+                            loss: 0.0,
+                        }),
+                    );
+                }
+            }
+        }
+    }
+    let records: Vec<Vec<StepRecord>> = records
+        .into_iter()
+        .map(|r| r.expect("every calibration episode is in one fold"))
+        .collect();
     let mut gated = vec![Vec::new(); r];
     let mut ungated = vec![Vec::new(); r];
     let mut est_spearman = Vec::new();
     let mut est_agree = vec![(0usize, 0usize); r];
-    for (i, &e) in cal_idx.iter().enumerate() {
-        let steps = replay(task, &provisional, &episodes[e], None)?;
+    for (steps, &e) in records.iter().zip(&cal_idx) {
         for k in 0..r {
             let mut g = 0.0_f32;
             let mut u = 0.0_f32;
-            for s in &steps {
+            for s in steps {
                 if s.observed[k] {
                     g = g.max(gated_score(
                         task.detection.gate_mode,
@@ -429,14 +518,6 @@ pub fn train(
                 }
             }
         }
-        on_event(
-            Stage::Calibrate,
-            Some(TrainStep {
-                step: i + 1,
-                total_steps: cal_idx.len(),
-                loss: 0.0,
-            }),
-        );
     }
     let mut thresholds = Vec::with_capacity(r);
     let mut calibration = Vec::with_capacity(r);
@@ -473,11 +554,8 @@ pub fn train(
         task,
         thresholds,
         Calibration {
-            alpha,
             achieved_alpha,
-            episodes: cal_idx.len() as u32,
-            method: 0,
-            data_hash,
+            ..provisional_calibration
         },
     );
     lap(Stage::Calibrate, &mut seconds);
@@ -498,6 +576,9 @@ pub fn train(
             data_hash,
             training_episodes: train_idx,
             calibration_episodes: cal_idx,
+            calibration_method: config.split.method,
+            folds,
+            calibration_traces: records,
             preference_pairs: prefs.len(),
             curves: vec![imp_curve, prog_curve, enc_curve, rnd_curve, est_curve],
             seconds,
@@ -508,6 +589,74 @@ pub fn train(
             config: config.clone(),
         },
     })
+}
+
+/// Which demonstrations train and which calibrate.
+#[derive(Debug, PartialEq)]
+struct Split {
+    /// Train the encoder, the estimator and the deployed RND scorers (sorted).
+    train: Vec<usize>,
+    /// Give held-out episode maxima (sorted).
+    calibration: Vec<usize>,
+    /// Cross-fit folds (each sorted), or the calibration split alone.
+    folds: Vec<Vec<usize>>,
+}
+
+/// Splits the successful demonstrations `successes` per `split`: a seeded shuffle, then the
+/// last `calibration_episodes` held out (`split`) or round-robin folds (`cross-fit`). Errors
+/// say what is missing (the caller prefixes the store and the count).
+fn split_demos(successes: &[usize], split: &SplitConfig, seed: u64) -> Result<Split, String> {
+    let mut order = successes.to_vec();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ 0x5b11_u64));
+    let n = order.len();
+    match split.method {
+        CalibrationMethod::Split => {
+            let needed = split.calibration_episodes + 2;
+            if n < needed {
+                return Err(format!(
+                    "training needs at least {needed} (2 to train the encoder's \
+                     cross-demonstration triplets, {} held out for calibration: \
+                     split.calibration_episodes)",
+                    split.calibration_episodes
+                ));
+            }
+            let cut = n - split.calibration_episodes;
+            let (mut train, mut calibration) = (order[..cut].to_vec(), order[cut..].to_vec());
+            train.sort_unstable();
+            calibration.sort_unstable();
+            Ok(Split {
+                train,
+                folds: vec![calibration.clone()],
+                calibration,
+            })
+        }
+        CalibrationMethod::CrossFit => {
+            let k = split.folds;
+            // The largest fold is ceil(n / k); what is left of the others trains its scorers.
+            if n < k || n - n.div_ceil(k.max(1)) < 2 {
+                return Err(format!(
+                    "cross-fitting with {k} folds needs at least {} (every fold non-empty and \
+                     at least 2 demonstrations outside each fold to train its RND scorers): \
+                     lower split.folds or record more demonstrations",
+                    (k..).find(|&m| m - m.div_ceil(k) >= 2).unwrap_or(k)
+                ));
+            }
+            let mut folds = vec![Vec::new(); k];
+            for (i, &e) in order.iter().enumerate() {
+                folds[i % k].push(e);
+            }
+            for fold in &mut folds {
+                fold.sort_unstable();
+            }
+            let mut all = order;
+            all.sort_unstable();
+            Ok(Split {
+                train: all.clone(),
+                calibration: all,
+                folds,
+            })
+        }
+    }
 }
 
 fn quality(
@@ -542,4 +691,60 @@ fn quality(
         estimator_progress_spearman: Vec::new(),
         estimator_importance_accuracy: Vec::new(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cross_fit(folds: usize) -> SplitConfig {
+        SplitConfig {
+            method: CalibrationMethod::CrossFit,
+            folds,
+            ..SplitConfig::default()
+        }
+    }
+
+    #[test]
+    fn cross_fit_folds_partition_the_demonstrations() {
+        let successes: Vec<usize> = (0..14).filter(|e| e % 5 != 3).collect();
+        let split = split_demos(&successes, &cross_fit(4), 7).unwrap();
+        assert_eq!(split.train, successes);
+        assert_eq!(split.calibration, successes);
+        assert_eq!(split.folds.len(), 4);
+        let mut seen: Vec<usize> = split.folds.concat();
+        seen.sort_unstable();
+        assert_eq!(seen, successes, "every demonstration in exactly one fold");
+        let sizes: Vec<usize> = split.folds.iter().map(Vec::len).collect();
+        assert!(sizes.iter().all(|&n| n == 2 || n == 3), "{sizes:?}");
+        assert_eq!(split_demos(&successes, &cross_fit(4), 7).unwrap(), split);
+        assert_ne!(split_demos(&successes, &cross_fit(4), 8).unwrap().folds, split.folds);
+    }
+
+    #[test]
+    fn split_holds_out_the_calibration_episodes() {
+        let successes: Vec<usize> = (0..12).collect();
+        let config = SplitConfig {
+            method: CalibrationMethod::Split,
+            calibration_episodes: 3,
+            ..SplitConfig::default()
+        };
+        let split = split_demos(&successes, &config, 1).unwrap();
+        assert_eq!((split.train.len(), split.calibration.len()), (9, 3));
+        assert!(split.calibration.iter().all(|e| !split.train.contains(e)));
+        assert_eq!(split.folds, vec![split.calibration.clone()]);
+        let err = split_demos(&successes[..4], &config, 1).unwrap_err();
+        assert!(err.contains("at least 5"), "{err}");
+    }
+
+    #[test]
+    fn too_few_demonstrations_for_the_folds_is_an_error_with_the_minimum() {
+        // 4 folds of 4 demonstrations leave 3 outside each fold; 3 demonstrations cannot fill 4.
+        assert!(split_demos(&[0, 1, 2, 3], &cross_fit(4), 0).is_ok());
+        let err = split_demos(&[0, 1, 2], &cross_fit(4), 0).unwrap_err();
+        assert!(err.contains("at least 4"), "{err}");
+        // 2 folds: 3 demonstrations leave 1 outside the larger fold.
+        let err = split_demos(&[0, 1, 2], &cross_fit(2), 0).unwrap_err();
+        assert!(err.contains("at least 4"), "{err}");
+    }
 }

@@ -10,10 +10,13 @@ use firmware_like_runtime::report::TickStatus;
 use firmware_like_runtime::schedule::Slot;
 use firmware_like_runtime::tables::TaskTable;
 
+use serde::{Deserialize, Serialize};
+
 use crate::data::EpisodeData;
 
-/// What the detector reported at one step.
-#[derive(Clone, Debug, PartialEq)]
+/// What the detector reported at one step. Serialised (in training reports' held-out traces)
+/// without `fired` and `alarm`, which depend on the thresholds of the bundle that replayed it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepRecord {
     /// Progress the detector used.
     pub progress: f32,
@@ -24,8 +27,10 @@ pub struct StepRecord {
     /// Per relationship: importance the detector used.
     pub importance: Vec<f32>,
     /// Per relationship: fired this step.
+    #[serde(skip)]
     pub fired: Vec<bool>,
     /// The episode's latched alarm, if any, after this step: (step, relationship).
+    #[serde(skip)]
     pub alarm: Option<(u64, u8)>,
 }
 

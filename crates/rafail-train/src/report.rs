@@ -7,6 +7,7 @@ use std::path::Path;
 use plotters::prelude::*;
 use rafail_labelers::LossCurve;
 
+use crate::config::CalibrationMethod;
 use crate::pipeline::TrainingReport;
 
 /// Writes the report into `dir` (created if missing).
@@ -85,7 +86,7 @@ fn markdown(report: &TrainingReport) -> String {
         );
         let _ = writeln!(
             md,
-            "- estimator on the calibration demonstrations: progress Spearman {:?}, importance side accuracy {:?}",
+            "- estimator on the calibration demonstrations (in-sample with cross-fitting): progress Spearman {:?}, importance side accuracy {:?}",
             q.estimator_progress_spearman
                 .iter()
                 .map(|s| format!("{s:.3}"))
@@ -98,8 +99,26 @@ fn markdown(report: &TrainingReport) -> String {
     }
     let _ = writeln!(
         md,
-        "\n## Calibration (split conformal, alpha {} target, {} achieved)\n\n| relationship | threshold | rank | episode maxima | note |\n|---|---:|---:|---|---|",
-        report.alpha, report.achieved_alpha
+        "\n## Calibration ({}, alpha {} target, {} achieved)\n\n{}\n\n| relationship | threshold | rank | episode maxima | note |\n|---|---:|---:|---|---|",
+        match report.calibration_method {
+            CalibrationMethod::Split => "split conformal".to_string(),
+            CalibrationMethod::CrossFit =>
+                format!("cross-fitted conformal, {} folds", report.folds.len()),
+        },
+        report.alpha,
+        report.achieved_alpha,
+        match report.calibration_method {
+            CalibrationMethod::Split => format!(
+                "Held-out demonstrations {:?}, scored by the finished networks.",
+                report.calibration_episodes
+            ),
+            CalibrationMethod::CrossFit => format!(
+                "Folds {:?}: each fold scored by RND scorers trained on the other folds (the \
+                 encoder and the estimator trained on every demonstration); the deployed RND \
+                 scorers trained on all of them.",
+                report.folds
+            ),
+        }
     );
     for c in &report.calibration {
         let note = match (c.clamped, c.ungated_fallback) {

@@ -16,7 +16,7 @@ fn quick_config() -> TrainConfig {
     config.encoder.anchors = 4;
     config.rnd.steps = 150;
     config.estimator.steps = 300;
-    config.split.calibration_episodes = 2;
+    config.split.folds = 2;
     config
 }
 
@@ -64,33 +64,69 @@ fn small_store_trains_calibrates_and_replays() {
             curve.name
         );
     }
-    assert_eq!(report.calibration_episodes.len(), 2);
-    assert_eq!(report.training_episodes.len(), 3);
-    // Two calibration episodes allow alpha >= 1/3 only: the largest maximum is the threshold.
-    assert_eq!(report.achieved_alpha, 1.0 / 3.0);
-    for (c, &t) in report.calibration.iter().zip(&trained.bundle.thresholds) {
-        assert_eq!(c.episode_maxima.len(), 2);
+    // Cross-fitting (the default, 2 folds here): every demonstration trains the deployed
+    // networks and gives one held-out maximum.
+    assert_eq!(report.calibration_episodes.len(), 5);
+    assert_eq!(report.training_episodes, report.calibration_episodes);
+    assert_eq!(report.folds.len(), 2);
+    let mut in_folds = report.folds.concat();
+    in_folds.sort_unstable();
+    assert_eq!(in_folds, report.calibration_episodes);
+    assert_eq!(report.calibration_traces.len(), 5);
+    // Five calibration episodes allow alpha >= 1/6 only: the largest maximum is the threshold.
+    assert_eq!(report.achieved_alpha, 1.0 / 6.0);
+    let r = task.relationships.len();
+    for (k, (c, &t)) in report.calibration.iter().zip(&trained.bundle.thresholds).enumerate() {
+        assert_eq!(c.episode_maxima.len(), 5);
         assert!(c.clamped);
         let max = c.episode_maxima.iter().cloned().fold(0.0, f32::max);
         assert_eq!(t, max.max(f32::MIN_POSITIVE), "{}", c.name);
+        // The maxima are the held-out traces' (the report carries what calibrated).
+        if !c.ungated_fallback {
+            for (trace, &m) in report.calibration_traces.iter().zip(&c.episode_maxima) {
+                let from_trace = trace
+                    .iter()
+                    .filter(|s| s.observed[k])
+                    .map(|s| {
+                        rafail_train::conformal::gated_score(
+                            task.detection.gate_mode,
+                            task.detection.theta_imp,
+                            s.importance[k],
+                            s.score[k],
+                        )
+                    })
+                    .fold(0.0, f32::max);
+                assert_eq!(from_trace, m, "{}", c.name);
+            }
+        }
+        assert!(report.calibration_traces.iter().all(|t| t.iter().all(|s| s.score.len() == r)));
     }
     // The bundle file round-trips and loads into the compiled detector.
     let bytes = trained.bundle.to_bytes();
     assert_eq!(Bundle::from_bytes(&bytes).unwrap(), trained.bundle);
     let mut detector = rafail::pickplace::Detector::boxed(&rafail::pickplace::TASK).unwrap();
     detector.load(&bytes).unwrap();
-    assert_eq!(trained.bundle.calibration.episodes, 2);
+    assert_eq!(trained.bundle.calibration.episodes, 5);
+    assert_eq!(trained.bundle.calibration.method, 1);
     assert_ne!(trained.bundle.calibration.data_hash, 0);
-    // Calibration episodes replay below their own thresholds (the threshold is their maximum).
+    // Held-out scores are not the deployed scorers' in-sample scores: each fold was scored by
+    // scorers that never saw it.
     let store = rafail_data::EpisodeStore::open_for_task(&data, task).unwrap();
-    for &e in &report.calibration_episodes {
-        let episode = rafail_train::data::load_episode(task, &store, e).unwrap();
-        let steps = rafail_train::replay::replay(task, &trained.bundle, &episode, None).unwrap();
-        assert!(
-            steps.iter().all(|s| s.alarm.is_none()),
-            "calibration episode {e} alarmed"
-        );
-    }
+    let e = report.calibration_episodes[0];
+    let episode = rafail_train::data::load_episode(task, &store, e).unwrap();
+    let in_sample = rafail_train::replay::replay(task, &trained.bundle, &episode, None).unwrap();
+    let heldout = &report.calibration_traces[0];
+    assert_eq!(in_sample.len(), heldout.len());
+    assert!(
+        in_sample.iter().zip(heldout).any(|(a, b)| a.score != b.score),
+        "held-out trace of episode {e} equals the deployed scorers' replay"
+    );
+    // The report's traces survive report.json (what `rafail eval` reads).
+    let json = serde_json::to_value(report).unwrap();
+    let traces: Vec<Vec<rafail_train::replay::StepRecord>> =
+        serde_json::from_value(json["calibration_traces"].clone()).unwrap();
+    assert_eq!(traces.len(), 5);
+    assert_eq!(traces[0][3].score, heldout[3].score);
     let out = dir.join("training-report");
     write_report(&out, report).unwrap();
     for file in [
