@@ -9,7 +9,8 @@ use firmware_like_runtime::bundle::Bundle;
 use firmware_like_runtime::tables::TaskTable;
 use rafail_data::EpisodeStore;
 use rafail_eval::evaluate::{
-    CalibrationData, GATE, THETA_IMP_ZERO, WEIGHT, evaluate, replay_calibration,
+    CROSS_FIT, CalibrationData, GATE, THETA_IMP_ZERO, WEIGHT, calibration_records, evaluate,
+    replay_calibration,
 };
 use rafail_eval::method::{Rule, detector_verdict, episode_maxima, latch, thresholds};
 use rafail_eval::report::read_metrics_csv;
@@ -275,4 +276,47 @@ fn evaluate_and_write_report_end_to_end() {
     }
     assert!(md.contains("![") && md.contains("delay_pickplace.svg"));
     assert!(md.contains("PNG"));
+}
+
+#[test]
+fn a_cross_fitted_bundle_recalibrates_from_held_out_records_only() {
+    let mut bundle = calibrated_bundle();
+    let demos = demos();
+    let split = CalibrationData {
+        demos: &demos,
+        episodes: &DEMO_EPISODES,
+        alpha: ALPHA,
+        heldout: None,
+    };
+    let replays = replay_calibration(task(), &bundle, &split, &mut |_, _| {}).unwrap();
+    // Given records are used as they are (no replay): the same records, the same result.
+    let given = CalibrationData {
+        heldout: Some(&replays),
+        ..split
+    };
+    let from_records = calibration_records(task(), &bundle, &given, &mut |_, _| {}).unwrap();
+    assert_eq!(from_records, replays);
+    // A cross-fitted bundle's scorers trained on every demonstration: replaying is refused.
+    bundle.calibration.method = CROSS_FIT;
+    let err = calibration_records(task(), &bundle, &split, &mut |_, _| {}).unwrap_err();
+    assert!(err.contains("cross-fitted"), "{err}");
+    assert!(calibration_records(task(), &bundle, &given, &mut |_, _| {}).is_ok());
+    // Records of the wrong count or width are errors.
+    let short = CalibrationData {
+        heldout: Some(&replays[..2]),
+        ..split
+    };
+    let err = calibration_records(task(), &bundle, &short, &mut |_, _| {}).unwrap_err();
+    assert!(
+        err.contains("2 held-out calibration records for 3"),
+        "{err}"
+    );
+    let mut narrow = replays.clone();
+    narrow[1][0].score.pop();
+    let bad = CalibrationData {
+        heldout: Some(&narrow),
+        ..split
+    };
+    let err = calibration_records(task(), &bundle, &bad, &mut |_, _| {}).unwrap_err();
+    assert!(err.contains("calibration episode 1"), "{err}");
 }
