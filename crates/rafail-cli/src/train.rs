@@ -84,7 +84,10 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     // Before hours of training: the bundle's directory must be writable.
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| {
-            format!("{}: cannot create the output directory: {e}", parent.display())
+            format!(
+                "{}: cannot create the output directory: {e}",
+                parent.display()
+            )
         })?;
     }
     let task_name = match &args.task {

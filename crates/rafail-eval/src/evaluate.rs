@@ -441,9 +441,8 @@ pub fn calibration_records(
         ));
     }
     let r = task.relationships.len();
-    let width_ok = |s: &StepRecord| {
-        s.observed.len() == r && s.score.len() == r && s.importance.len() == r
-    };
+    let width_ok =
+        |s: &StepRecord| s.observed.len() == r && s.score.len() == r && s.importance.len() == r;
     if let Some(i) = records.iter().position(|steps| !steps.iter().all(width_ok)) {
         return Err(format!(
             "held-out record of calibration episode {} does not have {r} relationships per \

@@ -443,9 +443,15 @@ pub fn train(
                 let (fold_rnds, _) = train_rnds(
                     device,
                     &shapes,
-                    &keep.iter().map(|&i| train_demos[i].clone()).collect::<Vec<_>>(),
+                    &keep
+                        .iter()
+                        .map(|&i| train_demos[i].clone())
+                        .collect::<Vec<_>>(),
                     &keep.iter().map(|&i| latents[i].clone()).collect::<Vec<_>>(),
-                    &keep.iter().map(|&i| train_labels[i].clone()).collect::<Vec<_>>(),
+                    &keep
+                        .iter()
+                        .map(|&i| train_labels[i].clone())
+                        .collect::<Vec<_>>(),
                     &config.rnd,
                     config.seed,
                     &mut |s| {
@@ -459,12 +465,8 @@ pub fn train(
                         )
                     },
                 )?;
-                let fold_bundle = networks.bundle_with(
-                    task,
-                    &fold_rnds,
-                    vec![1.0; r],
-                    provisional_calibration,
-                );
+                let fold_bundle =
+                    networks.bundle_with(task, &fold_rnds, vec![1.0; r], provisional_calibration);
                 for &e in fold {
                     records[position(e)] = Some(replay(task, &fold_bundle, &episodes[e], None)?);
                     replayed += 1;
@@ -718,7 +720,10 @@ mod tests {
         let sizes: Vec<usize> = split.folds.iter().map(Vec::len).collect();
         assert!(sizes.iter().all(|&n| n == 2 || n == 3), "{sizes:?}");
         assert_eq!(split_demos(&successes, &cross_fit(4), 7).unwrap(), split);
-        assert_ne!(split_demos(&successes, &cross_fit(4), 8).unwrap().folds, split.folds);
+        assert_ne!(
+            split_demos(&successes, &cross_fit(4), 8).unwrap().folds,
+            split.folds
+        );
     }
 
     #[test]

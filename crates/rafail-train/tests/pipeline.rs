@@ -76,7 +76,12 @@ fn small_store_trains_calibrates_and_replays() {
     // Five calibration episodes allow alpha >= 1/6 only: the largest maximum is the threshold.
     assert_eq!(report.achieved_alpha, 1.0 / 6.0);
     let r = task.relationships.len();
-    for (k, (c, &t)) in report.calibration.iter().zip(&trained.bundle.thresholds).enumerate() {
+    for (k, (c, &t)) in report
+        .calibration
+        .iter()
+        .zip(&trained.bundle.thresholds)
+        .enumerate()
+    {
         assert_eq!(c.episode_maxima.len(), 5);
         assert!(c.clamped);
         let max = c.episode_maxima.iter().cloned().fold(0.0, f32::max);
@@ -99,7 +104,12 @@ fn small_store_trains_calibrates_and_replays() {
                 assert_eq!(from_trace, m, "{}", c.name);
             }
         }
-        assert!(report.calibration_traces.iter().all(|t| t.iter().all(|s| s.score.len() == r)));
+        assert!(
+            report
+                .calibration_traces
+                .iter()
+                .all(|t| t.iter().all(|s| s.score.len() == r))
+        );
     }
     // The bundle file round-trips and loads into the compiled detector.
     let bytes = trained.bundle.to_bytes();
@@ -118,7 +128,10 @@ fn small_store_trains_calibrates_and_replays() {
     let heldout = &report.calibration_traces[0];
     assert_eq!(in_sample.len(), heldout.len());
     assert!(
-        in_sample.iter().zip(heldout).any(|(a, b)| a.score != b.score),
+        in_sample
+            .iter()
+            .zip(heldout)
+            .any(|(a, b)| a.score != b.score),
         "held-out trace of episode {e} equals the deployed scorers' replay"
     );
     // The report's traces survive report.json (what `rafail eval` reads).
