@@ -462,7 +462,7 @@ pub fn train(
                                 total_steps: total,
                                 loss: s.loss,
                             }),
-                        )
+                        );
                     },
                 )?;
                 let fold_bundle =
