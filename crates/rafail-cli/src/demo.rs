@@ -44,6 +44,9 @@ pub struct DemoArgs {
     /// Replace an existing output directory.
     #[arg(long)]
     force: bool,
+    /// Leave out the Scene ablation and the OOD baselines (RND, PCA-kmeans, logpZO, logpO).
+    #[arg(long)]
+    no_baselines: bool,
 }
 
 /// Runs `rafail demo`.
@@ -96,6 +99,8 @@ struct Trained {
     dir: PathBuf,
     bundle: rafail::runtime::bundle::Bundle,
     report: rafail_train::TrainingReport,
+    /// The Scene ablation and the baselines, fitted on the same demonstrations and folds.
+    baselines: Option<rafail_baselines::Fitted>,
 }
 
 fn demo(args: &DemoArgs) -> Result<(), String> {
@@ -157,6 +162,14 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     );
 
     // 2. Training, the tasks in parallel (burn's CPU backend uses one core per task).
+    let baseline_config = if args.quick {
+        rafail_baselines::BaselineConfig::quick()
+    } else {
+        rafail_baselines::BaselineConfig {
+            seed: args.seed,
+            ..Default::default()
+        }
+    };
     let train_started = Instant::now();
     let total_stages = tasks.len() * rafail_train::Stage::ALL.len();
     let progress = bar(total_stages, "train");
@@ -165,6 +178,7 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
             .iter()
             .map(|&task| {
                 let (progress, config, out) = (&progress, &config, &args.out);
+                let (baseline_config, no_baselines) = (&baseline_config, args.no_baselines);
                 scope.spawn(move || -> Result<Trained, String> {
                     let dir = out.join(task.name);
                     let device = rafail_labelers::device("cpu")?;
@@ -182,11 +196,32 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
                         },
                     )
                     .map_err(|e| format!("{}: training: {e}", task.name))?;
+                    let baselines = if no_baselines {
+                        None
+                    } else {
+                        progress.set_message(format!("{}: baselines", task.name));
+                        let folds = rafail_baselines::Folds {
+                            training: &trained.report.training_episodes,
+                            folds: &trained.report.folds,
+                        };
+                        Some(
+                            rafail_baselines::fit(
+                                task,
+                                &trained.bundle,
+                                &dir.join("demos.zarr"),
+                                folds,
+                                baseline_config,
+                                &mut |_, _, _| {},
+                            )
+                            .map_err(|e| format!("{}: baselines: {e}", task.name))?,
+                        )
+                    };
                     Ok(Trained {
                         task,
                         dir,
                         bundle: trained.bundle,
                         report: trained.report,
+                        baselines,
                     })
                 })
             })
@@ -247,6 +282,18 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
             },
         )
         .map_err(|e| format!("{}: evaluation: {e}", t.task.name))?;
+        let mut eval = eval;
+        if let Some(fitted) = &t.baselines {
+            let scored = rafail_baselines::score_store(
+                t.task,
+                fitted,
+                &t.dir.join("rollouts.zarr"),
+                &mut |_, _, _| {},
+            )
+            .map_err(|e| format!("{}: baselines: {e}", t.task.name))?;
+            eval.methods.extend(scored.methods);
+            eval.notes.extend(fitted.notes());
+        }
         evals.push(eval);
     }
     progress.finish_and_clear();

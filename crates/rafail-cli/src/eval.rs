@@ -35,6 +35,10 @@ pub struct EvalArgs {
     /// The demonstration store the bundle was trained on (default: the training report's).
     #[arg(long)]
     demos: Option<PathBuf>,
+    /// Leave out the Scene ablation and the OOD baselines (fitted here on the training report's
+    /// demonstrations and folds, about a minute per task).
+    #[arg(long)]
+    no_baselines: bool,
 }
 
 /// Runs `rafail eval`.
@@ -56,6 +60,9 @@ struct TrainingReport {
     /// Held-out per-step records of the calibration episodes (`calibration_traces`; reports
     /// written before cross-fitting have none).
     heldout: Option<Vec<Vec<StepRecord>>>,
+    /// Training episodes and calibration folds (`training_episodes`, `folds`), for fitting the
+    /// baselines the same way; `None` in reports written before cross-fitting.
+    folds: Option<(Vec<usize>, Vec<Vec<usize>>)>,
 }
 
 fn training_report(path: &Path) -> Result<TrainingReport, String> {
@@ -82,11 +89,21 @@ fn training_report(path: &Path) -> Result<TrainingReport, String> {
                 .map_err(|e| format!("{}: `calibration_traces`: {e}", path.display()))?,
         ),
     };
+    let folds = match (json.get("training_episodes"), json.get("folds")) {
+        (Some(training), Some(folds)) => Some((
+            serde_json::from_value(training.clone())
+                .map_err(|e| format!("{}: `training_episodes`: {e}", path.display()))?,
+            serde_json::from_value(folds.clone())
+                .map_err(|e| format!("{}: `folds`: {e}", path.display()))?,
+        )),
+        _ => None,
+    };
     Ok(TrainingReport {
         episodes,
         alpha,
         demos: PathBuf::from(data),
         heldout,
+        folds,
     })
 }
 
@@ -146,6 +163,38 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
         &mut |_, _| progress.inc(1),
     )?;
     progress.finish_and_clear();
+    let mut eval = eval;
+    match calibration
+        .as_ref()
+        .and_then(|r| r.folds.as_ref().map(|f| (r, f)))
+    {
+        _ if args.no_baselines => {}
+        Some((report, (training, folds))) => {
+            eprintln!(
+                "fitting the Scene ablation and the baselines on {}",
+                report.demos.display()
+            );
+            let config = rafail_baselines::BaselineConfig::default();
+            let fitted = rafail_baselines::fit(
+                task,
+                &bundle,
+                &report.demos,
+                rafail_baselines::Folds { training, folds },
+                &config,
+                &mut |_, _, _| {},
+            )?;
+            let scored =
+                rafail_baselines::score_store(task, &fitted, &args.data, &mut |_, _, _| {})?;
+            eval.methods.extend(scored.methods);
+            eval.notes.extend(fitted.notes());
+        }
+        None => eval.notes.push(
+            "The Scene ablation and the baselines are omitted: they are fitted on the \
+             demonstrations and folds of the training report (`training_episodes`, `folds`), \
+             which was not given or predates them."
+                .to_string(),
+        ),
+    }
     let written = rafail_eval::write_report(&args.out, std::slice::from_ref(&eval))?;
     for path in written {
         println!("wrote {}", path.display());

@@ -514,6 +514,10 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
         stdout.contains("Overall") && stdout.contains("RAFAIL (gate)"),
         "{stdout}"
     );
+    // The Scene ablation and the baselines are rows of the same tables.
+    for row in ["Scene", "RND (mean)", "PCA-kmeans (max)", "logpZO (mean)"] {
+        assert!(stdout.contains(row), "{row} missing:\n{stdout}");
+    }
     assert!(stdout.contains("report: "), "{stdout}");
     let report = tmp.join("demo/report");
     for file in ["episodes.csv", "metrics.csv", "report.md"] {
@@ -555,6 +559,8 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
         "demo/pickplace/rollouts.zarr",
         "--out",
         "eval",
+        // The baselines' fit is the demo's (checked there); this run checks the RAFAIL rows.
+        "--no-baselines",
     ]);
     assert!(
         ok.status.success(),
@@ -562,12 +568,12 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
         String::from_utf8_lossy(&ok.stderr)
     );
     // The ablations are recalibrated from the training report's held-out records: `rafail eval`
-    // reading them from report.json gives the demo's rows for the task, digit for digit.
+    // reading them from report.json gives the demo's RAFAIL rows for the task, digit for digit.
     let rows = |path: &str| -> Vec<String> {
         std::fs::read_to_string(tmp.join(path))
             .unwrap_or_else(|e| panic!("{path}: {e}"))
             .lines()
-            .filter(|line| line.starts_with("pickplace,"))
+            .filter(|line| line.starts_with("pickplace,RAFAIL"))
             .map(str::to_string)
             .collect()
     };

@@ -1,0 +1,203 @@
+//! Thresholds from held-out successful demonstrations, and the alarms they give.
+//!
+//! A score trace is one value per step, `NaN` where the method has no input (the scene had too
+//! few points): such a step never alarms and is skipped by every statistic.
+//!
+//! - [`episode_threshold`]: split conformal prediction on the episode maxima, the same
+//!   finite-sample quantile as RAFAIL's calibration (`rafail_train::conformal::split_quantile`).
+//! - [`Band`]: FAIL-Detect's time-varying CP band (METHOD.md 3) with the sign fixed in
+//!   FAIL-Detect PR #8: the held-out traces are split into a first part `A` and the rest `B`;
+//!   `mu(t)` and `s(t)` are the mean and the (population) standard deviation at step `t` over
+//!   the traces of `A` that reach `t` (beyond the longest trace of `A`, its last values), `s`
+//!   floored at `s_floor` times its mean over time; each trace of `B` gives
+//!   `max_t (y(t) - mu(t)) / s(t)`; `h` is the split-CP quantile of those at `alpha`; a step
+//!   alarms when `y(t) > mu(t) + h s(t)`.
+
+use rafail_train::conformal::{Quantile, split_quantile};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+/// The maximum of a trace over its scored steps (0 when none was scored).
+pub fn episode_max(trace: &[f32]) -> f32 {
+    let m = trace
+        .iter()
+        .filter(|v| !v.is_nan())
+        .fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    if m.is_finite() { m } else { 0.0 }
+}
+
+/// The split-CP threshold of the held-out traces' episode maxima at `alpha`.
+pub fn episode_threshold(heldout: &[Vec<f32>], alpha: f32) -> Result<Quantile, String> {
+    let maxima: Vec<f32> = heldout.iter().map(|t| episode_max(t)).collect();
+    split_quantile(&maxima, alpha).ok_or_else(|| {
+        format!(
+            "no split-CP threshold from {} held-out episode maxima at alpha {alpha} (none, or \
+             not finite)",
+            maxima.len()
+        )
+    })
+}
+
+/// The first step whose score exceeds `threshold`.
+pub fn first_alarm(trace: &[f32], threshold: f32) -> Option<usize> {
+    trace.iter().position(|&s| s > threshold)
+}
+
+/// FAIL-Detect's time-varying CP band (see the module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Band {
+    /// `mu(t)`.
+    pub mu: Vec<f32>,
+    /// `s(t)` (floored).
+    pub s: Vec<f32>,
+    /// The band width `h` and how it was obtained.
+    pub h: Quantile,
+    /// Positions (in the held-out list) of the traces of the first part.
+    pub first: Vec<usize>,
+    /// Positions of the rest.
+    pub rest: Vec<usize>,
+}
+
+impl Band {
+    /// The band from `heldout` with the parts `first` and `rest` (positions in `heldout`).
+    pub fn fit(
+        heldout: &[Vec<f32>],
+        first: &[usize],
+        rest: &[usize],
+        alpha: f32,
+        s_floor: f32,
+    ) -> Result<Band, String> {
+        if first.is_empty() || rest.is_empty() {
+            return Err(format!(
+                "the CP band needs held-out traces in both parts ({} and {})",
+                first.len(),
+                rest.len()
+            ));
+        }
+        let len = first.iter().map(|&i| heldout[i].len()).max().unwrap_or(0);
+        let mut mu = Vec::with_capacity(len);
+        let mut s = Vec::with_capacity(len);
+        for t in 0..len {
+            let values: Vec<f64> = first
+                .iter()
+                .filter_map(|&i| heldout[i].get(t))
+                .filter(|v| !v.is_nan())
+                .map(|&v| f64::from(v))
+                .collect();
+            if values.is_empty() {
+                // Nothing scored at this step: carry the previous values (0 at the start).
+                mu.push(mu.last().copied().unwrap_or(0.0));
+                s.push(s.last().copied().unwrap_or(0.0));
+                continue;
+            }
+            let n = values.len() as f64;
+            let m = values.iter().sum::<f64>() / n;
+            let var = values.iter().map(|v| (v - m).powi(2)).sum::<f64>() / n;
+            mu.push(m as f32);
+            s.push(var.sqrt() as f32);
+        }
+        let mean_s = if s.is_empty() {
+            0.0
+        } else {
+            s.iter().sum::<f32>() / s.len() as f32
+        };
+        let floor = (s_floor * mean_s).max(1e-12);
+        s.iter_mut().for_each(|v| *v = v.max(floor));
+        let mut band = Band {
+            mu,
+            s,
+            h: Quantile {
+                threshold: 0.0,
+                rank: 0,
+                clamped: false,
+                achieved_alpha: alpha,
+            },
+            first: first.to_vec(),
+            rest: rest.to_vec(),
+        };
+        let scores: Vec<f32> = rest
+            .iter()
+            .map(|&i| {
+                let m = heldout[i]
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| !v.is_nan())
+                    .map(|(t, &y)| (y - band.mu_at(t)) / band.s_at(t))
+                    .fold(f32::NEG_INFINITY, f32::max);
+                if m.is_finite() { m } else { 0.0 }
+            })
+            .collect();
+        band.h = split_quantile(&scores, alpha)
+            .ok_or_else(|| format!("no CP band quantile from {} band scores", scores.len()))?;
+        Ok(band)
+    }
+
+    fn mu_at(&self, t: usize) -> f32 {
+        self.mu.get(t).or(self.mu.last()).copied().unwrap_or(0.0)
+    }
+
+    fn s_at(&self, t: usize) -> f32 {
+        self.s.get(t).or(self.s.last()).copied().unwrap_or(1.0)
+    }
+
+    /// `mu(t) + h s(t)`.
+    pub fn threshold(&self, t: usize) -> f32 {
+        self.mu_at(t) + self.h.threshold * self.s_at(t)
+    }
+
+    /// The first step above the band.
+    pub fn first_alarm(&self, trace: &[f32]) -> Option<usize> {
+        trace
+            .iter()
+            .enumerate()
+            .position(|(t, &y)| y > self.threshold(t))
+    }
+}
+
+/// The parts of `n` held-out traces: a seeded shuffle, then the first
+/// `clamp(round(first_part * n), 2, n - 1)` positions (sorted) and the rest (sorted).
+pub fn band_parts(n: usize, first_part: f32, seed: u64) -> Option<(Vec<usize>, Vec<usize>)> {
+    if n < 3 {
+        return None;
+    }
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ 0xba0d));
+    let k = ((first_part * n as f32).round() as usize).clamp(2, n - 1);
+    let (mut a, mut b) = (order[..k].to_vec(), order[k..].to_vec());
+    a.sort_unstable();
+    b.sort_unstable();
+    Some((a, b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn episode_threshold_is_the_ranked_maximum_and_nan_steps_are_skipped() {
+        let traces = vec![
+            vec![0.1, f32::NAN, 0.3],
+            vec![0.5, 0.2],
+            vec![f32::NAN, f32::NAN],
+        ];
+        assert_eq!(episode_max(&traces[0]), 0.3);
+        assert_eq!(episode_max(&traces[2]), 0.0);
+        // n = 3, alpha = 0.25: rank ceil(4 * 0.75) = 3, the largest maximum.
+        let q = episode_threshold(&traces, 0.25).unwrap();
+        assert_eq!((q.threshold, q.rank, q.clamped), (0.5, 3, false));
+        assert_eq!(first_alarm(&[0.1, f32::NAN, 0.6, 0.7], 0.5), Some(2));
+        assert_eq!(first_alarm(&[0.5, f32::NAN], 0.5), None);
+    }
+
+    #[test]
+    fn band_parts_split_and_cover() {
+        let (a, b) = band_parts(12, 0.3, 7).unwrap();
+        assert_eq!((a.len(), b.len()), (4, 8));
+        let mut all = [a.clone(), b].concat();
+        all.sort_unstable();
+        assert_eq!(all, (0..12).collect::<Vec<_>>());
+        assert_eq!(band_parts(4, 0.3, 7).unwrap().0.len(), 2);
+        assert!(band_parts(2, 0.3, 7).is_none());
+    }
+}

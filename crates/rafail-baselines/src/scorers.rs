@@ -1,0 +1,449 @@
+//! The baselines' per-frame OOD scores on a latent (METHOD.md 3), each fitted several times at
+//! once ("fits": one per cross-fitting fold plus the deployed one), every fit on its own
+//! training rows:
+//!
+//! - [`RndBank`]: FIPER-style RND. Target and predictor are ReLU MLPs with orthogonal weights
+//!   (gain `sqrt(2)`) and zero biases; the target is frozen (its outputs on the training rows
+//!   are computed once); the predictor minimises the mean squared difference with AdamW; the
+//!   score is the L2 distance `||target(u) - predictor(u)||_2` of the standardised latent `u`.
+//! - [`FlowBank`]: flow matching as in FAIL-Detect. With `x0` a standardised training latent,
+//!   `eps ~ N(0, I)` and `t ~ U(0, 1)`: `x_t = x0 + t (eps - x0)`, and the velocity MLP
+//!   `v(x, t)` regresses the target velocity `eps - x0` (mean squared error). One Euler step of
+//!   the flow from `t = 0` to `t = 1` maps a latent `x` to `z = x + v(x, 0)`.
+//!   - logpZO: `||z||^2`, summed over dimensions.
+//!   - logpO: the negative log-density of that one-step change of variables,
+//!     `0.5 ||z||^2 - log|det(I + dv/dx)|`, with the log-determinant taken to first order,
+//!     `tr(dv/dx)` at `t = 0` (the instantaneous change-of-variables term), estimated by
+//!     Hutchinson's estimator with `M` fixed Rademacher probes `e_m`:
+//!     `tr(J) ~ (1/M) sum_m e_m^T J e_m`, each `J^T e_m` one reverse-mode pass.
+//! - [`PcaKmeans`]: PCA (centred, `components` dimensions, linfa's truncated SVD) and KMeans
+//!   (linfa, k-means++, fixed seed) in the PCA space; score = Euclidean distance to the nearest
+//!   centroid.
+//!
+//! Standardisation ([`Standardiser`]) uses each fit's own training rows. The Scene row's
+//! FiLM-RND is RAFAIL's own code (`rafail_train::fit::train_rnds`), see [`crate::fit`].
+
+use burn::module::{Module, Param};
+use burn::nn::{Initializer, LinearConfig};
+use burn::optim::{AdamConfig, AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use linfa::DatasetBase;
+use linfa::traits::{Fit, Predict};
+use linfa_clustering::KMeans;
+use linfa_reduction::Pca;
+use ndarray::Array2;
+use rafail_train::encoder::floats;
+use rafail_train::rnd::{Mlp, column_stats};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::config::{FlowConfig, GlobalRndConfig, PcaKmeansConfig};
+
+/// Rows scored per batch.
+const CHUNK: usize = 512;
+
+/// Per-dimension standardisation `(x - mean) / std`, `std` floored.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Standardiser {
+    /// Means.
+    pub mean: Vec<f32>,
+    /// Standard deviations (floored).
+    pub std: Vec<f32>,
+}
+
+impl Standardiser {
+    /// The statistics of `rows` (`width` values each).
+    pub fn of(rows: &[f32], width: usize, floor: f32) -> Standardiser {
+        let (mean, std) = column_stats(rows, width, floor);
+        Standardiser { mean, std }
+    }
+
+    /// `rows` standardised.
+    pub fn apply(&self, rows: &[f32]) -> Vec<f32> {
+        let w = self.mean.len();
+        let mut out = rows.to_vec();
+        for row in out.chunks_exact_mut(w) {
+            for ((v, m), s) in row.iter_mut().zip(&self.mean).zip(&self.std) {
+                *v = (*v - m) / s;
+            }
+        }
+        out
+    }
+}
+
+fn rows_tensor(rows: &[f32], width: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(
+        TensorData::new(rows.to_vec(), [rows.len() / width, width]),
+        device,
+    )
+}
+
+fn batch(rows: &[f32], width: usize, pick: &[usize], device: &Device) -> Tensor<2> {
+    let data: Vec<f32> = pick
+        .iter()
+        .flat_map(|&i| rows[i * width..(i + 1) * width].iter().copied())
+        .collect();
+    Tensor::from_data(TensorData::new(data, [pick.len(), width]), device)
+}
+
+/// An MLP with orthogonal weights (gain `sqrt(2)`) and zero biases.
+fn orthogonal_mlp(input: usize, hidden: &[usize], output: usize, device: &Device) -> Mlp {
+    let mut layers = Vec::new();
+    let mut fan_in = input;
+    for &h in hidden.iter().chain([&output]) {
+        let mut layer = LinearConfig::new(fan_in, h)
+            .with_initializer(Initializer::Orthogonal {
+                gain: std::f64::consts::SQRT_2,
+            })
+            .with_bias(false)
+            .init(device);
+        layer.bias = Some(Param::from_tensor(Tensor::<1>::zeros([h], device)));
+        layers.push(layer);
+        fan_in = h;
+    }
+    Mlp { layers }
+}
+
+/// Networks trained together (one optimiser step updates all; their losses are independent).
+#[derive(Module, Debug)]
+struct Bank {
+    nets: Vec<Mlp>,
+}
+
+/// Minibatch indices for every fit.
+fn minibatches(rng: &mut ChaCha8Rng, sizes: &[usize], batch: usize) -> Vec<Vec<usize>> {
+    sizes
+        .iter()
+        .map(|&n| (0..batch.min(n)).map(|_| rng.random_range(0..n)).collect())
+        .collect()
+}
+
+/// FIPER-style RND, one per fit.
+#[derive(Debug)]
+pub struct RndBank {
+    /// Per fit.
+    pub standardisers: Vec<Standardiser>,
+    targets: Vec<Mlp>,
+    predictors: Vec<Mlp>,
+    /// Mean loss over the fits per step.
+    pub curve: Vec<f32>,
+}
+
+impl RndBank {
+    /// Trains one RND per entry of `fits` (each the raw training rows of that fit, `width`
+    /// values per row).
+    pub fn fit(
+        device: &Device,
+        fits: &[Vec<f32>],
+        width: usize,
+        config: &GlobalRndConfig,
+        std_floor: f32,
+        seed: u64,
+    ) -> Result<RndBank, String> {
+        check_fits(fits, width, "RND")?;
+        device.seed(seed ^ 0x0f1e_0000);
+        let ad = device.clone().autodiff();
+        ad.seed(seed ^ 0x0f1e_0001);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0f1e_0002);
+        let mut standardisers = Vec::new();
+        let mut targets = Vec::new();
+        let mut data = Vec::new();
+        for rows in fits {
+            let s = Standardiser::of(rows, width, std_floor);
+            let u = s.apply(rows);
+            let target = orthogonal_mlp(width, &config.target_widths, config.output, device);
+            let t = floats(target.forward(rows_tensor(&u, width, device)));
+            data.push((u, t));
+            standardisers.push(s);
+            targets.push(target);
+        }
+        let mut bank = Bank {
+            nets: fits
+                .iter()
+                .map(|_| orthogonal_mlp(width, &config.predictor_widths, config.output, &ad))
+                .collect(),
+        };
+        let mut optim = AdamWConfig::new()
+            .with_weight_decay(config.weight_decay)
+            .init();
+        let sizes: Vec<usize> = fits.iter().map(|r| r.len() / width).collect();
+        let mut curve = Vec::with_capacity(config.steps);
+        for _ in 0..config.steps {
+            let picks = minibatches(&mut rng, &sizes, config.batch);
+            let mut loss: Option<Tensor<1>> = None;
+            for ((net, (u, t)), pick) in bank.nets.iter().zip(&data).zip(&picks) {
+                let x = batch(u, width, pick, &ad);
+                let y = batch(t, config.output, pick, &ad);
+                let l = (net.forward(x) - y).square().mean();
+                loss = Some(match loss {
+                    None => l,
+                    Some(sum) => sum + l,
+                });
+            }
+            let loss = loss.expect("at least one fit");
+            curve.push(floats(loss.clone())[0] / fits.len() as f32);
+            let grads = GradientsParams::from_grads(loss.backward(), &bank);
+            bank = optim.step(config.learning_rate, bank, grads);
+        }
+        Ok(RndBank {
+            standardisers,
+            targets,
+            predictors: bank.valid().nets,
+            curve,
+        })
+    }
+
+    /// Scores of raw `rows` under fit `fit`.
+    pub fn score(&self, fit: usize, rows: &[f32], device: &Device) -> Vec<f32> {
+        let width = self.standardisers[fit].mean.len();
+        let u = self.standardisers[fit].apply(rows);
+        let mut out = Vec::with_capacity(rows.len() / width);
+        for chunk in u.chunks(CHUNK * width) {
+            let x = rows_tensor(chunk, width, device);
+            let d = (self.targets[fit].forward(x.clone()) - self.predictors[fit].forward(x))
+                .square()
+                .sum_dim(1)
+                .sqrt();
+            out.extend(floats(d));
+        }
+        out
+    }
+}
+
+fn check_fits(fits: &[Vec<f32>], width: usize, what: &str) -> Result<(), String> {
+    if fits.is_empty() {
+        return Err(format!("{what}: nothing to fit"));
+    }
+    if let Some(i) = fits.iter().position(|r| r.len() < width) {
+        return Err(format!(
+            "{what}: fit {i} has no training frames (a fold left no observed scene)"
+        ));
+    }
+    Ok(())
+}
+
+/// The flow-matching velocity networks, one per fit (logpZO and logpO).
+#[derive(Debug)]
+pub struct FlowBank {
+    /// Per fit.
+    pub standardisers: Vec<Standardiser>,
+    /// Trained on the autodiff device (logpO differentiates through them).
+    bank: Bank,
+    width: usize,
+    probes: usize,
+    seed: u64,
+    /// Mean loss over the fits per step.
+    pub curve: Vec<f32>,
+}
+
+/// `[x, t]` as the velocity network's input.
+fn with_time(x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
+    Tensor::cat(vec![x, t], 1)
+}
+
+impl FlowBank {
+    /// Trains one velocity network per entry of `fits`.
+    pub fn fit(
+        device: &Device,
+        fits: &[Vec<f32>],
+        width: usize,
+        config: &FlowConfig,
+        std_floor: f32,
+        seed: u64,
+    ) -> Result<FlowBank, String> {
+        check_fits(fits, width, "flow matching")?;
+        let ad = device.clone().autodiff();
+        ad.seed(seed ^ 0xf10e_0001);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xf10e_0002);
+        let standardisers: Vec<Standardiser> = fits
+            .iter()
+            .map(|rows| Standardiser::of(rows, width, std_floor))
+            .collect();
+        let data: Vec<Vec<f32>> = fits
+            .iter()
+            .zip(&standardisers)
+            .map(|(rows, s)| s.apply(rows))
+            .collect();
+        let mut bank = Bank {
+            nets: fits
+                .iter()
+                .map(|_| Mlp::new(width + 1, &config.widths, width, &ad))
+                .collect(),
+        };
+        let mut optim = AdamConfig::new().init();
+        let sizes: Vec<usize> = fits.iter().map(|r| r.len() / width).collect();
+        let mut curve = Vec::with_capacity(config.steps);
+        for _ in 0..config.steps {
+            let picks = minibatches(&mut rng, &sizes, config.batch);
+            let mut loss: Option<Tensor<1>> = None;
+            for ((net, u), pick) in bank.nets.iter().zip(&data).zip(&picks) {
+                let b = pick.len();
+                let x0 = batch(u, width, pick, &ad);
+                let eps: Vec<f32> = (0..b * width)
+                    .map(|_| StandardNormal.sample(&mut rng))
+                    .collect();
+                let eps = Tensor::<2>::from_data(TensorData::new(eps, [b, width]), &ad);
+                let t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+                let t = Tensor::<2>::from_data(TensorData::new(t, [b, 1]), &ad);
+                let velocity = eps - x0.clone();
+                let xt = x0 + velocity.clone() * t.clone();
+                let l = (net.forward(with_time(xt, t)) - velocity).square().mean();
+                loss = Some(match loss {
+                    None => l,
+                    Some(sum) => sum + l,
+                });
+            }
+            let loss = loss.expect("at least one fit");
+            curve.push(floats(loss.clone())[0] / fits.len() as f32);
+            let grads = GradientsParams::from_grads(loss.backward(), &bank);
+            bank = optim.step(config.learning_rate, bank, grads);
+        }
+        Ok(FlowBank {
+            standardisers,
+            bank,
+            width,
+            probes: config.probes,
+            seed,
+            curve,
+        })
+    }
+
+    /// logpZO scores of raw `rows` under fit `fit`: `||x + v(x, 0)||^2`.
+    pub fn logpzo(&self, fit: usize, rows: &[f32], device: &Device) -> Vec<f32> {
+        let w = self.width;
+        let net = self.bank.nets[fit].clone().valid();
+        let u = self.standardisers[fit].apply(rows);
+        let mut out = Vec::with_capacity(rows.len() / w);
+        for chunk in u.chunks(CHUNK * w) {
+            let x = rows_tensor(chunk, w, device);
+            let b = x.dims()[0];
+            let z = x.clone() + net.forward(with_time(x, Tensor::zeros([b, 1], device)));
+            out.extend(floats(z.square().sum_dim(1)));
+        }
+        out
+    }
+
+    /// logpO scores of raw `rows` under fit `fit`: `0.5 ||z||^2 - tr(dv/dx)` with
+    /// `z = x + v(x, 0)` and the trace by Hutchinson's estimator (see the module docs). The
+    /// probes are drawn in row order from a generator seeded by the bank's seed: the same rows
+    /// give the same scores.
+    pub fn logpo(&self, fit: usize, rows: &[f32], device: &Device) -> Vec<f32> {
+        let w = self.width;
+        let m = self.probes;
+        let ad = device.clone().autodiff();
+        let net = &self.bank.nets[fit];
+        let u = self.standardisers[fit].apply(rows);
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0x10e0_0003);
+        let mut out = Vec::with_capacity(rows.len() / w);
+        for chunk in u.chunks((CHUNK / m).max(1) * w) {
+            let b = chunk.len() / w;
+            // Every row repeated M times, each copy with its own probe.
+            let mut repeated = Vec::with_capacity(m * chunk.len());
+            for row in chunk.chunks_exact(w) {
+                for _ in 0..m {
+                    repeated.extend_from_slice(row);
+                }
+            }
+            let probes: Vec<f32> = (0..m * b * w)
+                .map(|_| if rng.random::<bool>() { 1.0 } else { -1.0 })
+                .collect();
+            let x =
+                Tensor::<2>::from_data(TensorData::new(repeated, [m * b, w]), &ad).require_grad();
+            let e_ad = Tensor::<2>::from_data(TensorData::new(probes.clone(), [m * b, w]), &ad);
+            let v = net.forward(with_time(x.clone(), Tensor::zeros([m * b, 1], &ad)));
+            let z2 = floats((x.clone() + v.clone()).detach().square().sum_dim(1));
+            let grads = (v * e_ad).sum().backward();
+            let jte = x.grad(&grads).expect("the input requires its gradient");
+            let e = Tensor::<2>::from_data(TensorData::new(probes, [m * b, w]), &jte.device());
+            let quad = floats((jte * e).sum_dim(1));
+            for i in 0..b {
+                let trace = quad[i * m..(i + 1) * m].iter().sum::<f32>() / m as f32;
+                out.push(0.5 * z2[i * m] - trace);
+            }
+        }
+        out
+    }
+}
+
+/// PCA + KMeans, one per fit.
+#[derive(Debug)]
+pub struct PcaKmeans {
+    /// Per fit: the PCA and the centroids `[k][components]` in its space.
+    fits: Vec<(Pca<f64>, Array2<f64>)>,
+    /// Per fit: `(components, clusters)` actually used.
+    pub sizes: Vec<(usize, usize)>,
+}
+
+impl PcaKmeans {
+    /// Fits PCA and KMeans per entry of `fits`.
+    pub fn fit(
+        fits: &[Vec<f32>],
+        width: usize,
+        config: &PcaKmeansConfig,
+    ) -> Result<PcaKmeans, String> {
+        check_fits(fits, width, "PCA-kmeans")?;
+        let mut out = PcaKmeans {
+            fits: Vec::new(),
+            sizes: Vec::new(),
+        };
+        for (i, rows) in fits.iter().enumerate() {
+            let n = rows.len() / width;
+            let x = to_array(rows, width);
+            let components = config.components.min(width).min(n.saturating_sub(1)).max(1);
+            let pca = Pca::params(components)
+                .fit(&DatasetBase::from(x.clone()))
+                .map_err(|e| {
+                    format!("PCA of fit {i} ({n} frames, {components} components): {e}")
+                })?;
+            let projected: Array2<f64> = pca.predict(&x);
+            let clusters = config
+                .clusters
+                .min(n / config.min_frames_per_cluster.max(1))
+                .max(1);
+            let kmeans = KMeans::params(clusters)
+                .n_runs(config.runs)
+                .max_n_iterations(config.max_iterations)
+                .tolerance(1e-4)
+                .fit(&DatasetBase::from(projected))
+                .map_err(|e| format!("KMeans of fit {i} ({n} frames, {clusters} clusters): {e}"))?;
+            out.sizes.push((components, clusters));
+            out.fits.push((pca, kmeans.centroids().clone()));
+        }
+        Ok(out)
+    }
+
+    /// Scores of raw `rows` under fit `fit`: distance to the nearest centroid.
+    pub fn score(&self, fit: usize, rows: &[f32], width: usize) -> Vec<f32> {
+        let (pca, centroids) = &self.fits[fit];
+        let projected: Array2<f64> = pca.predict(&to_array(rows, width));
+        projected
+            .rows()
+            .into_iter()
+            .map(|p| nearest_centroid_distance(p.as_slice().expect("standard layout"), centroids))
+            .collect()
+    }
+}
+
+/// The Euclidean distance from `point` to the nearest row of `centroids`.
+pub fn nearest_centroid_distance(point: &[f64], centroids: &Array2<f64>) -> f32 {
+    centroids
+        .rows()
+        .into_iter()
+        .map(|c| {
+            c.iter()
+                .zip(point)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+        })
+        .fold(f64::INFINITY, f64::min)
+        .sqrt() as f32
+}
+
+fn to_array(rows: &[f32], width: usize) -> Array2<f64> {
+    Array2::from_shape_vec(
+        (rows.len() / width, width),
+        rows.iter().map(|&v| f64::from(v)).collect(),
+    )
+    .expect("whole rows")
+}

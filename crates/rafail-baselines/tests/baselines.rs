@@ -1,0 +1,399 @@
+//! The baselines' pieces on hand-made data (CP band, PCA-kmeans, flow matching, RND), and a
+//! quick fit + score end to end on a tiny simulated pickplace store with a seeded random bundle
+//! whose estimator is trained on the store's ground-truth labels (so its progress varies as a
+//! trained one does): well-formed rows, the same rows for the same seed, the progress of the
+//! detector's replay, and the refusals.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use burn::tensor::Device;
+use firmware_like_runtime::bundle::{Bundle, Shapes};
+use firmware_like_runtime::tables::TaskTable;
+use rafail_baselines::calibrate::{Band, first_alarm};
+use rafail_baselines::scorers::{FlowBank, PcaKmeans, RndBank};
+use rafail_baselines::{
+    BaselineConfig, FlowConfig, Folds, GlobalRndConfig, Method, PcaKmeansConfig, fit, score_store,
+};
+use rafail_data::EpisodeStore;
+use rafail_train::data::{EpisodeData, load_episode, store_hash};
+use rafail_train::fit::{EstimatorConfig, FrameLabels, train_estimator};
+use rafail_train::replay::replay;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+fn task() -> &'static TaskTable {
+    rafail::task("pickplace").expect("pickplace is compiled")
+}
+
+#[test]
+fn cp_band_matches_the_hand_computation() {
+    // First part: [1, 2, 3] and [3, 2, 1]: mu = [2, 2, 2], s = [1, 0, 1]; the floor 0.5 x mean
+    // s (2/3) = 1/3 lifts s(1) to 1/3.
+    let heldout = vec![
+        vec![1.0, 2.0, 3.0],
+        vec![3.0, 2.0, 1.0],
+        vec![2.0, 2.0, 2.0], // max (y - mu) / s = 0
+        vec![4.0, 2.0, 2.0], // 2 / 1 = 2
+        vec![2.0, 3.0, 2.0], // 1 / (1/3) = 3
+    ];
+    let band = Band::fit(&heldout, &[0, 1], &[2, 3, 4], 0.25, 0.5).unwrap();
+    assert_eq!(band.mu, vec![2.0, 2.0, 2.0]);
+    assert!((band.s[1] - 1.0 / 3.0).abs() < 1e-6, "{:?}", band.s);
+    assert_eq!((band.s[0], band.s[2]), (1.0, 1.0));
+    // n = 3, alpha = 0.25: rank ceil(4 * 0.75) = 3: h = the largest band score, 3.
+    assert!((band.h.threshold - 3.0).abs() < 1e-5, "{:?}", band.h);
+    assert_eq!(band.h.rank, 3);
+    // threshold(t) = mu + h s = [5, 3, 5]; beyond the traces, the last step's values.
+    assert!((band.threshold(1) - 3.0).abs() < 1e-5);
+    assert!((band.threshold(0) - 5.0).abs() < 1e-5);
+    assert!((band.threshold(9) - 5.0).abs() < 1e-5);
+    assert_eq!(band.first_alarm(&[4.0, 3.5, 0.0]), Some(1));
+    assert_eq!(band.first_alarm(&[4.9, 2.9, 4.9, 4.9]), None);
+    assert_eq!(band.first_alarm(&[0.0, f32::NAN, 0.0, 5.5]), Some(3));
+    // The fixed sign: a score below the mean never alarms, however wide the band.
+    assert_eq!(band.first_alarm(&[-100.0, -100.0]), None);
+    assert_eq!(first_alarm(&[1.0, 2.0], 1.5), Some(1));
+}
+
+#[test]
+fn pca_kmeans_scores_the_distance_to_the_nearest_centroid() {
+    // Two clusters {(0,0), (0,2)} and {(10,0), (10,2)}: centroids (0,1) and (10,1). With both
+    // components kept, PCA is a rotation about the mean, so distances are the original ones.
+    let rows = vec![0.0, 0.0, 0.0, 2.0, 10.0, 0.0, 10.0, 2.0];
+    let config = PcaKmeansConfig {
+        components: 2,
+        clusters: 2,
+        min_frames_per_cluster: 1,
+        runs: 4,
+        max_iterations: 100,
+    };
+    let model = PcaKmeans::fit(&[rows], 2, &config).unwrap();
+    assert_eq!(model.sizes, vec![(2, 2)]);
+    let scores = model.score(0, &[3.0, 1.0, 10.0, 5.0, 0.0, 1.0], 2);
+    let expected = [3.0, 4.0, 0.0];
+    for (s, e) in scores.iter().zip(expected) {
+        assert!((s - e).abs() < 1e-4, "{scores:?} vs {expected:?}");
+    }
+    // Fewer clusters than configured when there are few frames: 4 frames, 2 per cluster.
+    let few = PcaKmeansConfig {
+        clusters: 64,
+        min_frames_per_cluster: 2,
+        ..config
+    };
+    let model = PcaKmeans::fit(&[vec![0.0, 0.0, 0.0, 2.0, 10.0, 0.0, 10.0, 2.0]], 2, &few).unwrap();
+    assert_eq!(model.sizes, vec![(2, 2)]);
+}
+
+fn gaussian_rows(n: usize, width: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let normal = Normal::new(0.0_f32, 1.0).unwrap();
+    // Correlated columns: column c = base + 0.5 c (a shifted, stretched cloud).
+    (0..n)
+        .flat_map(|_| {
+            let base: f32 = normal.sample(&mut rng);
+            (0..width)
+                .map(|c| base * (1.0 + c as f32 * 0.2) + 0.3 * normal.sample(&mut rng) + c as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+fn head_tail(curve: &[f32]) -> (f32, f32) {
+    let k = (curve.len() / 5).max(1);
+    let mean = |xs: &[f32]| xs.iter().sum::<f32>() / xs.len() as f32;
+    (mean(&curve[..k]), mean(&curve[curve.len() - k..]))
+}
+
+#[test]
+fn flow_matching_and_rnd_learn_and_score_outliers_higher() {
+    let device = Device::flex();
+    let width = 8;
+    let train = gaussian_rows(400, width, 1);
+    let flow_config = FlowConfig {
+        widths: vec![64, 64],
+        steps: 150,
+        batch: 64,
+        learning_rate: 2e-3,
+        probes: 8,
+    };
+    let flow = FlowBank::fit(
+        &device,
+        &[train.clone(), train.clone()],
+        width,
+        &flow_config,
+        1e-3,
+        3,
+    )
+    .unwrap();
+    let (first, last) = head_tail(&flow.curve);
+    assert!(last < 0.8 * first, "flow-matching loss {first} -> {last}");
+    let inliers = gaussian_rows(50, width, 2);
+    let outliers: Vec<f32> = inliers.iter().map(|v| v + 6.0).collect();
+    let mean = |xs: Vec<f32>| xs.iter().sum::<f32>() / xs.len() as f32;
+    for (name, score) in [
+        (
+            "logpZO",
+            FlowBank::logpzo as fn(&FlowBank, usize, &[f32], &Device) -> Vec<f32>,
+        ),
+        ("logpO", FlowBank::logpo),
+    ] {
+        let (a, b) = (
+            mean(score(&flow, 0, &inliers, &device)),
+            mean(score(&flow, 0, &outliers, &device)),
+        );
+        assert!(b > a, "{name}: outliers {b} not above inliers {a}");
+    }
+    // Deterministic probes: the same rows, the same logpO.
+    assert_eq!(
+        flow.logpo(1, &inliers, &device),
+        flow.logpo(1, &inliers, &device)
+    );
+
+    let rnd_config = GlobalRndConfig {
+        target_widths: vec![32],
+        predictor_widths: vec![32, 32],
+        output: 16,
+        steps: 150,
+        batch: 64,
+        learning_rate: 2e-3,
+        weight_decay: 1e-4,
+    };
+    let rnd = RndBank::fit(&device, &[train], width, &rnd_config, 1e-3, 3).unwrap();
+    let (first, last) = head_tail(&rnd.curve);
+    assert!(last < 0.8 * first, "RND loss {first} -> {last}");
+    let (a, b) = (
+        mean(rnd.score(0, &inliers, &device)),
+        mean(rnd.score(0, &outliers, &device)),
+    );
+    assert!(b > a, "RND: outliers {b} not above inliers {a}");
+}
+
+/// Simulated stores and a bundle for them, made once per test binary.
+struct Fixture {
+    dir: PathBuf,
+    bundle: Bundle,
+}
+
+fn fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("rafail-baselines-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        rafail_sim::generate::generate(
+            task(),
+            &rafail_sim::scenario::Scenario::default(),
+            rafail_sim::generate::Counts {
+                demos: 4,
+                rollouts: 3,
+            },
+            11,
+            &dir,
+            &|| {},
+        )
+        .expect("simulated stores");
+        let store = EpisodeStore::open_for_task(&dir.join("demos.zarr"), task()).unwrap();
+        let demos: Vec<EpisodeData> = (0..store.len())
+            .map(|e| load_episode(task(), &store, e).unwrap())
+            .collect();
+        let labels: Vec<FrameLabels> = demos
+            .iter()
+            .map(|d| FrameLabels {
+                progress: d.true_progress.clone().expect("simulated ground truth"),
+                importance: d.true_importance.clone().expect("simulated ground truth"),
+            })
+            .collect();
+        let shapes = Shapes::of(task());
+        let config = EstimatorConfig {
+            steps: 300,
+            ..EstimatorConfig::default()
+        };
+        let (estimator, _) = train_estimator(
+            &Device::flex(),
+            &shapes,
+            &demos,
+            &labels,
+            &config,
+            1,
+            &mut |_| {},
+        )
+        .unwrap();
+        let mut bundle = Bundle::random(task(), 3);
+        let aux = shapes.aux_layout().unwrap();
+        let mut params = vec![0.0_f32; aux.total];
+        params[aux.mean..aux.mean + aux.inputs].copy_from_slice(&estimator.mean);
+        params[aux.std..aux.std + aux.inputs].copy_from_slice(&estimator.std);
+        estimator.mlp.export_into(&aux.mlp, &mut params);
+        bundle.estimator = params;
+        bundle.calibration.data_hash = store_hash(&store).unwrap();
+        Fixture { dir, bundle }
+    })
+}
+
+const TRAINING: [usize; 4] = [0, 1, 2, 3];
+
+fn folds() -> Vec<Vec<usize>> {
+    vec![vec![0, 2], vec![1, 3]]
+}
+
+#[test]
+fn quick_fit_and_score_give_well_formed_deterministic_rows() {
+    let f = fixture();
+    let folds = folds();
+    let config = BaselineConfig::quick();
+    let demos = f.dir.join("demos.zarr");
+    let rollouts = f.dir.join("rollouts.zarr");
+    let split = Folds {
+        training: &TRAINING,
+        folds: &folds,
+    };
+    let mut stages = Vec::new();
+    let fitted = fit(
+        task(),
+        &f.bundle,
+        &demos,
+        split,
+        &config,
+        &mut |stage, _, _| {
+            if stages.last().is_none_or(|s| s != stage) {
+                stages.push(stage.to_string());
+            }
+        },
+    )
+    .unwrap();
+    println!("fit seconds: {:?}", fitted.seconds);
+    assert!(stages.iter().any(|s| s == "scene encoder"), "{stages:?}");
+    assert_eq!(fitted.calibration_episodes, vec![0, 2, 1, 3]);
+    assert_eq!(fitted.rows.len(), Method::ALL.len());
+    let (first, last) = (
+        fitted.encoder_curve[0],
+        *fitted.encoder_curve.last().unwrap(),
+    );
+    println!("scene encoder loss {first} -> {last}");
+    for row in &fitted.rows {
+        assert_eq!(row.heldout.len(), 4, "{}", row.method.name());
+        assert!(row.threshold.threshold.is_finite());
+        // Four held-out episodes at the task's alpha 0.1: clamped to the largest maximum,
+        // alpha 1/5 achieved, as RAFAIL with the same folds.
+        assert!(row.threshold.clamped);
+        assert_eq!(row.threshold.achieved_alpha, 0.2);
+        let banded = matches!(row.method, Method::LogpZO(_) | Method::LogpO(_));
+        assert_eq!(row.band.is_some(), banded, "{}", row.method.name());
+        for trace in &row.heldout {
+            assert!(trace.iter().any(|v| v.is_finite()), "{}", row.method.name());
+        }
+    }
+
+    let scored = score_store(task(), &fitted, &rollouts, &mut |_, _, _| {}).unwrap();
+    println!("score seconds: {:?}", scored.seconds);
+    let names: Vec<&str> = scored.methods.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "Scene",
+            "RND (mean)",
+            "RND (max)",
+            "PCA-kmeans (mean)",
+            "PCA-kmeans (max)",
+            "logpZO (mean)",
+            "logpZO (mean) + CP band",
+            "logpZO (max)",
+            "logpZO (max) + CP band",
+            "logpO (mean)",
+            "logpO (mean) + CP band",
+            "logpO (max)",
+            "logpO (max) + CP band",
+        ]
+    );
+    let store = EpisodeStore::open_for_task(&rollouts, task()).unwrap();
+    for m in &scored.methods {
+        assert_eq!(m.verdicts.len(), store.len(), "{}", m.name);
+        for (e, v) in m.verdicts.iter().enumerate() {
+            assert_eq!(v.predicted_failure, v.first_alarm_step.is_some());
+            assert!(v.firing_relationship.is_none());
+            if let Some(step) = v.first_alarm_step {
+                assert!(step < store.episode_range(e).len());
+            }
+        }
+        for key in ["threshold", "alpha", "calibration episodes"] {
+            assert!(
+                m.hyperparameters.iter().any(|(k, _)| k == key),
+                "{} lacks {key}",
+                m.name
+            );
+        }
+    }
+
+    // The same seed gives the same thresholds and rows.
+    let again = fit(task(), &f.bundle, &demos, split, &config, &mut |_, _, _| {}).unwrap();
+    for (a, b) in fitted.rows.iter().zip(&again.rows) {
+        assert_eq!(a.threshold, b.threshold, "{}", a.method.name());
+        assert_eq!(a.heldout, b.heldout, "{}", a.method.name());
+    }
+    let rescored = score_store(task(), &again, &rollouts, &mut |_, _, _| {}).unwrap();
+    assert_eq!(rescored.methods, scored.methods);
+
+    // The demonstrations are not rollouts.
+    let err = score_store(task(), &fitted, &demos, &mut |_, _, _| {}).unwrap_err();
+    assert!(err.contains("demonstration store"), "{err}");
+}
+
+#[test]
+fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
+    let f = fixture();
+    let demos = f.dir.join("demos.zarr");
+    let store = EpisodeStore::open_for_task(&demos, task()).unwrap();
+    let episode = load_episode(task(), &store, 1).unwrap();
+    let estimator = rafail_baselines::progress::ProgressEstimator::of(task(), &f.bundle).unwrap();
+    let mine = estimator.progress(&episode);
+    let records = replay(task(), &f.bundle, &episode, None).unwrap();
+    assert_eq!(mine.len(), records.len());
+    let spread =
+        mine.iter().fold(0.0_f32, |a, &b| a.max(b)) - mine.iter().fold(1.0_f32, |a, &b| a.min(b));
+    assert!(
+        spread > 0.2,
+        "the fixture's estimator progress barely moves ({spread})"
+    );
+    for (t, (a, r)) in mine.iter().zip(&records).enumerate() {
+        assert!(
+            (a - r.progress).abs() < 1e-4,
+            "step {t}: {a} vs detector {}",
+            r.progress
+        );
+    }
+
+    let folds = folds();
+    let config = BaselineConfig::quick();
+    // The rollouts are not the bundle's demonstrations.
+    let split = Folds {
+        training: &TRAINING,
+        folds: &folds,
+    };
+    let err = fit(
+        task(),
+        &f.bundle,
+        &f.dir.join("rollouts.zarr"),
+        split,
+        &config,
+        &mut |_, _, _| {},
+    )
+    .unwrap_err();
+    assert!(err.contains("not the demonstrations"), "{err}");
+    // A fold that leaves fewer than 2 training demonstrations.
+    let bad = vec![vec![0, 1, 2], vec![3]];
+    let split = Folds {
+        training: &TRAINING,
+        folds: &bad,
+    };
+    let err = fit(task(), &f.bundle, &demos, split, &config, &mut |_, _, _| {}).unwrap_err();
+    assert!(err.contains("at least 2"), "{err}");
+    // Another task's bundle.
+    let other = Bundle::random(rafail::task("pouring").unwrap(), 1);
+    let split = Folds {
+        training: &TRAINING,
+        folds: &folds,
+    };
+    let err = fit(task(), &other, &demos, split, &config, &mut |_, _, _| {}).unwrap_err();
+    assert!(err.contains("pouring"), "{err}");
+}
