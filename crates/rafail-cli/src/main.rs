@@ -5,7 +5,8 @@
 //! `data inspect` (summarise and draw an episode store), `annotate` (window preferences),
 //! `train` (the offline pipeline to a model bundle), `run` (replay a store through the
 //! detector, natively or in onnxruntime), `export` (a bundle to ONNX models), `eval` (a bundle on rollouts: the paper's
-//! tables), `demo` (all of it on the built-in benchmark) and `model random`.
+//! tables), `demo` (all of it on the built-in benchmark), `model random`, `node` (the detector
+//! as a zenoh node beside the policy) and `replay` (a stored episode published to a node).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -16,6 +17,7 @@ mod annotate;
 mod demo;
 mod eval;
 mod export;
+mod node;
 mod run;
 mod sim;
 mod tasks;
@@ -66,6 +68,13 @@ enum Command {
     /// The main job on the built-in default: simulate the benchmark for every compiled task,
     /// train, export to ONNX, evaluate, print the overall table (`--quick` for a short run).
     Demo(demo::DemoArgs),
+    /// Run the detector as a zenoh node beside the policy: observations in on
+    /// rafail/<robot>/<task>/obs, a tick report every period on .../report, the episode's
+    /// alarm on .../alarm, episode start/reset on .../control.
+    Node(node::NodeArgs),
+    /// Publish a stored episode as live observations at the task's rate to a running node and
+    /// print the node's verdict (as `rafail run` words it).
+    Replay(node::ReplayArgs),
     /// Model bundles.
     Model {
         #[command(subcommand)]
@@ -145,6 +154,8 @@ fn main() -> ExitCode {
         Command::Export(args) => export::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Demo(args) => demo::run(&args),
+        Command::Node(args) => node::run_node(&args),
+        Command::Replay(args) => node::run_replay(&args),
         Command::Model {
             command: ModelCommand::Random { task, seed, out },
         } => run::random_model(&task, seed, &out),

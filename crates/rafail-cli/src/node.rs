@@ -1,0 +1,350 @@
+//! `rafail node` (the detector as a zenoh node beside the policy: observations in, tick reports
+//! and alarms out) and `rafail replay` (a stored episode published as live observations, to try
+//! a node end to end on one machine). Thin over the `rafail-node` crate.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Duration;
+
+use rafail_node::config::{Mode, NodeConfig};
+use rafail_node::replay::{Labels, ReplayConfig};
+use rafail_node::wire::{Faults, Kind};
+use rafail_node::{Hooks, Node, NodeError, Summary};
+
+use crate::fail;
+
+/// How to join the zenoh network (flags override the `--config` file).
+#[derive(Debug, clap::Args)]
+pub struct ZenohArgs {
+    /// Robot name: the keys are rafail/<robot>/<task>/{obs,control,report,alarm}.
+    #[arg(long)]
+    pub robot: Option<String>,
+    /// zenoh mode: `peer` (default) or `client` (through a router).
+    #[arg(long, value_parser = ["peer", "client"])]
+    pub mode: Option<String>,
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; a router in client mode).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// UDP multicast scouting `on` or `off` (default: zenoh's, on).
+    #[arg(long, value_parser = ["on", "off"])]
+    pub multicast_scouting: Option<String>,
+    /// A zenoh JSON5 configuration file to start from (the flags above override it).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl ZenohArgs {
+    /// Applies the flags on top of `config`.
+    fn apply(&self, config: &mut NodeConfig) {
+        if let Some(robot) = &self.robot {
+            config.robot.clone_from(robot);
+        }
+        let z = &mut config.zenoh;
+        if let Some(mode) = self.mode.as_deref().and_then(Mode::from_name) {
+            z.mode = Some(mode);
+        }
+        if !self.listen.is_empty() {
+            z.listen.clone_from(&self.listen);
+        }
+        if !self.connect.is_empty() {
+            z.connect.clone_from(&self.connect);
+        }
+        if let Some(on) = &self.multicast_scouting {
+            z.multicast_scouting = Some(on == "on");
+        }
+        if let Some(file) = &self.zenoh_config {
+            z.config_file = Some(file.clone());
+        }
+    }
+}
+
+fn load_config(path: Option<&Path>) -> Result<NodeConfig, String> {
+    match path {
+        Some(path) => NodeConfig::from_file(path).map_err(|e| e.to_string()),
+        None => Ok(NodeConfig::default()),
+    }
+}
+
+/// Options of `rafail node`.
+#[derive(Debug, clap::Args)]
+pub struct NodeArgs {
+    /// Model bundle; its task must be compiled into this build.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Node configuration (TOML: robot, [zenoh], [loop]); the flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    /// Loop rate in Hz (default: the task's; faster only for accelerated tests).
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    /// Ticks without a new observation that count as one stale gap.
+    #[arg(long)]
+    pub stale_after_ticks: Option<u32>,
+    /// Stop after this many ticks (default: run until killed).
+    #[arg(long)]
+    pub max_ticks: Option<u64>,
+    /// Print one line per tick report.
+    #[arg(long)]
+    pub verbose: bool,
+}
+
+/// Fault counters worth a line when they grow.
+fn problems(f: &Faults) -> [(&'static str, u64); 12] {
+    [
+        ("truncated", f.truncated),
+        ("malformed", f.malformed),
+        ("wrong_version", f.wrong_version),
+        ("other_task", f.other_task),
+        ("duplicate", f.duplicate),
+        ("out_of_order", f.out_of_order),
+        ("old_episode", f.old_episode),
+        ("points_dropped", f.points_dropped),
+        ("stale_gaps", f.stale_gaps),
+        ("disconnects", f.disconnects),
+        ("reconnects", f.reconnects),
+        ("reports_dropped", f.reports_dropped),
+    ]
+}
+
+fn faults_line(f: &Faults) -> String {
+    let mut parts = vec![
+        format!("received {}", f.received),
+        format!("accepted {}", f.accepted),
+        format!("overwritten {}", f.overwritten),
+        format!("stale ticks {}", f.stale_ticks),
+        format!("episodes {}", f.episodes),
+        format!("deadline misses {}", f.deadline_misses),
+    ];
+    parts.extend(
+        problems(f)
+            .iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|(name, n)| format!("{name} {n}")),
+    );
+    parts.join(", ")
+}
+
+/// The publisher-thread hook of `rafail node`: episode starts, alarms, growing fault
+/// counters, and with `verbose` every report.
+fn printer(verbose: bool) -> impl FnMut(&Summary, &[u8]) + Send {
+    let mut episode = None;
+    let mut seen = Faults::default();
+    move |s: &Summary, _payload: &[u8]| {
+        if s.episode != episode {
+            match s.episode {
+                Some(e) => println!("episode {e}: started"),
+                None => println!("episode reset"),
+            }
+            episode = s.episode;
+        }
+        match s.kind {
+            Kind::Alarm => {
+                if let Some(a) = s.alarm {
+                    println!(
+                        "episode {}: FAILURE at seq {} (relationship {}, score/threshold {:.2}; node tick {})",
+                        s.episode.map_or("-".to_owned(), |e| e.to_string()),
+                        a.seq,
+                        s.relationship,
+                        a.ratio,
+                        a.tick
+                    );
+                }
+            }
+            _ => {
+                let before = problems(&seen);
+                let grown: Vec<String> = problems(&s.faults)
+                    .iter()
+                    .zip(before)
+                    .filter(|(now, before)| now.1 > before.1)
+                    .map(|(now, _)| format!("{} {}", now.0, now.1))
+                    .collect();
+                if !grown.is_empty() {
+                    println!("faults: {}", grown.join(", "));
+                }
+                seen = s.faults;
+                if verbose {
+                    println!(
+                        "tick {} episode {} seq {} {:?}{} ({} us)",
+                        s.tick,
+                        s.episode.map_or("-".to_owned(), |e| e.to_string()),
+                        s.seq,
+                        s.status,
+                        s.alarm.map_or(String::new(), |a| format!(
+                            " alarm seq {} {}",
+                            a.seq, s.relationship
+                        )),
+                        s.timing.compute_ns() / 1_000
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// Runs `rafail node`.
+pub fn run_node(args: &NodeArgs) -> ExitCode {
+    let mut config = match load_config(args.config.as_deref()) {
+        Ok(config) => config,
+        Err(e) => return fail(&e),
+    };
+    args.zenoh.apply(&mut config);
+    if args.rate_hz.is_some() {
+        config.timing.rate_hz = args.rate_hz;
+    }
+    if let Some(n) = args.stale_after_ticks {
+        config.timing.stale_after_ticks = n;
+    }
+    if args.max_ticks.is_some() {
+        config.timing.max_ticks = args.max_ticks;
+    }
+    let model = match std::fs::read(&args.model) {
+        Ok(bytes) => bytes,
+        Err(e) => return fail(&format!("{}: cannot read: {e}", args.model.display())),
+    };
+    let hooks = Hooks {
+        on_publish: Some(Box::new(printer(args.verbose))),
+        loop_probe: None,
+    };
+    let node = match Node::start(&model, &config, hooks) {
+        Ok(node) => node,
+        Err(e @ (NodeError::Bundle(_) | NodeError::UnknownTask(_))) => {
+            return fail(&format!("{}: {e}", args.model.display()));
+        }
+        Err(e) => return fail(&e.to_string()),
+    };
+    let task = node.task();
+    let keys = node.keys();
+    println!(
+        "rafail node: task {} (spec hash {:#018x}) at {:.1} Hz; observations on {}, control on {}, reports on {}, alarms on {}",
+        task.name,
+        task.spec_hash,
+        1e9 / node.period().as_nanos() as f64,
+        keys.obs,
+        keys.control,
+        keys.report,
+        keys.alarm
+    );
+    if config.timing.max_ticks.is_none() {
+        println!("running until stopped (Ctrl-C)");
+    }
+    while !node.is_finished() {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    match node.wait() {
+        Ok(summary) => {
+            println!(
+                "stopped after {} ticks ({} evaluated, worst response {:.1} ms); {}",
+                summary.ticks,
+                summary.evaluated,
+                summary.deadline.worst_response_ns as f64 / 1e6,
+                faults_line(&summary.faults)
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(&e.to_string()),
+    }
+}
+
+/// Options of `rafail replay`.
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// Episode store (zarr) to replay from.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// The episode to replay.
+    #[arg(long, default_value_t = 0)]
+    pub episode: usize,
+    /// Task of the store (default: the store's `task` attribute).
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Node configuration to take the robot and [zenoh] settings from (the flags override it).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    /// Importance and progress: `estimator` (none sent; the node's estimator) or `store` (the
+    /// store's labels, as a policy's heads), as `rafail run --labels`.
+    #[arg(long, default_value = "estimator", value_parser = ["estimator", "store"])]
+    pub labels: String,
+    /// Observations per second (default: the task's rate).
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    /// Episode id sent to the node (default: the store's episode index).
+    #[arg(long)]
+    pub episode_id: Option<u32>,
+    /// Wait for the node's report of each observation before sending the next (none is ever
+    /// overwritten; for comparing with `rafail run` on a busy machine).
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Seconds to wait for the node to subscribe and to acknowledge.
+    #[arg(long, default_value_t = 10.0)]
+    pub wait_s: f64,
+}
+
+/// Runs `rafail replay`.
+pub fn run_replay(args: &ReplayArgs) -> ExitCode {
+    let mut node_config = match load_config(args.config.as_deref()) {
+        Ok(config) => config,
+        Err(e) => return fail(&e),
+    };
+    // The replay connects to the node: a --listen from the node's own file is not its own.
+    if args.config.is_some() && args.zenoh.listen.is_empty() {
+        node_config.zenoh.listen.clear();
+    }
+    args.zenoh.apply(&mut node_config);
+    if !(args.wait_s.is_finite() && args.wait_s > 0.0) {
+        return fail(&format!("--wait-s {}: must be above 0", args.wait_s));
+    }
+    let config = ReplayConfig {
+        robot: node_config.robot,
+        zenoh: node_config.zenoh,
+        rate_hz: args.rate_hz,
+        labels: if args.labels == "store" {
+            Labels::Store
+        } else {
+            Labels::Estimator
+        },
+        episode_id: args.episode_id,
+        lockstep: args.lockstep,
+        wait_for_node: Duration::from_secs_f64(args.wait_s),
+    };
+    let outcome = match rafail_node::replay::replay(
+        &args.data,
+        args.episode,
+        args.task.as_deref(),
+        &config,
+    ) {
+        Ok(outcome) => outcome,
+        Err(e) => return fail(&e.to_string()),
+    };
+    println!(
+        "replayed episode {} of {} ({} steps, task {}) as node episode {}",
+        outcome.store_episode,
+        args.data.display(),
+        outcome.steps,
+        outcome.task,
+        outcome.episode_id
+    );
+    if let Some(f) = &outcome.node_faults {
+        println!("node: {}", faults_line(f));
+    }
+    if outcome.timeouts > 0 {
+        println!(
+            "warning: {} acknowledgement(s) from the node timed out",
+            outcome.timeouts
+        );
+    }
+    if !outcome.completed {
+        return fail(&format!(
+            "the node did not report the episode's last observation within {} s — is it overloaded, or another node on the same keys?",
+            args.wait_s
+        ));
+    }
+    println!("episode {}: {}", outcome.store_episode, outcome.verdict());
+    ExitCode::SUCCESS
+}

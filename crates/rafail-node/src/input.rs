@@ -1,0 +1,266 @@
+//! The node's input side, independent of zenoh: what happens to an observation or control
+//! payload on the thread that received it (a zenoh callback), before the loop sees anything.
+//!
+//! An observation is decoded into the receiver's scratch storage (no allocation), then checked
+//! in this order, each refusal counted in [`Faults`](crate::wire::Faults):
+//!
+//! 1. schema version, kind, task (spec hash), and that it parses (`wrong_version`,
+//!    `malformed`, `truncated`, `other_task`);
+//! 2. its episode: an episode older than the current one is refused (`old_episode`); a newer
+//!    one, or any episode when none is current, starts that episode (`episodes`);
+//! 3. its sequence number within the episode: equal to the last accepted one is a `duplicate`,
+//!    below it `out_of_order`;
+//!
+//! and then handed to the loop through the [`NewestSlot`] (`accepted`; `overwritten` when an
+//! unread one is replaced). A control message `Start { episode }` starts that episode (a
+//! start of the current episode is ignored: its first observations may have overtaken it),
+//! `Reset` ends the current one. Either resets the sequence numbers.
+
+use std::sync::{Arc, Mutex, PoisonError};
+
+use rafail::runtime::observation::Observation;
+
+use crate::counters::{Counters, bump};
+use crate::slot::{EpisodeChange, NewestSlot};
+use crate::wire::{self, Command, WireError};
+
+/// Why an observation or control payload was not handed to the loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rejected {
+    /// It did not decode, or is for another schema or task.
+    Wire(WireError),
+    /// Its `seq` equals the last accepted one.
+    Duplicate,
+    /// Its `seq` is below the last accepted one.
+    OutOfOrder,
+    /// It belongs to an episode older than the current one.
+    OldEpisode,
+}
+
+impl core::fmt::Display for Rejected {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Rejected::Wire(e) => e.fmt(f),
+            Rejected::Duplicate => f.write_str("duplicate sequence number"),
+            Rejected::OutOfOrder => f.write_str("sequence number below the last accepted one"),
+            Rejected::OldEpisode => f.write_str("observation of an older episode"),
+        }
+    }
+}
+
+#[derive(Debug)]
+struct State<const N: usize, const R: usize> {
+    scratch: Box<Observation<N, R>>,
+    episode: Option<u32>,
+    last_seq: Option<u64>,
+}
+
+/// Decodes, checks and hands over payloads for a task with `N` observation points and `R`
+/// relationships. Shared by the zenoh callbacks (`&self`; one payload at a time under a mutex
+/// that only the receiving threads take).
+#[derive(Debug)]
+pub struct Receiver<const N: usize, const R: usize> {
+    task_hash: u64,
+    counters: Arc<Counters>,
+    slot: Arc<NewestSlot<Observation<N, R>>>,
+    state: Mutex<State<N, R>>,
+}
+
+impl<const N: usize, const R: usize> Receiver<N, R> {
+    /// A receiver for the task with spec hash `task_hash`, handing observations to `slot`.
+    pub fn new(
+        task_hash: u64,
+        counters: Arc<Counters>,
+        slot: Arc<NewestSlot<Observation<N, R>>>,
+    ) -> Self {
+        Receiver {
+            task_hash,
+            counters,
+            slot,
+            state: Mutex::new(State {
+                scratch: Box::default(),
+                episode: None,
+                last_seq: None,
+            }),
+        }
+    }
+
+    fn count(&self, e: WireError) -> Rejected {
+        let c = &self.counters;
+        bump(match e {
+            WireError::Truncated => &c.truncated,
+            WireError::WrongVersion { .. } => &c.wrong_version,
+            WireError::OtherTask { .. } => &c.other_task,
+            WireError::WrongKind { .. } | WireError::Malformed(_) | WireError::BufferTooSmall => {
+                &c.malformed
+            }
+        });
+        Rejected::Wire(e)
+    }
+
+    fn start(&self, state: &mut State<N, R>, episode: u32) {
+        state.episode = Some(episode);
+        state.last_seq = None;
+        bump(&self.counters.episodes);
+        if self.slot.change_episode(EpisodeChange::Start(episode)) {
+            bump(&self.counters.overwritten);
+        }
+    }
+
+    /// Handles one observation payload; `Ok` when it was handed to the loop.
+    pub fn on_observation(&self, payload: &[u8]) -> Result<(), Rejected> {
+        bump(&self.counters.received);
+        let mut guard = self.state.lock().unwrap_or_else(PoisonError::into_inner);
+        let state = &mut *guard;
+        let meta = wire::decode_observation(payload, self.task_hash, &mut state.scratch)
+            .map_err(|e| self.count(e))?;
+        if meta.points_dropped > 0 {
+            bump(&self.counters.points_dropped);
+        }
+        match state.episode {
+            Some(current) if meta.episode < current => {
+                bump(&self.counters.old_episode);
+                return Err(Rejected::OldEpisode);
+            }
+            Some(current) if meta.episode == current => {}
+            _ => self.start(state, meta.episode),
+        }
+        let seq = state.scratch.seq;
+        match state.last_seq {
+            Some(last) if seq == last => {
+                bump(&self.counters.duplicate);
+                return Err(Rejected::Duplicate);
+            }
+            Some(last) if seq < last => {
+                bump(&self.counters.out_of_order);
+                return Err(Rejected::OutOfOrder);
+            }
+            _ => {}
+        }
+        state.last_seq = Some(seq);
+        bump(&self.counters.accepted);
+        if self.slot.put(&mut state.scratch) {
+            bump(&self.counters.overwritten);
+        }
+        Ok(())
+    }
+
+    /// Handles one control payload; `Ok` with the command when it was valid.
+    pub fn on_control(&self, payload: &[u8]) -> Result<Command, Rejected> {
+        let command = wire::decode_control(payload, self.task_hash).map_err(|e| self.count(e))?;
+        bump(&self.counters.controls);
+        let mut guard = self.state.lock().unwrap_or_else(PoisonError::into_inner);
+        let state = &mut *guard;
+        match command {
+            Command::Start { episode } if state.episode == Some(episode) => {}
+            Command::Start { episode } => self.start(state, episode),
+            Command::Reset => {
+                state.episode = None;
+                state.last_seq = None;
+                if self.slot.change_episode(EpisodeChange::Reset) {
+                    bump(&self.counters.overwritten);
+                }
+            }
+        }
+        Ok(command)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    type Obs = Observation<8, 2>;
+
+    fn payload(episode: u32, seq: u64) -> Vec<u8> {
+        let mut o = Obs::new(seq, seq * 10);
+        o.push_point([0.0; 3], 0).unwrap();
+        let mut buf = vec![0; wire::observation_max_len(8, 2)];
+        let n = wire::encode_observation(&o, 42, episode, &mut buf).unwrap();
+        buf.truncate(n);
+        buf
+    }
+
+    fn receiver() -> (Receiver<8, 2>, Arc<NewestSlot<Obs>>, Arc<Counters>) {
+        let counters = Arc::new(Counters::default());
+        let slot = Arc::new(NewestSlot::new(Box::default()));
+        (
+            Receiver::new(42, counters.clone(), slot.clone()),
+            slot,
+            counters,
+        )
+    }
+
+    #[test]
+    fn sequence_and_episode_rules() {
+        let (rx, slot, counters) = receiver();
+        let mut front = Box::<Obs>::default();
+        assert_eq!(rx.on_observation(&payload(3, 5)), Ok(()));
+        let taken = slot.take(&mut front);
+        assert_eq!(taken.change, Some(EpisodeChange::Start(3)));
+        assert!(taken.fresh);
+        assert_eq!(front.seq, 5);
+        assert_eq!(rx.on_observation(&payload(3, 5)), Err(Rejected::Duplicate));
+        assert_eq!(rx.on_observation(&payload(3, 4)), Err(Rejected::OutOfOrder));
+        assert_eq!(rx.on_observation(&payload(2, 9)), Err(Rejected::OldEpisode));
+        assert_eq!(rx.on_observation(&payload(3, 6)), Ok(()));
+        // A newer episode starts itself; its sequence numbers start afresh.
+        assert_eq!(rx.on_observation(&payload(4, 1)), Ok(()));
+        // A start of the current episode is ignored, a reset clears it.
+        let mut buf = [0u8; wire::CONTROL_MAX_LEN];
+        let n = wire::encode_control(42, Command::Start { episode: 4 }, &mut buf).unwrap();
+        rx.on_control(&buf[..n]).unwrap();
+        assert_eq!(rx.on_observation(&payload(4, 1)), Err(Rejected::Duplicate));
+        let n = wire::encode_control(42, Command::Reset, &mut buf).unwrap();
+        rx.on_control(&buf[..n]).unwrap();
+        assert_eq!(rx.on_observation(&payload(1, 1)), Ok(()));
+        let f = counters.snapshot();
+        assert_eq!(
+            (
+                f.received,
+                f.accepted,
+                f.duplicate,
+                f.out_of_order,
+                f.old_episode
+            ),
+            (8, 4, 2, 1, 1)
+        );
+        assert_eq!((f.episodes, f.controls), (3, 2));
+        // seq 6 of episode 3 was discarded unread by episode 4's start, episode 4's seq 1 by
+        // the reset.
+        assert_eq!(f.overwritten, 2);
+    }
+
+    #[test]
+    fn wire_errors_are_counted_by_kind() {
+        let (rx, _slot, counters) = receiver();
+        let good = payload(0, 1);
+        let mut bad = good.clone();
+        bad[0] = 9;
+        assert!(rx.on_observation(&bad).is_err());
+        assert!(rx.on_observation(&good[..good.len() - 3]).is_err());
+        // The progress option tag (after header, 4 one-byte varints, pose and gripper) is 7.
+        let mut tag = good.clone();
+        assert_eq!(tag[2 + 4 + 28 + 4], 0);
+        tag[2 + 4 + 28 + 4] = 7;
+        assert_eq!(
+            rx.on_observation(&tag),
+            Err(Rejected::Wire(WireError::Malformed("bad option tag")))
+        );
+        let mut other = vec![0; wire::observation_max_len(8, 2)];
+        let n = wire::encode_observation(&Obs::new(1, 0), 43, 0, &mut other).unwrap();
+        assert!(rx.on_observation(&other[..n]).is_err());
+        assert!(rx.on_control(&[wire::SCHEMA_VERSION, 2]).is_err());
+        let f = counters.snapshot();
+        assert_eq!(
+            (
+                f.wrong_version,
+                f.truncated,
+                f.malformed,
+                f.other_task,
+                f.accepted
+            ),
+            (1, 2, 1, 1, 0)
+        );
+    }
+}

@@ -1,0 +1,474 @@
+//! The replay publisher (`rafail replay`): one stored episode published as live observations
+//! at the task's rate, so that a node can be tried end to end on one machine.
+//!
+//! Observations are filled exactly as `rafail run` fills them (the same points, state, and with
+//! `Labels::Store` the store's progress and importance): step `s` has `seq = s + 1` and
+//! `stamp_ns = s * period`, so the node's alarm `seq` is `rafail run`'s alarm step plus one.
+//! Before the first observation the replay sends `Reset` and `Start { episode }` on
+//! `.../control` and waits until the node reports the new episode; it listens to the node's
+//! reports and alarms throughout and returns the node's verdict.
+//!
+//! `lockstep` waits for the node's report of each observation before sending the next (as
+//! fast as the node ticks, never overwriting one): the mode for comparing with `rafail run`
+//! on a loaded machine, where a 10 Hz publisher and a 10 Hz loop can drift into each other's
+//! phase and the newest-wins slot then drops observations (counted as `overwritten`).
+
+use std::path::Path;
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use rafail::TaskTable;
+use rafail::runtime::observation::{EePose, Observation};
+use rafail::runtime::report::Alarm;
+use rafail_data::EpisodeStore;
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+
+use crate::config::{DEFAULT_ROBOT, ZenohSettings};
+use crate::keys::Keys;
+use crate::node::zenoh_error;
+use crate::wire::{self, Command, Faults};
+
+/// Where the observations' importance and progress come from (as `rafail run --labels`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Labels {
+    /// None sent: the node's auxiliary estimator fills them in (a policy without heads).
+    #[default]
+    Estimator,
+    /// The store's `data/importance` and `data/progress` (standing in for a policy's heads).
+    Store,
+}
+
+/// Settings of a replay.
+#[derive(Clone, Debug)]
+pub struct ReplayConfig {
+    /// The robot name of the node's keys.
+    pub robot: String,
+    /// How to reach the node.
+    pub zenoh: ZenohSettings,
+    /// Observations per second (default: the task's rate).
+    pub rate_hz: Option<f64>,
+    /// Importance and progress source.
+    pub labels: Labels,
+    /// Episode id sent to the node (default: the store's episode index).
+    pub episode_id: Option<u32>,
+    /// Wait for the node's report of each observation before sending the next.
+    pub lockstep: bool,
+    /// How long to wait for the node's subscription, and for its acknowledgements.
+    pub wait_for_node: Duration,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig {
+            robot: DEFAULT_ROBOT.to_owned(),
+            zenoh: ZenohSettings::default(),
+            rate_hz: None,
+            labels: Labels::Estimator,
+            episode_id: None,
+            lockstep: false,
+            wait_for_node: Duration::from_secs(10),
+        }
+    }
+}
+
+/// A replay that could not run; the message says how to fix it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ReplayError(pub String);
+
+impl core::fmt::Display for ReplayError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for ReplayError {}
+
+impl From<crate::node::NodeError> for ReplayError {
+    fn from(e: crate::node::NodeError) -> Self {
+        ReplayError(e.to_string())
+    }
+}
+
+/// The node's alarm as the replay saw it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReplayAlarm {
+    /// The runtime's latched alarm (`seq` is the step plus one, `tick` the node's tick).
+    pub alarm: Alarm,
+    /// The store step of the observation that fired.
+    pub step: u64,
+    /// The relationship's name.
+    pub relationship: String,
+    /// Whether the alarm message on `.../alarm` arrived too (the verdict comes from the
+    /// report's latch).
+    pub message_received: bool,
+}
+
+/// What a replay did and what the node said.
+#[derive(Clone, Debug, Default)]
+pub struct ReplayOutcome {
+    /// The task.
+    pub task: &'static str,
+    /// The store episode replayed.
+    pub store_episode: usize,
+    /// The episode id sent to the node.
+    pub episode_id: u32,
+    /// Steps of the episode.
+    pub steps: usize,
+    /// Observations published.
+    pub sent: usize,
+    /// The node reported the episode's last observation (evaluated or overwritten).
+    pub completed: bool,
+    /// The node's verdict from its last report of the episode.
+    pub alarm: Option<ReplayAlarm>,
+    /// The node's fault counters in that report.
+    pub node_faults: Option<Faults>,
+    /// Lockstep waits or acknowledgements that timed out.
+    pub timeouts: u64,
+    /// Every report payload received during the replay, in arrival order.
+    pub reports: Vec<Vec<u8>>,
+}
+
+impl ReplayOutcome {
+    /// The verdict line, worded like `rafail run`'s.
+    pub fn verdict(&self) -> String {
+        match &self.alarm {
+            Some(a) => format!(
+                "FAILURE at step {} (relationship {}, score/threshold {:.2})",
+                a.step, a.relationship, a.alarm.ratio
+            ),
+            None => "no alarm".to_owned(),
+        }
+    }
+}
+
+/// One episode's frames, loaded once, filling observations the way `rafail run` does.
+#[derive(Debug)]
+pub struct EpisodeFrames {
+    steps: usize,
+    points: Vec<[f32; 3]>,
+    entities: Vec<u8>,
+    states: Vec<[f32; 8]>,
+    progress: Option<Vec<f32>>,
+    importance: Option<Vec<f32>>,
+}
+
+impl EpisodeFrames {
+    /// Loads episode `episode` of `store`.
+    pub fn load(store: &EpisodeStore, episode: usize) -> Result<EpisodeFrames, ReplayError> {
+        if episode >= store.len() {
+            return Err(ReplayError(format!(
+                "{}: episode {episode} does not exist (the store has {}) — pick one with --episode",
+                store.path().display(),
+                store.len()
+            )));
+        }
+        let range = store.episode_range(episode);
+        let err = |e: rafail_data::DataError| ReplayError(e.to_string());
+        let (points, entities) = store.points(range.clone()).map_err(err)?;
+        Ok(EpisodeFrames {
+            steps: range.len(),
+            points,
+            entities,
+            states: store.states(range.clone()).map_err(err)?,
+            progress: store.progress(range.clone()).map_err(err)?,
+            importance: store.importance(range).map_err(err)?,
+        })
+    }
+
+    /// Steps in the episode.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Whether the store has progress and importance labels.
+    pub fn has_labels(&self) -> bool {
+        self.progress.is_some() && self.importance.is_some()
+    }
+
+    /// Fills `observation` with step `step` (`seq = step + 1`, `stamp_ns = step * period_ns`).
+    pub fn fill<const N: usize, const R: usize>(
+        &self,
+        step: usize,
+        period_ns: u64,
+        labels: Labels,
+        observation: &mut Observation<N, R>,
+    ) {
+        let n = self.points.len() / self.steps.max(1);
+        observation.clear(step as u64 + 1, step as u64 * period_ns);
+        let frame = step * n..(step + 1) * n;
+        for (xyz, &entity) in self.points[frame.clone()].iter().zip(&self.entities[frame]) {
+            if observation.push_point(*xyz, entity).is_err() {
+                break;
+            }
+        }
+        let s = self.states[step];
+        observation.ee_pose = EePose {
+            position: [s[0], s[1], s[2]],
+            orientation: [s[3], s[4], s[5], s[6]],
+        };
+        observation.gripper = s[7];
+        if labels == Labels::Store {
+            observation.progress = self.progress.as_ref().map(|p| p[step]);
+            let mut row = [0.0; R];
+            if let Some(imp) = &self.importance {
+                row.copy_from_slice(&imp[step * R..(step + 1) * R]);
+            }
+            observation.importance = Some(row);
+        }
+    }
+}
+
+/// The task a store was written for (its `task` attribute).
+pub fn store_task(store: &Path) -> Result<String, ReplayError> {
+    EpisodeStore::open(store)
+        .map(|s| s.layout().task.clone())
+        .map_err(|e| ReplayError(e.to_string()))
+}
+
+/// Replays episode `episode` of the store at `store` (for `task`, default the store's) to the
+/// node of `config.robot`.
+pub fn replay(
+    store: &Path,
+    episode: usize,
+    task: Option<&str>,
+    config: &ReplayConfig,
+) -> Result<ReplayOutcome, ReplayError> {
+    let name = match task {
+        Some(name) => name.to_owned(),
+        None => store_task(store)?,
+    };
+    rafail::with_task!(name.as_str(), t => {
+        replay_typed::<{ t::OBSERVATION_POINTS }, { t::RELATIONSHIPS }>(&t::TASK, store, episode, config)
+    }, _ => Err(ReplayError(format!(
+        "{}: task `{name}` is not compiled into this build (compiled: {})",
+        store.display(),
+        rafail::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+    ))))
+}
+
+/// What the replay's subscribers saw.
+#[derive(Debug, Default)]
+struct Seen<const R: usize> {
+    reports: Vec<Vec<u8>>,
+    last: Option<wire::ReportMessage<R>>,
+    alarm: Option<(Option<u32>, Alarm, String)>,
+}
+
+type Shared<const R: usize> = Arc<(Mutex<Seen<R>>, Condvar)>;
+
+/// Waits until `done` holds for what was seen, or `timeout`; returns whether it held.
+fn wait_for<const R: usize>(
+    shared: &Shared<R>,
+    timeout: Duration,
+    mut done: impl FnMut(&Seen<R>) -> bool,
+) -> bool {
+    let (lock, cond) = &**shared;
+    let deadline = Instant::now() + timeout;
+    let mut seen = lock.lock().unwrap_or_else(PoisonError::into_inner);
+    loop {
+        if done(&seen) {
+            return true;
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            return false;
+        }
+        seen = cond
+            .wait_timeout(seen, deadline - now)
+            .unwrap_or_else(PoisonError::into_inner)
+            .0;
+    }
+}
+
+fn replay_typed<const N: usize, const R: usize>(
+    task: &'static TaskTable,
+    store_path: &Path,
+    episode: usize,
+    config: &ReplayConfig,
+) -> Result<ReplayOutcome, ReplayError> {
+    let store =
+        EpisodeStore::open_for_task(store_path, task).map_err(|e| ReplayError(e.to_string()))?;
+    let frames = EpisodeFrames::load(&store, episode)?;
+    if config.labels == Labels::Store && !frames.has_labels() {
+        return Err(ReplayError(format!(
+            "{}: --labels store needs data/progress and data/importance — use --labels estimator",
+            store_path.display()
+        )));
+    }
+    let keys = Keys::new(&config.robot, task.name).map_err(|e| ReplayError(e.to_string()))?;
+    let period = match config.rate_hz {
+        Some(rate) if rate.is_finite() && rate > 0.0 => Duration::from_secs_f64(1.0 / rate),
+        Some(rate) => {
+            return Err(ReplayError(format!("--rate-hz {rate}: must be above 0")));
+        }
+        None => Duration::from_nanos(task.period_ns),
+    };
+    let episode_id = config
+        .episode_id
+        .unwrap_or_else(|| u32::try_from(episode).unwrap_or(u32::MAX));
+    let zenoh_config = config
+        .zenoh
+        .to_zenoh()
+        .map_err(|e| ReplayError(e.to_string()))?;
+    let session = zenoh::open(zenoh_config)
+        .wait()
+        .map_err(zenoh_error("open the session"))?;
+
+    let shared: Shared<R> = Arc::new((Mutex::new(Seen::default()), Condvar::new()));
+    let on_report = shared.clone();
+    let _reports = session
+        .declare_subscriber(keys.report.clone())
+        .callback(move |sample| {
+            let payload = sample.payload().to_bytes();
+            let (lock, cond) = &*on_report;
+            let mut seen = lock.lock().unwrap_or_else(PoisonError::into_inner);
+            if let Ok(message) = wire::decode_report::<R>(&payload) {
+                seen.last = Some(message);
+            }
+            seen.reports.push(payload.into_owned());
+            cond.notify_all();
+        })
+        .wait()
+        .map_err(zenoh_error("subscribe to the node's reports"))?;
+    let on_alarm = shared.clone();
+    let _alarms = session
+        .declare_subscriber(keys.alarm.clone())
+        .callback(move |sample| {
+            let payload = sample.payload().to_bytes();
+            if let Ok(message) = wire::decode_alarm(&payload) {
+                let (lock, cond) = &*on_alarm;
+                let mut seen = lock.lock().unwrap_or_else(PoisonError::into_inner);
+                seen.alarm = Some((
+                    message.episode,
+                    message.alarm,
+                    message.relationship.to_owned(),
+                ));
+                cond.notify_all();
+            }
+        })
+        .wait()
+        .map_err(zenoh_error("subscribe to the node's alarms"))?;
+    let observations = session
+        .declare_publisher(keys.obs.clone())
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(zenoh_error("declare the observation publisher"))?;
+    let control = session
+        .declare_publisher(keys.control.clone())
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(zenoh_error("declare the control publisher"))?;
+
+    // The node must be subscribed and reporting before anything is sent.
+    let deadline = Instant::now() + config.wait_for_node;
+    let matched =
+        |p: &zenoh::pubsub::Publisher<'_>| p.matching_status().wait().is_ok_and(|s| s.matching());
+    while !(matched(&observations) && matched(&control)) {
+        if Instant::now() >= deadline {
+            return Err(ReplayError(format!(
+                "no node subscribed to `{}` within {:.0?} — start `rafail node --model <bundle of {}>` with the same --robot, and make it reachable (--connect to its --listen endpoint, or the same router)",
+                keys.obs, config.wait_for_node, task.name
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let reporting = wait_for(&shared, config.wait_for_node, |seen| seen.last.is_some());
+    if !reporting {
+        return Err(ReplayError(format!(
+            "the node publishes no reports on `{}` — is it the node of this robot and task?",
+            keys.report
+        )));
+    }
+
+    let mut outcome = ReplayOutcome {
+        task: task.name,
+        store_episode: episode,
+        episode_id,
+        steps: frames.steps(),
+        ..ReplayOutcome::default()
+    };
+    let mut buf = vec![0_u8; wire::CONTROL_MAX_LEN.max(wire::observation_max_len(N, R))];
+    for command in [
+        Command::Reset,
+        Command::Start {
+            episode: episode_id,
+        },
+    ] {
+        let n = wire::encode_control(task.spec_hash, command, &mut buf)
+            .map_err(|e| ReplayError(e.to_string()))?;
+        control
+            .put(&buf[..n])
+            .wait()
+            .map_err(zenoh_error("publish a control message"))?;
+    }
+    let started = wait_for(&shared, config.wait_for_node, |seen| {
+        seen.last
+            .is_some_and(|m| m.episode == Some(episode_id) && m.report.seq == 0)
+    });
+    outcome.timeouts += u64::from(!started);
+
+    let mut observation = Box::<Observation<N, R>>::default();
+    let t0 = Instant::now();
+    for step in 0..frames.steps() {
+        frames.fill(step, task.period_ns, config.labels, &mut observation);
+        let n = wire::encode_observation(&observation, task.spec_hash, episode_id, &mut buf)
+            .map_err(|e| ReplayError(e.to_string()))?;
+        observations
+            .put(&buf[..n])
+            .wait()
+            .map_err(zenoh_error("publish an observation"))?;
+        outcome.sent += 1;
+        let seq = observation.seq;
+        if config.lockstep {
+            let acknowledged = wait_for(&shared, config.wait_for_node, |seen| {
+                seen.last
+                    .is_some_and(|m| m.episode == Some(episode_id) && m.report.seq >= seq)
+            });
+            outcome.timeouts += u64::from(!acknowledged);
+        } else {
+            let next = t0 + period * (step as u32 + 1);
+            let now = Instant::now();
+            if next > now {
+                std::thread::sleep(next - now);
+            }
+        }
+    }
+    // The node's word on the last observation (never overwritten: nothing newer follows).
+    let last_seq = frames.steps() as u64;
+    outcome.completed = wait_for(&shared, config.wait_for_node, |seen| {
+        seen.last
+            .is_some_and(|m| m.episode == Some(episode_id) && m.report.seq == last_seq)
+    });
+    // One more report, so the alarm message (sent before the report of the same tick) is in.
+    let count = shared
+        .0
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .reports
+        .len();
+    let _ = wait_for(&shared, period * 3, |seen| seen.reports.len() > count);
+
+    let (lock, _) = &*shared;
+    let mut seen = lock.lock().unwrap_or_else(PoisonError::into_inner);
+    if let Some(last) = seen.last.filter(|m| m.episode == Some(episode_id)) {
+        outcome.node_faults = Some(last.faults);
+        outcome.alarm = last.report.alarm.map(|alarm| ReplayAlarm {
+            alarm,
+            step: alarm.seq.saturating_sub(1),
+            relationship: task
+                .relationships
+                .get(usize::from(alarm.relationship))
+                .map_or("?", |r| r.name)
+                .to_owned(),
+            message_received: seen
+                .alarm
+                .as_ref()
+                .is_some_and(|(e, a, _)| *e == Some(episode_id) && a.seq == alarm.seq),
+        });
+    }
+    outcome.reports = std::mem::take(&mut seen.reports);
+    drop(seen);
+    let _ = session.close().wait();
+    Ok(outcome)
+}

@@ -1,0 +1,162 @@
+//! A bounded soak: 3,000 ticks of the node at an accelerated rate, fed by a publisher faster
+//! than the loop (overwrites), with pauses (stale ticks), episodes started by control messages
+//! and by observations, and an alarm in every episode. The loop thread's heap allocations are
+//! counted from its first tick to its last (none allowed), and the reports show that no latch
+//! is ever lost: once an episode's alarm is reported, every later report of that episode
+//! carries the same alarm, and every episode whose alarm observation was evaluated has one.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use rafail_node::config::{Mode, ZenohSettings};
+use rafail_node::wire::{self, Command};
+use rafail_node::{Hooks, LoopProbe};
+
+use crate::common::*;
+
+const TICKS: u64 = 3_000;
+/// Observations per episode. In every `ALARM_EVERY`-th episode observation `ALARM_SEQ` shows
+/// gripper and cylinder with high importance (it trips the latch); every other observation
+/// observes nothing. A debug build's detector costs about 0.25 s per evaluated relationship
+/// (about 80 us for an observation of nothing), so evaluations are kept few.
+const EPISODE_LEN: u64 = 40;
+const ALARM_SEQ: u64 = 12;
+const ALARM_EVERY: u32 = 3;
+
+static LOOP_ALLOCATIONS: AtomicU64 = AtomicU64::new(u64::MAX);
+
+fn probe_started() {
+    crate::start_counting();
+}
+
+fn probe_finished() {
+    LOOP_ALLOCATIONS.store(crate::stop_counting(), Ordering::SeqCst);
+}
+
+#[test]
+fn a_3000_tick_soak_allocates_nothing_in_the_loop_and_never_loses_a_latch() {
+    let port = free_port();
+    let mut config = peer_config("soak", port, Some(400.0));
+    config.timing.max_ticks = Some(TICKS);
+    let hooks = Hooks {
+        on_publish: None,
+        loop_probe: Some(LoopProbe {
+            started: probe_started,
+            finished: probe_finished,
+        }),
+    };
+    let node = start_node(&config, hooks);
+    let peer = Arc::new(Peer::new(
+        &ZenohSettings::loopback(Mode::Peer, None, Some(port)),
+        "soak",
+    ));
+    let done = Arc::new(AtomicBool::new(false));
+    let publisher = {
+        let (peer, done) = (peer.clone(), done.clone());
+        std::thread::spawn(move || {
+            let mut sent = 0_u64;
+            let mut episode = 0_u32;
+            'outer: loop {
+                // Even episodes are started by a control message, odd ones by their first
+                // observation.
+                if episode.is_multiple_of(2) {
+                    peer.command(Command::Start { episode });
+                }
+                for seq in 1..=EPISODE_LEN {
+                    if done.load(Ordering::Relaxed) {
+                        break 'outer;
+                    }
+                    let importance = if seq >= ALARM_SEQ { 0.9 } else { 0.1 };
+                    if seq == ALARM_SEQ && episode.is_multiple_of(ALARM_EVERY) {
+                        peer.put(&observation(seq, Some(importance)), episode);
+                    } else {
+                        peer.put(&blind(seq, Some(importance)), episode);
+                    }
+                    sent += 1;
+                    // Mostly faster than the loop (overwrites), sometimes a pause (stale);
+                    // a pause after the alarm observation, so that the loop takes it.
+                    let pause = if seq % 10 == 0 || seq == ALARM_SEQ {
+                        40
+                    } else {
+                        2
+                    };
+                    std::thread::sleep(Duration::from_millis(pause));
+                }
+                episode += 1;
+            }
+            sent
+        })
+    };
+    assert!(
+        eventually(Duration::from_secs(120), || node.is_finished()),
+        "the soak did not finish"
+    );
+    done.store(true, Ordering::Relaxed);
+    let sent = publisher.join().unwrap();
+    let summary = node.wait().unwrap();
+    assert_eq!(summary.ticks, TICKS);
+    assert_eq!(
+        LOOP_ALLOCATIONS.load(Ordering::SeqCst),
+        0,
+        "heap allocations on the loop thread during {TICKS} ticks"
+    );
+    let f = summary.faults;
+    assert!(
+        sent > 0 && f.accepted > 0 && summary.evaluated > 0,
+        "{summary:?}"
+    );
+    assert!(f.episodes >= 3, "several episodes: {f:?}");
+    assert!(f.stale_ticks > 0, "some stale ticks: {f:?}");
+    assert_eq!(
+        f.malformed + f.truncated + f.wrong_version + f.other_task,
+        0
+    );
+
+    // No latch lost: per episode, the reports after the first one with an alarm all carry it;
+    // the alarm is observation ALARM_SEQ's, and its report (when it arrived) has the alarm.
+    std::thread::sleep(Duration::from_millis(200));
+    let collected = peer.collected();
+    assert!(
+        collected.reports.len() as u64 > TICKS / 2,
+        "most reports arrived"
+    );
+    let mut episodes_with_alarm = 0;
+    let mut current: Option<(Option<u32>, Option<rafail::runtime::report::Alarm>)> = None;
+    for m in &collected.reports {
+        if current.is_none_or(|(e, _)| e != m.episode) {
+            current = Some((m.episode, None));
+        }
+        let (_, alarm) = current.as_mut().unwrap();
+        match (*alarm, m.report.alarm) {
+            (Some(kept), now) => assert_eq!(now, Some(kept), "latch lost in {:?}", m.episode),
+            (None, Some(new)) => {
+                assert_eq!(new.seq, ALARM_SEQ, "the alarm observation fired: {new:?}");
+                *alarm = Some(new);
+                episodes_with_alarm += 1;
+            }
+            (None, None) => assert!(
+                !(m.report.status == rafail::runtime::report::TickStatus::Evaluated
+                    && m.report.seq == ALARM_SEQ
+                    && m.episode.is_some_and(|e| e.is_multiple_of(ALARM_EVERY))),
+                "episode {:?} evaluated the alarm observation without an alarm",
+                m.episode
+            ),
+        }
+    }
+    assert!(episodes_with_alarm >= 2, "alarms in several episodes");
+    assert!(
+        f.episodes >= u64::from(ALARM_EVERY) * 2,
+        "episodes with and without alarms: {f:?}"
+    );
+    // One alarm message per episode that had one (alarms are never dropped).
+    let alarm_episodes: Vec<Option<u32>> = collected
+        .alarms
+        .iter()
+        .map(|p| wire::decode_alarm(p).unwrap().episode)
+        .collect();
+    let mut unique = alarm_episodes.clone();
+    unique.dedup();
+    assert_eq!(unique, alarm_episodes, "one alarm message per episode");
+    assert!(alarm_episodes.len() >= episodes_with_alarm - 1);
+}
