@@ -35,10 +35,9 @@ use firmware_like_runtime::prng::SplitMix64;
 use firmware_like_runtime::tables::TaskTable;
 use rafail_train::data::EpisodeData;
 use rafail_train::encoder::{PairEncoder, cloud_batch, floats, triplet_loss};
-use rafail_train::fit::EncoderConfig;
+use rafail_train::fit::{EncoderConfig, augment};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
 
 /// Salt of the scene sampler's seed (entity samplers use `SAMPLE_SEED ^ entity`, entities are
 /// below 64, so this seed is distinct from theirs).
@@ -215,22 +214,6 @@ impl Bins {
         let d2 = other(rng);
         let t2 = self.pick(rng, d2, None, Some(bin))?;
         Some([(d, t), (dp, tp), (d, t1), (d2, t2)])
-    }
-}
-
-fn augment(cloud: &mut [f32], rng: &mut ChaCha8Rng, config: &EncoderConfig) {
-    let angle = config.yaw_deg.to_radians() * (2.0 * rng.random::<f32>() - 1.0);
-    let (s, c) = angle.sin_cos();
-    let jitter = Normal::new(0.0_f32, config.jitter_m.max(0.0)).expect("finite jitter");
-    for p in cloud.chunks_exact_mut(PAIR_FEATURES) {
-        let (x, y) = (p[0], p[1]);
-        p[0] = c * x - s * y;
-        p[1] = s * x + c * y;
-        if config.jitter_m > 0.0 {
-            for v in &mut p[..3] {
-                *v += jitter.sample(rng);
-            }
-        }
     }
 }
 

@@ -269,7 +269,9 @@ fn record_step(
     });
 }
 
-fn augment(cloud: &mut [f32], rng: &mut ChaCha8Rng, config: &EncoderConfig) {
+/// The encoder's training augmentation of one cloud (`PAIR_FEATURES` per point): a random yaw
+/// in `[-yaw_deg, yaw_deg]` about the vertical axis and Gaussian jitter of `jitter_m`.
+pub fn augment(cloud: &mut [f32], rng: &mut ChaCha8Rng, config: &EncoderConfig) {
     let angle = (config.yaw_deg.to_radians()) * (2.0 * rng.random::<f32>() - 1.0);
     let (s, c) = angle.sin_cos();
     let jitter = Normal::new(0.0_f32, config.jitter_m.max(0.0)).expect("finite jitter");
