@@ -1,10 +1,12 @@
-//! The report's SVG plots (plotters' SVG backend; the PNG backend is not compiled in): detection
-//! delay distributions, per-relationship score traces with their thresholds, and the alpha
-//! sweep of the detector's rule.
+//! The report's plots, each drawn twice from one description (SVG for the report, PNG for
+//! viewers without SVG): detection delay distributions, per-relationship score traces with
+//! their thresholds, and the alpha sweep of the detector's rule. Text is laid out with the
+//! embedded Noto Sans (no system fonts needed).
 
 use std::error::Error;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
+use plotters::coord::Shift;
 use plotters::coord::combinators::BindKeyPoints;
 use plotters::prelude::*;
 
@@ -12,6 +14,48 @@ use crate::evaluate::{EpisodeTrace, EpisodeTruth, SweepPoint};
 use crate::method::Verdict;
 
 type PlotResult = Result<(), Box<dyn Error>>;
+
+/// A figure that can be drawn on any plotters backend.
+trait Figure {
+    /// Pixel size of the figure.
+    const SIZE: (u32, u32);
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
+    where
+        DB::ErrorType: 'static;
+}
+
+/// Draws `figure` into `<stem>.svg` and `<stem>.png`; returns both paths.
+fn render<F: Figure>(stem: &Path, figure: &F) -> Result<[PathBuf; 2], Box<dyn Error>> {
+    rafail_train::report::register_plot_fonts()?;
+    let svg = stem.with_extension("svg");
+    let png = stem.with_extension("png");
+    let at = |path: &Path| {
+        let shown = path.display().to_string();
+        move |e: Box<dyn Error>| -> Box<dyn Error> { format!("{shown}: {e}").into() }
+    };
+    figure
+        .draw(&SVGBackend::new(&svg, F::SIZE).into_drawing_area())
+        .map_err(at(&svg))?;
+    let (width, height) = F::SIZE;
+    let mut rgb = vec![0_u8; width as usize * height as usize * 3];
+    figure
+        .draw(&BitMapBackend::with_buffer(&mut rgb, F::SIZE).into_drawing_area())
+        .map_err(at(&png))?;
+    write_png(&png, F::SIZE, &rgb).map_err(at(&png))?;
+    Ok([svg, png])
+}
+
+/// Encodes an 8-bit RGB buffer as PNG.
+fn write_png(path: &Path, (width, height): (u32, u32), rgb: &[u8]) -> PlotResult {
+    let file = std::io::BufWriter::new(std::fs::File::create(path)?);
+    let mut encoder = png::Encoder::new(file, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(rgb)?;
+    writer.finish()?;
+    Ok(())
+}
 
 const PALETTE: [RGBColor; 6] = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
 
@@ -40,9 +84,40 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[i] + frac * (next - sorted[i])
 }
 
-/// Box plot (quartiles, whiskers at the extremes) with every delay drawn as a point beside it.
-pub fn delays(path: &Path, task: &str, methods: &[(String, Vec<f64>)]) -> PlotResult {
-    let root = SVGBackend::new(path, (820, 440)).into_drawing_area();
+/// Box plot (quartiles, whiskers at the extremes) with every delay drawn as a point beside it;
+/// writes `<stem>.svg` and `<stem>.png`.
+pub fn delays(
+    stem: &Path,
+    task: &str,
+    methods: &[(String, Vec<f64>)],
+) -> Result<[PathBuf; 2], Box<dyn Error>> {
+    render(stem, &Delays { task, methods })
+}
+
+struct Delays<'a> {
+    task: &'a str,
+    methods: &'a [(String, Vec<f64>)],
+}
+
+impl Figure for Delays<'_> {
+    const SIZE: (u32, u32) = (820, 440);
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let Delays { task, methods } = *self;
+        draw_delays(root, task, methods)
+    }
+}
+
+fn draw_delays<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    task: &str,
+    methods: &[(String, Vec<f64>)],
+) -> PlotResult
+where
+    DB::ErrorType: 'static,
+{
     root.fill(&WHITE)?;
     let m = methods.len().max(1);
     let (lo, hi) = span(methods.iter().flat_map(|(_, d)| d.iter().copied()), &[0.0]);
@@ -54,7 +129,7 @@ pub fn delays(path: &Path, task: &str, methods: &[(String, Vec<f64>)]) -> PlotRe
     // custom key points only on an integer axis).
     let slots = i32::try_from(m).unwrap_or(i32::MAX / 10);
     let centres: Vec<i32> = (0..slots).map(|i| 10 * i).collect();
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(
             format!("{task}: detection delay of true positives"),
             ("sans-serif", 18),
@@ -124,16 +199,57 @@ pub fn delays(path: &Path, task: &str, methods: &[(String, Vec<f64>)]) -> PlotRe
 }
 
 /// Per relationship, the score over the rollout (observed steps only) and its gate threshold
-/// (dashed); vertical lines at the annotated failure step and the detector's alarm.
+/// (dashed); vertical lines at the annotated failure step and the detector's alarm; writes
+/// `<stem>.svg` and `<stem>.png`.
 pub fn trace(
-    path: &Path,
+    stem: &Path,
     task: &str,
     relationships: &[String],
     trace: &EpisodeTrace,
     truth: &EpisodeTruth,
     verdict: &Verdict,
-) -> PlotResult {
-    let root = SVGBackend::new(path, (820, 440)).into_drawing_area();
+) -> Result<[PathBuf; 2], Box<dyn Error>> {
+    render(
+        stem,
+        &Trace {
+            task,
+            relationships,
+            trace,
+            truth,
+            verdict,
+        },
+    )
+}
+
+struct Trace<'a> {
+    task: &'a str,
+    relationships: &'a [String],
+    trace: &'a EpisodeTrace,
+    truth: &'a EpisodeTruth,
+    verdict: &'a Verdict,
+}
+
+impl Figure for Trace<'_> {
+    const SIZE: (u32, u32) = (820, 440);
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        draw_trace(root, self)
+    }
+}
+
+fn draw_trace<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Trace<'_>) -> PlotResult
+where
+    DB::ErrorType: 'static,
+{
+    let Trace {
+        task,
+        relationships,
+        trace,
+        truth,
+        verdict,
+    } = *figure;
     root.fill(&WHITE)?;
     let len = trace.steps.len().max(2);
     let (_, hi) = span(
@@ -151,7 +267,7 @@ pub fn trace(
     } else {
         "failed"
     };
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(
             format!("{task}: rollout {} ({outcome})", truth.episode),
             ("sans-serif", 18),
@@ -235,11 +351,42 @@ pub fn trace(
 /// TPR and FPR of the detector's rule against the calibration alpha, with the line `FPR =
 /// alpha` for reference: alpha bounds each relationship's false alarms, and an episode alarms
 /// when any relationship fires, so the episode FPR may exceed it (up to R alpha).
-pub fn alpha_sweep(path: &Path, task: &str, sweep: &[SweepPoint]) -> PlotResult {
-    let root = SVGBackend::new(path, (720, 420)).into_drawing_area();
+/// Writes `<stem>.svg` and `<stem>.png`.
+pub fn alpha_sweep(
+    stem: &Path,
+    task: &str,
+    sweep: &[SweepPoint],
+) -> Result<[PathBuf; 2], Box<dyn Error>> {
+    render(stem, &Sweep { task, sweep })
+}
+
+struct Sweep<'a> {
+    task: &'a str,
+    sweep: &'a [SweepPoint],
+}
+
+impl Figure for Sweep<'_> {
+    const SIZE: (u32, u32) = (720, 420);
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let Sweep { task, sweep } = *self;
+        draw_sweep(root, task, sweep)
+    }
+}
+
+fn draw_sweep<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    task: &str,
+    sweep: &[SweepPoint],
+) -> PlotResult
+where
+    DB::ErrorType: 'static,
+{
     root.fill(&WHITE)?;
     let top = sweep.iter().map(|p| f64::from(p.alpha)).fold(0.5, f64::max) + 0.05;
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(
             format!("{task}: detector rule against calibration alpha"),
             ("sans-serif", 18),

@@ -36,34 +36,31 @@ pub fn write_report(out: &Path, evals: &[TaskEval]) -> Result<Vec<PathBuf>, Stri
     let json = serde_json::to_string_pretty(evals).map_err(|e| e.to_string())?;
     write("eval.json", json)?;
 
+    // (caption, file stem): every plot is written as `<stem>.svg` and `<stem>.png`.
     let mut plot_files: Vec<(String, String)> = Vec::new();
+    let plot_err = |e: Box<dyn std::error::Error>| e.to_string();
     for (eval, task_metrics) in evals.iter().zip(&per_task) {
-        let plot_err = |path: &Path| {
-            let at = path.display().to_string();
-            move |e: Box<dyn std::error::Error>| format!("{at}: {e}")
-        };
-        let name = format!("delay_{}.svg", eval.task);
-        let path = out.join(&name);
         let delays: Vec<(String, Vec<f64>)> = task_metrics
             .iter()
             .map(|(m, x)| (m.clone(), x.delays.clone()))
             .collect();
-        plots::delays(&path, &eval.task, &delays).map_err(plot_err(&path))?;
-        plot_files.push((format!("{}: detection delay per method", eval.task), name));
-        written.push(path);
+        let stem = format!("delay_{}", eval.task);
+        written.extend(plots::delays(&out.join(&stem), &eval.task, &delays).map_err(plot_err)?);
+        plot_files.push((format!("{}: detection delay per method", eval.task), stem));
         for (i, trace) in chosen_traces(eval) {
             let truth = &eval.episodes[i];
-            let name = format!("traces_{}_ep{}.svg", eval.task, truth.episode);
-            let path = out.join(&name);
-            plots::trace(
-                &path,
-                &eval.task,
-                &eval.relationships,
-                trace,
-                truth,
-                &eval.methods[0].verdicts[i],
-            )
-            .map_err(plot_err(&path))?;
+            let stem = format!("traces_{}_ep{}", eval.task, truth.episode);
+            written.extend(
+                plots::trace(
+                    &out.join(&stem),
+                    &eval.task,
+                    &eval.relationships,
+                    trace,
+                    truth,
+                    &eval.methods[0].verdicts[i],
+                )
+                .map_err(plot_err)?,
+            );
             let outcome = if truth.success {
                 "successful"
             } else {
@@ -74,14 +71,15 @@ pub fn write_report(out: &Path, evals: &[TaskEval]) -> Result<Vec<PathBuf>, Stri
                     "{}: scores of rollout {} ({outcome}) with the gate thresholds",
                     eval.task, truth.episode
                 ),
-                name,
+                stem,
             ));
-            written.push(path);
         }
         if !eval.alpha_sweep.is_empty() {
-            let name = format!("alpha_sweep_{}.svg", eval.task);
-            let path = out.join(&name);
-            plots::alpha_sweep(&path, &eval.task, &eval.alpha_sweep).map_err(plot_err(&path))?;
+            let stem = format!("alpha_sweep_{}", eval.task);
+            written.extend(
+                plots::alpha_sweep(&out.join(&stem), &eval.task, &eval.alpha_sweep)
+                    .map_err(plot_err)?,
+            );
             plot_files.push((
                 format!(
                     "{}: TPR/FPR of the detector rule with thresholds recalibrated at each alpha \
@@ -89,9 +87,8 @@ pub fn write_report(out: &Path, evals: &[TaskEval]) -> Result<Vec<PathBuf>, Stri
                      relationship fires, so its FPR may exceed alpha)",
                     eval.task
                 ),
-                name,
+                stem,
             ));
-            written.push(path);
         }
     }
     let path = out.join("report.md");
@@ -529,13 +526,13 @@ fn markdown(
 
     let _ = writeln!(
         md,
-        "## Plots\n\nSVG only: the plotters PNG (bitmap) backend is not compiled into this \
-         build.\n"
+        "## Plots\n\nEach plot is written as SVG (shown here) and as PNG beside it.\n"
     );
-    for (caption, file) in plot_files {
+    for (caption, stem) in plot_files {
         let _ = writeln!(
             md,
-            "- {caption}: [{file}]({file})\n\n  ![{caption}]({file})"
+            "- {caption}: [{stem}.svg]({stem}.svg), [{stem}.png]({stem}.png)\n\n  \
+             ![{caption}]({stem}.svg)"
         );
     }
     md
@@ -553,6 +550,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&out);
         let written = write_report(&out, &evals).unwrap();
         assert!(written.contains(&out.join("delay_b.svg")));
+        assert!(written.contains(&out.join("delay_b.png")));
         let from_metrics = read_metrics_csv(&out.join("metrics.csv")).unwrap();
         let recomputed = recompute_from_episodes_csv(&out.join("episodes.csv")).unwrap();
         let keys: Vec<(&str, &str)> = from_metrics

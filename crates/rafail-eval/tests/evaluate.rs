@@ -245,6 +245,24 @@ fn evaluate_and_write_report_end_to_end() {
     {
         let svg = std::fs::read_to_string(path).unwrap();
         assert!(svg.starts_with("<svg"), "{}", path.display());
+        // Its PNG twin: the signature, then the IHDR chunk with the SVG's pixel size.
+        let png_path = path.with_extension("png");
+        assert!(
+            written.contains(&png_path),
+            "{} not written",
+            png_path.display()
+        );
+        let png = std::fs::read(&png_path).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{}", png_path.display());
+        assert_eq!(&png[12..16], b"IHDR");
+        let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
+        let height = u32::from_be_bytes(png[20..24].try_into().unwrap());
+        let declared = format!("width=\"{width}\" height=\"{height}\"");
+        assert!(
+            svg.contains(&declared),
+            "{}: {declared}",
+            png_path.display()
+        );
     }
 
     let episodes_csv = std::fs::read_to_string(out.join("episodes.csv")).unwrap();

@@ -143,7 +143,24 @@ fn markdown(report: &TrainingReport) -> String {
     md
 }
 
+/// Registers the embedded Noto Sans as plotters' `sans-serif` (once per process): plotters lays
+/// out text with ab_glyph and finds no font otherwise. Every plot of the project calls it.
+pub fn register_plot_fonts() -> Result<(), String> {
+    static REGISTERED: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            plotters::style::register_font(
+                "sans-serif",
+                plotters::style::FontStyle::Normal,
+                ttf_noto_sans::REGULAR,
+            )
+            .map_err(|_| "the embedded Noto Sans font did not parse".to_string())
+        })
+        .clone()
+}
+
 fn plot_curve(path: &Path, curve: &LossCurve) -> Result<(), Box<dyn std::error::Error>> {
+    register_plot_fonts()?;
     let root = SVGBackend::new(path, (720, 420)).into_drawing_area();
     root.fill(&WHITE)?;
     let mut series: Vec<(String, &[f32])> = vec![("total".to_string(), &curve.total)];
