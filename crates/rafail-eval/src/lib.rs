@@ -9,7 +9,7 @@
 //!   decide/attribute/latch, split-conformal thresholds for a rule;
 //! - [`metrics`]: TPR, FPR, balanced accuracy, delay, attribution (pure functions);
 //! - [`report`]: `episodes.csv`, `metrics.csv`, `eval.json`, `report.md`;
-//! - [`plots`]: the SVG plots.
+//! - [`plots`]: the plots, each as SVG and PNG.
 
 pub mod evaluate;
 pub mod method;

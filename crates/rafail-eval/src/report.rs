@@ -1,7 +1,8 @@
 //! The evaluation report: `episodes.csv` (every verdict), `metrics.csv` (per task and method,
 //! plus `Overall`), `eval.json` (everything but the traces), `report.md` in the paper's table
-//! layout, and the SVG plots; and [`recompute_from_episodes_csv`], which rebuilds the balanced
-//! accuracies from `episodes.csv` alone so the two files can be checked against each other.
+//! layout, and the plots (SVG and PNG); and [`recompute_from_episodes_csv`], which rebuilds the
+//! balanced accuracies from `episodes.csv` alone so the two files can be checked against each
+//! other.
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
