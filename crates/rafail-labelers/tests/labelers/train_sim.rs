@@ -4,8 +4,6 @@
 //! normalised time, which the untrained model already gives. Sizes are small so that the
 //! debug-profile test stays fast.
 
-mod common;
-
 use std::sync::OnceLock;
 
 use rafail_labelers::{
@@ -15,11 +13,11 @@ use rafail_labelers::{
 const TRAIN: [usize; 6] = [0, 1, 2, 3, 4, 5];
 const HELD_OUT: [usize; 2] = [6, 7];
 
-fn data() -> &'static common::Data {
-    static DATA: OnceLock<common::Data> = OnceLock::new();
+fn data() -> &'static crate::common::Data {
+    static DATA: OnceLock<crate::common::Data> = OnceLock::new();
     DATA.get_or_init(|| {
-        let mut data = common::simulated(8, 11, "train-sim");
-        common::with_pauses(&mut data, 0.3, 4);
+        let mut data = crate::common::simulated(8, 11, "train-sim");
+        crate::common::with_pauses(&mut data, 0.3, 4);
         data
     })
 }
@@ -27,7 +25,7 @@ fn data() -> &'static common::Data {
 #[test]
 fn importance_training_lowers_the_losses() {
     let data = data();
-    let prefs = common::oracle(data, &TRAIN, 300, 5);
+    let prefs = crate::common::oracle(data, &TRAIN, 300, 5);
     let config = ImportanceConfig {
         cnn: CnnConfig {
             input_size: 24,
@@ -57,10 +55,10 @@ fn importance_training_lowers_the_losses() {
     eprintln!("importance trained in {:.1} s", t.elapsed().as_secs_f32());
     assert_eq!(steps, 60);
     assert_eq!(curve.total.len(), 60);
-    let (first, last) = common::first_last(&curve.total, 10);
+    let (first, last) = crate::common::first_last(&curve.total, 10);
     assert!(last < 0.8 * first, "total {first} -> {last}");
     let strict = &curve.components[0].1;
-    let (first, last) = common::first_last(strict, 10);
+    let (first, last) = crate::common::first_last(strict, 10);
     assert!(last < 0.8 * first, "strict {first} -> {last}");
 
     let ep = &data.images[HELD_OUT[0]];
@@ -76,7 +74,7 @@ fn importance_training_lowers_the_losses() {
 #[test]
 fn progress_ranks_held_out_frames() {
     let data = data();
-    let prefs = common::oracle(data, &TRAIN, 400, 9);
+    let prefs = crate::common::oracle(data, &TRAIN, 400, 9);
     let config = ProgressConfig {
         cnn: CnnConfig {
             input_size: 32,
@@ -92,10 +90,10 @@ fn progress_ranks_held_out_frames() {
     let (labeler, curve) =
         train_progress(&dev, &data.images, &prefs, &config, 3, &mut |_| {}).unwrap();
     eprintln!("progress trained in {:.1} s", t.elapsed().as_secs_f32());
-    let (first, last) = common::first_last(&curve.total, 10);
+    let (first, last) = crate::common::first_last(&curve.total, 10);
     assert!(last < 0.8 * first, "total {first} -> {last}");
     let rank = &curve.components[0].1;
-    let (first, last) = common::first_last(rank, 10);
+    let (first, last) = crate::common::first_last(rank, 10);
     assert!(last < 0.8 * first, "rank {first} -> {last}");
 
     let (mut predicted, mut truth) = (Vec::new(), Vec::new());

@@ -4,13 +4,11 @@
 //!
 //! ```sh
 //! RAFAIL_LABELERS_STORE=path/to/demos.zarr \
-//!   cargo test --release -p rafail-labelers --test devstore -- --ignored --nocapture
+//!   cargo test --release -p rafail-labelers --test labelers devstore -- --ignored --nocapture
 //! ```
 //!
 //! `RAFAIL_LABELERS_CONFIG` may name a TOML file with `[importance]` / `[progress]` tables
 //! overriding the defaults; `RAFAIL_LABELERS_ONLY` = `importance` or `progress` trains one.
-
-mod common;
 
 use std::time::Instant;
 
@@ -64,16 +62,16 @@ fn train_on_store() {
         Err(_) => Overrides::default(),
     };
     let only = std::env::var("RAFAIL_LABELERS_ONLY").unwrap_or_default();
-    let mut data = common::read_store(std::path::Path::new(&path));
+    let mut data = crate::common::read_store(std::path::Path::new(&path));
     if let Ok(fraction) = std::env::var("RAFAIL_LABELERS_PAUSE") {
-        common::with_pauses(&mut data, fraction.parse().unwrap(), 4);
+        crate::common::with_pauses(&mut data, fraction.parse().unwrap(), 4);
     }
     let n = data.images.len();
     assert!(n >= 4, "need at least 4 demonstrations");
     let train: Vec<usize> = (0..n - 3).collect();
     let held_out: Vec<usize> = (n - 3..n).collect();
-    let prefs = common::oracle(&data, &train, 600, 1);
-    let test_prefs = common::oracle(&data, &held_out, 600, 2);
+    let prefs = crate::common::oracle(&data, &train, 600, 1);
+    let test_prefs = crate::common::oracle(&data, &held_out, 600, 2);
     let frames: usize = data.images.iter().map(|e| e.frames).sum();
     eprintln!("{n} episodes, {frames} frames, {} prefs", prefs.len());
     let dev = device("cpu").unwrap();
@@ -98,7 +96,7 @@ fn train_on_store() {
             .map(|&e| imp.label_frames(&data.images[e]))
             .collect();
         let label_s = t.elapsed().as_secs_f32();
-        let (first, last) = common::first_last(&curve.total, 20);
+        let (first, last) = crate::common::first_last(&curve.total, 20);
         eprintln!(
             "importance: train {train_s:.1} s (cpu {train_cpu:.1} s), label {} frames {label_s:.1} s, loss {first:.4} -> {last:.4}",
             held_out
@@ -158,7 +156,7 @@ fn train_on_store() {
         .unwrap();
         let train_s = t.elapsed().as_secs_f32();
         let train_cpu = cpu_seconds() - c;
-        let (first, last) = common::first_last(&curve.total, 20);
+        let (first, last) = crate::common::first_last(&curve.total, 20);
         let (mut p, mut g): (Vec<f32>, Vec<f32>) = (Vec::new(), Vec::new());
         let t = Instant::now();
         for &e in &held_out {

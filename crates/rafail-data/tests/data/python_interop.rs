@@ -7,13 +7,11 @@
 //! test prints why and passes, unless `RAFAIL_REQUIRE_PYTHON` is set (CI sets it), then it
 //! fails.
 
-mod common;
-
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 use rafail_data::{EpisodeStore, ZarrFormat};
 
 fn python() -> PathBuf {

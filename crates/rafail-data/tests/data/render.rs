@@ -1,12 +1,10 @@
 //! `render_frame_png` writes a decodable PNG of the documented size, with entity colours.
 
-mod common;
-
 use std::fs::File;
 use std::io::BufReader;
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 use rafail_data::{DataError, EpisodeStore, ZarrFormat, entity_colour, frame_png_size};
 
 fn decode(path: &Path) -> (u32, u32, Vec<u8>) {

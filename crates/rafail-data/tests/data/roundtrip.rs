@@ -1,8 +1,6 @@
 //! Writer -> reader round trips, byte-determinism, writer argument checks and the summary.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use rafail_data::{DataError, EpisodeStore, StoreWriter, ZarrFormat};
 
 #[test]

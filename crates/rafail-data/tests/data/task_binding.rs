@@ -1,9 +1,7 @@
 //! Opening a store for a compiled task table: entity remapping by name, missing entities,
 //! task and relationship mismatches.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use rafail_data::{DataError, EpisodeStore, StoreLayout, ZarrFormat};
 
 fn pickplace() -> &'static rafail::TaskTable {

@@ -1,6 +1,6 @@
 //! Shared helpers of the integration tests: deterministic episodes, scratch directories, and
 //! low-level zarr edits that damage a good store in one precise way.
-#![allow(dead_code)] // each test binary uses a different subset
+#![allow(dead_code)] // each test module uses a different subset
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -1,11 +1,9 @@
 //! Every validation error of the reader, each from a good store damaged in one way, in both
 //! zarr formats; the message must name the array (or attribute) at fault.
 
-mod common;
-
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 use rafail_data::{DataError, EpisodeStore, ZarrFormat};
 
 const T: u64 = 12;
