@@ -106,96 +106,85 @@ impl Figure for Delays<'_> {
         DB::ErrorType: 'static,
     {
         let Delays { task, methods } = *self;
-        draw_delays(root, task, methods)
-    }
-}
-
-fn draw_delays<DB: DrawingBackend>(
-    root: &DrawingArea<DB, Shift>,
-    task: &str,
-    methods: &[(String, Vec<f64>)],
-) -> PlotResult
-where
-    DB::ErrorType: 'static,
-{
-    root.fill(&WHITE)?;
-    let m = methods.len().max(1);
-    let (lo, hi) = span(methods.iter().flat_map(|(_, d)| d.iter().copied()), &[0.0]);
-    let names: Vec<String> = methods
-        .iter()
-        .map(|(n, d)| format!("{n} (n={})", d.len()))
-        .collect();
-    // Integer x in tenths of a method slot: method i is centred at 10 i (plotters formats
-    // custom key points only on an integer axis).
-    let slots = i32::try_from(m).unwrap_or(i32::MAX / 10);
-    let centres: Vec<i32> = (0..slots).map(|i| 10 * i).collect();
-    let mut chart = ChartBuilder::on(root)
-        .caption(
-            format!("{task}: detection delay of true positives"),
-            ("sans-serif", 18),
-        )
-        .margin(14)
-        .x_label_area_size(36)
-        .y_label_area_size(64)
-        .build_cartesian_2d((-5..10 * slots - 5).with_key_points(centres), lo..hi)?;
-    let label = |x: &i32| {
-        usize::try_from(*x / 10)
-            .ok()
-            .filter(|_| x % 10 == 0)
-            .and_then(|i| names.get(i).cloned())
-            .unwrap_or_default()
-    };
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_label_formatter(&label)
-        .y_desc("(alarm - failure step) / longest successful execution")
-        .draw()?;
-    chart.draw_series(DashedLineSeries::new(
-        vec![(-5, 0.0), (10 * slots - 5, 0.0)],
-        6,
-        4,
-        BLACK.mix(0.5).stroke_width(1),
-    ))?;
-    for (i, (_, values)) in methods.iter().enumerate() {
-        let colour = PALETTE[i % PALETTE.len()];
-        let x = 10 * i32::try_from(i).unwrap_or(0);
-        let mut sorted: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
-        if sorted.is_empty() {
-            continue;
+        root.fill(&WHITE)?;
+        let m = methods.len().max(1);
+        let (lo, hi) = span(methods.iter().flat_map(|(_, d)| d.iter().copied()), &[0.0]);
+        let names: Vec<String> = methods
+            .iter()
+            .map(|(n, d)| format!("{n} (n={})", d.len()))
+            .collect();
+        // Integer x in tenths of a method slot: method i is centred at 10 i (plotters formats
+        // custom key points only on an integer axis).
+        let slots = i32::try_from(m).unwrap_or(i32::MAX / 10);
+        let centres: Vec<i32> = (0..slots).map(|i| 10 * i).collect();
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("{task}: detection delay of true positives"),
+                ("sans-serif", 18),
+            )
+            .margin(14)
+            .x_label_area_size(36)
+            .y_label_area_size(64)
+            .build_cartesian_2d((-5..10 * slots - 5).with_key_points(centres), lo..hi)?;
+        let label = |x: &i32| {
+            usize::try_from(*x / 10)
+                .ok()
+                .filter(|_| x % 10 == 0)
+                .and_then(|i| names.get(i).cloned())
+                .unwrap_or_default()
+        };
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_label_formatter(&label)
+            .y_desc("(alarm - failure step) / longest successful execution")
+            .draw()?;
+        chart.draw_series(DashedLineSeries::new(
+            vec![(-5, 0.0), (10 * slots - 5, 0.0)],
+            6,
+            4,
+            BLACK.mix(0.5).stroke_width(1),
+        ))?;
+        for (i, (_, values)) in methods.iter().enumerate() {
+            let colour = PALETTE[i % PALETTE.len()];
+            let x = 10 * i32::try_from(i).unwrap_or(0);
+            let mut sorted: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+            if sorted.is_empty() {
+                continue;
+            }
+            sorted.sort_by(f64::total_cmp);
+            let (q1, q2, q3) = (
+                quantile(&sorted, 0.25),
+                quantile(&sorted, 0.5),
+                quantile(&sorted, 0.75),
+            );
+            let (min, max) = (sorted[0], sorted[sorted.len() - 1]);
+            chart.draw_series([
+                Rectangle::new([(x - 2, q1), (x + 2, q3)], colour.mix(0.15).filled()),
+                Rectangle::new([(x - 2, q1), (x + 2, q3)], colour.stroke_width(1)),
+            ])?;
+            chart.draw_series([
+                PathElement::new(vec![(x - 2, q2), (x + 2, q2)], colour.stroke_width(2)),
+                PathElement::new(vec![(x, q3), (x, max)], colour.stroke_width(1)),
+                PathElement::new(vec![(x, q1), (x, min)], colour.stroke_width(1)),
+                PathElement::new(vec![(x - 1, max), (x + 1, max)], colour.stroke_width(1)),
+                PathElement::new(vec![(x - 1, min), (x + 1, min)], colour.stroke_width(1)),
+            ])?;
+            // Deterministic jitter so coincident delays stay visible.
+            chart.draw_series(
+                values
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| v.is_finite())
+                    .map(|(j, &v)| {
+                        let jitter = [0, 1, -1, 2][j % 4];
+                        Circle::new((x + 3 + jitter, v), 3, colour.mix(0.7).filled())
+                    }),
+            )?;
         }
-        sorted.sort_by(f64::total_cmp);
-        let (q1, q2, q3) = (
-            quantile(&sorted, 0.25),
-            quantile(&sorted, 0.5),
-            quantile(&sorted, 0.75),
-        );
-        let (min, max) = (sorted[0], sorted[sorted.len() - 1]);
-        chart.draw_series([
-            Rectangle::new([(x - 2, q1), (x + 2, q3)], colour.mix(0.15).filled()),
-            Rectangle::new([(x - 2, q1), (x + 2, q3)], colour.stroke_width(1)),
-        ])?;
-        chart.draw_series([
-            PathElement::new(vec![(x - 2, q2), (x + 2, q2)], colour.stroke_width(2)),
-            PathElement::new(vec![(x, q3), (x, max)], colour.stroke_width(1)),
-            PathElement::new(vec![(x, q1), (x, min)], colour.stroke_width(1)),
-            PathElement::new(vec![(x - 1, max), (x + 1, max)], colour.stroke_width(1)),
-            PathElement::new(vec![(x - 1, min), (x + 1, min)], colour.stroke_width(1)),
-        ])?;
-        // Deterministic jitter so coincident delays stay visible.
-        chart.draw_series(
-            values
-                .iter()
-                .enumerate()
-                .filter(|(_, v)| v.is_finite())
-                .map(|(j, &v)| {
-                    let jitter = [0, 1, -1, 2][j % 4];
-                    Circle::new((x + 3 + jitter, v), 3, colour.mix(0.7).filled())
-                }),
-        )?;
+        root.present()?;
+        Ok(())
     }
-    root.present()?;
-    Ok(())
 }
 
 /// Per relationship, the score over the rollout (observed steps only) and its gate threshold
@@ -235,117 +224,110 @@ impl Figure for Trace<'_> {
     where
         DB::ErrorType: 'static,
     {
-        draw_trace(root, self)
-    }
-}
-
-fn draw_trace<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Trace<'_>) -> PlotResult
-where
-    DB::ErrorType: 'static,
-{
-    let Trace {
-        task,
-        relationships,
-        trace,
-        truth,
-        verdict,
-    } = *figure;
-    root.fill(&WHITE)?;
-    let len = trace.steps.len().max(2);
-    let (_, hi) = span(
-        trace
-            .steps
-            .iter()
-            .flatten()
-            .filter(|p| p.observed)
-            .map(|p| f64::from(p.score))
-            .chain(trace.steps.iter().flatten().map(|p| f64::from(p.threshold))),
-        &[0.0],
-    );
-    let outcome = if truth.success {
-        "successful"
-    } else {
-        "failed"
-    };
-    let mut chart = ChartBuilder::on(root)
-        .caption(
-            format!("{task}: rollout {} ({outcome})", truth.episode),
-            ("sans-serif", 18),
-        )
-        .margin(14)
-        .x_label_area_size(36)
-        .y_label_area_size(64)
-        .build_cartesian_2d(0.0..(len - 1) as f64, 0.0..hi)?;
-    chart
-        .configure_mesh()
-        .x_desc("step (10 Hz)")
-        .y_desc("RND score")
-        .draw()?;
-    for (k, name) in relationships.iter().enumerate() {
-        let colour = PALETTE[k % PALETTE.len()];
-        // Unobserved steps break the line: the relationship had no score there.
-        let mut segments: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
-        for (t, step) in trace.steps.iter().enumerate() {
-            match step.get(k) {
-                Some(p) if p.observed => {
-                    if let Some(last) = segments.last_mut() {
-                        last.push((t as f64, f64::from(p.score)));
+        let Trace {
+            task,
+            relationships,
+            trace,
+            truth,
+            verdict,
+        } = *self;
+        root.fill(&WHITE)?;
+        let len = trace.steps.len().max(2);
+        let (_, hi) = span(
+            trace
+                .steps
+                .iter()
+                .flatten()
+                .filter(|p| p.observed)
+                .map(|p| f64::from(p.score))
+                .chain(trace.steps.iter().flatten().map(|p| f64::from(p.threshold))),
+            &[0.0],
+        );
+        let outcome = if truth.success {
+            "successful"
+        } else {
+            "failed"
+        };
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("{task}: rollout {} ({outcome})", truth.episode),
+                ("sans-serif", 18),
+            )
+            .margin(14)
+            .x_label_area_size(36)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..(len - 1) as f64, 0.0..hi)?;
+        chart
+            .configure_mesh()
+            .x_desc("step (10 Hz)")
+            .y_desc("RND score")
+            .draw()?;
+        for (k, name) in relationships.iter().enumerate() {
+            let colour = PALETTE[k % PALETTE.len()];
+            // Unobserved steps break the line: the relationship had no score there.
+            let mut segments: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
+            for (t, step) in trace.steps.iter().enumerate() {
+                match step.get(k) {
+                    Some(p) if p.observed => {
+                        if let Some(last) = segments.last_mut() {
+                            last.push((t as f64, f64::from(p.score)));
+                        }
                     }
-                }
-                _ => {
-                    if segments.last().is_some_and(|s| !s.is_empty()) {
-                        segments.push(Vec::new());
+                    _ => {
+                        if segments.last().is_some_and(|s| !s.is_empty()) {
+                            segments.push(Vec::new());
+                        }
                     }
                 }
             }
+            let threshold: Vec<(f64, f64)> = trace
+                .steps
+                .iter()
+                .enumerate()
+                .filter_map(|(t, step)| step.get(k).map(|p| (t as f64, f64::from(p.threshold))))
+                .collect();
+            chart
+                .draw_series(DashedLineSeries::new(
+                    threshold,
+                    8,
+                    5,
+                    colour.mix(0.8).stroke_width(1),
+                ))?
+                .label(format!("{name} (dashed: threshold)"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
+            for segment in segments.into_iter().filter(|s| !s.is_empty()) {
+                chart.draw_series(LineSeries::new(segment, colour.stroke_width(2)))?;
+            }
         }
-        let threshold: Vec<(f64, f64)> = trace
-            .steps
-            .iter()
-            .enumerate()
-            .filter_map(|(t, step)| step.get(k).map(|p| (t as f64, f64::from(p.threshold))))
-            .collect();
-        chart
-            .draw_series(DashedLineSeries::new(
-                threshold,
-                8,
-                5,
-                colour.mix(0.8).stroke_width(1),
-            ))?
-            .label(format!("{name} (dashed: threshold)"))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
-        for segment in segments.into_iter().filter(|s| !s.is_empty()) {
-            chart.draw_series(LineSeries::new(segment, colour.stroke_width(2)))?;
+        if let Some(step) = truth.failure_step {
+            let x = step as f64;
+            chart
+                .draw_series([PathElement::new(
+                    vec![(x, 0.0), (x, hi)],
+                    BLACK.stroke_width(2),
+                )])?
+                .label("annotated failure step")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
         }
-    }
-    if let Some(step) = truth.failure_step {
-        let x = step as f64;
+        if let Some(step) = verdict.first_alarm_step {
+            let x = step as f64;
+            let style = RGBColor(255, 140, 0);
+            chart
+                .draw_series([PathElement::new(
+                    vec![(x, 0.0), (x, hi)],
+                    style.stroke_width(2),
+                )])?
+                .label("detector alarm")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], style));
+        }
         chart
-            .draw_series([PathElement::new(
-                vec![(x, 0.0), (x, hi)],
-                BLACK.stroke_width(2),
-            )])?
-            .label("annotated failure step")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+        root.present()?;
+        Ok(())
     }
-    if let Some(step) = verdict.first_alarm_step {
-        let x = step as f64;
-        let style = RGBColor(255, 140, 0);
-        chart
-            .draw_series([PathElement::new(
-                vec![(x, 0.0), (x, hi)],
-                style.stroke_width(2),
-            )])?
-            .label("detector alarm")
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], style));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
 }
 
 /// TPR and FPR of the detector's rule against the calibration alpha, with the line `FPR =
@@ -372,70 +354,59 @@ impl Figure for Sweep<'_> {
         DB::ErrorType: 'static,
     {
         let Sweep { task, sweep } = *self;
-        draw_sweep(root, task, sweep)
-    }
-}
-
-fn draw_sweep<DB: DrawingBackend>(
-    root: &DrawingArea<DB, Shift>,
-    task: &str,
-    sweep: &[SweepPoint],
-) -> PlotResult
-where
-    DB::ErrorType: 'static,
-{
-    root.fill(&WHITE)?;
-    let top = sweep.iter().map(|p| f64::from(p.alpha)).fold(0.5, f64::max) + 0.05;
-    let mut chart = ChartBuilder::on(root)
-        .caption(
-            format!("{task}: detector rule against calibration alpha"),
-            ("sans-serif", 18),
-        )
-        .margin(14)
-        .x_label_area_size(36)
-        .y_label_area_size(54)
-        .build_cartesian_2d(0.0..top, 0.0..1.02)?;
-    chart
-        .configure_mesh()
-        .x_desc("alpha (target miscoverage)")
-        .y_desc("rate on the rollouts")
-        .draw()?;
-    let series = |f: fn(&SweepPoint) -> f64| -> Vec<(f64, f64)> {
-        sweep
-            .iter()
-            .map(|p| (f64::from(p.alpha), f(p)))
-            .filter(|(_, v)| v.is_finite())
-            .collect()
-    };
-    for (name, colour, values) in [
-        ("TPR", BLUE, series(|p| p.tpr)),
-        ("FPR", RED, series(|p| p.fpr)),
-    ] {
+        root.fill(&WHITE)?;
+        let top = sweep.iter().map(|p| f64::from(p.alpha)).fold(0.5, f64::max) + 0.05;
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("{task}: detector rule against calibration alpha"),
+                ("sans-serif", 18),
+            )
+            .margin(14)
+            .x_label_area_size(36)
+            .y_label_area_size(54)
+            .build_cartesian_2d(0.0..top, 0.0..1.02)?;
         chart
-            .draw_series(LineSeries::new(values.clone(), colour.stroke_width(2)))?
-            .label(name)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
-        chart.draw_series(
-            values
-                .into_iter()
-                .map(|xy| Circle::new(xy, 3, colour.filled())),
-        )?;
+            .configure_mesh()
+            .x_desc("alpha (target miscoverage)")
+            .y_desc("rate on the rollouts")
+            .draw()?;
+        let series = |f: fn(&SweepPoint) -> f64| -> Vec<(f64, f64)> {
+            sweep
+                .iter()
+                .map(|p| (f64::from(p.alpha), f(p)))
+                .filter(|(_, v)| v.is_finite())
+                .collect()
+        };
+        for (name, colour, values) in [
+            ("TPR", BLUE, series(|p| p.tpr)),
+            ("FPR", RED, series(|p| p.fpr)),
+        ] {
+            chart
+                .draw_series(LineSeries::new(values.clone(), colour.stroke_width(2)))?
+                .label(name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
+            chart.draw_series(
+                values
+                    .into_iter()
+                    .map(|xy| Circle::new(xy, 3, colour.filled())),
+            )?;
+        }
+        chart
+            .draw_series(DashedLineSeries::new(
+                vec![(0.0, 0.0), (top, top)],
+                6,
+                4,
+                BLACK.mix(0.5).stroke_width(1),
+            ))?
+            .label("FPR = alpha (per-relationship bound)")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.mix(0.5)));
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+        root.present()?;
+        Ok(())
     }
-    chart
-        .draw_series(DashedLineSeries::new(
-            vec![(0.0, 0.0), (top, top)],
-            6,
-            4,
-            BLACK.mix(0.5).stroke_width(1),
-        ))?
-        .label("FPR = alpha (per-relationship bound)")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.mix(0.5)));
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()?;
-    root.present()?;
-    Ok(())
 }
