@@ -88,34 +88,51 @@ mod pickplace_episodes {
         assert!(report.relationships[2].ratio > 1.0 && !report.relationships[2].fired);
         assert_eq!(report.alarm, None);
 
-        let report = *det.evaluate(Some(&obs_with_seq(&obs, 2)), slot(1));
+        // From seq 2 the rule holds for relationships 0 and 2; they fire on the
+        // `persistence_ticks`-th consecutive evaluated tick. A stale tick in between neither
+        // counts nor restarts the streak.
+        let persistence = u64::from(t::TASK.detection.persistence_ticks);
+        assert!(persistence >= 2, "the shipped spec asks for a persistence");
+        let mut tick = 1;
+        for seq in 2..persistence + 1 {
+            let report = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(tick));
+            assert!(report.relationships[0].ratio > 1.0 && report.relationships[2].ratio > 1.0);
+            assert!(report.relationships.iter().all(|r| !r.fired), "seq {seq}");
+            assert_eq!((report.fired, report.alarm), (None, None));
+            let stale = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(tick + 1));
+            assert_eq!((stale.status, stale.alarm), (TickStatus::Stale, None));
+            tick += 2;
+        }
+        let seq = persistence + 1;
+        let report = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(tick));
         assert!(report.relationships[0].fired && !report.relationships[1].fired);
         assert_eq!(report.fired, Some(2));
         let alarm = report.alarm.expect("latched");
-        assert_eq!((alarm.tick, alarm.seq, alarm.relationship), (1, 2, 2));
+        assert_eq!((alarm.tick, alarm.seq, alarm.relationship), (tick, seq, 2));
         assert!((alarm.ratio - 3.0).abs() < 1e-3, "{}", alarm.ratio);
 
         // Stale: the same observation again, and none at all. The alarm stays.
-        let report = *det.evaluate(Some(&obs_with_seq(&obs, 2)), slot(2));
+        let report = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(tick + 1));
         assert_eq!(report.status, TickStatus::Stale);
         assert_eq!(report.alarm, Some(alarm));
         assert!(report.relationships.iter().all(|r| !r.observed && !r.fired));
-        let report = *det.evaluate(None, slot(3));
+        let report = *det.evaluate(None, slot(tick + 2));
         assert_eq!(
             (report.status, report.seq, report.alarm),
-            (TickStatus::Stale, 2, Some(alarm))
+            (TickStatus::Stale, seq, Some(alarm))
         );
 
         // A later quiet tick does not clear it either.
-        let report = *det.evaluate(Some(&observation(3, 0.1)), slot(4));
+        let report = *det.evaluate(Some(&observation(seq + 1, 0.1)), slot(tick + 3));
         assert_eq!((report.fired, report.alarm), (None, Some(alarm)));
-        assert_eq!(det.episode_stats().stale, 2);
+        assert_eq!(det.episode_stats().stale, persistence + 1);
 
-        // Reset starts a new episode; a lower seq is accepted again.
+        // Reset starts a new episode and its streaks; a lower seq is accepted again.
         det.reset();
         assert_eq!(det.alarm(), None);
-        let report = *det.evaluate(Some(&observation(1, 0.1)), slot(0));
+        let report = *det.evaluate(Some(&obs_with_seq(&obs, 1)), slot(0));
         assert_eq!((report.status, report.alarm), (TickStatus::Evaluated, None));
+        assert!(report.relationships.iter().all(|r| !r.fired));
     }
 
     fn obs_with_seq(obs: &t::Observation, seq: u64) -> t::Observation {

@@ -102,6 +102,20 @@ fn observation(seq: u64, policy_estimates: bool) -> Box<t::Observation> {
     obs
 }
 
+/// Evaluates the `persistence_ticks - 1` ticks (seq 1, 2, ...) after which the relationships
+/// that `net` scores over their thresholds fire; checks that none fires before. Returns the
+/// seq of the tick on which they fire.
+fn hold_until_the_persistence(detector: &mut t::Detector, net: &mut Scripted) -> u64 {
+    let before = u64::from(t::TASK.detection.persistence_ticks) - 1;
+    for seq in 1..=before {
+        let report = detector.evaluate_with(Some(&observation(seq, true)), slot(seq - 1), net);
+        assert!(report.relationships.iter().all(|r| !r.fired), "seq {seq}");
+        assert_eq!(report.alarm, None);
+    }
+    net.calls.clear();
+    before + 1
+}
+
 #[test]
 fn external_networks_compute_what_the_engine_decides_on() {
     let mut detector = t::Detector::boxed(&t::TASK).unwrap();
@@ -117,7 +131,8 @@ fn external_networks_compute_what_the_engine_decides_on() {
         scores,
         ..Scripted::default()
     };
-    let report = *detector.evaluate_with(Some(&observation(1, true)), slot(0), &mut net);
+    let seq = hold_until_the_persistence(&mut detector, &mut net);
+    let report = *detector.evaluate_with(Some(&observation(seq, true)), slot(seq - 1), &mut net);
     assert_eq!(report.status, TickStatus::Evaluated);
     let expected: Vec<String> = (0..t::RELATIONSHIPS)
         .flat_map(|k| ["encode".to_string(), format!("score {k} at 0.5")])
@@ -133,7 +148,7 @@ fn external_networks_compute_what_the_engine_decides_on() {
 
     // No policy estimates: the estimator is called first, and its outputs are used.
     let mut net = Scripted::default();
-    let report = *detector.evaluate_with(Some(&observation(2, false)), slot(1), &mut net);
+    let report = *detector.evaluate_with(Some(&observation(seq + 1, false)), slot(seq), &mut net);
     assert_eq!(net.calls[0], "estimate");
     assert_eq!(net.calls[2], "score 0 at 0.75");
     assert_eq!(report.importance_source, Source::Estimator);
@@ -149,15 +164,20 @@ fn a_failed_call_ends_the_tick_without_a_decision_and_the_next_tick_recovers() {
     bundle.thresholds = vec![1.0; t::RELATIONSHIPS];
     detector.load_bundle(&bundle).unwrap();
 
-    // Relationship 0 fires and latches on tick 0.
+    // Relationship 0 fires and latches once its persistence is reached.
     let mut scores = [0.0; t::RELATIONSHIPS];
     scores[0] = 5.0;
     let mut net = Scripted {
         scores,
         ..Scripted::default()
     };
+    let fired_at = hold_until_the_persistence(&mut detector, &mut net);
     let alarm = detector
-        .evaluate_with(Some(&observation(1, true)), slot(0), &mut net)
+        .evaluate_with(
+            Some(&observation(fired_at, true)),
+            slot(fired_at - 1),
+            &mut net,
+        )
         .alarm
         .expect("latched");
 
@@ -169,7 +189,7 @@ fn a_failed_call_ends_the_tick_without_a_decision_and_the_next_tick_recovers() {
             scores: [9.0; t::RELATIONSHIPS],
             ..Scripted::default()
         };
-        let seq = 2 + fail_at as u64;
+        let seq = fired_at + 1 + fail_at as u64;
         let report = *detector.evaluate_with(Some(&observation(seq, true)), slot(seq), &mut net);
         assert_eq!(report.status, TickStatus::InferenceFailed);
         assert_eq!(net.calls.len(), fail_at + 1, "no call after the failure");
@@ -180,10 +200,11 @@ fn a_failed_call_ends_the_tick_without_a_decision_and_the_next_tick_recovers() {
 
     // The next tick evaluates normally; the native path still works on the same detector.
     let mut net = Scripted::default();
-    let report = *detector.evaluate_with(Some(&observation(10, true)), slot(10), &mut net);
+    let seq = fired_at + 10;
+    let report = *detector.evaluate_with(Some(&observation(seq, true)), slot(seq), &mut net);
     assert_eq!(report.status, TickStatus::Evaluated);
-    let report = *detector.evaluate(Some(&observation(11, true)), slot(11));
+    let report = *detector.evaluate(Some(&observation(seq + 1, true)), slot(seq + 1));
     assert_eq!(report.status, TickStatus::Evaluated);
     // Failed ticks consumed their observations: counted as evaluated.
-    assert_eq!(detector.episode_stats().evaluated, 5);
+    assert_eq!(detector.episode_stats().evaluated, fired_at + 4);
 }

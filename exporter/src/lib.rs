@@ -604,6 +604,7 @@ pub fn export(task: &'static TaskTable, bundle: &Bundle) -> Result<Exported, Exp
         opset: OPSET,
         gate_mode: task.detection.gate_mode.as_str().to_string(),
         theta_imp: bundle.theta_imp,
+        persistence_ticks: task.detection.persistence_ticks,
         thresholds: task
             .relationships
             .iter()

@@ -1,6 +1,6 @@
 //! `manifest.json`: what a deployment needs beside the ONNX files. The task and spec hash the
 //! models were trained for, the bundle they came from (format version, CRC), the detection
-//! settings (gate mode, `theta_imp`, per-relationship thresholds), the calibration record, and
+//! settings (gate mode, `theta_imp`, persistence ticks, per-relationship thresholds), the calibration record, and
 //! per model file its role and the names and shapes of its inputs and outputs.
 
 use serde::{Deserialize, Serialize};
@@ -28,6 +28,11 @@ pub struct Manifest {
     pub gate_mode: String,
     /// Importance gate.
     pub theta_imp: f32,
+    /// Consecutive ticks a relationship's rule must hold before it fires (the spec's
+    /// `detection.persistence_ticks`; the thresholds were calibrated for it). Absent in
+    /// manifests written before it existed, which were all 1.
+    #[serde(default = "one_tick")]
+    pub persistence_ticks: u16,
     /// Conformal threshold per relationship, in spec order.
     pub thresholds: Vec<Threshold>,
     /// How the thresholds were calibrated.
@@ -140,4 +145,8 @@ pub(crate) fn method_name(code: u8) -> String {
         1 => "cross-fit".to_string(),
         other => format!("unknown-{other}"),
     }
+}
+
+fn one_tick() -> u16 {
+    1
 }

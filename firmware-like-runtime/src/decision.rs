@@ -1,5 +1,6 @@
 //! The alarm decision (METHOD.md 1.4-1.5): per relationship a gate, weight or no-gate rule
-//! against its conformal threshold, the attribution of the tick's firing, and the episode latch.
+//! against its conformal threshold, the persistence that rule must show before the
+//! relationship fires, the attribution of the tick's firing, and the episode latch.
 
 use crate::report::{Alarm, RelationshipReport};
 use crate::tables::GateMode;
@@ -30,6 +31,36 @@ pub fn decide(
             (statistic > threshold, statistic / threshold)
         }
         GateMode::None => (score > threshold, score / threshold),
+    }
+}
+
+/// Consecutive evaluated ticks on which one relationship's rule ([`decide`]) held.
+///
+/// A relationship fires once its rule held on `persistence_ticks` consecutive evaluated ticks
+/// (`detection.persistence_ticks`; 1 is the paper's instantaneous rule). A tick on which the
+/// rule did not hold (under the threshold, under the gate, entity unobserved) resets the
+/// streak; stale ticks and failed inference decide nothing and leave it. The calibration
+/// applies the same rule to the demonstrations (`rafail_train::conformal::persistent_max`), so
+/// the conformal false-alarm bound holds for it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Streak {
+    ticks: u16,
+}
+
+impl Streak {
+    /// Records one evaluated tick's rule outcome; returns whether the relationship fires.
+    pub fn update(&mut self, rule_held: bool, persistence_ticks: u16) -> bool {
+        self.ticks = if rule_held {
+            self.ticks.saturating_add(1)
+        } else {
+            0
+        };
+        rule_held && self.ticks >= persistence_ticks
+    }
+
+    /// Consecutive ticks the rule has held.
+    pub fn ticks(&self) -> u16 {
+        self.ticks
     }
 }
 
@@ -98,6 +129,25 @@ mod tests {
         // None: importance ignored.
         assert!(decide(GateMode::None, 0.5, 0.0, 1.5, 1.0).0);
         assert!(!decide(GateMode::None, 0.5, 1.0, f32::NAN, 1.0).0);
+    }
+
+    #[test]
+    fn a_streak_fires_after_the_persistence_and_resets_on_a_miss() {
+        let mut streak = Streak::default();
+        let fired: [bool; 7] =
+            [true, true, false, true, true, true, true].map(|held| streak.update(held, 3));
+        assert_eq!(fired, [false, false, false, false, false, true, true]);
+        assert_eq!(streak.ticks(), 4);
+        // One tick is the instantaneous rule.
+        let mut streak = Streak::default();
+        assert_eq!(
+            [true, false, true].map(|h| streak.update(h, 1)),
+            [true, false, true]
+        );
+        // Saturates instead of wrapping.
+        let mut streak = Streak { ticks: u16::MAX };
+        assert!(streak.update(true, 2));
+        assert_eq!(streak.ticks(), u16::MAX);
     }
 
     #[test]

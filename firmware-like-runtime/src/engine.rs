@@ -33,7 +33,9 @@
 //!    auxiliary estimator ([`crate::estimator`]) filling in what is missing or non-finite.
 //! 4. Per relationship with both entities observed: pair cloud, DGCNN latent
 //!    ([`crate::encoder`]), FiLM-RND score ([`crate::rnd`]), decision ([`crate::decision`]).
-//! 5. The firing relationship (highest ratio) and the episode latch.
+//! 5. The persistence: a relationship fires once its rule held on `persistence_ticks`
+//!    consecutive evaluated ticks ([`decision::Streak`]).
+//! 6. The firing relationship (highest ratio) and the episode latch.
 //!
 //! One thread, relationships in spec order, a fixed operation order: the same observations
 //! give the same reports. [`Detector::reset`] starts a new episode.
@@ -41,7 +43,7 @@
 use core::mem::MaybeUninit;
 
 use crate::bundle::{self, BundleError, Name, Reader, Section, Shape};
-use crate::decision::{self, Latch};
+use crate::decision::{self, Latch, Streak};
 use crate::encoder::Encoder;
 use crate::estimator::{self, AuxScratch};
 use crate::kernels::SimdLevel;
@@ -107,6 +109,7 @@ struct State<const R: usize> {
     theta_imp: f32,
     loaded: bool,
     last_seq: Option<u64>,
+    streaks: [Streak; R],
     latch: Latch,
     report: TickReport<R>,
     episode: EpisodeStats,
@@ -219,6 +222,7 @@ impl<
                 theta_imp: task.detection.theta_imp,
                 loaded: false,
                 last_seq: None,
+                streaks: [Streak::default(); R],
                 latch: Latch::default(),
                 report: TickReport::default(),
                 episode: EpisodeStats::default(),
@@ -423,6 +427,7 @@ impl<
     /// the episode counters. The model stays loaded.
     pub fn reset(&mut self) {
         self.state.latch.reset();
+        self.state.streaks = [Streak::default(); R];
         self.state.last_seq = None;
         self.state.report = TickReport::default();
         self.state.episode = EpisodeStats::default();
@@ -613,12 +618,14 @@ impl<
         report.progress = progress;
 
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
+        let persistence = task.detection.persistence_ticks;
         for (k, rel) in task.relationships.iter().enumerate() {
             let (a, b) = (usize::from(rel.a), usize::from(rel.b));
             let out: &mut RelationshipReport = &mut report.relationships[k];
             out.importance = importance[k];
             if !(self.scene.observed(a) && self.scene.observed(b)) {
                 input.unobserved_relationships += 1;
+                self.state.streaks[k].update(false, persistence);
                 continue;
             }
             out.observed = true;
@@ -646,9 +653,9 @@ impl<
                     }
                 }
             }
-            let (fired, ratio) =
+            let (rule_held, ratio) =
                 decision::decide(mode, theta_imp, out.importance, out.score, out.threshold);
-            out.fired = fired;
+            out.fired = self.state.streaks[k].update(rule_held, persistence);
             out.ratio = ratio;
         }
         self.state.episode.unobserved_relationships += u64::from(input.unobserved_relationships);

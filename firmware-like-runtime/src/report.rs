@@ -54,7 +54,8 @@ pub struct RelationshipReport {
     /// Decision statistic over threshold (`score / threshold`, or `importance * score /
     /// threshold` in weight mode); above 1 means over the threshold.
     pub ratio: f32,
-    /// The relationship's alarm condition held this tick.
+    /// The relationship fired: its alarm condition (gate and threshold) held this tick and on
+    /// the `persistence_ticks - 1` evaluated ticks before it.
     pub fired: bool,
 }
 

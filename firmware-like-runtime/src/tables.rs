@@ -147,6 +147,9 @@ pub struct Detection {
     pub alpha: f32,
     /// How importance enters the alarm.
     pub gate_mode: GateMode,
+    /// A relationship's alarm condition must hold on this many consecutive evaluated ticks
+    /// before it fires (1: the paper's instantaneous rule). Calibration uses the same rule.
+    pub persistence_ticks: u16,
 }
 
 /// Settings of the offline training that the spec fixes because the model depends on them.
@@ -202,7 +205,7 @@ pub enum TableDefect {
     BudgetOutOfRange,
     /// The deadline is zero or longer than the period.
     Deadline,
-    /// theta_imp, alpha or the progress tolerance is outside its range.
+    /// theta_imp, alpha, the persistence ticks or the progress tolerance is outside its range.
     DetectionSetting,
 }
 
@@ -218,7 +221,9 @@ impl TableDefect {
             TableDefect::DuplicateEntityName => "two entities share a name",
             TableDefect::BudgetOutOfRange => "budget size zero or over its limit",
             TableDefect::Deadline => "deadline zero or longer than the period",
-            TableDefect::DetectionSetting => "theta_imp, alpha or progress tolerance out of range",
+            TableDefect::DetectionSetting => {
+                "theta_imp, alpha, persistence ticks or progress tolerance out of range"
+            }
         }
     }
 }
@@ -330,6 +335,8 @@ impl TaskTable {
         let training = &self.training;
         if !open_unit(self.detection.theta_imp)
             || !open_unit(self.detection.alpha)
+            || self.detection.persistence_ticks == 0
+            || self.detection.persistence_ticks > limits::MAX_PERSISTENCE_TICKS
             || !progress_tolerance_ok(training.progress_tolerance)
         {
             return Err(TableDefect::DetectionSetting);
@@ -427,6 +434,7 @@ mod tests {
             theta_imp: 0.5,
             alpha: 0.1,
             gate_mode: GateMode::Gate,
+            persistence_ticks: 1,
         },
         training: Training {
             progress_tolerance: 0.1,
@@ -483,6 +491,11 @@ mod tests {
         let mut table = TABLE;
         table.detection.alpha = 1.0;
         assert_eq!(table.validate(), Err(TableDefect::DetectionSetting));
+        for ticks in [0, limits::MAX_PERSISTENCE_TICKS + 1] {
+            let mut table = TABLE;
+            table.detection.persistence_ticks = ticks;
+            assert_eq!(table.validate(), Err(TableDefect::DetectionSetting));
+        }
         let mut table = TABLE;
         table.entities = &ENTITIES[..1];
         assert_eq!(table.validate(), Err(TableDefect::EntityCount));

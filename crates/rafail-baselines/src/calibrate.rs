@@ -5,6 +5,11 @@
 //!
 //! - [`episode_threshold`]: split conformal prediction on the episode maxima, the same
 //!   finite-sample quantile as RAFAIL's calibration (`rafail_train::conformal::split_quantile`).
+//!   With a persistence of `m` ticks (the Scene ablation takes the task's
+//!   `detection.persistence_ticks`, like RAFAIL's detector) an episode's statistic is its
+//!   maximum over time of the minimum of `m` consecutive scored steps, and a step alarms when it
+//!   and the `m - 1` steps before it are all over the threshold; `m = 1` is the plain maximum
+//!   and the first step over the threshold. A step without a score breaks the run.
 //! - [`Band`]: FAIL-Detect's time-varying CP band (METHOD.md 3) with the sign fixed in
 //!   FAIL-Detect PR #8: the held-out traces are split into a first part `A` and the rest `B`;
 //!   `mu(t)` and `s(t)` are the mean and the (population) standard deviation at step `t` over
@@ -18,18 +23,25 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-/// The maximum of a trace over its scored steps (0 when none was scored).
-pub fn episode_max(trace: &[f32]) -> f32 {
+/// The maximum over a trace of the minimum of `ticks` consecutive scored steps (0 when no such
+/// run exists); `ticks = 1` is the maximum over the scored steps.
+pub fn episode_max(trace: &[f32], ticks: usize) -> f32 {
     let m = trace
-        .iter()
-        .filter(|v| !v.is_nan())
-        .fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        .windows(ticks.max(1))
+        .filter(|w| !w.iter().any(|v| v.is_nan()))
+        .map(|w| w.iter().copied().fold(f32::INFINITY, f32::min))
+        .fold(f32::NEG_INFINITY, f32::max);
     if m.is_finite() { m } else { 0.0 }
 }
 
-/// The split-CP threshold of the held-out traces' episode maxima at `alpha`.
-pub fn episode_threshold(heldout: &[Vec<f32>], alpha: f32) -> Result<Quantile, String> {
-    let maxima: Vec<f32> = heldout.iter().map(|t| episode_max(t)).collect();
+/// The split-CP threshold of the held-out traces' episode statistics ([`episode_max`] with a
+/// persistence of `ticks`) at `alpha`.
+pub fn episode_threshold(
+    heldout: &[Vec<f32>],
+    alpha: f32,
+    ticks: usize,
+) -> Result<Quantile, String> {
+    let maxima: Vec<f32> = heldout.iter().map(|t| episode_max(t, ticks)).collect();
     split_quantile(&maxima, alpha).ok_or_else(|| {
         format!(
             "no split-CP threshold from {} held-out episode maxima at alpha {alpha} (none, or \
@@ -39,9 +51,13 @@ pub fn episode_threshold(heldout: &[Vec<f32>], alpha: f32) -> Result<Quantile, S
     })
 }
 
-/// The first step whose score exceeds `threshold`.
-pub fn first_alarm(trace: &[f32], threshold: f32) -> Option<usize> {
-    trace.iter().position(|&s| s > threshold)
+/// The first step whose score and the `ticks - 1` scores before it exceed `threshold`.
+pub fn first_alarm(trace: &[f32], threshold: f32, ticks: usize) -> Option<usize> {
+    let mut run = 0;
+    trace.iter().position(|&s| {
+        run = if s > threshold { run + 1 } else { 0 };
+        run >= ticks.max(1)
+    })
 }
 
 /// FAIL-Detect's time-varying CP band (see the module docs).
@@ -181,13 +197,38 @@ mod tests {
             vec![0.5, 0.2],
             vec![f32::NAN, f32::NAN],
         ];
-        assert_eq!(episode_max(&traces[0]), 0.3);
-        assert_eq!(episode_max(&traces[2]), 0.0);
+        assert_eq!(episode_max(&traces[0], 1), 0.3);
+        assert_eq!(episode_max(&traces[2], 1), 0.0);
         // n = 3, alpha = 0.25: rank ceil(4 * 0.75) = 3, the largest maximum.
-        let q = episode_threshold(&traces, 0.25).unwrap();
+        let q = episode_threshold(&traces, 0.25, 1).unwrap();
         assert_eq!((q.threshold, q.rank, q.clamped), (0.5, 3, false));
-        assert_eq!(first_alarm(&[0.1, f32::NAN, 0.6, 0.7], 0.5), Some(2));
-        assert_eq!(first_alarm(&[0.5, f32::NAN], 0.5), None);
+        assert_eq!(first_alarm(&[0.1, f32::NAN, 0.6, 0.7], 0.5, 1), Some(2));
+        assert_eq!(first_alarm(&[0.5, f32::NAN], 0.5, 1), None);
+    }
+
+    #[test]
+    fn persistence_needs_consecutive_scored_steps_over_the_threshold() {
+        let trace = [-1.0, 0.6, 0.7, f32::NAN, 0.9, 0.8, 0.95, 0.2];
+        assert_eq!(first_alarm(&trace, 0.5, 2), Some(2));
+        // The NaN step breaks the run: 0.9, 0.8, 0.95 is the first run of three.
+        assert_eq!(first_alarm(&trace, 0.5, 3), Some(6));
+        assert_eq!(first_alarm(&trace, 0.5, 4), None);
+        assert_eq!(episode_max(&trace, 2), 0.8);
+        assert_eq!(episode_max(&trace, 3), 0.8);
+        assert_eq!(episode_max(&trace, 4), 0.2);
+        // Negative scores stay negative; no run of two scored steps gives 0.
+        assert_eq!(episode_max(&[-3.0, -2.0, f32::NAN, -1.0], 2), -3.0);
+        assert_eq!(episode_max(&[-3.0, f32::NAN, -1.0], 2), 0.0);
+        // The statistic exceeds the threshold exactly when the rule alarms.
+        for ticks in 1..5 {
+            for t in [0.1_f32, 0.5, 0.85] {
+                assert_eq!(
+                    episode_max(&trace, ticks) > t,
+                    first_alarm(&trace, t, ticks).is_some(),
+                    "ticks {ticks} threshold {t}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -139,7 +139,11 @@ pub struct RowCalibration {
     /// Held-out score trace of every calibration demonstration (order of
     /// [`Fitted::calibration_episodes`]).
     pub heldout: Vec<Vec<f32>>,
-    /// The episode-maximum split-CP threshold.
+    /// Consecutive steps over the threshold an alarm needs: the task's
+    /// `detection.persistence_ticks` for the Scene ablation (RAFAIL's rule on another
+    /// representation), 1 for the baselines (their published rule).
+    pub persistence_ticks: usize,
+    /// The episode-statistic split-CP threshold ([`calibrate::episode_max`]).
     pub threshold: Quantile,
     /// The time-varying band, when this row has one.
     pub band: Option<Band>,
@@ -491,7 +495,11 @@ pub fn fit(
                 fitted.trace(method, fold_of(e), &latents[i], &loaded[i].progress)
             })
             .collect();
-        let threshold = calibrate::episode_threshold(&heldout, fitted.alpha)
+        let persistence_ticks = match method {
+            Method::Scene => usize::from(task.detection.persistence_ticks),
+            _ => 1,
+        };
+        let threshold = calibrate::episode_threshold(&heldout, fitted.alpha, persistence_ticks)
             .map_err(|err| format!("{}: {err}", method.name()))?;
         let band = if method.banded(config.band.rows) {
             let (first, rest) =
@@ -512,6 +520,7 @@ pub fn fit(
         };
         rows.push(RowCalibration {
             method,
+            persistence_ticks,
             heldout,
             threshold,
             band,
@@ -730,6 +739,19 @@ impl Fitted {
                 ),
             ));
             out.push(kv(
+                "persistence_ticks",
+                if row.persistence_ticks > 1 {
+                    format!(
+                        "{} (alarm when {} consecutive steps exceed the threshold, calibrated on \
+                         each episode's maximum of the running minimum of {} steps; the task's \
+                         detection rule)",
+                        row.persistence_ticks, row.persistence_ticks, row.persistence_ticks
+                    )
+                } else {
+                    "1 (alarm on the first step over the threshold)".to_string()
+                },
+            ));
+            out.push(kv(
                 "alpha",
                 format!("{} target, {} achieved", self.alpha, q.achieved_alpha),
             ));
@@ -769,7 +791,13 @@ impl Fitted {
                 hyperparameters: self.hyperparameters(row, false),
                 verdicts: traces
                     .iter()
-                    .map(|t| verdict(calibrate::first_alarm(t, row.threshold.threshold)))
+                    .map(|t| {
+                        verdict(calibrate::first_alarm(
+                            t,
+                            row.threshold.threshold,
+                            row.persistence_ticks,
+                        ))
+                    })
                     .collect(),
             });
             if let Some(band) = &row.band {

@@ -54,7 +54,7 @@ fn cp_band_matches_the_hand_computation() {
     assert_eq!(band.first_alarm(&[0.0, f32::NAN, 0.0, 5.5]), Some(3));
     // The fixed sign: a score below the mean never alarms, however wide the band.
     assert_eq!(band.first_alarm(&[-100.0, -100.0]), None);
-    assert_eq!(first_alarm(&[1.0, 2.0], 1.5), Some(1));
+    assert_eq!(first_alarm(&[1.0, 2.0], 1.5, 1), Some(1));
 }
 
 #[test]

@@ -109,9 +109,11 @@ pub fn describe(out: &mut String, task: &TaskTable) {
     );
     let _ = writeln!(
         out,
-        "  detection: {} (theta_imp {}), alpha {}; triplet progress tolerance {}",
+        "  detection: {} (theta_imp {}), fires after {} consecutive tick(s), alpha {}; triplet \
+         progress tolerance {}",
         d.gate_mode.as_str(),
         d.theta_imp,
+        d.persistence_ticks,
         d.alpha,
         task.training.progress_tolerance
     );

@@ -28,6 +28,9 @@ pub const GATE: &str = "RAFAIL (gate)";
 pub const WEIGHT: &str = "RAFAIL (weight)";
 /// Ablation: the gate with `theta_imp = 0`.
 pub const THETA_IMP_ZERO: &str = "RAFAIL (theta_imp = 0)";
+/// Ablation (when the spec asks for a persistence): the detector's rule firing on the first
+/// step over the threshold, the paper's instantaneous rule.
+pub const NO_PERSISTENCE: &str = "RAFAIL (gate, persistence 1)";
 
 /// The calibration alphas of the sweep plot.
 pub const SWEEP_ALPHAS: [f32; 10] = [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5];
@@ -244,13 +247,23 @@ pub fn evaluate(
         (Some(cal), Some(demos)) => {
             calibration_episodes = demos.len();
             demo_max_len = demos.iter().map(Vec::len).max().unwrap_or(0);
+            // Each ablation changes one thing of the detector's rule.
             let mut ablations = Vec::new();
+            if detector.mode == GateMode::Gate && detector.persistence_ticks > 1 {
+                ablations.push((
+                    NO_PERSISTENCE,
+                    Rule {
+                        persistence_ticks: 1,
+                        ..detector
+                    },
+                ));
+            }
             if detector.mode != GateMode::Weight {
                 ablations.push((
                     WEIGHT,
                     Rule {
                         mode: GateMode::Weight,
-                        theta_imp: detector.theta_imp,
+                        ..detector
                     },
                 ));
             }
@@ -259,6 +272,7 @@ pub fn evaluate(
                 Rule {
                     mode: GateMode::Gate,
                     theta_imp: 0.0,
+                    ..detector
                 },
             ));
             for (name, rule) in ablations {

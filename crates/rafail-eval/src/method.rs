@@ -1,15 +1,16 @@
 //! Methods (the rows of the paper's tables) and the offline decision rules behind RAFAIL's
-//! ablations: a [`Rule`] (gate mode and importance threshold) applied to recorded per-step
-//! scores and importances with the runtime's own `decision::decide`, `decision::attribute` and
-//! `decision::Latch`, and split-conformal thresholds for a rule from calibration replays.
+//! ablations: a [`Rule`] (gate mode, importance threshold, persistence) applied to recorded
+//! per-step scores and importances with the runtime's own `decision::decide`,
+//! `decision::Streak`, `decision::attribute` and `decision::Latch`, and split-conformal
+//! thresholds for a rule from calibration replays.
 //!
 //! A [`MethodEval`] is only a name, its hyperparameters and one [`Verdict`] per execution, so
 //! methods computed elsewhere (baselines with their own scores) are added as more rows.
 
-use firmware_like_runtime::decision::{self, Latch};
+use firmware_like_runtime::decision::{self, Latch, Streak};
 use firmware_like_runtime::report::RelationshipReport;
 use firmware_like_runtime::tables::{GateMode, TaskTable};
-use rafail_train::conformal::{gated_score, split_quantile};
+use rafail_train::conformal::{episode_statistics, split_quantile};
 use rafail_train::replay::StepRecord;
 use serde::Serialize;
 
@@ -51,13 +52,15 @@ pub struct MethodEval {
 }
 
 /// A per-relationship decision rule (METHOD.md 1.4): `mode` with importance threshold
-/// `theta_imp` (unused by `Weight` and `None`).
+/// `theta_imp` (unused by `Weight` and `None`), held on `persistence_ticks` consecutive steps.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Rule {
     /// Gate, weight or no gate.
     pub mode: GateMode,
     /// Importance threshold of the gate.
     pub theta_imp: f32,
+    /// Consecutive steps the rule must hold before the relationship fires (1: instantaneous).
+    pub persistence_ticks: u16,
 }
 
 impl Rule {
@@ -66,12 +69,8 @@ impl Rule {
         Rule {
             mode: task.detection.gate_mode,
             theta_imp: task.detection.theta_imp,
+            persistence_ticks: task.detection.persistence_ticks,
         }
-    }
-
-    /// The score one step contributes to calibration under this rule.
-    pub fn gated(&self, importance: f32, score: f32) -> f32 {
-        gated_score(self.mode, self.theta_imp, importance, score)
     }
 
     /// `(fired, ratio)` of one relationship at one step, as the runtime decides it.
@@ -85,15 +84,22 @@ impl Rule {
         if self.mode == GateMode::Gate {
             out.push(("theta_imp".to_string(), format!("{}", self.theta_imp)));
         }
+        out.push((
+            "persistence_ticks".to_string(),
+            self.persistence_ticks.to_string(),
+        ));
         out
     }
 }
 
 /// The episode verdict of `rule` with `thresholds` on recorded `steps`, with the detector's
-/// semantics: an unobserved relationship cannot fire, a step's alarm goes to the fired
-/// relationship with the highest ratio (lowest index on a tie) and the first alarm latches.
+/// semantics: an unobserved relationship cannot fire and restarts its streak, a relationship
+/// fires once the rule held on `persistence_ticks` consecutive steps, a step's alarm goes to
+/// the fired relationship with the highest ratio (lowest index on a tie) and the first alarm
+/// latches.
 pub fn latch(rule: Rule, thresholds: &[f32], steps: &[StepRecord]) -> Verdict {
     let mut relationships = vec![RelationshipReport::default(); thresholds.len()];
+    let mut streaks = vec![Streak::default(); thresholds.len()];
     let mut latch = Latch::default();
     for (t, step) in steps.iter().enumerate() {
         for (k, rel) in relationships.iter_mut().enumerate() {
@@ -104,9 +110,11 @@ pub fn latch(rule: Rule, thresholds: &[f32], steps: &[StepRecord]) -> Verdict {
                 importance: step.importance[k],
                 ..RelationshipReport::default()
             };
+            let mut held = false;
             if rel.observed {
-                (rel.fired, rel.ratio) = rule.decide(rel.importance, rel.score, rel.threshold);
+                (held, rel.ratio) = rule.decide(rel.importance, rel.score, rel.threshold);
             }
+            rel.fired = streaks[k].update(held, rule.persistence_ticks);
         }
         let fired = decision::attribute(&relationships);
         if latch
@@ -133,8 +141,9 @@ pub fn detector_verdict(steps: &[StepRecord]) -> Verdict {
     )
 }
 
-/// Per relationship, each calibration episode's maximum of a rule's gated score and of the raw
-/// score, over the steps where the relationship was observed (as the pipeline calibrates).
+/// Per relationship, each calibration episode's statistic of a rule's gated score and of the raw
+/// score (`rafail_train::conformal::episode_statistics`: the maximum, with a persistence the
+/// maximum of the running minimum; as the pipeline calibrates).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Maxima {
     /// `[relationship][episode]` maximum gated score.
@@ -149,11 +158,8 @@ pub fn episode_maxima(rule: Rule, relationships: usize, demos: &[Vec<StepRecord>
     let mut ungated = vec![Vec::with_capacity(demos.len()); relationships];
     for steps in demos {
         for k in 0..relationships {
-            let (mut g, mut u) = (0.0_f32, 0.0_f32);
-            for s in steps.iter().filter(|s| s.observed[k]) {
-                g = g.max(rule.gated(s.importance[k], s.score[k]));
-                u = u.max(s.score[k]);
-            }
+            let (g, u) =
+                episode_statistics(rule.mode, rule.theta_imp, rule.persistence_ticks, steps, k);
             gated[k].push(g);
             ungated[k].push(u);
         }
@@ -237,6 +243,7 @@ mod tests {
     const GATE: Rule = Rule {
         mode: GateMode::Gate,
         theta_imp: 0.5,
+        persistence_ticks: 1,
     };
 
     #[test]
@@ -277,6 +284,40 @@ mod tests {
         };
         assert_eq!(latch(open, &th, &steps), Verdict::from_alarm(Some((0, 0))));
         assert_eq!(latch(GATE, &th, &steps[..2]), Verdict::default());
+    }
+
+    #[test]
+    fn persistence_needs_consecutive_firing_steps() {
+        let th = [1.0, 1.0];
+        let steps = vec![
+            step(&[true, true], &[2.0, 2.0], &[0.9, 0.9]),
+            // Relationship 1 unobserved: its streak restarts.
+            step(&[true, false], &[2.0, 2.0], &[0.9, 0.9]),
+            step(&[true, true], &[0.5, 2.0], &[0.9, 0.9]),
+            step(&[true, true], &[2.0, 2.0], &[0.9, 0.9]),
+            step(&[true, true], &[2.0, 3.0], &[0.9, 0.9]),
+        ];
+        let rule = |persistence_ticks| Rule {
+            persistence_ticks,
+            ..GATE
+        };
+        assert_eq!(
+            latch(rule(1), &th, &steps),
+            Verdict::from_alarm(Some((0, 0)))
+        );
+        assert_eq!(
+            latch(rule(2), &th, &steps),
+            Verdict::from_alarm(Some((1, 0)))
+        );
+        // Relationship 0 breaks at step 2; relationship 1 holds on steps 2-4.
+        assert_eq!(
+            latch(rule(3), &th, &steps),
+            Verdict::from_alarm(Some((4, 1)))
+        );
+        assert_eq!(latch(rule(4), &th, &steps), Verdict::default());
+        // The calibration statistic agrees: relationship 1's best 3-window minimum is 2.0.
+        let m = episode_maxima(rule(3), 2, &[steps]);
+        assert_eq!((m.gated[0][0], m.gated[1][0]), (0.5, 2.0));
     }
 
     #[test]

@@ -345,7 +345,13 @@ fn markdown(
          from successful demonstrations only; the rollouts never trained or calibrated \
          anything. `RAFAIL (gate)` is the detector's own latched alarm; the ablations are \
          recomputed offline from the same recorded scores and importances with the runtime's \
-         decision rule and latch, each with thresholds calibrated for its own statistic.\n"
+         decision rule and latch, each with thresholds calibrated for its own statistic. The \
+         detector's rule includes the spec's `detection.persistence_ticks` (a relationship \
+         fires once its rule held on that many consecutive ticks; its thresholds calibrated on \
+         each demonstration's maximum over time of the running minimum of that many gated \
+         scores); `RAFAIL (gate, persistence 1)` is the paper's instantaneous rule, the other \
+         RAFAIL ablations and Scene keep the detector's persistence, and the baselines use \
+         their published rules (first step over the threshold, or the CP band).\n"
     );
 
     let _ = writeln!(

@@ -9,8 +9,8 @@ use firmware_like_runtime::bundle::Bundle;
 use firmware_like_runtime::tables::TaskTable;
 use rafail_data::EpisodeStore;
 use rafail_eval::evaluate::{
-    CROSS_FIT, CalibrationData, GATE, THETA_IMP_ZERO, WEIGHT, calibration_records, evaluate,
-    replay_calibration,
+    CROSS_FIT, CalibrationData, GATE, NO_PERSISTENCE, THETA_IMP_ZERO, WEIGHT, calibration_records,
+    evaluate, replay_calibration,
 };
 use rafail_eval::method::{Rule, detector_verdict, episode_maxima, latch, thresholds};
 use rafail_eval::report::read_metrics_csv;
@@ -119,6 +119,10 @@ fn refuses_data_the_bundle_was_calibrated_on() {
 fn offline_gate_recomputation_equals_the_detector_latch() {
     let store = EpisodeStore::open_for_task(&rollouts(), task()).unwrap();
     let rule = Rule::detector(task());
+    assert!(
+        rule.persistence_ticks > 1,
+        "the shipped spec exercises the persistence"
+    );
     let r = task().relationships.len();
     let mut bundle = Bundle::random(task(), 3);
     let episodes: Vec<_> = (0..store.len())
@@ -144,14 +148,17 @@ fn offline_gate_recomputation_equals_the_detector_latch() {
     let mut alarms = 0;
     for ep in &episodes {
         let steps = replay(task(), &bundle, ep, None).unwrap();
-        // Step by step, the rule decides what the detector decided.
+        // Step by step, the rule held on `persistence_ticks` consecutive steps exactly when the
+        // detector's relationship fired.
+        let mut run = vec![0_u16; r];
         for s in &steps {
-            for k in 0..r {
-                let fired = s.observed[k]
+            for (k, run) in run.iter_mut().enumerate() {
+                let held = s.observed[k]
                     && rule
                         .decide(s.importance[k], s.score[k], bundle.thresholds[k])
                         .0;
-                assert_eq!(fired, s.fired[k]);
+                *run = if held { *run + 1 } else { 0 };
+                assert_eq!(*run >= rule.persistence_ticks, s.fired[k]);
             }
         }
         let detector = detector_verdict(&steps);
@@ -181,7 +188,7 @@ fn evaluate_and_write_report_end_to_end() {
     .unwrap();
     assert_eq!(progress.last(), Some(&(7, 7)));
     let names: Vec<&str> = eval.methods.iter().map(|m| m.name.as_str()).collect();
-    assert_eq!(names, [GATE, WEIGHT, THETA_IMP_ZERO]);
+    assert_eq!(names, [GATE, NO_PERSISTENCE, WEIGHT, THETA_IMP_ZERO]);
     assert_eq!(eval.episodes.len(), 4);
     assert_eq!(eval.traces.len(), 4);
     assert!(eval.methods.iter().all(|m| m.verdicts.len() == 4));
@@ -272,11 +279,11 @@ fn evaluate_and_write_report_end_to_end() {
             "episode,task,success,method,predicted_failure,first_alarm_step,failure_step,firing_relationship,annotated_relationship"
         )
     );
-    assert_eq!(episodes_csv.lines().count(), 1 + 3 * 4);
+    assert_eq!(episodes_csv.lines().count(), 1 + 4 * 4);
     let from_metrics = read_metrics_csv(&out.join("metrics.csv")).unwrap();
     let recomputed = recompute_from_episodes_csv(&out.join("episodes.csv")).unwrap();
-    // Three methods on pickplace, and their Overall rows.
-    assert_eq!(from_metrics.len(), 6);
+    // Four methods on pickplace, and their Overall rows.
+    assert_eq!(from_metrics.len(), 8);
     assert_eq!(recomputed.len(), from_metrics.len());
     for (a, b) in from_metrics.iter().zip(&recomputed) {
         assert_eq!((&a.0, &a.1), (&b.0, &b.1));
@@ -289,7 +296,7 @@ fn evaluate_and_write_report_end_to_end() {
     assert!(
         md.contains("| Method | pickplace Acc. | pickplace TPR | pickplace FPR | Overall Acc.")
     );
-    for name in [GATE, WEIGHT, THETA_IMP_ZERO] {
+    for name in [GATE, NO_PERSISTENCE, WEIGHT, THETA_IMP_ZERO] {
         assert!(md.contains(&format!("| {name} |")), "{name} row missing");
     }
     assert!(md.contains("![") && md.contains("delay_pickplace.svg"));

@@ -281,6 +281,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
             theta_imp: {theta:?}_f32,
             alpha: {alpha:?}_f32,
             gate_mode: GateMode::{gate},
+            persistence_ticks: {persistence},
         }},
         training: Training {{
             progress_tolerance: {tolerance:?}_f32,
@@ -299,6 +300,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
         theta = spec.detection.theta_imp as f32,
         alpha = spec.detection.alpha as f32,
         gate = gate_variant(spec.detection.gate_mode),
+        persistence = spec.detection.persistence_ticks,
         tolerance = spec.training.progress_tolerance as f32,
     );
 }

@@ -60,6 +60,14 @@ pub fn canonical_text(spec: &TaskSpec) -> String {
     line("detection.theta_imp", &float(spec.detection.theta_imp));
     line("detection.alpha", &float(spec.detection.alpha));
     line("detection.gate_mode", &spec.detection.gate_mode.as_str());
+    // Added after version 1 of the canonical form: written only when it is not the default, so
+    // the hashes (and the bundles trained) of specs that do not set it stay valid.
+    if spec.detection.persistence_ticks != crate::model::defaults::PERSISTENCE_TICKS {
+        line(
+            "detection.persistence_ticks",
+            &spec.detection.persistence_ticks,
+        );
+    }
     line(
         "training.progress_tolerance",
         &float(spec.training.progress_tolerance),
@@ -105,7 +113,7 @@ kind = "movable_object"
     fn formatting_defaults_and_description_do_not_change_the_hash() {
         let base = parse_spec("a.toml", SPEC).unwrap().spec_hash();
         let explicit = format!(
-            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\n",
+            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\npersistence_ticks = 1\n",
             SPEC.replace("Move the cup.", "Move the red cup.")
         );
         assert_eq!(parse_spec("b.toml", &explicit).unwrap().spec_hash(), base);
@@ -118,6 +126,7 @@ kind = "movable_object"
             SPEC.replace("prompt = \"cup\"", "prompt = \"mug\""),
             format!("{SPEC}[budget]\nknn_k = 8\n"),
             format!("{SPEC}[detection]\nalpha = 0.2\n"),
+            format!("{SPEC}[detection]\npersistence_ticks = 3\n"),
             format!("{SPEC}[training]\nprogress_tolerance = 0.2\n"),
             SPEC.replace("name = \"demo\"", "name = \"demo2\""),
         ] {

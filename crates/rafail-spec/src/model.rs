@@ -38,6 +38,8 @@ pub mod defaults {
     pub const ALPHA: f64 = 0.1;
     /// `detection.gate_mode`.
     pub const GATE_MODE: &str = "gate";
+    /// `detection.persistence_ticks`: the paper's instantaneous rule.
+    pub const PERSISTENCE_TICKS: u16 = 1;
     /// `training.progress_tolerance`: progress bins of width 0.1.
     pub const PROGRESS_TOLERANCE: f64 = 0.1;
 }
@@ -114,6 +116,8 @@ pub struct DetectionSpec {
     pub alpha: f64,
     /// How importance enters the alarm.
     pub gate_mode: GateMode,
+    /// Consecutive evaluated ticks a relationship's rule must hold before it fires.
+    pub persistence_ticks: u16,
 }
 
 /// Training settings the model depends on.

@@ -79,6 +79,7 @@ struct RawDetection {
     theta_imp: Option<Spanned<f64>>,
     alpha: Option<Spanned<f64>>,
     gate_mode: Option<Spanned<String>>,
+    persistence_ticks: Option<Spanned<i64>>,
 }
 
 #[derive(Deserialize)]
@@ -696,6 +697,7 @@ impl Checker<'_> {
             theta_imp: None,
             alpha: None,
             gate_mode: None,
+            persistence_ticks: None,
         });
         let theta_imp = self.unit_interval(
             &raw.theta_imp,
@@ -724,10 +726,34 @@ impl Checker<'_> {
                 GateMode::Gate
             }),
         };
+        let persistence_ticks = match &raw.persistence_ticks {
+            None => defaults::PERSISTENCE_TICKS,
+            Some(value) => {
+                let (n, max) = (*value.get_ref(), limits::MAX_PERSISTENCE_TICKS);
+                match u16::try_from(n) {
+                    Ok(ticks) if (1..=max).contains(&ticks) => ticks,
+                    _ => {
+                        self.error(
+                            &value.span(),
+                            "detection.persistence_ticks",
+                            format!(
+                                "is {n}; it must be a whole number of ticks from 1 to {max} \
+                                 (firmware_like_runtime::limits::MAX_PERSISTENCE_TICKS)"
+                            ),
+                            "1 fires on the first tick over the threshold (the paper's rule); \
+                             3 at 10 Hz needs 0.3 s of evidence"
+                                .into(),
+                        );
+                        defaults::PERSISTENCE_TICKS
+                    }
+                }
+            }
+        };
         DetectionSpec {
             theta_imp,
             alpha,
             gate_mode,
+            persistence_ticks,
         }
     }
 

@@ -1,5 +1,12 @@
 //! Split conformal calibration (METHOD.md 2.F): per relationship, the finite-sample quantile of
-//! the calibration episodes' maximum gated score.
+//! the calibration episodes' maximum gated score; with a persistence of `m` ticks
+//! (`detection.persistence_ticks`), of their maximum over time of the running minimum of `m`
+//! consecutive gated scores: a relationship fires on an episode exactly when that statistic
+//! exceeds its threshold, so the alpha bound covers the rule the detector runs.
+
+use firmware_like_runtime::tables::GateMode;
+
+use crate::replay::StepRecord;
 
 /// The threshold for `n` calibration episode maxima `scores` at miscoverage `alpha`: the
 /// `ceil((n + 1)(1 - alpha))`-th smallest score. With that threshold a new successful episode
@@ -59,13 +66,7 @@ pub struct Quantile {
 /// The score an episode step contributes to calibration under `gate` (METHOD.md 1.4): the raw
 /// score where the importance passes `theta_imp` (gate; `theta_imp = 0` is no gate), the product
 /// `importance * score` (weight).
-pub fn gated_score(
-    mode: firmware_like_runtime::tables::GateMode,
-    theta_imp: f32,
-    importance: f32,
-    score: f32,
-) -> f32 {
-    use firmware_like_runtime::tables::GateMode;
+pub fn gated_score(mode: GateMode, theta_imp: f32, importance: f32, score: f32) -> f32 {
     match mode {
         GateMode::Gate if importance > theta_imp => score,
         GateMode::Gate => 0.0,
@@ -74,9 +75,112 @@ pub fn gated_score(
     }
 }
 
+/// The maximum over time of the minimum of `ticks` consecutive `values` (0 when there are
+/// fewer than `ticks`; NaN counts as 0, a NaN score never fires). `ticks = 1` is the maximum.
+pub fn persistent_max(values: &[f32], ticks: usize) -> f32 {
+    let ticks = ticks.max(1);
+    values
+        .windows(ticks)
+        .map(|w| {
+            w.iter()
+                .map(|v| if v.is_nan() { 0.0 } else { *v })
+                .fold(f32::INFINITY, f32::min)
+        })
+        .fold(0.0, f32::max)
+}
+
+/// One calibration episode's statistics for relationship `k`, `(gated, ungated)`: the
+/// [`persistent_max`] over the episode's steps of the [`gated_score`] and of the raw score,
+/// where a step with the relationship unobserved contributes 0 (the detector's streak restarts
+/// there). The ungated one is the fallback when nothing passed the gate.
+pub fn episode_statistics(
+    mode: GateMode,
+    theta_imp: f32,
+    persistence_ticks: u16,
+    steps: &[StepRecord],
+    k: usize,
+) -> (f32, f32) {
+    let (gated, ungated): (Vec<f32>, Vec<f32>) = steps
+        .iter()
+        .map(|s| {
+            if s.observed[k] {
+                (
+                    gated_score(mode, theta_imp, s.importance[k], s.score[k]),
+                    s.score[k],
+                )
+            } else {
+                (0.0, 0.0)
+            }
+        })
+        .unzip();
+    let m = usize::from(persistence_ticks);
+    (persistent_max(&gated, m), persistent_max(&ungated, m))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn persistent_max_is_the_best_window_minimum() {
+        let v = [0.1, 0.9, 0.8, 0.2, 0.7, 0.6, 0.5, f32::NAN, 3.0];
+        assert_eq!(persistent_max(&v, 1), 3.0);
+        assert_eq!(persistent_max(&v, 2), 0.8); // (0.9, 0.8)
+        assert_eq!(persistent_max(&v, 3), 0.5); // (0.7, 0.6, 0.5)
+        assert_eq!(persistent_max(&v, 4), 0.2); // (0.8, 0.2, 0.7, 0.6)
+        assert_eq!(persistent_max(&v[..2], 3), 0.0);
+        // Brute force: the statistic exceeds t exactly when some m consecutive values all do.
+        let mut state = 99_u64;
+        for _ in 0..200 {
+            let values: Vec<f32> = (0..12)
+                .map(|_| {
+                    state = state
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    (state >> 40) as f32 / (1u64 << 24) as f32
+                })
+                .collect();
+            for m in 1..5 {
+                let stat = persistent_max(&values, m);
+                for t in [0.2_f32, 0.5, 0.8] {
+                    let run = values.windows(m).any(|w| w.iter().all(|&x| x > t));
+                    assert_eq!(stat > t, run, "m {m} t {t} {values:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn unobserved_steps_break_the_persistence() {
+        let step = |observed: bool, score: f32, importance: f32| StepRecord {
+            progress: 0.0,
+            observed: vec![observed],
+            score: vec![score],
+            importance: vec![importance],
+            fired: vec![false],
+            alarm: None,
+        };
+        let steps = [
+            step(true, 2.0, 0.9),
+            step(false, 9.0, 0.9),
+            step(true, 3.0, 0.9),
+            step(true, 4.0, 0.2),
+            step(true, 5.0, 0.9),
+        ];
+        assert_eq!(
+            episode_statistics(GateMode::Gate, 0.5, 1, &steps, 0),
+            (5.0, 5.0)
+        );
+        // Pairs: (2, -), (-, 3), (3, gate closed), (gate closed, 5).
+        assert_eq!(
+            episode_statistics(GateMode::Gate, 0.5, 2, &steps, 0),
+            (0.0, 4.0)
+        );
+        assert_eq!(
+            episode_statistics(GateMode::Weight, 0.5, 2, &steps, 0),
+            (0.8, 4.0)
+        );
+    }
 
     #[test]
     fn rank_is_the_finite_sample_formula() {

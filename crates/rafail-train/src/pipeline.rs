@@ -26,7 +26,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::config::{CalibrationMethod, SplitConfig, TrainConfig};
-use crate::conformal::{gated_score, split_quantile};
+use crate::conformal::{episode_statistics, split_quantile};
 use crate::data::{EpisodeData, load_episode, store_hash};
 use crate::encoder::PairEncoder;
 use crate::fit::{FrameLabels, embed_native, train_encoder, train_estimator, train_rnds};
@@ -113,7 +113,9 @@ pub struct LabelerQuality {
 pub struct RelationshipCalibration {
     /// Relationship name.
     pub name: String,
-    /// Each calibration episode's maximum gated score.
+    /// Each calibration episode's statistic: its maximum gated score, with a persistence of
+    /// more than one tick its maximum over time of the running minimum of that many
+    /// (`conformal::episode_statistics`).
     pub episode_maxima: Vec<f32>,
     /// The threshold.
     pub threshold: f32,
@@ -492,19 +494,9 @@ pub fn train(
     let mut est_agree = vec![(0usize, 0usize); r];
     for (steps, &e) in records.iter().zip(&cal_idx) {
         for k in 0..r {
-            let mut g = 0.0_f32;
-            let mut u = 0.0_f32;
-            for s in steps {
-                if s.observed[k] {
-                    g = g.max(gated_score(
-                        task.detection.gate_mode,
-                        task.detection.theta_imp,
-                        s.importance[k],
-                        s.score[k],
-                    ));
-                    u = u.max(s.score[k]);
-                }
-            }
+            let d = &task.detection;
+            let (g, u) =
+                episode_statistics(d.gate_mode, d.theta_imp, d.persistence_ticks, steps, k);
             gated[k].push(g);
             ungated[k].push(u);
         }

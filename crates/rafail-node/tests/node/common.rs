@@ -59,14 +59,20 @@ impl Drop for Scratch {
 
 /// A pickplace bundle (seeded random weights) whose thresholds are tiny: every observed
 /// relationship scores above its threshold, so with the spec's gate mode a relationship fires
-/// exactly when its importance exceeds `theta_imp` (0.5). The importance a test sends decides
-/// the alarm step.
+/// once its importance exceeded `theta_imp` (0.5) on [`persistence`] consecutive evaluated
+/// observations. The importance a test sends decides the alarm step.
 pub fn bundle_bytes(seed: u64) -> Vec<u8> {
     let mut bundle = Bundle::random(&pickplace::TASK, seed);
     for t in &mut bundle.thresholds {
         *t = 1e-12;
     }
     bundle.to_bytes()
+}
+
+/// Consecutive evaluated observations whose rule holds before a relationship fires (the
+/// pickplace spec's `detection.persistence_ticks`).
+pub fn persistence() -> u64 {
+    u64::from(pickplace::TASK.detection.persistence_ticks)
 }
 
 /// A small scene: each entity well above `min_points_per_entity`, some background.

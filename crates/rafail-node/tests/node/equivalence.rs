@@ -83,14 +83,15 @@ fn a_replayed_episode_gives_rafail_runs_verdict_alarm_step_and_scores() {
         ..ReplayConfig::default()
     };
 
-    // Episode 0 with the store's labels: the alarm at step 4, as `rafail run` finds it.
+    // Episode 0 with the store's labels: the rule holds from step 4, so the alarm comes
+    // `persistence - 1` steps later, as `rafail run` finds it.
     let reference = run_reference(&store, 0, &model, true);
     let run_alarm = reference
         .last()
         .unwrap()
         .alarm
         .expect("rafail run raises an alarm");
-    assert_eq!(run_alarm.tick, 4);
+    assert_eq!(run_alarm.tick, 4 + persistence() - 1);
     let outcome = replay::replay(&store, 0, None, &config).unwrap();
     assert!(outcome.completed, "the node reported the last observation");
     assert_eq!((outcome.sent, outcome.timeouts), (10, 0));

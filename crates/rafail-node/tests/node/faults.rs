@@ -169,15 +169,20 @@ fn a_publisher_that_stops_makes_stale_ticks_and_a_gap_and_the_latch_holds() {
         &ZenohSettings::loopback(Mode::Peer, None, Some(port)),
         "faults-stale",
     );
-    // Importance 0.9: the first observation fires the latch (the next two observe nothing).
-    peer.put(&observation(1, Some(0.9)), 1);
-    assert!(peer.wait_evaluated(1, 1));
-    for seq in 2..=3 {
+    // Importance 0.9: the first `persistence` observations fire the latch (the next two
+    // observe nothing).
+    let fires_at = persistence();
+    let last_seq = fires_at + 2;
+    for seq in 1..=fires_at {
+        peer.put(&observation(seq, Some(0.9)), 1);
+        assert!(peer.wait_evaluated(1, seq));
+    }
+    for seq in fires_at + 1..=last_seq {
         peer.put(&blind(seq, Some(0.9)), 1);
         assert!(peer.wait_evaluated(1, seq));
     }
     let fired = peer.last().report.alarm.expect("the alarm fired");
-    assert_eq!(fired.seq, 1);
+    assert_eq!(fired.seq, fires_at);
     // The publisher stops: stale ticks, one gap, the alarm kept on every stale report.
     assert!(peer.wait_for(TIMEOUT, |c| {
         c.reports
@@ -185,7 +190,10 @@ fn a_publisher_that_stops_makes_stale_ticks_and_a_gap_and_the_latch_holds() {
             .is_some_and(|m| m.faults.stale_streak >= 15)
     }));
     let reports = peer.collected().reports;
-    let after = reports.iter().position(|m| m.report.seq == 3).unwrap();
+    let after = reports
+        .iter()
+        .position(|m| m.report.seq == last_seq)
+        .unwrap();
     let stale: Vec<_> = reports[after..]
         .iter()
         .filter(|m| m.report.status == TickStatus::Stale)
@@ -195,17 +203,19 @@ fn a_publisher_that_stops_makes_stale_ticks_and_a_gap_and_the_latch_holds() {
         stale.iter().all(|m| m.report.alarm == Some(fired)),
         "latch kept"
     );
-    assert!(stale.iter().all(|m| m.report.seq == 3));
+    assert!(stale.iter().all(|m| m.report.seq == last_seq));
     let f = peer.last().faults;
     assert_eq!(f.stale_gaps, 1);
     assert!(f.stale_ticks >= 15);
     // It comes back: evaluated again, the streak ends, still one gap, still the first alarm.
-    peer.put(&blind(4, Some(0.9)), 1);
-    assert!(
-        peer.wait_for(TIMEOUT, |c| c.reports.iter().any(|m| m.report.seq == 4
-            && m.report.status == TickStatus::Evaluated
-            && m.faults.stale_streak == 0))
-    );
+    peer.put(&blind(last_seq + 1, Some(0.9)), 1);
+    assert!(peer.wait_for(TIMEOUT, |c| {
+        c.reports.iter().any(|m| {
+            m.report.seq == last_seq + 1
+                && m.report.status == TickStatus::Evaluated
+                && m.faults.stale_streak == 0
+        })
+    }));
     let last = peer.last();
     assert_eq!(last.faults.stale_gaps, 1);
     assert_eq!(last.report.alarm, Some(fired));

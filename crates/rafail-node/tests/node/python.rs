@@ -109,8 +109,10 @@ fn the_python_alarm_monitor_prints_the_nodes_alarm() {
         "py-robot",
     );
     peer.command(rafail_node::wire::Command::Start { episode: 5 });
-    peer.put(&observation(1, Some(0.9)), 5);
-    assert!(peer.wait_evaluated(5, 1));
+    for seq in 1..=persistence() {
+        peer.put(&observation(seq, Some(0.9)), 5);
+        assert!(peer.wait_evaluated(5, seq));
+    }
     let alarm = peer.last().report.alarm.expect("the latch tripped");
     let name = pickplace::TASK.relationships[usize::from(alarm.relationship)].name;
 
@@ -120,11 +122,13 @@ fn the_python_alarm_monitor_prints_the_nodes_alarm() {
     let status = child.wait().unwrap();
     let _ = reader.join();
     let expected = format!(
-        "ALARM robot=py-robot task=pickplace episode=5 relationship={name} ratio={:.3} seq=1 tick={}",
-        alarm.ratio, alarm.tick
+        "ALARM robot=py-robot task=pickplace episode=5 relationship={name} ratio={:.3} seq={} tick={}",
+        alarm.ratio, alarm.seq, alarm.tick
     );
     assert!(line.starts_with(&expected), "{line}\nexpected: {expected}");
-    assert!(line.contains(" stamp_ns=1000"), "{line}");
+    // The stamp of the observation that tripped the latch (`scene` stamps seq * 1000 ns).
+    let stamp = format!(" stamp_ns={}", alarm.seq * 1_000);
+    assert!(line.contains(&stamp), "{line}");
     assert!(status.success(), "alarms.py exited with {status}");
     node.stop().unwrap();
 }

@@ -16,9 +16,9 @@ use rafail_node::{Hooks, LoopProbe};
 use crate::common::*;
 
 const TICKS: u64 = 3_000;
-/// Observations per episode. In every `ALARM_EVERY`-th episode observation `ALARM_SEQ` shows
-/// gripper and cylinder with high importance (it trips the latch); every other observation
-/// observes nothing. A debug build's detector costs about 0.25 s per evaluated relationship
+/// Observations per episode. In every `ALARM_EVERY`-th episode the `persistence()`
+/// observations up to `ALARM_SEQ` show gripper and cylinder with high importance (the last one
+/// trips the latch); every other observation observes nothing. A debug build's detector costs about 0.25 s per evaluated relationship
 /// (about 80 us for an observation of nothing), so evaluations are kept few.
 const EPISODE_LEN: u64 = 40;
 const ALARM_SEQ: u64 = 12;
@@ -67,20 +67,24 @@ fn a_3000_tick_soak_allocates_nothing_in_the_loop_and_never_loses_a_latch() {
                     if done.load(Ordering::Relaxed) {
                         break 'outer;
                     }
-                    let importance = if seq >= ALARM_SEQ { 0.9 } else { 0.1 };
-                    if seq == ALARM_SEQ && episode.is_multiple_of(ALARM_EVERY) {
+                    let shown = seq > ALARM_SEQ - persistence() && seq <= ALARM_SEQ;
+                    let importance = if seq > ALARM_SEQ - persistence() {
+                        0.9
+                    } else {
+                        0.1
+                    };
+                    if shown && episode.is_multiple_of(ALARM_EVERY) {
                         peer.put(&observation(seq, Some(importance)), episode);
+                        // The streak needs every shown observation evaluated (a debug build
+                        // takes longer per evaluation than the pauses).
+                        peer.wait_evaluated(episode, seq);
                     } else {
                         peer.put(&blind(seq, Some(importance)), episode);
                     }
                     sent += 1;
                     // Mostly faster than the loop (overwrites), sometimes a pause (stale);
-                    // a pause after the alarm observation, so that the loop takes it.
-                    let pause = if seq % 10 == 0 || seq == ALARM_SEQ {
-                        40
-                    } else {
-                        2
-                    };
+                    // a pause after each alarm observation, so that the loop takes it.
+                    let pause = if seq % 10 == 0 || shown { 40 } else { 2 };
                     std::thread::sleep(Duration::from_millis(pause));
                 }
                 episode += 1;

@@ -86,22 +86,27 @@ fn small_store_trains_calibrates_and_replays() {
         assert!(c.clamped);
         let max = c.episode_maxima.iter().cloned().fold(0.0, f32::max);
         assert_eq!(t, max.max(f32::MIN_POSITIVE), "{}", c.name);
-        // The maxima are the held-out traces' (the report carries what calibrated).
+        // The statistics are the held-out traces' (the report carries what calibrated): the
+        // best window of `persistence_ticks` consecutive observed steps, by its smallest gated
+        // score.
         if !c.ungated_fallback {
-            for (trace, &m) in report.calibration_traces.iter().zip(&c.episode_maxima) {
+            let d = &task.detection;
+            let m = usize::from(d.persistence_ticks);
+            for (trace, &stat) in report.calibration_traces.iter().zip(&c.episode_maxima) {
+                let gated = |s: &rafail_train::replay::StepRecord| {
+                    rafail_train::conformal::gated_score(
+                        d.gate_mode,
+                        d.theta_imp,
+                        s.importance[k],
+                        s.score[k],
+                    )
+                };
                 let from_trace = trace
-                    .iter()
-                    .filter(|s| s.observed[k])
-                    .map(|s| {
-                        rafail_train::conformal::gated_score(
-                            task.detection.gate_mode,
-                            task.detection.theta_imp,
-                            s.importance[k],
-                            s.score[k],
-                        )
-                    })
+                    .windows(m)
+                    .filter(|w| w.iter().all(|s| s.observed[k]))
+                    .map(|w| w.iter().map(gated).fold(f32::INFINITY, f32::min))
                     .fold(0.0, f32::max);
-                assert_eq!(from_trace, m, "{}", c.name);
+                assert_eq!(from_trace, stat, "{}", c.name);
             }
         }
         assert!(
