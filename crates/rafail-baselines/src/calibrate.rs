@@ -18,30 +18,20 @@
 //!   `max_t (y(t) - mu(t)) / s(t)`; `h` is the split-CP quantile of those at `alpha`; a step
 //!   alarms when `y(t) > mu(t) + h s(t)`.
 
-use rafail_train::conformal::{Quantile, split_quantile};
+use firmware_like_runtime::decision::Streak;
+use rafail_train::conformal::{Quantile, persistent_max, split_quantile};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-/// The maximum over a trace of the minimum of `ticks` consecutive scored steps (0 when no such
-/// run exists); `ticks = 1` is the maximum over the scored steps.
-pub fn episode_max(trace: &[f32], ticks: usize) -> f32 {
-    let m = trace
-        .windows(ticks.max(1))
-        .filter(|w| !w.iter().any(|v| v.is_nan()))
-        .map(|w| w.iter().copied().fold(f32::INFINITY, f32::min))
-        .fold(f32::NEG_INFINITY, f32::max);
-    if m.is_finite() { m } else { 0.0 }
-}
-
-/// The split-CP threshold of the held-out traces' episode statistics ([`episode_max`] with a
-/// persistence of `ticks`) at `alpha`.
-pub fn episode_threshold(
-    heldout: &[Vec<f32>],
-    alpha: f32,
-    ticks: usize,
-) -> Result<Quantile, String> {
-    let maxima: Vec<f32> = heldout.iter().map(|t| episode_max(t, ticks)).collect();
+/// The split-CP threshold of the held-out traces' episode statistics (RAFAIL's
+/// `persistent_max` with a persistence of `ticks`: the maximum over the scored steps for 1) at
+/// `alpha`.
+pub fn episode_threshold(heldout: &[Vec<f32>], alpha: f32, ticks: u16) -> Result<Quantile, String> {
+    let maxima: Vec<f32> = heldout
+        .iter()
+        .map(|t| persistent_max(t, usize::from(ticks)))
+        .collect();
     split_quantile(&maxima, alpha).ok_or_else(|| {
         format!(
             "no split-CP threshold from {} held-out episode maxima at alpha {alpha} (none, or \
@@ -51,13 +41,13 @@ pub fn episode_threshold(
     })
 }
 
-/// The first step whose score and the `ticks - 1` scores before it exceed `threshold`.
-pub fn first_alarm(trace: &[f32], threshold: f32, ticks: usize) -> Option<usize> {
-    let mut run = 0;
-    trace.iter().position(|&s| {
-        run = if s > threshold { run + 1 } else { 0 };
-        run >= ticks.max(1)
-    })
+/// The first step whose score and the `ticks - 1` scores before it exceed `threshold` (the
+/// runtime detector's `Streak`).
+pub fn first_alarm(trace: &[f32], threshold: f32, ticks: u16) -> Option<usize> {
+    let mut streak = Streak::default();
+    trace
+        .iter()
+        .position(|&s| streak.update(s > threshold, ticks))
 }
 
 /// FAIL-Detect's time-varying CP band (see the module docs).
@@ -197,8 +187,8 @@ mod tests {
             vec![0.5, 0.2],
             vec![f32::NAN, f32::NAN],
         ];
-        assert_eq!(episode_max(&traces[0], 1), 0.3);
-        assert_eq!(episode_max(&traces[2], 1), 0.0);
+        assert_eq!(persistent_max(&traces[0], 1), 0.3);
+        assert_eq!(persistent_max(&traces[2], 1), 0.0);
         // n = 3, alpha = 0.25: rank ceil(4 * 0.75) = 3, the largest maximum.
         let q = episode_threshold(&traces, 0.25, 1).unwrap();
         assert_eq!((q.threshold, q.rank, q.clamped), (0.5, 3, false));
@@ -213,17 +203,17 @@ mod tests {
         // The NaN step breaks the run: 0.9, 0.8, 0.95 is the first run of three.
         assert_eq!(first_alarm(&trace, 0.5, 3), Some(6));
         assert_eq!(first_alarm(&trace, 0.5, 4), None);
-        assert_eq!(episode_max(&trace, 2), 0.8);
-        assert_eq!(episode_max(&trace, 3), 0.8);
-        assert_eq!(episode_max(&trace, 4), 0.2);
+        assert_eq!(persistent_max(&trace, 2), 0.8);
+        assert_eq!(persistent_max(&trace, 3), 0.8);
+        assert_eq!(persistent_max(&trace, 4), 0.2);
         // Negative scores stay negative; no run of two scored steps gives 0.
-        assert_eq!(episode_max(&[-3.0, -2.0, f32::NAN, -1.0], 2), -3.0);
-        assert_eq!(episode_max(&[-3.0, f32::NAN, -1.0], 2), 0.0);
+        assert_eq!(persistent_max(&[-3.0, -2.0, f32::NAN, -1.0], 2), -3.0);
+        assert_eq!(persistent_max(&[-3.0, f32::NAN, -1.0], 2), 0.0);
         // The statistic exceeds the threshold exactly when the rule alarms.
         for ticks in 1..5 {
             for t in [0.1_f32, 0.5, 0.85] {
                 assert_eq!(
-                    episode_max(&trace, ticks) > t,
+                    persistent_max(&trace, usize::from(ticks)) > t,
                     first_alarm(&trace, t, ticks).is_some(),
                     "ticks {ticks} threshold {t}"
                 );

@@ -142,8 +142,8 @@ pub struct RowCalibration {
     /// Consecutive steps over the threshold an alarm needs: the task's
     /// `detection.persistence_ticks` for the Scene ablation (RAFAIL's rule on another
     /// representation), 1 for the baselines (their published rule).
-    pub persistence_ticks: usize,
-    /// The episode-statistic split-CP threshold ([`calibrate::episode_max`]).
+    pub persistence_ticks: u16,
+    /// The episode-statistic split-CP threshold ([`calibrate::episode_threshold`]).
     pub threshold: Quantile,
     /// The time-varying band, when this row has one.
     pub band: Option<Band>,
@@ -496,7 +496,7 @@ pub fn fit(
             })
             .collect();
         let persistence_ticks = match method {
-            Method::Scene => usize::from(task.detection.persistence_ticks),
+            Method::Scene => task.detection.persistence_ticks,
             _ => 1,
         };
         let threshold = calibrate::episode_threshold(&heldout, fitted.alpha, persistence_ticks)

@@ -75,18 +75,16 @@ pub fn gated_score(mode: GateMode, theta_imp: f32, importance: f32, score: f32) 
     }
 }
 
-/// The maximum over time of the minimum of `ticks` consecutive `values` (0 when there are
-/// fewer than `ticks`; NaN counts as 0, a NaN score never fires). `ticks = 1` is the maximum.
+/// The maximum over time of the minimum of `ticks` consecutive `values`, skipping runs that
+/// contain a NaN (a NaN score never fires); 0 when no run is left. `ticks = 1` is the maximum
+/// over the non-NaN values. Negative values stay negative (the baselines' scores can be).
 pub fn persistent_max(values: &[f32], ticks: usize) -> f32 {
-    let ticks = ticks.max(1);
-    values
-        .windows(ticks)
-        .map(|w| {
-            w.iter()
-                .map(|v| if v.is_nan() { 0.0 } else { *v })
-                .fold(f32::INFINITY, f32::min)
-        })
-        .fold(0.0, f32::max)
+    let best = values
+        .windows(ticks.max(1))
+        .filter(|w| !w.iter().any(|v| v.is_nan()))
+        .map(|w| w.iter().copied().fold(f32::INFINITY, f32::min))
+        .fold(f32::NEG_INFINITY, f32::max);
+    if best.is_finite() { best } else { 0.0 }
 }
 
 /// One calibration episode's statistics for relationship `k`, `(gated, ungated)`: the
