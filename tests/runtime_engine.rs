@@ -49,13 +49,21 @@ fn every_compiled_task_evaluates_a_full_tick() {
 mod pickplace_episodes {
     use super::*;
     use rafail::pickplace as t;
+    use rafail::runtime::tables::{Detection, TaskTable};
 
     fn detector(thresholds: Option<[f32; t::RELATIONSHIPS]>) -> Box<t::Detector> {
+        detector_for(&t::TASK, thresholds)
+    }
+
+    fn detector_for(
+        task: &'static TaskTable,
+        thresholds: Option<[f32; t::RELATIONSHIPS]>,
+    ) -> Box<t::Detector> {
         let mut bundle = Bundle::random(&t::TASK, 11);
         if let Some(th) = thresholds {
             bundle.thresholds = th.to_vec();
         }
-        let mut detector = t::Detector::boxed(&t::TASK).unwrap();
+        let mut detector = t::Detector::boxed(task).unwrap();
         detector.load_bundle(&bundle).unwrap();
         detector
     }
@@ -70,17 +78,35 @@ mod pickplace_episodes {
         obs
     }
 
+    /// The compiled table with another `detection.persistence_ticks` (same hash, so the
+    /// compiled task's bundles load).
+    fn with_persistence(ticks: u16) -> &'static TaskTable {
+        Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                persistence_ticks: ticks,
+                ..t::TASK.detection
+            },
+            ..t::TASK
+        }))
+    }
+
     #[test]
     fn the_alarm_latches_names_the_highest_ratio_and_survives_stale_ticks() {
+        // The shipped spec's rule, and the same with a persistence of 3 ticks.
+        latch_case(&t::TASK);
+        latch_case(with_persistence(3));
+    }
+
+    fn latch_case(task: &'static TaskTable) {
         // Measure the scores of one observation, then set thresholds so that relationships 0
         // and 2 are over theirs (2 by the larger ratio) and 1 is under.
         let obs = observation(1, 0.9);
-        let scores = detector(None)
+        let scores = detector_for(task, None)
             .evaluate(Some(&obs), slot(0))
             .relationships
             .map(|r| r.score);
         let thresholds = [scores[0] / 1.5, scores[1] * 2.0, scores[2] / 3.0];
-        let mut det = detector(Some(thresholds));
+        let mut det = detector_for(task, Some(thresholds));
 
         // Importance below theta_imp: over threshold but gated.
         let report = *det.evaluate(Some(&observation(1, 0.3)), slot(0));
@@ -91,8 +117,7 @@ mod pickplace_episodes {
         // From seq 2 the rule holds for relationships 0 and 2; they fire on the
         // `persistence_ticks`-th consecutive evaluated tick. A stale tick in between neither
         // counts nor restarts the streak.
-        let persistence = u64::from(t::TASK.detection.persistence_ticks);
-        assert!(persistence >= 2, "the shipped spec asks for a persistence");
+        let persistence = u64::from(task.detection.persistence_ticks);
         let mut tick = 1;
         for seq in 2..persistence + 1 {
             let report = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(tick));

@@ -184,45 +184,31 @@ impl<const R: usize> TickReport<R> {
         + 5 * 5 + 4 + 3                                           // input
         + 3 * 10 + 1 + 5; // timing
 
-    /// The report's postcard encoding, written to the front of `buf` (at least
-    /// [`TickReport::MAX_ENCODED_LEN`] bytes guarantees success). No allocation.
-    pub fn encode<'b>(&self, buf: &'b mut [u8]) -> Result<&'b mut [u8], postcard::Error> {
-        postcard::to_slice(self, buf)
-    }
-
-    /// Decodes a report written by [`TickReport::encode`].
-    pub fn decode(bytes: &[u8]) -> Result<Self, postcard::Error> {
-        postcard::from_bytes(bytes)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn worst_case_report_fits_the_bound_and_round_trips() {
-        let mut report = TickReport::<28> {
+    /// A report with every field at its longest encoding (largest varints, every option
+    /// `Some`, every flag set): what the buffer-size tests of this crate and of the node's
+    /// wire format encode. Not a report any tick produces.
+    pub fn worst_case() -> Self {
+        TickReport {
             tick: u64::MAX,
             seq: u64::MAX,
-            status: TickStatus::Evaluated,
+            status: TickStatus::InferenceFailed,
             progress: 1.0,
             progress_source: Source::Mixed,
             importance_source: Source::Mixed,
             relationships: [RelationshipReport {
                 observed: true,
                 score: f32::MAX,
-                threshold: 1.0,
+                threshold: f32::MAX,
                 importance: 1.0,
                 ratio: f32::MAX,
                 fired: true,
-            }; 28],
-            fired: Some(27),
+            }; R],
+            fired: Some(u8::MAX),
             alarm: Some(Alarm {
                 tick: u64::MAX,
                 seq: u64::MAX,
-                relationship: 27,
-                ratio: 2.0,
+                relationship: u8::MAX,
+                ratio: f32::MAX,
             }),
             input: InputReport {
                 points: u32::MAX,
@@ -245,7 +231,28 @@ mod tests {
                 missed: true,
                 skipped: u32::MAX,
             },
-        };
+        }
+    }
+
+    /// The report's postcard encoding, written to the front of `buf` (at least
+    /// [`TickReport::MAX_ENCODED_LEN`] bytes guarantees success). No allocation.
+    pub fn encode<'b>(&self, buf: &'b mut [u8]) -> Result<&'b mut [u8], postcard::Error> {
+        postcard::to_slice(self, buf)
+    }
+
+    /// Decodes a report written by [`TickReport::encode`].
+    pub fn decode(bytes: &[u8]) -> Result<Self, postcard::Error> {
+        postcard::from_bytes(bytes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn worst_case_report_fits_the_bound_and_round_trips() {
+        let mut report = TickReport::<28>::worst_case();
         let mut buf = [0u8; TickReport::<28>::MAX_ENCODED_LEN];
         let len = report.encode(&mut buf).unwrap().len();
         assert!(len <= TickReport::<28>::MAX_ENCODED_LEN);

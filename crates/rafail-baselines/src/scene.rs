@@ -24,9 +24,7 @@
 //! scene latent (the Scene row's input) and the mean- and max-pool over the points of the
 //! concatenated EdgeConv features (the baselines' global latents).
 
-use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use firmware_like_runtime::SimdLevel;
 use firmware_like_runtime::bundle::Shapes;
 use firmware_like_runtime::layout::PAIR_FEATURES;
@@ -34,8 +32,8 @@ use firmware_like_runtime::pair::SAMPLE_SEED;
 use firmware_like_runtime::prng::SplitMix64;
 use firmware_like_runtime::tables::TaskTable;
 use rafail_train::data::EpisodeData;
-use rafail_train::encoder::{PairEncoder, cloud_batch, floats, triplet_loss};
-use rafail_train::fit::{EncoderConfig, augment};
+use rafail_train::encoder::PairEncoder;
+use rafail_train::fit::{EncoderConfig, TripletTraining, fit_triplet_encoder};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -241,64 +239,30 @@ pub fn train_scene_encoder(
     ad.seed(seed ^ 0x5ce4_e000);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005c_e4e0);
     let bins = Bins::new(demos, progress, tolerance);
-    let mut encoder = PairEncoder::new(shapes, &ad);
-    let mut optim = AdamConfig::new().init();
-    let points = shapes.points_per_pair as usize;
+    let training = TripletTraining {
+        config,
+        points: shapes.points_per_pair as usize,
+        exhausted: "cannot find scene triplets: two demonstrations need frames in the same \
+                    progress bin and frames in other bins (is the estimator's progress \
+                    constant?)",
+    };
     let mut curve = Vec::with_capacity(config.steps);
-    for step in 0..config.steps {
-        let mut sets = Vec::with_capacity(config.anchors);
-        let mut tries = 0;
-        while sets.len() < config.anchors {
-            tries += 1;
-            if tries > 1000 * config.anchors {
-                return Err(
-                    "cannot find scene triplets: two demonstrations need frames in the same \
-                     progress bin and frames in other bins (is the estimator's progress \
-                     constant?)"
-                        .into(),
-                );
-            }
-            if let Some(set) = bins.draw(&mut rng, demos) {
-                sets.push(set);
-            }
-        }
-        // Role-major: all anchors, all positives, then the negatives.
-        let mut clouds: Vec<Vec<f32>> = Vec::with_capacity(4 * sets.len());
-        for role in 0..4 {
-            for set in &sets {
-                let (d, t) = set[role];
-                let mut cloud = demos[d].cloud(t).to_vec();
-                augment(&mut cloud, &mut rng, config);
-                clouds.push(cloud);
-            }
-        }
-        let refs: Vec<&[f32]> = clouds.iter().map(Vec::as_slice).collect();
-        let z = encoder.forward(cloud_batch(&refs, points, &ad));
-        let b = sets.len();
-        let latent = z.dims()[1];
-        let anchor = z.clone().narrow(0, 0, b);
-        let positive = z.clone().narrow(0, b, b);
-        let negatives = z
-            .narrow(0, 2 * b, 2 * b)
-            .reshape([2, b, latent])
-            .swap_dims(0, 1);
-        let ones = |n: usize| Tensor::<1>::ones([n], &ad);
-        let loss = triplet_loss(
-            anchor,
-            positive,
-            negatives,
-            ones(b),
-            ones(b),
-            Tensor::<2>::ones([b, 2], &ad),
-            config.margin,
-        );
-        let value = floats(loss.clone())[0];
-        let grads = GradientsParams::from_grads(loss.backward(), &encoder);
-        encoder = optim.step(config.learning_rate, encoder, grads);
-        curve.push(value);
-        on_step(step + 1, config.steps);
-    }
-    Ok((encoder.valid(), curve))
+    // Importance weights 1: the ablation uses no importance.
+    let encoder = fit_triplet_encoder(
+        PairEncoder::new(shapes, &ad),
+        &ad,
+        &mut rng,
+        &training,
+        |rng| {
+            let set = bins.draw(rng, demos)?;
+            Some(set.map(|(d, t)| (demos[d].cloud(t), 1.0)))
+        },
+        |step, loss| {
+            curve.push(loss);
+            on_step(step + 1, config.steps);
+        },
+    )?;
+    Ok((encoder, curve))
 }
 
 /// Per-frame latents of one episode.

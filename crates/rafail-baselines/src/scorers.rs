@@ -25,7 +25,7 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LinearConfig};
-use burn::optim::{AdamConfig, AdamWConfig, GradientsParams};
+use burn::optim::{AdamConfig, AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use linfa::DatasetBase;
 use linfa::traits::{Fit, Predict};
@@ -119,6 +119,44 @@ fn minibatches(rng: &mut ChaCha8Rng, sizes: &[usize], batch: usize) -> Vec<Vec<u
         .collect()
 }
 
+/// How long and in what steps a [`Bank`] trains.
+struct Schedule {
+    steps: usize,
+    batch: usize,
+    learning_rate: f64,
+}
+
+/// Trains every net of `bank` at once: each step draws one minibatch per fit (of `sizes[i]`
+/// training rows), sums the fits' losses `fit_loss(net, fit, minibatch, rng)` (independent, so
+/// each net follows its own gradient) and takes one optimiser step. Returns the trained bank
+/// and the mean loss per fit at every step.
+fn train_bank(
+    mut bank: Bank,
+    mut optim: ModuleOptimizer,
+    schedule: &Schedule,
+    sizes: &[usize],
+    rng: &mut ChaCha8Rng,
+    mut fit_loss: impl FnMut(&Mlp, usize, &[usize], &mut ChaCha8Rng) -> Tensor<1>,
+) -> (Bank, Vec<f32>) {
+    let mut curve = Vec::with_capacity(schedule.steps);
+    for _ in 0..schedule.steps {
+        let picks = minibatches(rng, sizes, schedule.batch);
+        let mut loss: Option<Tensor<1>> = None;
+        for (fit, (net, pick)) in bank.nets.iter().zip(&picks).enumerate() {
+            let l = fit_loss(net, fit, pick, rng);
+            loss = Some(match loss {
+                None => l,
+                Some(sum) => sum + l,
+            });
+        }
+        let loss = loss.expect("at least one fit");
+        curve.push(floats(loss.clone())[0] / sizes.len() as f32);
+        let grads = GradientsParams::from_grads(loss.backward(), &bank);
+        bank = optim.step(schedule.learning_rate, bank, grads);
+    }
+    (bank, curve)
+}
+
 /// FIPER-style RND, one per fit.
 #[derive(Debug)]
 pub struct RndBank {
@@ -158,34 +196,34 @@ impl RndBank {
             standardisers.push(s);
             targets.push(target);
         }
-        let mut bank = Bank {
+        let bank = Bank {
             nets: fits
                 .iter()
                 .map(|_| orthogonal_mlp(width, &config.predictor_widths, config.output, &ad))
                 .collect(),
         };
-        let mut optim = AdamWConfig::new()
+        let optim = AdamWConfig::new()
             .with_weight_decay(config.weight_decay)
             .init();
+        let schedule = Schedule {
+            steps: config.steps,
+            batch: config.batch,
+            learning_rate: config.learning_rate,
+        };
         let sizes: Vec<usize> = fits.iter().map(|r| r.len() / width).collect();
-        let mut curve = Vec::with_capacity(config.steps);
-        for _ in 0..config.steps {
-            let picks = minibatches(&mut rng, &sizes, config.batch);
-            let mut loss: Option<Tensor<1>> = None;
-            for ((net, (u, t)), pick) in bank.nets.iter().zip(&data).zip(&picks) {
+        let (bank, curve) = train_bank(
+            bank,
+            optim,
+            &schedule,
+            &sizes,
+            &mut rng,
+            |net, fit, pick, _| {
+                let (u, t) = &data[fit];
                 let x = batch(u, width, pick, &ad);
                 let y = batch(t, config.output, pick, &ad);
-                let l = (net.forward(x) - y).square().mean();
-                loss = Some(match loss {
-                    None => l,
-                    Some(sum) => sum + l,
-                });
-            }
-            let loss = loss.expect("at least one fit");
-            curve.push(floats(loss.clone())[0] / fits.len() as f32);
-            let grads = GradientsParams::from_grads(loss.backward(), &bank);
-            bank = optim.step(config.learning_rate, bank, grads);
-        }
+                (net.forward(x) - y).square().mean()
+            },
+        );
         Ok(RndBank {
             standardisers,
             targets,
@@ -265,40 +303,37 @@ impl FlowBank {
             .zip(&standardisers)
             .map(|(rows, s)| s.apply(rows))
             .collect();
-        let mut bank = Bank {
+        let bank = Bank {
             nets: fits
                 .iter()
                 .map(|_| Mlp::new(width + 1, &config.widths, width, &ad))
                 .collect(),
         };
-        let mut optim = AdamConfig::new().init();
+        let schedule = Schedule {
+            steps: config.steps,
+            batch: config.batch,
+            learning_rate: config.learning_rate,
+        };
         let sizes: Vec<usize> = fits.iter().map(|r| r.len() / width).collect();
-        let mut curve = Vec::with_capacity(config.steps);
-        for _ in 0..config.steps {
-            let picks = minibatches(&mut rng, &sizes, config.batch);
-            let mut loss: Option<Tensor<1>> = None;
-            for ((net, u), pick) in bank.nets.iter().zip(&data).zip(&picks) {
+        let optim = AdamConfig::new().init();
+        let (bank, curve) = train_bank(
+            bank,
+            optim,
+            &schedule,
+            &sizes,
+            &mut rng,
+            |net, fit, pick, rng| {
                 let b = pick.len();
-                let x0 = batch(u, width, pick, &ad);
-                let eps: Vec<f32> = (0..b * width)
-                    .map(|_| StandardNormal.sample(&mut rng))
-                    .collect();
+                let x0 = batch(&data[fit], width, pick, &ad);
+                let eps: Vec<f32> = (0..b * width).map(|_| StandardNormal.sample(rng)).collect();
                 let eps = Tensor::<2>::from_data(TensorData::new(eps, [b, width]), &ad);
                 let t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
                 let t = Tensor::<2>::from_data(TensorData::new(t, [b, 1]), &ad);
                 let velocity = eps - x0.clone();
                 let xt = x0 + velocity.clone() * t.clone();
-                let l = (net.forward(with_time(xt, t)) - velocity).square().mean();
-                loss = Some(match loss {
-                    None => l,
-                    Some(sum) => sum + l,
-                });
-            }
-            let loss = loss.expect("at least one fit");
-            curve.push(floats(loss.clone())[0] / fits.len() as f32);
-            let grads = GradientsParams::from_grads(loss.backward(), &bank);
-            bank = optim.step(config.learning_rate, bank, grads);
-        }
+                (net.forward(with_time(xt, t)) - velocity).square().mean()
+            },
+        );
         Ok(FlowBank {
             standardisers,
             bank,

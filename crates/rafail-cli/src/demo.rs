@@ -4,9 +4,11 @@
 //! overall table and the report's path.
 //!
 //! Layout under `--out`: `<task>/demos.zarr`, `<task>/rollouts.zarr`, `<task>/model.rfb`,
-//! `<task>/training-report/`, `<task>/onnx/`, and `report/` (the evaluation).
+//! `<task>/training-report/`, `<task>/onnx/`, and `report/` (the evaluation). With `--seeds`,
+//! that layout once per seed under `seed-<N>/`, and the summary over the seeds in
+//! `replicates.csv` and `replicates.md` (see `rafail_eval::replicates`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -32,6 +34,12 @@ pub struct DemoArgs {
     /// Seed of the benchmark and of training.
     #[arg(long, default_value_t = 7)]
     seed: u64,
+    /// Replicates: the whole demo once per seed (comma-separated, e.g. `7,8,9`; each under
+    /// `seed-<N>/`, about a quarter hour each), then the overall balanced accuracy of every row
+    /// over the seeds (mean, std, range, seeds it was best on) in `replicates.csv` and
+    /// `replicates.md`.
+    #[arg(long, value_delimiter = ',', conflicts_with = "seed")]
+    seeds: Vec<u64>,
     /// Demonstrations per task (default 12, `--quick` 4).
     #[arg(long)]
     demos: Option<usize>,
@@ -115,15 +123,65 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         std::fs::remove_dir_all(&args.out)
             .map_err(|e| format!("{}: cannot remove: {e}", args.out.display()))?;
     }
+    if args.seeds.is_empty() {
+        let evals = run_once(args, args.seed, &args.out)?;
+        print_overall(&evals);
+        println!(
+            "report: {} (total {:.0} s)",
+            args.out.join("report").join("report.md").display(),
+            started.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
+    let mut seeds: Vec<u64> = Vec::with_capacity(args.seeds.len());
+    for &seed in &args.seeds {
+        if !seeds.contains(&seed) {
+            seeds.push(seed);
+        }
+    }
+    let mut runs = Vec::with_capacity(seeds.len());
+    for (i, &seed) in seeds.iter().enumerate() {
+        eprintln!("== seed {seed} ({}/{})", i + 1, seeds.len());
+        let out = args.out.join(format!("seed-{seed}"));
+        let evals = run_once(args, seed, &out)?;
+        print_overall(&evals);
+        runs.push((seed, rafail_eval::metrics::overall(&evals)));
+    }
+    let rows = rafail_eval::replicates::summarise(&runs);
+    let write = |name: &str, text: String| {
+        let path = args.out.join(name);
+        std::fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))
+    };
+    write(
+        "replicates.csv",
+        rafail_eval::replicates::csv(&seeds, &rows),
+    )?;
+    write(
+        "replicates.md",
+        rafail_eval::replicates::markdown(&seeds, &rows),
+    )?;
+    print_replicates(&seeds, &rows);
+    println!(
+        "replicates: {} (total {:.0} s)",
+        args.out.join("replicates.md").display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// One demo run with `seed` into `out`: benchmark, training, export, evaluation and report;
+/// returns the evaluations.
+fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::TaskEval>, String> {
+    let started = Instant::now();
     let counts = Counts {
         demos: args.demos.unwrap_or(if args.quick { 4 } else { 12 }),
         rollouts: args.rollouts.unwrap_or(if args.quick { 6 } else { 60 }),
     };
     let config = if args.quick {
-        quick_config(args.seed)
+        quick_config(seed)
     } else {
         TrainConfig {
-            seed: args.seed,
+            seed,
             ..TrainConfig::default()
         }
     };
@@ -148,8 +206,8 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     let scenario = Scenario::default();
     let sim = bar(tasks.len() * (counts.demos + counts.rollouts), "simulate");
     for &task in &tasks {
-        let dir = args.out.join(task.name);
-        generate(task, &scenario, counts, args.seed, &dir, &|| sim.inc(1))
+        let dir = out.join(task.name);
+        generate(task, &scenario, counts, seed, &dir, &|| sim.inc(1))
             .map_err(|e| format!("{}: {e}", task.name))?;
     }
     sim.finish_and_clear();
@@ -166,7 +224,7 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         rafail_baselines::BaselineConfig::quick()
     } else {
         rafail_baselines::BaselineConfig {
-            seed: args.seed,
+            seed,
             ..Default::default()
         }
     };
@@ -177,7 +235,7 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         let handles: Vec<_> = tasks
             .iter()
             .map(|&task| {
-                let (progress, config, out) = (&progress, &config, &args.out);
+                let (progress, config) = (&progress, &config);
                 let (baseline_config, no_baselines) = (&baseline_config, args.no_baselines);
                 scope.spawn(move || -> Result<Trained, String> {
                     let dir = out.join(task.name);
@@ -297,20 +355,38 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         evals.push(eval);
     }
     progress.finish_and_clear();
-    let report_dir = args.out.join("report");
-    rafail_eval::write_report(&report_dir, &evals)?;
+    rafail_eval::write_report(&out.join("report"), &evals)?;
     say(
         &progress,
-        format!("evaluated in {:.0} s", eval_started.elapsed().as_secs_f64()),
+        format!(
+            "evaluated in {:.0} s (seed {seed}: {:.0} s in all)",
+            eval_started.elapsed().as_secs_f64(),
+            started.elapsed().as_secs_f64()
+        ),
     );
+    Ok(evals)
+}
 
-    print_overall(&evals);
-    println!(
-        "report: {} (total {:.0} s)",
-        report_dir.join("report.md").display(),
-        started.elapsed().as_secs_f64()
-    );
-    Ok(())
+/// Prints the replicate summary: per row, the overall balanced accuracy per seed, mean and std.
+fn print_replicates(seeds: &[u64], rows: &[rafail_eval::replicates::ReplicateRow]) {
+    let show = |v: f64| rafail_eval::metrics::show(v, 3);
+    let mut header = format!("{:<28}", "Overall Acc.");
+    for seed in seeds {
+        header.push_str(&format!(" {:>7}", format!("seed {seed}")));
+    }
+    println!("{header} {:>6} {:>6} {:>7}", "mean", "std", "best on");
+    for row in rows {
+        let mut line = format!("{:<28}", row.method);
+        for a in &row.accuracy {
+            line.push_str(&format!(" {:>7}", a.map_or("n/a".to_string(), show)));
+        }
+        println!(
+            "{line} {:>6} {:>6} {:>7}",
+            show(row.mean),
+            show(row.std),
+            row.best_on
+        );
+    }
 }
 
 /// Prints the pooled (`Overall`) rows: method, balanced accuracy, TPR, FPR.

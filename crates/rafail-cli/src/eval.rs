@@ -1,5 +1,6 @@
 //! `rafail eval`: a trained bundle on a rollout store, through the runtime detector on a logical
-//! 10 Hz clock, to `episodes.csv`, `metrics.csv`, `report.md` and plots (see `rafail_eval`).
+//! 10 Hz clock, to `episodes.csv`, `steps.csv`, `metrics.csv`, `report.md` and plots (see
+//! `rafail_eval`).
 //!
 //! The ablation rows need the bundle's calibration demonstrations: the demo store and the
 //! calibration episode indices come from the training report (`report.json`, by default the

@@ -491,6 +491,74 @@ fn export_writes_the_onnx_models_and_run_on_onnxruntime_decides_as_native() {
 }
 
 #[test]
+fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
+    let tmp = scratch("cli-demo-seeds");
+    // --seed and --seeds are two answers to one question.
+    let both = rafail(&["demo", "--seed", "3", "--seeds", "1,2"], &tmp);
+    assert!(!both.status.success());
+    assert!(
+        String::from_utf8_lossy(&both.stderr).contains("cannot be used with"),
+        "{}",
+        String::from_utf8_lossy(&both.stderr)
+    );
+    let out = rafail_ok(
+        &[
+            "demo",
+            "--quick",
+            "--no-baselines",
+            "--task",
+            "pickplace",
+            "--rollouts",
+            "4",
+            "--seeds",
+            "1,2,1",
+            "--out",
+            "reps",
+        ],
+        &tmp,
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(stdout.contains("replicates: "), "{stdout}");
+    let csv = std::fs::read_to_string(tmp.join("reps/replicates.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("method,seed_1,seed_2,mean,std,min,max,best_on"),
+        "the repeated seed runs once"
+    );
+    let rows: Vec<Vec<String>> = lines.map(rafail_eval::report::split_csv).collect();
+    // The persistence ablation's name has a comma: quoted, and read back whole.
+    assert!(
+        rows.iter().any(|r| r[0] == "RAFAIL (gate, persistence 3)"),
+        "{csv}"
+    );
+    assert!(rows.iter().any(|r| r[0] == "RAFAIL (gate)"), "{csv}");
+    // Every per-seed number is that seed's own Overall row in its metrics.csv.
+    for (column, seed) in [(1, 1), (2, 2)] {
+        let metrics = tmp.join(format!("reps/seed-{seed}/report/metrics.csv"));
+        let written = rafail_eval::report::read_metrics_csv(&metrics).unwrap();
+        for row in &rows {
+            let (_, _, acc) = written
+                .iter()
+                .find(|(t, m, _)| t == "Overall" && *m == row[0])
+                .unwrap_or_else(|| panic!("{} not in {}", row[0], metrics.display()));
+            // A few quick rollouts can all succeed (or all fail): no balanced accuracy, n/a.
+            match row[column].parse::<f64>() {
+                Ok(replicate) => assert!((replicate - acc).abs() < 1e-6, "{row:?} vs {acc}"),
+                Err(_) => assert!(row[column] == "n/a" && acc.is_nan(), "{row:?} vs {acc}"),
+            }
+        }
+    }
+    for row in &rows {
+        if let (Ok(a), Ok(b)) = (row[1].parse::<f64>(), row[2].parse::<f64>()) {
+            let mean: f64 = row[3].parse().unwrap();
+            assert!((mean - (a + b) / 2.0).abs() < 1e-5, "{row:?}");
+        }
+    }
+    assert!(tmp.join("reps/replicates.md").is_file());
+}
+
+#[test]
 fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
     let tmp = scratch("cli-demo");
     let run = |args: &[&str]| rafail(args, &tmp);

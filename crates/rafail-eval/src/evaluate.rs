@@ -28,9 +28,14 @@ pub const GATE: &str = "RAFAIL (gate)";
 pub const WEIGHT: &str = "RAFAIL (weight)";
 /// Ablation: the gate with `theta_imp = 0`.
 pub const THETA_IMP_ZERO: &str = "RAFAIL (theta_imp = 0)";
-/// Ablation (when the spec asks for a persistence): the detector's rule firing on the first
-/// step over the threshold, the paper's instantaneous rule.
+/// Ablation of the persistence when the spec sets one (`persistence_ticks > 1`): the detector's
+/// rule firing on the first step over the threshold, the paper's instantaneous rule.
 pub const NO_PERSISTENCE: &str = "RAFAIL (gate, persistence 1)";
+/// Ablation of the persistence when the spec sets none (the paper's rule, the shipped specs):
+/// the detector's rule firing once it held on [`STUDIED_PERSISTENCE`] consecutive steps.
+pub const WITH_PERSISTENCE: &str = "RAFAIL (gate, persistence 3)";
+/// The persistence of the [`WITH_PERSISTENCE`] row (0.3 s at 10 Hz).
+pub const STUDIED_PERSISTENCE: u16 = 3;
 
 /// The calibration alphas of the sweep plot.
 pub const SWEEP_ALPHAS: [f32; 10] = [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5];
@@ -78,6 +83,8 @@ pub struct TracePoint {
     pub threshold: f32,
     /// Importance the detector used.
     pub importance: f32,
+    /// The detector fired this relationship this step (its rule, after the persistence).
+    pub fired: bool,
 }
 
 /// A replayed rollout, for the trace plots: `steps[step][relationship]`.
@@ -85,6 +92,8 @@ pub struct TracePoint {
 pub struct EpisodeTrace {
     /// Episode index in the rollout store.
     pub episode: usize,
+    /// Per step: the task progress the detector used.
+    pub progress: Vec<f32>,
     /// Per step, per relationship.
     pub steps: Vec<Vec<TracePoint>>,
 }
@@ -249,11 +258,16 @@ pub fn evaluate(
             demo_max_len = demos.iter().map(Vec::len).max().unwrap_or(0);
             // Each ablation changes one thing of the detector's rule.
             let mut ablations = Vec::new();
-            if detector.mode == GateMode::Gate && detector.persistence_ticks > 1 {
+            if detector.mode == GateMode::Gate {
+                let (name, persistence_ticks) = if detector.persistence_ticks > 1 {
+                    (NO_PERSISTENCE, 1)
+                } else {
+                    (WITH_PERSISTENCE, STUDIED_PERSISTENCE)
+                };
                 ablations.push((
-                    NO_PERSISTENCE,
+                    name,
                     Rule {
-                        persistence_ticks: 1,
+                        persistence_ticks,
                         ..detector
                     },
                 ));
@@ -346,6 +360,7 @@ pub fn evaluate(
         .zip(&truths)
         .map(|(steps, truth)| EpisodeTrace {
             episode: truth.episode,
+            progress: steps.iter().map(|s| s.progress).collect(),
             steps: steps
                 .iter()
                 .map(|s| {
@@ -355,6 +370,7 @@ pub fn evaluate(
                             score: s.score[k],
                             threshold: bundle.thresholds[k],
                             importance: s.importance[k],
+                            fired: s.fired[k],
                         })
                         .collect()
                 })

@@ -8,13 +8,15 @@
 //! - [`method`]: rows ([`MethodEval`], [`Verdict`]), offline decision rules with the runtime's
 //!   decide/attribute/latch, split-conformal thresholds for a rule;
 //! - [`metrics`]: TPR, FPR, balanced accuracy, delay, attribution (pure functions);
-//! - [`report`]: `episodes.csv`, `metrics.csv`, `eval.json`, `report.md`;
-//! - [`plots`]: the plots, each as SVG and PNG.
+//! - [`report`]: `episodes.csv`, `steps.csv`, `metrics.csv`, `eval.json`, `report.md`;
+//! - [`plots`]: the plots, each as SVG and PNG;
+//! - [`replicates`]: the summary of the same evaluation over several seeds.
 
 pub mod evaluate;
 pub mod method;
 pub mod metrics;
 pub mod plots;
+pub mod replicates;
 pub mod report;
 
 pub use evaluate::{

@@ -1,5 +1,6 @@
-//! The evaluation report: `episodes.csv` (every verdict), `metrics.csv` (per task and method,
-//! plus `Overall`), `eval.json` (everything but the traces), `report.md` in the paper's table
+//! The evaluation report: `episodes.csv` (every verdict), `steps.csv` (the detector's per-step
+//! scores of every rollout), `metrics.csv` (per task and method, plus `Overall`), `eval.json`
+//! (everything but the traces), `report.md` in the paper's table
 //! layout, and the plots (SVG and PNG); and [`recompute_from_episodes_csv`], which rebuilds the
 //! balanced accuracies from `episodes.csv` alone so the two files can be checked against each
 //! other.
@@ -14,6 +15,9 @@ use crate::plots;
 
 /// `episodes.csv` header.
 pub const EPISODES_HEADER: &str = "episode,task,success,method,predicted_failure,first_alarm_step,failure_step,firing_relationship,annotated_relationship";
+/// `steps.csv` header: one row per rollout step and relationship, as the detector saw it.
+pub const STEPS_HEADER: &str =
+    "task,episode,step,relationship,observed,progress,importance,score,threshold,fired";
 /// `metrics.csv` header.
 pub const METRICS_HEADER: &str =
     "task,method,tp,fp,tn,fn,tpr,fpr,balanced_accuracy,mean_delay,attribution_agreement";
@@ -31,6 +35,7 @@ pub fn write_report(out: &Path, evals: &[TaskEval]) -> Result<Vec<PathBuf>, Stri
         Ok(())
     };
     write("episodes.csv", episodes_csv(evals))?;
+    write("steps.csv", steps_csv(evals))?;
     let per_task: Vec<Vec<(String, Metrics)>> = evals.iter().map(metrics::task_metrics).collect();
     let overall = metrics::overall(evals);
     write("metrics.csv", metrics_csv(evals, &per_task, &overall))?;
@@ -113,7 +118,7 @@ fn chosen_traces(eval: &TaskEval) -> Vec<(usize, &crate::evaluate::EpisodeTrace)
 }
 
 /// A CSV field, quoted when it has to be.
-fn field(s: &str) -> String {
+pub(crate) fn field(s: &str) -> String {
     if s.contains([',', '"', '\n', '\r']) {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
@@ -162,6 +167,33 @@ fn episodes_csv(evals: &[TaskEval]) -> String {
     csv
 }
 
+/// The detector's per-step records (scores, importances and the deployed thresholds), so rules
+/// can be studied offline without replaying the rollouts.
+fn steps_csv(evals: &[TaskEval]) -> String {
+    let mut csv = format!("{STEPS_HEADER}\n");
+    for eval in evals {
+        for trace in &eval.traces {
+            for (step, (points, progress)) in trace.steps.iter().zip(&trace.progress).enumerate() {
+                for (point, relationship) in points.iter().zip(&eval.relationships) {
+                    let _ = writeln!(
+                        csv,
+                        "{},{},{step},{},{},{progress},{},{},{},{}",
+                        field(&eval.task),
+                        trace.episode,
+                        field(relationship),
+                        point.observed,
+                        point.importance,
+                        point.score,
+                        point.threshold,
+                        point.fired,
+                    );
+                }
+            }
+        }
+    }
+    csv
+}
+
 fn metrics_csv(
     evals: &[TaskEval],
     per_task: &[Vec<(String, Metrics)>],
@@ -195,7 +227,7 @@ fn metrics_csv(
 }
 
 /// Splits one CSV line (quoted fields with doubled quotes).
-fn split_csv(line: &str) -> Vec<String> {
+pub fn split_csv(line: &str) -> Vec<String> {
     let mut out = Vec::new();
     let mut cell = String::new();
     let mut quoted = false;
@@ -347,11 +379,13 @@ fn markdown(
          recomputed offline from the same recorded scores and importances with the runtime's \
          decision rule and latch, each with thresholds calibrated for its own statistic. The \
          detector's rule includes the spec's `detection.persistence_ticks` (a relationship \
-         fires once its rule held on that many consecutive ticks; its thresholds calibrated on \
-         each demonstration's maximum over time of the running minimum of that many gated \
-         scores); `RAFAIL (gate, persistence 1)` is the paper's instantaneous rule, the other \
-         RAFAIL ablations and Scene keep the detector's persistence, and the baselines use \
-         their published rules (first step over the threshold, or the CP band).\n"
+         fires once its rule held on that many consecutive ticks, 1 being the paper's \
+         instantaneous rule; thresholds calibrated on each demonstration's maximum over time of \
+         the running minimum of that many gated scores); the `RAFAIL (gate, persistence N)` row \
+         is the detector's rule with the other persistence (1 when the spec sets more, else 3), \
+         the other RAFAIL ablations and Scene keep the detector's persistence, and the \
+         baselines use their published rules (first step over the threshold, or the CP \
+         band).\n"
     );
 
     let _ = writeln!(

@@ -6,11 +6,11 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use firmware_like_runtime::bundle::Bundle;
-use firmware_like_runtime::tables::TaskTable;
+use firmware_like_runtime::tables::{Detection, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_eval::evaluate::{
-    CROSS_FIT, CalibrationData, GATE, NO_PERSISTENCE, THETA_IMP_ZERO, WEIGHT, calibration_records,
-    evaluate, replay_calibration,
+    CROSS_FIT, CalibrationData, GATE, THETA_IMP_ZERO, WEIGHT, WITH_PERSISTENCE,
+    calibration_records, evaluate, replay_calibration,
 };
 use rafail_eval::method::{Rule, detector_verdict, episode_maxima, latch, thresholds};
 use rafail_eval::report::read_metrics_csv;
@@ -115,24 +115,39 @@ fn refuses_data_the_bundle_was_calibrated_on() {
     assert!(err.contains("missing.zarr"), "{err}");
 }
 
+/// The compiled pickplace table with another `detection.persistence_ticks` (same hash, so its
+/// bundles load).
+fn with_persistence(ticks: u16) -> &'static TaskTable {
+    Box::leak(Box::new(TaskTable {
+        detection: Detection {
+            persistence_ticks: ticks,
+            ..task().detection
+        },
+        ..*task()
+    }))
+}
+
 #[test]
 fn offline_gate_recomputation_equals_the_detector_latch() {
-    let store = EpisodeStore::open_for_task(&rollouts(), task()).unwrap();
-    let rule = Rule::detector(task());
-    assert!(
-        rule.persistence_ticks > 1,
-        "the shipped spec exercises the persistence"
-    );
-    let r = task().relationships.len();
-    let mut bundle = Bundle::random(task(), 3);
+    // The shipped spec's instantaneous rule, and the same with a persistence of 3 ticks.
+    assert_eq!(task().detection.persistence_ticks, 1);
+    recomputation_case(task());
+    recomputation_case(with_persistence(3));
+}
+
+fn recomputation_case(task: &'static TaskTable) {
+    let store = EpisodeStore::open_for_task(&rollouts(), task).unwrap();
+    let rule = Rule::detector(task);
+    let r = task.relationships.len();
+    let mut bundle = Bundle::random(task, 3);
     let episodes: Vec<_> = (0..store.len())
-        .map(|e| load_episode(task(), &store, e).unwrap())
+        .map(|e| load_episode(task, &store, e).unwrap())
         .collect();
     // Thresholds at the median gated-in score of the rollouts, so that alarms fire at various
     // steps and relationships (a test setting, not a calibration).
     let mut gated_in = vec![Vec::new(); r];
     for ep in &episodes {
-        for s in replay(task(), &bundle, ep, None).unwrap() {
+        for s in replay(task, &bundle, ep, None).unwrap() {
             for k in (0..r).filter(|&k| s.observed[k] && s.importance[k] > rule.theta_imp) {
                 gated_in[k].push(s.score[k]);
             }
@@ -147,7 +162,7 @@ fn offline_gate_recomputation_equals_the_detector_latch() {
         .collect();
     let mut alarms = 0;
     for ep in &episodes {
-        let steps = replay(task(), &bundle, ep, None).unwrap();
+        let steps = replay(task, &bundle, ep, None).unwrap();
         // Step by step, the rule held on `persistence_ticks` consecutive steps exactly when the
         // detector's relationship fired.
         let mut run = vec![0_u16; r];
@@ -188,7 +203,7 @@ fn evaluate_and_write_report_end_to_end() {
     .unwrap();
     assert_eq!(progress.last(), Some(&(7, 7)));
     let names: Vec<&str> = eval.methods.iter().map(|m| m.name.as_str()).collect();
-    assert_eq!(names, [GATE, NO_PERSISTENCE, WEIGHT, THETA_IMP_ZERO]);
+    assert_eq!(names, [GATE, WITH_PERSISTENCE, WEIGHT, THETA_IMP_ZERO]);
     assert_eq!(eval.episodes.len(), 4);
     assert_eq!(eval.traces.len(), 4);
     assert!(eval.methods.iter().all(|m| m.verdicts.len() == 4));
@@ -229,6 +244,7 @@ fn evaluate_and_write_report_end_to_end() {
     let written = write_report(&out, std::slice::from_ref(&eval)).unwrap();
     let mut expected = vec![
         "episodes.csv".to_string(),
+        "steps.csv".to_string(),
         "metrics.csv".to_string(),
         "eval.json".to_string(),
         "report.md".to_string(),
@@ -280,6 +296,7 @@ fn evaluate_and_write_report_end_to_end() {
         )
     );
     assert_eq!(episodes_csv.lines().count(), 1 + 4 * 4);
+    check_steps_csv(&out.join("steps.csv"), &eval);
     let from_metrics = read_metrics_csv(&out.join("metrics.csv")).unwrap();
     let recomputed = recompute_from_episodes_csv(&out.join("episodes.csv")).unwrap();
     // Four methods on pickplace, and their Overall rows.
@@ -296,11 +313,55 @@ fn evaluate_and_write_report_end_to_end() {
     assert!(
         md.contains("| Method | pickplace Acc. | pickplace TPR | pickplace FPR | Overall Acc.")
     );
-    for name in [GATE, NO_PERSISTENCE, WEIGHT, THETA_IMP_ZERO] {
+    for name in [GATE, WITH_PERSISTENCE, WEIGHT, THETA_IMP_ZERO] {
         assert!(md.contains(&format!("| {name} |")), "{name} row missing");
     }
     assert!(md.contains("![") && md.contains("delay_pickplace.svg"));
     assert!(md.contains("PNG"));
+}
+
+/// `steps.csv` has every rollout step of every relationship, and the detector's alarm is its
+/// first step with a `fired` row, at the relationship episodes.csv names.
+fn check_steps_csv(path: &Path, eval: &rafail_eval::TaskEval) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("task,episode,step,relationship,observed,progress,importance,score,threshold,fired")
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let r = eval.relationships.len();
+    let steps: usize = eval.episodes.iter().map(|t| t.length).sum();
+    assert_eq!(rows.len(), steps * r);
+    let gate = &eval.methods[0];
+    for (truth, verdict) in eval.episodes.iter().zip(&gate.verdicts) {
+        let episode = truth.episode.to_string();
+        let mine: Vec<&Vec<&str>> = rows.iter().filter(|row| row[1] == episode).collect();
+        assert_eq!(mine.len(), truth.length * r);
+        for row in &mine {
+            assert_eq!(row.len(), 10, "{row:?}");
+            let score: f32 = row[7].parse().unwrap();
+            assert!(score.is_finite() && score >= 0.0, "{row:?}");
+        }
+        let first_fired = mine.iter().find(|row| row[9] == "true");
+        assert_eq!(
+            first_fired.map(|row| row[2].parse::<usize>().unwrap()),
+            verdict.first_alarm_step,
+            "episode {episode}"
+        );
+        let fired_name = verdict
+            .firing_relationship
+            .map(|k| eval.relationships[k].as_str());
+        if let (Some(row), Some(name)) = (first_fired, fired_name) {
+            // Several relationships can fire on the alarm step; the named one is among them.
+            assert!(
+                mine.iter()
+                    .any(|x| x[2] == row[2] && x[3] == name && x[9] == "true"),
+                "episode {episode}: {name} did not fire at step {}",
+                row[2]
+            );
+        }
+    }
 }
 
 #[test]

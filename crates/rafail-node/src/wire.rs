@@ -686,51 +686,7 @@ mod tests {
 
     #[test]
     fn the_largest_report_fits_its_buffer() {
-        use rafail::runtime::report::{InputReport, RelationshipReport, Source, TickStatus};
-        let report = TickReport::<MAX_RELATIONSHIPS> {
-            tick: u64::MAX,
-            seq: u64::MAX,
-            status: TickStatus::InferenceFailed,
-            progress: 1.0,
-            progress_source: Source::Mixed,
-            importance_source: Source::Mixed,
-            relationships: [RelationshipReport {
-                observed: true,
-                score: f32::MAX,
-                threshold: f32::MAX,
-                importance: 1.0,
-                ratio: f32::MAX,
-                fired: true,
-            }; MAX_RELATIONSHIPS],
-            fired: Some(u8::MAX),
-            alarm: Some(Alarm {
-                tick: u64::MAX,
-                seq: u64::MAX,
-                relationship: u8::MAX,
-                ratio: f32::MAX,
-            }),
-            input: InputReport {
-                points: u32::MAX,
-                accepted: u32::MAX,
-                non_finite: u32::MAX,
-                unknown_entity: u32::MAX,
-                background: u32::MAX,
-                unobserved_entities: u8::MAX,
-                unobserved_relationships: u8::MAX,
-                importance_clamped: u8::MAX,
-                importance_rejected: u8::MAX,
-                progress_clamped: true,
-                progress_rejected: true,
-                state_rejected: true,
-            },
-            timing: rafail::runtime::report::TickTiming {
-                release_ns: u64::MAX,
-                start_ns: u64::MAX,
-                end_ns: u64::MAX,
-                missed: true,
-                skipped: u32::MAX,
-            },
-        };
+        let report = TickReport::<MAX_RELATIONSHIPS>::worst_case();
         let max = u64::MAX;
         let faults = Faults {
             received: max,

@@ -309,63 +309,109 @@ pub fn train_encoder(
     ad.seed(seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4c0_de00);
     let index = BinIndex::new(demos, labels, tolerance);
-    let mut encoder = PairEncoder::new(shapes, &ad);
-    let mut optim = AdamConfig::new().init();
-    let points = shapes.points_per_pair as usize;
     let mut curve = LossCurve {
         name: "encoder".into(),
         total: Vec::new(),
         components: Vec::new(),
     };
+    let training = TripletTraining {
+        config,
+        points: shapes.points_per_pair as usize,
+        exhausted: "cannot find triplets: the demonstrations need the same progress bins in two \
+                    demos and another observed relationship per frame (is the progress labeler \
+                    degenerate?)",
+    };
+    let encoder = fit_triplet_encoder(
+        PairEncoder::new(shapes, &ad),
+        &ad,
+        &mut rng,
+        &training,
+        |rng| {
+            let set = index.draw(rng, demos)?;
+            Some(set.map(|s| {
+                let importance = labels[s.demo].importance[s.frame * index.relationships + s.rel];
+                (demos[s.demo].cloud(s.frame, s.rel), importance)
+            }))
+        },
+        |step, loss| record_step(&mut curve, on_step, step, config.steps, loss),
+    )?;
+    Ok((encoder, curve))
+}
+
+/// How [`fit_triplet_encoder`] trains, besides the data.
+#[derive(Clone, Copy, Debug)]
+pub struct TripletTraining<'a> {
+    /// Steps, anchors per step, learning rate, margin, augmentation.
+    pub config: &'a EncoderConfig,
+    /// Points per cloud.
+    pub points: usize,
+    /// The error when `1000 * anchors` draws did not fill one step's anchors.
+    pub exhausted: &'a str,
+}
+
+/// The triplet optimisation loop shared by the relationship encoder and the Scene ablation's
+/// encoder: every step draws `anchors` sets of `ROLES` clouds with their importance weights
+/// (anchor, positive, then `ROLES - 2` negatives; `draw` returns `None` for a failed try),
+/// augments every cloud (role-major order), and takes one Adam step on the weighted triplet
+/// loss (`encoder::triplet_loss`). `on_step(step, loss)` follows each step. Returns the trained
+/// encoder for inference.
+pub fn fit_triplet_encoder<'d, const ROLES: usize>(
+    mut encoder: PairEncoder,
+    autodiff: &Device,
+    rng: &mut ChaCha8Rng,
+    training: &TripletTraining<'_>,
+    mut draw: impl FnMut(&mut ChaCha8Rng) -> Option<[(&'d [f32], f32); ROLES]>,
+    mut on_step: impl FnMut(usize, f32),
+) -> Result<PairEncoder, String> {
+    // An anchor, a positive and at least one negative.
+    const { assert!(ROLES >= 3) };
+    let config = training.config;
+    let mut optim = AdamConfig::new().init();
     for step in 0..config.steps {
         let mut sets = Vec::with_capacity(config.anchors);
         let mut tries = 0;
         while sets.len() < config.anchors {
             tries += 1;
             if tries > 1000 * config.anchors.max(1) {
-                return Err(
-                    "cannot find triplets: the demonstrations need the same progress \
-                            bins in two demos and another observed relationship per frame \
-                            (is the progress labeler degenerate?)"
-                        .into(),
-                );
+                return Err(training.exhausted.to_string());
             }
-            if let Some(set) = index.draw(&mut rng, demos) {
+            if let Some(set) = draw(rng) {
                 sets.push(set);
             }
         }
-        // Cloud order: role-major (all anchors, all positives, negatives 1..3).
-        let mut clouds: Vec<Vec<f32>> = Vec::with_capacity(5 * sets.len());
-        let mut importance = Vec::with_capacity(5 * sets.len());
-        for role in 0..5 {
+        // Cloud order: role-major (all anchors, all positives, then each negative).
+        let mut clouds: Vec<Vec<f32>> = Vec::with_capacity(ROLES * sets.len());
+        let mut weights = Vec::with_capacity(ROLES * sets.len());
+        for role in 0..ROLES {
             for set in &sets {
-                let s = set[role];
-                let mut cloud = demos[s.demo].cloud(s.frame, s.rel).to_vec();
-                augment(&mut cloud, &mut rng, config);
+                let (cloud, weight) = set[role];
+                let mut cloud = cloud.to_vec();
+                augment(&mut cloud, rng, config);
                 clouds.push(cloud);
-                importance.push(labels[s.demo].importance[s.frame * index.relationships + s.rel]);
+                weights.push(weight);
             }
         }
         let refs: Vec<&[f32]> = clouds.iter().map(Vec::as_slice).collect();
-        let z = encoder.forward(cloud_batch(&refs, points, &ad));
+        let z = encoder.forward(cloud_batch(&refs, training.points, autodiff));
         let b = sets.len();
+        let negatives = ROLES - 2;
         let latent = z.dims()[1];
-        let r = Tensor::<1>::from_data(TensorData::new(importance, [5 * b]), &ad);
+        let r = Tensor::<1>::from_data(TensorData::new(weights, [ROLES * b]), autodiff);
         let anchor = z.clone().narrow(0, 0, b);
         let positive = z.clone().narrow(0, b, b);
-        let negatives = z
-            .narrow(0, 2 * b, 3 * b)
-            .reshape([3, b, latent])
+        let negative = z
+            .narrow(0, 2 * b, negatives * b)
+            .reshape([negatives, b, latent])
             .swap_dims(0, 1);
         let r_neg = r
             .clone()
-            .narrow(0, 2 * b, 3 * b)
-            .reshape([3, b])
+            .narrow(0, 2 * b, negatives * b)
+            .reshape([negatives, b])
             .swap_dims(0, 1);
         let loss = triplet_loss(
             anchor,
             positive,
-            negatives,
+            negative,
             r.clone().narrow(0, 0, b),
             r.narrow(0, b, b),
             r_neg,
@@ -374,9 +420,9 @@ pub fn train_encoder(
         let value = floats(loss.clone())[0];
         let grads = GradientsParams::from_grads(loss.backward(), &encoder);
         encoder = optim.step(config.learning_rate, encoder, grads);
-        record_step(&mut curve, on_step, step, config.steps, value);
+        on_step(step, value);
     }
-    Ok((encoder.valid(), curve))
+    Ok(encoder.valid())
 }
 
 /// Latents `[frame][relationship][L]` of an episode (zeros where unobserved), computed with the

@@ -108,7 +108,9 @@ fn replay_on(
     mut networks: Option<&mut dyn Networks>,
 ) -> Result<Vec<StepRecord>, String> {
     rafail::with_task!(task.name, t => {
-        let mut detector = t::Detector::boxed(&t::TASK).map_err(|e| e.to_string())?;
+        // The given table (a compiled one, or a test's variant of it with other detection
+        // settings), checked against the compiled task's capacities by `boxed`.
+        let mut detector = t::Detector::boxed(task).map_err(|e| e.to_string())?;
         detector.load_bundle(bundle).map_err(|e| format!("bundle refused: {e}"))?;
         let mut observation = Box::new(t::Observation::default());
         let mut out = Vec::with_capacity(episode.frames);

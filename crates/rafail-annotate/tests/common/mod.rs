@@ -2,37 +2,14 @@
 //! truth and images follow simple formulas the tests can recompute.
 #![allow(dead_code)] // each test binary uses a different subset
 
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::path::Path;
 
 use rafail::TaskTable;
 use rafail_data::{Episode, EpisodeStore, StoreLayout, StoreWriter, ZarrFormat};
 
-/// A fresh, empty directory under cargo's per-target scratch space, removed when dropped.
-pub struct Scratch(pub PathBuf);
-
-impl Scratch {
-    pub fn new(name: &str) -> Self {
-        static COUNTER: AtomicUsize = AtomicUsize::new(0);
-        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-            .join("rafail-annotate-tests")
-            .join(format!("{name}-{}-{n}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("create scratch directory");
-        Scratch(dir)
-    }
-
-    pub fn path(&self, name: &str) -> PathBuf {
-        self.0.join(name)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+#[path = "../../../../tests/support/scratch.rs"]
+mod scratch;
+pub use scratch::Scratch;
 
 /// A compiled task (whichever is first in this build).
 pub fn table() -> &'static TaskTable {

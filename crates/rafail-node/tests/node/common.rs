@@ -2,8 +2,7 @@
 //! with known alarms, a test publisher and a report collector.
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::path::Path;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -30,32 +29,9 @@ pub fn free_port() -> u16 {
         .expect("a free loopback port")
 }
 
-/// A fresh scratch directory (removed when dropped).
-pub struct Scratch(pub PathBuf);
-
-impl Scratch {
-    pub fn new(name: &str) -> Scratch {
-        static N: AtomicUsize = AtomicUsize::new(0);
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!(
-            "rafail-node-{name}-{}-{}",
-            std::process::id(),
-            N.fetch_add(1, Ordering::Relaxed)
-        ));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Scratch(dir)
-    }
-
-    pub fn path(&self, name: &str) -> PathBuf {
-        self.0.join(name)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+#[path = "../../../../tests/support/scratch.rs"]
+mod scratch;
+pub use scratch::Scratch;
 
 /// A pickplace bundle (seeded random weights) whose thresholds are tiny: every observed
 /// relationship scores above its threshold, so with the spec's gate mode a relationship fires
