@@ -156,8 +156,16 @@ mod pickplace_episodes {
         det.reset();
         assert_eq!(det.alarm(), None);
         let report = *det.evaluate(Some(&obs_with_seq(&obs, 1)), slot(0));
-        assert_eq!((report.status, report.alarm), (TickStatus::Evaluated, None));
-        assert!(report.relationships.iter().all(|r| !r.fired));
+        assert_eq!(report.status, TickStatus::Evaluated);
+        if persistence == 1 {
+            // The instantaneous rule fires at once: the new episode's own alarm.
+            let alarm = report.alarm.map(|a| (a.tick, a.seq, a.relationship));
+            assert_eq!(alarm, Some((0, 1, 2)));
+        } else {
+            // The streaks restarted: nothing fires on the new episode's first tick.
+            assert_eq!(report.alarm, None);
+            assert!(report.relationships.iter().all(|r| !r.fired));
+        }
     }
 
     fn obs_with_seq(obs: &t::Observation, seq: u64) -> t::Observation {
