@@ -245,6 +245,15 @@ pub fn overall(evals: &[TaskEval]) -> Vec<(String, Metrics)> {
     out
 }
 
+/// The highest balanced accuracy among `rows` (NaN rows ignored; NaN when none has one): the
+/// value the tables mark as best.
+pub fn best_balanced_accuracy(rows: &[(String, Metrics)]) -> f64 {
+    rows.iter()
+        .map(|(_, m)| m.balanced_accuracy)
+        .filter(|v| !v.is_nan())
+        .fold(f64::NAN, f64::max)
+}
+
 /// A metric for people: "n/a" when undefined.
 pub fn show(value: f64, decimals: usize) -> String {
     if value.is_nan() {

@@ -6,7 +6,7 @@
 
 use std::fmt::Write as _;
 
-use crate::metrics::{Metrics, show};
+use crate::metrics::{Metrics, best_balanced_accuracy, show};
 
 /// `replicates.csv` header before the per-seed columns (`seed_<N>`, one per replicate) and
 /// after them [`REPLICATES_TAIL`].
@@ -47,12 +47,7 @@ pub fn summarise(runs: &[(u64, Vec<(String, Metrics)>)]) -> Vec<ReplicateRow> {
     }
     let best: Vec<f64> = runs
         .iter()
-        .map(|(_, rows)| {
-            rows.iter()
-                .map(|(_, m)| m.balanced_accuracy)
-                .filter(|a| !a.is_nan())
-                .fold(f64::NEG_INFINITY, f64::max)
-        })
+        .map(|(_, rows)| best_balanced_accuracy(rows))
         .collect();
     methods
         .into_iter()

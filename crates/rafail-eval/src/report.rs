@@ -426,12 +426,7 @@ fn markdown(
     let _ = writeln!(md, "{header}\n{rule}");
     let best: Vec<f64> = groups
         .iter()
-        .map(|(_, rows)| {
-            rows.iter()
-                .map(|(_, m)| m.balanced_accuracy)
-                .filter(|v| !v.is_nan())
-                .fold(f64::NAN, f64::max)
-        })
+        .map(|(_, rows)| metrics::best_balanced_accuracy(rows))
         .collect();
     for method in &methods {
         let mut row = format!("| {method} |");

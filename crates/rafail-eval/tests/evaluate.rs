@@ -13,7 +13,7 @@ use rafail_eval::evaluate::{
     calibration_records, evaluate, replay_calibration,
 };
 use rafail_eval::method::{Rule, detector_verdict, episode_maxima, latch, thresholds};
-use rafail_eval::report::read_metrics_csv;
+use rafail_eval::report::{read_metrics_csv, split_csv};
 use rafail_eval::{recompute_from_episodes_csv, write_report};
 use rafail_train::data::{load_episode, store_hash};
 use rafail_train::replay::replay;
@@ -329,14 +329,14 @@ fn check_steps_csv(path: &Path, eval: &rafail_eval::TaskEval) {
         lines.next(),
         Some("task,episode,step,relationship,observed,progress,importance,score,threshold,fired")
     );
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let rows: Vec<Vec<String>> = lines.map(split_csv).collect();
     let r = eval.relationships.len();
     let steps: usize = eval.episodes.iter().map(|t| t.length).sum();
     assert_eq!(rows.len(), steps * r);
     let gate = &eval.methods[0];
     for (truth, verdict) in eval.episodes.iter().zip(&gate.verdicts) {
         let episode = truth.episode.to_string();
-        let mine: Vec<&Vec<&str>> = rows.iter().filter(|row| row[1] == episode).collect();
+        let mine: Vec<&Vec<String>> = rows.iter().filter(|row| row[1] == episode).collect();
         assert_eq!(mine.len(), truth.length * r);
         for row in &mine {
             assert_eq!(row.len(), 10, "{row:?}");
