@@ -31,6 +31,7 @@ use firmware_like_runtime::layout::PAIR_FEATURES;
 use firmware_like_runtime::pair::SAMPLE_SEED;
 use firmware_like_runtime::prng::SplitMix64;
 use firmware_like_runtime::tables::TaskTable;
+use rafail_labelers::seeded_init;
 use rafail_train::data::EpisodeData;
 use rafail_train::encoder::PairEncoder;
 use rafail_train::fit::{EncoderConfig, TripletTraining, fit_triplet_encoder};
@@ -236,7 +237,7 @@ pub fn train_scene_encoder(
         ));
     }
     let ad = device.clone().autodiff();
-    ad.seed(seed ^ 0x5ce4_e000);
+    let encoder = seeded_init(&ad, seed ^ 0x5ce4_e000, || PairEncoder::new(shapes, &ad));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005c_e4e0);
     let bins = Bins::new(demos, progress, tolerance);
     let training = TripletTraining {
@@ -249,7 +250,7 @@ pub fn train_scene_encoder(
     let mut curve = Vec::with_capacity(config.steps);
     // Importance weights 1: the ablation uses no importance.
     let encoder = fit_triplet_encoder(
-        PairEncoder::new(shapes, &ad),
+        encoder,
         &ad,
         &mut rng,
         &training,

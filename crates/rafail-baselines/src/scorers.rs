@@ -32,6 +32,7 @@ use linfa::traits::{Fit, Predict};
 use linfa_clustering::KMeans;
 use linfa_reduction::Pca;
 use ndarray::Array2;
+use rafail_labelers::seeded_init;
 use rafail_train::encoder::floats;
 use rafail_train::rnd::{Mlp, column_stats};
 use rand::{Rng, SeedableRng};
@@ -180,28 +181,28 @@ impl RndBank {
         seed: u64,
     ) -> Result<RndBank, String> {
         check_fits(fits, width, "RND")?;
-        device.seed(seed ^ 0x0f1e_0000);
         let ad = device.clone().autodiff();
-        ad.seed(seed ^ 0x0f1e_0001);
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0f1e_0002);
         let mut standardisers = Vec::new();
         let mut targets = Vec::new();
         let mut data = Vec::new();
-        for rows in fits {
+        for (fit, rows) in fits.iter().enumerate() {
             let s = Standardiser::of(rows, width, std_floor);
             let u = s.apply(rows);
-            let target = orthogonal_mlp(width, &config.target_widths, config.output, device);
+            let target = seeded_init(device, seed ^ 0x0f1e_0000 ^ ((fit as u64) << 32), || {
+                orthogonal_mlp(width, &config.target_widths, config.output, device)
+            });
             let t = floats(target.forward(rows_tensor(&u, width, device)));
             data.push((u, t));
             standardisers.push(s);
             targets.push(target);
         }
-        let bank = Bank {
+        let bank = seeded_init(&ad, seed ^ 0x0f1e_0001, || Bank {
             nets: fits
                 .iter()
                 .map(|_| orthogonal_mlp(width, &config.predictor_widths, config.output, &ad))
                 .collect(),
-        };
+        });
         let optim = AdamWConfig::new()
             .with_weight_decay(config.weight_decay)
             .init();
@@ -292,7 +293,6 @@ impl FlowBank {
     ) -> Result<FlowBank, String> {
         check_fits(fits, width, "flow matching")?;
         let ad = device.clone().autodiff();
-        ad.seed(seed ^ 0xf10e_0001);
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xf10e_0002);
         let standardisers: Vec<Standardiser> = fits
             .iter()
@@ -303,12 +303,12 @@ impl FlowBank {
             .zip(&standardisers)
             .map(|(rows, s)| s.apply(rows))
             .collect();
-        let bank = Bank {
+        let bank = seeded_init(&ad, seed ^ 0xf10e_0001, || Bank {
             nets: fits
                 .iter()
                 .map(|_| Mlp::new(width + 1, &config.widths, width, &ad))
                 .collect(),
-        };
+        });
         let schedule = Schedule {
             steps: config.steps,
             batch: config.batch,

@@ -34,6 +34,7 @@ pub use importance::{ImportanceConfig, ImportanceLabeler, train_importance};
 pub use metrics::spearman;
 pub use progress::{ProgressConfig, ProgressLabeler, train_progress};
 pub use resnet::CnnConfig;
+pub use train_util::seeded_init;
 
 /// Per-step losses of one training run (one entry per optimisation step).
 #[derive(Clone, Debug, Default, PartialEq)]

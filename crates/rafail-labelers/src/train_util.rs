@@ -191,12 +191,14 @@ impl ModuleVisitor for Materialize {
 }
 
 /// Serialises seeded initialisations: burn's CPU generator is global, so two trainings
-/// initialising at once (parallel tests) would interleave their draws.
+/// initialising at once (parallel tests, the demo's per-task threads) would interleave their
+/// draws.
 static INIT: Mutex<()> = Mutex::new(());
 
 /// Builds a module with `init` on `device` seeded with `seed` and draws all its parameters
-/// before returning, so the initial weights depend on the seed alone.
-pub(crate) fn seeded_init<M: Module>(device: &Device, seed: u64, init: impl FnOnce() -> M) -> M {
+/// before returning, so the initial weights depend on the seed alone, whatever other threads
+/// initialise meanwhile. Every trainer in the workspace builds its networks through this.
+pub fn seeded_init<M: Module>(device: &Device, seed: u64, init: impl FnOnce() -> M) -> M {
     let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
     device.seed(seed);
     let module = init();

@@ -7,7 +7,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use firmware_like_runtime::bundle::Shapes;
 use firmware_like_runtime::layout::PAIR_FEATURES;
-use rafail_labelers::{LossCurve, TrainStep};
+use rafail_labelers::{LossCurve, TrainStep, seeded_init};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -306,7 +306,7 @@ pub fn train_encoder(
         ));
     }
     let ad = device.clone().autodiff();
-    ad.seed(seed);
+    let encoder = seeded_init(&ad, seed, || PairEncoder::new(shapes, &ad));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4c0_de00);
     let index = BinIndex::new(demos, labels, tolerance);
     let mut curve = LossCurve {
@@ -322,7 +322,7 @@ pub fn train_encoder(
                     degenerate?)",
     };
     let encoder = fit_triplet_encoder(
-        PairEncoder::new(shapes, &ad),
+        encoder,
         &ad,
         &mut rng,
         &training,
@@ -473,7 +473,6 @@ pub fn train_rnds(
     let output = shapes.rnd_output_dim as usize;
     let film = shapes.film_width as usize;
     let ad = device.clone().autodiff();
-    ad.seed(seed ^ 0x52_4e44);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0052_4e44);
     let mut curve = LossCurve {
         name: "rnd".into(),
@@ -502,10 +501,14 @@ pub fn train_rnds(
             ));
         }
         let (mean, std) = column_stats(&z, latent, config.std_floor);
+        // The scaffold's predictor is a placeholder (replaced by the trained one, never drawn).
+        let target_seed = seed ^ 0x52_4e44 ^ ((k as u64) << 32);
         let scaffold = Rnd {
             mean,
             std,
-            target: Mlp::new(latent, &widths, output, device),
+            target: seeded_init(device, target_seed, || {
+                Mlp::new(latent, &widths, output, device)
+            }),
             predictor: FilmPredictor::new(latent, &widths, output, film, device),
         };
         let all_z = Tensor::<2>::from_data(TensorData::new(z, [n, latent]), device);
@@ -514,11 +517,11 @@ pub fn train_rnds(
         data.push((floats(u), t, p));
         scaffolds.push(scaffold);
     }
-    let mut predictors = Predictors {
+    let mut predictors = seeded_init(&ad, seed ^ 0x52_4e45, || Predictors {
         nets: (0..r)
             .map(|_| FilmPredictor::new(latent, &widths, output, film, &ad))
             .collect(),
-    };
+    });
     let mut optim = AdamConfig::new().init();
     for step in 0..config.steps {
         let mut loss: Option<Tensor<1>> = None;
@@ -614,12 +617,11 @@ pub fn train_estimator(
     }
     let (mean, std) = column_stats(&x, d, config.std_floor);
     let ad = device.clone().autodiff();
-    ad.seed(seed ^ 0xa0c5);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00a0_c5e5);
     let mut net = Estimator {
         mean,
         std,
-        mlp: Mlp::new(d, &widths, r + 1, &ad),
+        mlp: seeded_init(&ad, seed ^ 0xa0c5, || Mlp::new(d, &widths, r + 1, &ad)),
     };
     let mut optim = AdamConfig::new().init();
     let mut curve = LossCurve {
