@@ -5,7 +5,7 @@
 //! The target MLP is a frozen random function: it is never part of a module the optimiser
 //! sees; its outputs on the training latents are computed once.
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Device, Tensor};
@@ -80,16 +80,20 @@ impl FilmPredictor {
         let mlp = Mlp::new(latent, widths, output, device);
         let hidden: usize = widths.iter().sum();
         let mut film_out = LinearConfig::new(film, 2 * hidden).init(device);
-        film_out.weight = film_out.weight.map(|w| w.zeros_like());
         let mut bias = vec![0.0_f32; 2 * hidden];
         let mut at = 0;
         for &w in widths {
             bias[at..at + w].fill(1.0);
             at += 2 * w;
         }
-        film_out.bias = film_out
-            .bias
-            .map(|b| b.map(|_| Tensor::from_floats(bias.as_slice(), device)));
+        // `Param::from_tensor` marks the values trainable; `Param::map` to a fresh tensor
+        // would not (the new tensor does not require a gradient): FiLM would stay frozen at
+        // the identity and the predictor would ignore progress.
+        film_out.weight = Param::from_tensor(Tensor::<2>::zeros([film, 2 * hidden], device));
+        film_out.bias = Some(Param::from_tensor(Tensor::<1>::from_floats(
+            bias.as_slice(),
+            device,
+        )));
         FilmPredictor {
             layers: mlp.layers,
             film_hidden: LinearConfig::new(1, film).init(device),
@@ -259,6 +263,41 @@ mod tests {
                 .forward(relu(predictor.film_hidden.forward(p))),
         );
         assert_eq!(film, vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0]);
+    }
+
+    /// Every FiLM parameter trains: one backward pass gives each a gradient, and one optimiser
+    /// step makes the prediction depend on progress.
+    #[test]
+    fn film_parameters_train_and_condition_on_progress() {
+        use burn::optim::{AdamConfig, GradientsParams, Optimizer};
+        let device = Device::flex().autodiff();
+        let mut predictor = FilmPredictor::new(4, &[3, 2], 2, 5, &device);
+        let u = Tensor::<2>::from_data(
+            TensorData::new(vec![0.5_f32, -1.0, 0.25, 2.0, 1.0, 0.0, -0.5, 0.75], [2, 4]),
+            &device,
+        );
+        let p = Tensor::<2>::from_data(TensorData::new(vec![0.1_f32, 0.9], [2, 1]), &device);
+        let target = Tensor::<2>::from_data(
+            TensorData::new(vec![1.0_f32, -1.0, -2.0, 0.5], [2, 2]),
+            &device,
+        );
+        let loss = rnd_score(target, predictor.forward(u.clone(), p.clone())).mean();
+        let grads = loss.backward();
+        assert!(
+            predictor.film_out.weight.grad(&grads).is_some(),
+            "FiLM weight frozen"
+        );
+        let bias = predictor.film_out.bias.as_ref().unwrap();
+        assert!(bias.grad(&grads).is_some(), "FiLM bias frozen");
+        assert!(predictor.film_hidden.weight.grad(&grads).is_some());
+        let grads = GradientsParams::from_grads(grads, &predictor);
+        predictor = AdamConfig::new().init().step(1e-2, predictor, grads);
+        // The same latent at two progress values now predicts differently.
+        let at = |progress: f32| {
+            let p = Tensor::<2>::from_data(TensorData::new(vec![progress], [1, 1]), &device);
+            crate::encoder::floats(predictor.forward(u.clone().narrow(0, 0, 1), p))
+        };
+        assert_ne!(at(0.0), at(1.0), "the prediction ignores progress");
     }
 
     #[test]
