@@ -36,8 +36,9 @@ pub enum CalibrationMethod {
     /// scorers and the estimator.
     Split,
     /// K-fold cross-fitting: every demonstration trains the encoder, the estimator and the
-    /// deployed RND scorers; each fold is scored by RND scorers trained on the other folds, so
-    /// every demonstration gives one held-out episode maximum (the CV+ / jackknife+ idea).
+    /// deployed RND scorers; each fold is scored by RND scorers and an estimator trained on the
+    /// other folds (the encoder is shared), so every demonstration gives one held-out episode
+    /// maximum (the CV+ / jackknife+ idea).
     CrossFit,
 }
 
@@ -47,7 +48,7 @@ pub enum CalibrationMethod {
 pub struct SplitConfig {
     /// `cross-fit` (default) or `split`.
     pub method: CalibrationMethod,
-    /// Folds of `cross-fit` (each fold's RND scorers train on the other folds).
+    /// Folds of `cross-fit` (each fold's RND scorers and estimator train on the other folds).
     pub folds: usize,
     /// Demonstrations held out by `split`. With `n` calibration episodes the finite-sample
     /// quantile exists for `alpha >= 1 / (n + 1)`; below that the largest calibration score is

@@ -4,8 +4,10 @@
 //! Who sees which demonstrations: the labelers learn from preferences over every demonstration
 //! (they only produce labels). With `split.method = "cross-fit"` (the default) the encoder, the
 //! estimator and the deployed RND scorers learn from every successful demonstration, and the
-//! demonstrations are cut into K folds: each fold is scored by RND scorers trained on the other
-//! folds only, so every demonstration gives one held-out episode maximum. With `"split"` the
+//! demonstrations are cut into K folds: each fold is scored by RND scorers and an estimator
+//! trained on the other folds only, so every demonstration gives one held-out episode maximum
+//! whose importance and progress are predicted as on a new episode (the encoder is shared: K
+//! more encoders would multiply the longest stage by K). With `"split"` the
 //! networks learn from the training split and the calibration split is scored by the finished
 //! networks. Either way scores come from the runtime detector (so thresholds are calibrated on
 //! the deployed arithmetic), and the held-out per-step records go into the report, where
@@ -195,14 +197,15 @@ impl Networks {
         thresholds: Vec<f32>,
         calibration: Calibration,
     ) -> Bundle {
-        self.bundle_with(task, &self.rnds, thresholds, calibration)
+        self.bundle_with(task, &self.rnds, &self.estimator, thresholds, calibration)
     }
 
-    /// [`Networks::bundle`] with other RND scorers (a cross-fit fold's).
+    /// [`Networks::bundle`] with other RND scorers and estimator (a cross-fit fold's).
     pub fn bundle_with(
         &self,
         task: &TaskTable,
         rnds: &[Rnd],
+        estimator: &Estimator,
         thresholds: Vec<f32>,
         calibration: Calibration,
     ) -> Bundle {
@@ -216,11 +219,11 @@ impl Networks {
             block.params = rnd.export(&rnd_layout);
         }
         let aux = shapes.aux_layout().expect("valid task table");
-        let mut estimator = vec![0.0_f32; aux.total];
-        estimator[aux.mean..aux.mean + aux.inputs].copy_from_slice(&self.estimator.mean);
-        estimator[aux.std..aux.std + aux.inputs].copy_from_slice(&self.estimator.std);
-        self.estimator.mlp.export_into(&aux.mlp, &mut estimator);
-        bundle.estimator = estimator;
+        let mut exported = vec![0.0_f32; aux.total];
+        exported[aux.mean..aux.mean + aux.inputs].copy_from_slice(&estimator.mean);
+        exported[aux.std..aux.std + aux.inputs].copy_from_slice(&estimator.std);
+        estimator.mlp.export_into(&aux.mlp, &mut exported);
+        bundle.estimator = exported;
         bundle.thresholds = thresholds;
         bundle.calibration = calibration;
         bundle
@@ -436,39 +439,53 @@ pub fn train(
             }
         }
         CalibrationMethod::CrossFit => {
-            let fold_steps = config.rnd.steps;
+            let fold_steps = config.rnd.steps + config.estimator.steps;
             let total = folds.len() * fold_steps + cal_idx.len();
             for (f, fold) in folds.iter().enumerate() {
                 let keep: Vec<usize> = (0..train_idx.len())
                     .filter(|&i| !fold.contains(&train_idx[i]))
                     .collect();
+                let keep_demos: Vec<EpisodeData> =
+                    keep.iter().map(|&i| train_demos[i].clone()).collect();
+                let keep_labels: Vec<FrameLabels> =
+                    keep.iter().map(|&i| train_labels[i].clone()).collect();
+                let before = f * fold_steps + replayed;
+                let mut progress = |s: TrainStep, offset: usize| {
+                    on_event(
+                        Stage::Calibrate,
+                        Some(TrainStep {
+                            step: before + offset + s.step,
+                            total_steps: total,
+                            loss: s.loss,
+                        }),
+                    );
+                };
                 let (fold_rnds, _) = train_rnds(
                     device,
                     &shapes,
-                    &keep
-                        .iter()
-                        .map(|&i| train_demos[i].clone())
-                        .collect::<Vec<_>>(),
+                    &keep_demos,
                     &keep.iter().map(|&i| latents[i].clone()).collect::<Vec<_>>(),
-                    &keep
-                        .iter()
-                        .map(|&i| train_labels[i].clone())
-                        .collect::<Vec<_>>(),
+                    &keep_labels,
                     &config.rnd,
                     config.seed,
-                    &mut |s| {
-                        on_event(
-                            Stage::Calibrate,
-                            Some(TrainStep {
-                                step: f * fold_steps + s.step + replayed,
-                                total_steps: total,
-                                loss: s.loss,
-                            }),
-                        );
-                    },
+                    &mut |s| progress(s, 0),
                 )?;
-                let fold_bundle =
-                    networks.bundle_with(task, &fold_rnds, vec![1.0; r], provisional_calibration);
+                let (fold_estimator, _) = train_estimator(
+                    device,
+                    &shapes,
+                    &keep_demos,
+                    &keep_labels,
+                    &config.estimator,
+                    config.seed,
+                    &mut |s| progress(s, config.rnd.steps),
+                )?;
+                let fold_bundle = networks.bundle_with(
+                    task,
+                    &fold_rnds,
+                    &fold_estimator,
+                    vec![1.0; r],
+                    provisional_calibration,
+                );
                 for &e in fold {
                     records[position(e)] = Some(replay(task, &fold_bundle, &episodes[e], None)?);
                     replayed += 1;

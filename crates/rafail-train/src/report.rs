@@ -86,7 +86,7 @@ fn markdown(report: &TrainingReport) -> String {
         );
         let _ = writeln!(
             md,
-            "- estimator on the calibration demonstrations (in-sample with cross-fitting): progress Spearman {:?}, importance side accuracy {:?}",
+            "- estimator on the calibration demonstrations (held out: each fold's estimator with cross-fitting): progress Spearman {:?}, importance side accuracy {:?}",
             q.estimator_progress_spearman
                 .iter()
                 .map(|s| format!("{s:.3}"))
@@ -113,9 +113,9 @@ fn markdown(report: &TrainingReport) -> String {
                 report.calibration_episodes
             ),
             CalibrationMethod::CrossFit => format!(
-                "Folds {:?}: each fold scored by RND scorers trained on the other folds (the \
-                 encoder and the estimator trained on every demonstration); the deployed RND \
-                 scorers trained on all of them.",
+                "Folds {:?}: each fold scored by RND scorers and an estimator trained on the \
+                 other folds (the encoder trained on every demonstration); the deployed RND \
+                 scorers and estimator trained on all of them.",
                 report.folds
             ),
         }

@@ -125,7 +125,7 @@ fn small_store_trains_calibrates_and_replays() {
     assert_eq!(trained.bundle.calibration.method, 1);
     assert_ne!(trained.bundle.calibration.data_hash, 0);
     // Held-out scores are not the deployed scorers' in-sample scores: each fold was scored by
-    // scorers that never saw it.
+    // RND scorers that never saw it ...
     let store = rafail_data::EpisodeStore::open_for_task(&data, task).unwrap();
     let e = report.calibration_episodes[0];
     let episode = rafail_train::data::load_episode(task, &store, e).unwrap();
@@ -138,6 +138,14 @@ fn small_store_trains_calibrates_and_replays() {
             .zip(heldout)
             .any(|(a, b)| a.score != b.score),
         "held-out trace of episode {e} equals the deployed scorers' replay"
+    );
+    // ... and its importance and progress came from an estimator that never saw it either.
+    assert!(
+        in_sample
+            .iter()
+            .zip(heldout)
+            .any(|(a, b)| a.progress != b.progress && a.importance != b.importance),
+        "held-out estimates of episode {e} equal the deployed estimator's"
     );
     // The report's traces survive report.json (what `rafail eval` reads).
     let json = serde_json::to_value(report).unwrap();
