@@ -41,6 +41,7 @@ fn main() -> Result<(), String> {
         Folds {
             training: &training,
             folds: &folds,
+            held_out: None,
         },
         &config,
         &mut |_, _, _| {},

@@ -4,7 +4,8 @@
 //! - **Scene**: the task's encoder network trained on the whole scene cloud with the scene
 //!   triplet rule ([`scene`]), and one FiLM-RND (RAFAIL's code and sizes) on its latent,
 //!   conditioned on the progress the deployed detector uses (the bundle's estimator,
-//!   [`progress`]). No relationship importance.
+//!   [`progress`]; on the calibration demonstrations the progress of RAFAIL's held-out
+//!   records, [`Folds::held_out`]). No relationship importance.
 //! - **Baselines** on a global scene latent: the mean- and the max-pool over the points of the
 //!   Scene encoder's concatenated EdgeConv features of the whole scene cloud (the paper pools
 //!   the policy's tokens; we pool the same encoder's per-point features), each pooling its own
@@ -43,6 +44,7 @@ use rafail_train::conformal::Quantile;
 use rafail_train::data::{EpisodeData, load_episode, store_hash};
 use rafail_train::encoder::floats;
 use rafail_train::fit::{FrameLabels, train_rnds};
+use rafail_train::replay::StepRecord;
 use rafail_train::rnd::Rnd;
 
 pub use calibrate::Band;
@@ -62,6 +64,21 @@ pub struct Folds<'a> {
     /// Calibration folds: fold `f` is scored by scorers fitted on `training` minus fold `f`.
     /// Cross-fitting: a partition of `training`; split calibration: one fold disjoint from it.
     pub folds: &'a [Vec<usize>],
+    /// The progress RAFAIL's own calibration used on each calibration demonstration, so the
+    /// Scene row is calibrated on the same held-out progress (with cross-fitting each fold's
+    /// estimator's, which never saw the fold). `None`: the bundle's estimator on every
+    /// demonstration (in-sample for a cross-fitted bundle).
+    pub held_out: Option<HeldOutProgress<'a>>,
+}
+
+/// RAFAIL's held-out calibration records (the training report's `calibration_episodes` and
+/// `calibration_traces`, in the same order).
+#[derive(Clone, Copy, Debug)]
+pub struct HeldOutProgress<'a> {
+    /// Store indices of the calibration demonstrations.
+    pub episodes: &'a [usize],
+    /// Their per-step records; only `progress` is read.
+    pub traces: &'a [Vec<StepRecord>],
 }
 
 /// The pooled global latent a baseline row uses.
@@ -164,6 +181,9 @@ pub struct Fitted {
     pub calibration_episodes: Vec<usize>,
     /// The folds.
     pub folds: Vec<Vec<usize>>,
+    /// Whether the calibration traces used RAFAIL's held-out progress ([`Folds::held_out`])
+    /// rather than the bundle estimator's.
+    pub held_out_progress: bool,
     /// Target alpha (the task's).
     pub alpha: f32,
     /// Scene encoder weights in bundle order (BatchNorm folded).
@@ -321,6 +341,43 @@ pub fn fit(
         on_progress("load demonstrations", i + 1, needed.len());
     }
     let slot = |e: usize| needed.binary_search(&e).expect("loaded");
+    // Progress of the calibration traces: RAFAIL's held-out records where given.
+    let mut calibration_progress: Vec<Vec<f32>> = calibration
+        .iter()
+        .map(|&e| loaded[slot(e)].progress.clone())
+        .collect();
+    if let Some(held_out) = folds.held_out {
+        if held_out.episodes.len() != held_out.traces.len() {
+            return Err(format!(
+                "held-out progress: {} calibration episodes but {} traces (a truncated \
+                 training report?)",
+                held_out.episodes.len(),
+                held_out.traces.len()
+            ));
+        }
+        for (c, &e) in calibration.iter().enumerate() {
+            let at = held_out
+                .episodes
+                .iter()
+                .position(|&h| h == e)
+                .ok_or_else(|| {
+                    format!(
+                        "held-out progress: calibration demonstration {e} of the folds has no \
+                     trace in the training report"
+                    )
+                })?;
+            let trace = &held_out.traces[at];
+            if trace.len() != loaded[slot(e)].progress.len() {
+                return Err(format!(
+                    "held-out progress: demonstration {e} has {} frames but its trace {} \
+                     steps (a report of another store?)",
+                    loaded[slot(e)].progress.len(),
+                    trace.len()
+                ));
+            }
+            calibration_progress[c] = trace.iter().map(|s| s.progress).collect();
+        }
+    }
     clock.lap("load demonstrations");
 
     let shapes = Shapes::of(task);
@@ -463,6 +520,7 @@ pub fn fit(
         training_episodes: folds.training.to_vec(),
         calibration_episodes: calibration.clone(),
         folds: folds.folds.to_vec(),
+        held_out_progress: folds.held_out.is_some(),
         alpha: task.detection.alpha,
         scene_weights,
         encoder_curve,
@@ -490,10 +548,8 @@ pub fn fit(
     for (m, method) in Method::ALL.into_iter().enumerate() {
         let heldout: Vec<Vec<f32>> = calibration
             .iter()
-            .map(|&e| {
-                let i = slot(e);
-                fitted.trace(method, fold_of(e), &latents[i], &loaded[i].progress)
-            })
+            .zip(&calibration_progress)
+            .map(|(&e, progress)| fitted.trace(method, fold_of(e), &latents[slot(e)], progress))
             .collect();
         let persistence_ticks = match method {
             Method::Scene => task.detection.persistence_ticks,
@@ -766,7 +822,17 @@ impl Fitted {
                 self.training_episodes.len()
             ),
         ));
-        out.push(kv("progress", "bundle estimator".to_string()));
+        out.push(kv(
+            "progress",
+            if self.held_out_progress {
+                "bundle estimator on training demonstrations and rollouts; on the calibration \
+                 demonstrations the progress of RAFAIL's held-out records (with cross-fitting \
+                 each fold's estimator, as RAFAIL's thresholds)"
+            } else {
+                "bundle estimator"
+            }
+            .to_string(),
+        ));
         out.push(kv("seed", c.seed.to_string()));
         out
     }

@@ -13,12 +13,13 @@ use firmware_like_runtime::tables::TaskTable;
 use rafail_baselines::calibrate::{Band, first_alarm};
 use rafail_baselines::scorers::{FlowBank, PcaKmeans, RndBank};
 use rafail_baselines::{
-    BaselineConfig, FlowConfig, Folds, GlobalRndConfig, Method, PcaKmeansConfig, fit, score_store,
+    BaselineConfig, FlowConfig, Folds, GlobalRndConfig, HeldOutProgress, Method, PcaKmeansConfig,
+    fit, score_store,
 };
 use rafail_data::EpisodeStore;
 use rafail_train::data::{EpisodeData, load_episode, store_hash};
 use rafail_train::fit::{EstimatorConfig, FrameLabels, train_estimator};
-use rafail_train::replay::replay;
+use rafail_train::replay::{StepRecord, replay};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -247,6 +248,7 @@ fn quick_fit_and_score_give_well_formed_deterministic_rows() {
     let split = Folds {
         training: &TRAINING,
         folds: &folds,
+        held_out: None,
     };
     let mut stages = Vec::new();
     let fitted = fit(
@@ -334,6 +336,71 @@ fn quick_fit_and_score_give_well_formed_deterministic_rows() {
     let rescored = score_store(task(), &again, &rollouts, &mut |_, _, _| {}).unwrap();
     assert_eq!(rescored.methods, scored.methods);
 
+    // RAFAIL's held-out progress replaces the bundle estimator's on the calibration
+    // demonstrations: the Scene row (the one conditioned on progress) is recalibrated on it,
+    // the other rows are unchanged.
+    let store_demos = EpisodeStore::open_for_task(&demos, task()).unwrap();
+    let episodes: Vec<usize> = fitted.calibration_episodes.clone();
+    let record = |progress: f32| StepRecord {
+        progress,
+        observed: Vec::new(),
+        score: Vec::new(),
+        importance: Vec::new(),
+        fired: Vec::new(),
+        alarm: None,
+    };
+    let traces: Vec<Vec<StepRecord>> = episodes
+        .iter()
+        .map(|&e| {
+            let frames = store_demos.episode_range(e).len();
+            (0..frames)
+                .map(|t| record(t as f32 / frames as f32))
+                .collect()
+        })
+        .collect();
+    let held_out = Folds {
+        held_out: Some(HeldOutProgress {
+            episodes: &episodes,
+            traces: &traces,
+        }),
+        ..split
+    };
+    let ramp = fit(
+        task(),
+        &f.bundle,
+        &demos,
+        held_out,
+        &config,
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    assert!(ramp.held_out_progress && !fitted.held_out_progress);
+    for (a, b) in fitted.rows.iter().zip(&ramp.rows) {
+        if a.method == Method::Scene {
+            assert_ne!(a.heldout, b.heldout, "Scene ignored the held-out progress");
+        } else {
+            assert_eq!(a.heldout, b.heldout, "{}", a.method.name());
+        }
+    }
+    let short = vec![vec![record(0.0); 3]; episodes.len()];
+    let held_out = Folds {
+        held_out: Some(HeldOutProgress {
+            episodes: &episodes,
+            traces: &short,
+        }),
+        ..split
+    };
+    let err = fit(
+        task(),
+        &f.bundle,
+        &demos,
+        held_out,
+        &config,
+        &mut |_, _, _| {},
+    )
+    .unwrap_err();
+    assert!(err.contains("frames but its trace 3 steps"), "{err}");
+
     // The demonstrations are not rollouts.
     let err = score_store(task(), &fitted, &demos, &mut |_, _, _| {}).unwrap_err();
     assert!(err.contains("demonstration store"), "{err}");
@@ -369,6 +436,7 @@ fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
     let split = Folds {
         training: &TRAINING,
         folds: &folds,
+        held_out: None,
     };
     let err = fit(
         task(),
@@ -385,6 +453,7 @@ fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
     let split = Folds {
         training: &TRAINING,
         folds: &bad,
+        held_out: None,
     };
     let err = fit(task(), &f.bundle, &demos, split, &config, &mut |_, _, _| {}).unwrap_err();
     assert!(err.contains("at least 2"), "{err}");
@@ -393,6 +462,7 @@ fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
     let split = Folds {
         training: &TRAINING,
         folds: &folds,
+        held_out: None,
     };
     let err = fit(task(), &other, &demos, split, &config, &mut |_, _, _| {}).unwrap_err();
     assert!(err.contains("pouring"), "{err}");

@@ -261,6 +261,10 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
                         let folds = rafail_baselines::Folds {
                             training: &trained.report.training_episodes,
                             folds: &trained.report.folds,
+                            held_out: Some(rafail_baselines::HeldOutProgress {
+                                episodes: &trained.report.calibration_episodes,
+                                traces: &trained.report.calibration_traces,
+                            }),
                         };
                         Some(
                             rafail_baselines::fit(

@@ -180,7 +180,16 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
                 task,
                 &bundle,
                 &report.demos,
-                rafail_baselines::Folds { training, folds },
+                rafail_baselines::Folds {
+                    training,
+                    folds,
+                    held_out: report.heldout.as_deref().map(|traces| {
+                        rafail_baselines::HeldOutProgress {
+                            episodes: &report.episodes,
+                            traces,
+                        }
+                    }),
+                },
                 &config,
                 &mut |_, _, _| {},
             )?;
