@@ -313,6 +313,35 @@ mod tests {
     }
 
     #[test]
+    fn every_encoder_parameter_trains() {
+        let device = Device::flex().autodiff();
+        let shapes = Shapes::of(rafail::task("pickplace").unwrap());
+        let encoder = PairEncoder::new(&shapes, &device);
+        let points = 24;
+        let cloud: Vec<f32> = (0..2 * points * PAIR_FEATURES)
+            .map(|i| ((i * 37 % 101) as f32 / 101.0) - 0.5)
+            .collect();
+        let clouds =
+            Tensor::<3>::from_data(TensorData::new(cloud, [2, points, PAIR_FEATURES]), &device);
+        // A loss that depends on every latent column.
+        let latent = shapes.latent_dim as usize;
+        let weights = Tensor::<2>::from_data(
+            TensorData::new((0..2 * latent).map(|i| i as f32).collect(), [2, latent]),
+            &device,
+        );
+        let grads = (encoder.forward(clouds) * weights).sum().backward();
+        let (frozen, total) = crate::trainable::frozen_parameters(&encoder, &grads);
+        // Only the running mean and variance of each BatchNorm (EdgeConv layers and shared),
+        // which the visitor sees as float parameters too.
+        let running = 2 * (encoder.edges.len() + 1);
+        assert_eq!(total, 6 * encoder.edges.len() + 6 + 2);
+        assert_eq!(
+            frozen, running,
+            "{frozen} of {total} encoder parameters get no gradient"
+        );
+    }
+
+    #[test]
     fn triplet_loss_matches_hand_computation() {
         let device = Device::flex();
         // One anchor; cosine distances: positive 1 - 0.6 = 0.4; negatives 1 - 0 = 1, 1 - 0.8 =

@@ -27,6 +27,8 @@ pub mod pipeline;
 pub mod replay;
 pub mod report;
 pub mod rnd;
+#[cfg(test)]
+mod trainable;
 
 pub use config::TrainConfig;
 pub use pipeline::{Preferences, Stage, Trained, TrainingReport, train};

@@ -269,7 +269,7 @@ mod tests {
     /// step makes the prediction depend on progress.
     #[test]
     fn film_parameters_train_and_condition_on_progress() {
-        use burn::optim::{AdamConfig, GradientsParams, Optimizer};
+        use burn::optim::{AdamConfig, GradientsParams};
         let device = Device::flex().autodiff();
         let mut predictor = FilmPredictor::new(4, &[3, 2], 2, 5, &device);
         let u = Tensor::<2>::from_data(
@@ -281,16 +281,15 @@ mod tests {
             TensorData::new(vec![1.0_f32, -1.0, -2.0, 0.5], [2, 2]),
             &device,
         );
-        let loss = rnd_score(target, predictor.forward(u.clone(), p.clone())).mean();
-        let grads = loss.backward();
-        assert!(
-            predictor.film_out.weight.grad(&grads).is_some(),
-            "FiLM weight frozen"
+        let loss = || rnd_score(target.clone(), predictor.forward(u.clone(), p.clone())).mean();
+        let grads = loss().backward();
+        let (frozen, total) = crate::trainable::frozen_parameters(&predictor, &grads);
+        assert_eq!(
+            (frozen, total),
+            (0, 10),
+            "FiLM predictor parameters without gradient"
         );
-        let bias = predictor.film_out.bias.as_ref().unwrap();
-        assert!(bias.grad(&grads).is_some(), "FiLM bias frozen");
-        assert!(predictor.film_hidden.weight.grad(&grads).is_some());
-        let grads = GradientsParams::from_grads(grads, &predictor);
+        let grads = GradientsParams::from_grads(loss().backward(), &predictor);
         predictor = AdamConfig::new().init().step(1e-2, predictor, grads);
         // The same latent at two progress values now predicts differently.
         let at = |progress: f32| {
@@ -298,6 +297,15 @@ mod tests {
             crate::encoder::floats(predictor.forward(u.clone().narrow(0, 0, 1), p))
         };
         assert_ne!(at(0.0), at(1.0), "the prediction ignores progress");
+    }
+
+    #[test]
+    fn every_mlp_parameter_trains() {
+        let device = Device::flex().autodiff();
+        let mlp = Mlp::new(3, &[4, 2], 2, &device);
+        let x = Tensor::<2>::from_data(TensorData::new(vec![0.5_f32, -1.0, 2.0], [1, 3]), &device);
+        let grads = mlp.forward(x).sum().backward();
+        assert_eq!(crate::trainable::frozen_parameters(&mlp, &grads), (0, 6));
     }
 
     #[test]
