@@ -55,6 +55,10 @@ pub struct SplitConfig {
     /// used and the report states the achieved alpha (cross-fitting gives `n` = every
     /// demonstration).
     pub calibration_episodes: usize,
+    /// `cross-fit` only: also train one relationship encoder per fold on the other folds, so a
+    /// calibration demonstration's latents come from an encoder that never saw it. Off by
+    /// default: it multiplies the longest training stage by `folds + 1`.
+    pub cross_fit_encoder: bool,
 }
 
 impl Default for SplitConfig {
@@ -63,6 +67,7 @@ impl Default for SplitConfig {
             method: CalibrationMethod::CrossFit,
             folds: 4,
             calibration_episodes: 3,
+            cross_fit_encoder: false,
         }
     }
 }

@@ -6,8 +6,8 @@
 //! estimator and the deployed RND scorers learn from every successful demonstration, and the
 //! demonstrations are cut into K folds: each fold is scored by RND scorers and an estimator
 //! trained on the other folds only, so every demonstration gives one held-out episode maximum
-//! whose importance and progress are predicted as on a new episode (the encoder is shared: K
-//! more encoders would multiply the longest stage by K). With `"split"` the
+//! whose importance and progress are predicted as on a new episode (the encoder is shared
+//! unless `split.cross_fit_encoder`: K more encoders multiply the longest stage by K + 1). With `"split"` the
 //! networks learn from the training split and the calibration split is scored by the finished
 //! networks. Either way scores come from the runtime detector (so thresholds are calibrated on
 //! the deployed arithmetic), and the held-out per-step records go into the report, where
@@ -197,13 +197,22 @@ impl Networks {
         thresholds: Vec<f32>,
         calibration: Calibration,
     ) -> Bundle {
-        self.bundle_with(task, &self.rnds, &self.estimator, thresholds, calibration)
+        self.bundle_with(
+            task,
+            &self.encoder,
+            &self.rnds,
+            &self.estimator,
+            thresholds,
+            calibration,
+        )
     }
 
-    /// [`Networks::bundle`] with other RND scorers and estimator (a cross-fit fold's).
+    /// [`Networks::bundle`] with another encoder, RND scorers and estimator (a cross-fit
+    /// fold's).
     pub fn bundle_with(
         &self,
         task: &TaskTable,
+        encoder: &PairEncoder,
         rnds: &[Rnd],
         estimator: &Estimator,
         thresholds: Vec<f32>,
@@ -211,9 +220,7 @@ impl Networks {
     ) -> Bundle {
         let mut bundle = Bundle::zeroed(task);
         let shapes = &bundle.shapes;
-        bundle.encoder = self
-            .encoder
-            .export(&shapes.encoder_layout().expect("valid task table"));
+        bundle.encoder = encoder.export(&shapes.encoder_layout().expect("valid task table"));
         let rnd_layout = shapes.rnd_layout().expect("valid task table");
         for (block, rnd) in bundle.rnd.iter_mut().zip(rnds) {
             block.params = rnd.export(&rnd_layout);
@@ -439,7 +446,12 @@ pub fn train(
             }
         }
         CalibrationMethod::CrossFit => {
-            let fold_steps = config.rnd.steps + config.estimator.steps;
+            let encoder_steps = if config.split.cross_fit_encoder {
+                config.encoder.steps
+            } else {
+                0
+            };
+            let fold_steps = encoder_steps + config.rnd.steps + config.estimator.steps;
             let total = folds.len() * fold_steps + cal_idx.len();
             for (f, fold) in folds.iter().enumerate() {
                 let keep: Vec<usize> = (0..train_idx.len())
@@ -460,15 +472,42 @@ pub fn train(
                         }),
                     );
                 };
+                // The fold's encoder and its latents of the kept demonstrations, or the shared ones.
+                let fold_encoder = if config.split.cross_fit_encoder {
+                    let (encoder, _) = train_encoder(
+                        device,
+                        &shapes,
+                        &keep_demos,
+                        &keep_labels,
+                        task.training.progress_tolerance,
+                        &config.encoder,
+                        config.seed,
+                        &mut |s| progress(s, 0),
+                    )?;
+                    Some(encoder)
+                } else {
+                    None
+                };
+                let fold_latents = match &fold_encoder {
+                    Some(encoder) => {
+                        let weights =
+                            encoder.export(&shapes.encoder_layout().expect("valid task table"));
+                        keep_demos
+                            .iter()
+                            .map(|d| embed_native(task, &weights, d))
+                            .collect::<Result<Vec<_>, _>>()?
+                    }
+                    None => keep.iter().map(|&i| latents[i].clone()).collect(),
+                };
                 let (fold_rnds, _) = train_rnds(
                     device,
                     &shapes,
                     &keep_demos,
-                    &keep.iter().map(|&i| latents[i].clone()).collect::<Vec<_>>(),
+                    &fold_latents,
                     &keep_labels,
                     &config.rnd,
                     config.seed,
-                    &mut |s| progress(s, 0),
+                    &mut |s| progress(s, encoder_steps),
                 )?;
                 let (fold_estimator, _) = train_estimator(
                     device,
@@ -477,10 +516,11 @@ pub fn train(
                     &keep_labels,
                     &config.estimator,
                     config.seed,
-                    &mut |s| progress(s, config.rnd.steps),
+                    &mut |s| progress(s, encoder_steps + config.rnd.steps),
                 )?;
                 let fold_bundle = networks.bundle_with(
                     task,
+                    fold_encoder.as_ref().unwrap_or(&networks.encoder),
                     &fold_rnds,
                     &fold_estimator,
                     vec![1.0; r],

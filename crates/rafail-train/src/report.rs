@@ -113,10 +113,19 @@ fn markdown(report: &TrainingReport) -> String {
                 report.calibration_episodes
             ),
             CalibrationMethod::CrossFit => format!(
-                "Folds {:?}: each fold scored by RND scorers and an estimator trained on the \
-                 other folds (the encoder trained on every demonstration); the deployed RND \
-                 scorers and estimator trained on all of them.",
-                report.folds
+                "Folds {:?}: each fold scored by {} trained on the other folds{}; the deployed \
+                 networks trained on all of them.",
+                report.folds,
+                if report.config.split.cross_fit_encoder {
+                    "an encoder, RND scorers and an estimator"
+                } else {
+                    "RND scorers and an estimator"
+                },
+                if report.config.split.cross_fit_encoder {
+                    ""
+                } else {
+                    " (the encoder trained on every demonstration)"
+                }
             ),
         }
     );

@@ -153,6 +153,32 @@ fn small_store_trains_calibrates_and_replays() {
         serde_json::from_value(json["calibration_traces"].clone()).unwrap();
     assert_eq!(traces.len(), 5);
     assert_eq!(traces[0][3].score, heldout[3].score);
+    // Cross-fitting the encoder too changes the held-out records and so the thresholds, and
+    // nothing the deployed detector runs.
+    let mut with_encoders = config.clone();
+    with_encoders.split.cross_fit_encoder = true;
+    let refit = train(
+        task,
+        &data,
+        Preferences::Oracle,
+        &with_encoders,
+        &Device::flex(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(refit.bundle.encoder, trained.bundle.encoder);
+    assert_eq!(refit.bundle.rnd, trained.bundle.rnd);
+    assert_eq!(refit.bundle.estimator, trained.bundle.estimator);
+    assert_ne!(
+        refit.report.calibration_traces[0][0].score,
+        heldout[0].score,
+        "the fold encoders did not change the held-out scores"
+    );
+    assert_eq!(
+        refit.report.calibration_traces[0][0].progress,
+        heldout[0].progress,
+        "the estimator does not read the encoder"
+    );
     let out = dir.join("training-report");
     write_report(&out, report).unwrap();
     for file in [
