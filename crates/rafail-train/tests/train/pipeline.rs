@@ -169,14 +169,19 @@ fn small_store_trains_calibrates_and_replays() {
     assert_eq!(refit.bundle.encoder, trained.bundle.encoder);
     assert_eq!(refit.bundle.rnd, trained.bundle.rnd);
     assert_eq!(refit.bundle.estimator, trained.bundle.estimator);
-    assert_ne!(
-        refit.report.calibration_traces[0][0].score,
-        heldout[0].score,
+    let refit_trace = &refit.report.calibration_traces[0];
+    assert!(
+        refit_trace
+            .iter()
+            .zip(heldout)
+            .any(|(a, b)| a.score != b.score),
         "the fold encoders did not change the held-out scores"
     );
-    assert_eq!(
-        refit.report.calibration_traces[0][0].progress,
-        heldout[0].progress,
+    assert!(
+        refit_trace
+            .iter()
+            .zip(heldout)
+            .all(|(a, b)| a.progress == b.progress && a.importance == b.importance),
         "the estimator does not read the encoder"
     );
     let out = dir.join("training-report");
