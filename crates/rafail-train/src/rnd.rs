@@ -271,7 +271,12 @@ mod tests {
     fn film_parameters_train_and_condition_on_progress() {
         use burn::optim::{AdamConfig, GradientsParams};
         let device = Device::flex().autodiff();
-        let mut predictor = FilmPredictor::new(4, &[3, 2], 2, 5, &device);
+        // Seeded (burn's generator is shared with the tests running beside this one) and 32
+        // FiLM units, the shipped width: with a handful, every unit's ReLU can be off at both
+        // training progress values, and then no gradient reaches the FiLM output weight.
+        let mut predictor = rafail_labelers::seeded_init(&device, 11, || {
+            FilmPredictor::new(4, &[3, 2], 2, 32, &device)
+        });
         let u = Tensor::<2>::from_data(
             TensorData::new(vec![0.5_f32, -1.0, 0.25, 2.0, 1.0, 0.0, -0.5, 0.75], [2, 4]),
             &device,
