@@ -341,21 +341,25 @@ pub fn fit(
         on_progress("load demonstrations", i + 1, needed.len());
     }
     let slot = |e: usize| needed.binary_search(&e).expect("loaded");
-    // Progress of the calibration traces: RAFAIL's held-out records where given.
-    let mut calibration_progress: Vec<Vec<f32>> = calibration
+    // Progress of the calibration traces: RAFAIL's held-out records where given, else the
+    // bundle estimator's.
+    if let Some(held_out) = folds.held_out
+        && held_out.episodes.len() != held_out.traces.len()
+    {
+        return Err(format!(
+            "held-out progress: {} calibration episodes but {} traces (a truncated training \
+             report?)",
+            held_out.episodes.len(),
+            held_out.traces.len()
+        ));
+    }
+    let calibration_progress: Vec<Vec<f32>> = calibration
         .iter()
-        .map(|&e| loaded[slot(e)].progress.clone())
-        .collect();
-    if let Some(held_out) = folds.held_out {
-        if held_out.episodes.len() != held_out.traces.len() {
-            return Err(format!(
-                "held-out progress: {} calibration episodes but {} traces (a truncated \
-                 training report?)",
-                held_out.episodes.len(),
-                held_out.traces.len()
-            ));
-        }
-        for (c, &e) in calibration.iter().enumerate() {
+        .map(|&e| {
+            let estimated = &loaded[slot(e)].progress;
+            let Some(held_out) = folds.held_out else {
+                return Ok(estimated.clone());
+            };
             let at = held_out
                 .episodes
                 .iter()
@@ -363,21 +367,21 @@ pub fn fit(
                 .ok_or_else(|| {
                     format!(
                         "held-out progress: calibration demonstration {e} of the folds has no \
-                     trace in the training report"
+                         trace in the training report"
                     )
                 })?;
             let trace = &held_out.traces[at];
-            if trace.len() != loaded[slot(e)].progress.len() {
+            if trace.len() != estimated.len() {
                 return Err(format!(
-                    "held-out progress: demonstration {e} has {} frames but its trace {} \
-                     steps (a report of another store?)",
-                    loaded[slot(e)].progress.len(),
+                    "held-out progress: demonstration {e} has {} frames but its trace {} steps \
+                     (a report of another store?)",
+                    estimated.len(),
                     trace.len()
                 ));
             }
-            calibration_progress[c] = trace.iter().map(|s| s.progress).collect();
-        }
-    }
+            Ok(trace.iter().map(|s| s.progress).collect())
+        })
+        .collect::<Result<_, String>>()?;
     clock.lap("load demonstrations");
 
     let shapes = Shapes::of(task);

@@ -358,22 +358,24 @@ fn quick_fit_and_score_give_well_formed_deterministic_rows() {
                 .collect()
         })
         .collect();
-    let held_out = Folds {
-        held_out: Some(HeldOutProgress {
-            episodes: &episodes,
-            traces: &traces,
-        }),
-        ..split
+    let fit_with = |traces: &[Vec<StepRecord>]| {
+        let held_out = Folds {
+            held_out: Some(HeldOutProgress {
+                episodes: &episodes,
+                traces,
+            }),
+            ..split
+        };
+        fit(
+            task(),
+            &f.bundle,
+            &demos,
+            held_out,
+            &config,
+            &mut |_, _, _| {},
+        )
     };
-    let ramp = fit(
-        task(),
-        &f.bundle,
-        &demos,
-        held_out,
-        &config,
-        &mut |_, _, _| {},
-    )
-    .unwrap();
+    let ramp = fit_with(&traces).unwrap();
     assert!(ramp.held_out_progress && !fitted.held_out_progress);
     for (a, b) in fitted.rows.iter().zip(&ramp.rows) {
         if a.method == Method::Scene {
@@ -383,22 +385,7 @@ fn quick_fit_and_score_give_well_formed_deterministic_rows() {
         }
     }
     let short = vec![vec![record(0.0); 3]; episodes.len()];
-    let held_out = Folds {
-        held_out: Some(HeldOutProgress {
-            episodes: &episodes,
-            traces: &short,
-        }),
-        ..split
-    };
-    let err = fit(
-        task(),
-        &f.bundle,
-        &demos,
-        held_out,
-        &config,
-        &mut |_, _, _| {},
-    )
-    .unwrap_err();
+    let err = fit_with(&short).unwrap_err();
     assert!(err.contains("frames but its trace 3 steps"), "{err}");
 
     // The demonstrations are not rollouts.

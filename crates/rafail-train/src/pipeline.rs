@@ -7,8 +7,8 @@
 //! demonstrations are cut into K folds: each fold is scored by RND scorers and an estimator
 //! trained on the other folds only, so every demonstration gives one held-out episode maximum
 //! whose importance and progress are predicted as on a new episode (the encoder is shared
-//! unless `split.cross_fit_encoder`: K more encoders multiply the longest stage by K + 1). With `"split"` the
-//! networks learn from the training split and the calibration split is scored by the finished
+//! unless `split.cross_fit_encoder`: K more encoders multiply the longest stage by K + 1).
+//! With `"split"` the networks learn from the training split and the calibration split is scored by the finished
 //! networks. Either way scores come from the runtime detector (so thresholds are calibrated on
 //! the deployed arithmetic), and the held-out per-step records go into the report, where
 //! `rafail eval` recalibrates its ablations from them.
@@ -378,11 +378,7 @@ pub fn train(
     lap(Stage::Encoder, &mut seconds);
 
     on_event(Stage::Rnd, None);
-    let weights = encoder.export(&shapes.encoder_layout().expect("valid task table"));
-    let latents = train_demos
-        .iter()
-        .map(|d| embed_native(task, &weights, d))
-        .collect::<Result<Vec<_>, _>>()?;
+    let latents = latents_of(task, &shapes, &encoder, &train_demos)?;
     let (rnds, rnd_curve) = train_rnds(
         device,
         &shapes,
@@ -489,14 +485,7 @@ pub fn train(
                     None
                 };
                 let fold_latents = match &fold_encoder {
-                    Some(encoder) => {
-                        let weights =
-                            encoder.export(&shapes.encoder_layout().expect("valid task table"));
-                        keep_demos
-                            .iter()
-                            .map(|d| embed_native(task, &weights, d))
-                            .collect::<Result<Vec<_>, _>>()?
-                    }
+                    Some(encoder) => latents_of(task, &shapes, encoder, &keep_demos)?,
                     None => keep.iter().map(|&i| latents[i].clone()).collect(),
                 };
                 let (fold_rnds, _) = train_rnds(
@@ -640,6 +629,20 @@ pub fn train(
             config: config.clone(),
         },
     })
+}
+
+/// The runtime encoder's latents of `demos` with `encoder`'s exported weights.
+fn latents_of(
+    task: &'static TaskTable,
+    shapes: &Shapes,
+    encoder: &PairEncoder,
+    demos: &[EpisodeData],
+) -> Result<Vec<Vec<f32>>, String> {
+    let weights = encoder.export(&shapes.encoder_layout().expect("valid task table"));
+    demos
+        .iter()
+        .map(|d| embed_native(task, &weights, d))
+        .collect()
 }
 
 /// Which demonstrations train and which calibrate.
