@@ -74,6 +74,40 @@ impl GateMode {
     }
 }
 
+/// How the per-relationship thresholds are calibrated (METHOD.md 2.F). The runtime runs the
+/// same per-relationship rule either way: only what the thresholds bound differs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum CalibrationRule {
+    /// One conformal threshold per relationship (the paper's rule): alpha bounds each
+    /// relationship's false-alarm rate, the detector's only by `R * alpha` (union bound).
+    Relationship,
+    /// One conformal threshold `theta` on the episode statistic `max_k max_t g_k s_k / c_k`
+    /// (scales `c_k` fitted on training data only), deployed as thresholds `theta * c_k`:
+    /// alpha bounds the whole detector's false-alarm rate.
+    Detector,
+}
+
+impl CalibrationRule {
+    /// Every rule, in spec order.
+    pub const ALL: [CalibrationRule; 2] =
+        [CalibrationRule::Relationship, CalibrationRule::Detector];
+
+    /// The spelling used in task spec files.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            CalibrationRule::Relationship => "relationship",
+            CalibrationRule::Detector => "detector",
+        }
+    }
+
+    /// Parses the spec spelling.
+    pub fn from_name(name: &str) -> Option<CalibrationRule> {
+        CalibrationRule::ALL
+            .into_iter()
+            .find(|rule| rule.as_str() == name)
+    }
+}
+
 /// One entity of a task: a segmented point set in every observation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct EntityInfo {
@@ -150,6 +184,8 @@ pub struct Detection {
     /// A relationship's alarm condition must hold on this many consecutive evaluated ticks
     /// before it fires (1: the paper's instantaneous rule). Calibration uses the same rule.
     pub persistence_ticks: u16,
+    /// What the conformal thresholds bound (spec `detection.calibration`).
+    pub calibration: CalibrationRule,
 }
 
 /// Settings of the offline training that the spec fixes because the model depends on them.
@@ -435,6 +471,7 @@ mod tests {
             alpha: 0.1,
             gate_mode: GateMode::Gate,
             persistence_ticks: 1,
+            calibration: CalibrationRule::Relationship,
         },
         training: Training {
             progress_tolerance: 0.1,
@@ -510,5 +547,9 @@ mod tests {
             assert_eq!(GateMode::from_name(mode.as_str()), Some(mode));
         }
         assert_eq!(GateMode::from_name("gated"), None);
+        for rule in CalibrationRule::ALL {
+            assert_eq!(CalibrationRule::from_name(rule.as_str()), Some(rule));
+        }
+        assert_eq!(CalibrationRule::from_name("episode"), None);
     }
 }

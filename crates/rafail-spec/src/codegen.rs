@@ -12,7 +12,7 @@
 
 use std::fmt::Write;
 
-use firmware_like_runtime::tables::{EntityKind, GateMode};
+use firmware_like_runtime::tables::{CalibrationRule, EntityKind, GateMode};
 
 use crate::model::TaskSpec;
 
@@ -55,7 +55,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
     );
     let _ = writeln!(
         out,
-        "    use crate::runtime::tables::{{Budget, Detection, EntityInfo, EntityKind, GateMode, RelationshipInfo, TaskTable, Training}};\n"
+        "    use crate::runtime::tables::{{Budget, CalibrationRule, Detection, EntityInfo, EntityKind, GateMode, RelationshipInfo, TaskTable, Training}};\n"
     );
     let sum: usize = b.encoder_widths.iter().sum();
     let consts: [(&str, &str, &str, String); 22] = [
@@ -282,6 +282,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
             alpha: {alpha:?}_f32,
             gate_mode: GateMode::{gate},
             persistence_ticks: {persistence},
+            calibration: CalibrationRule::{calibration},
         }},
         training: Training {{
             progress_tolerance: {tolerance:?}_f32,
@@ -301,6 +302,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
         alpha = spec.detection.alpha as f32,
         gate = gate_variant(spec.detection.gate_mode),
         persistence = spec.detection.persistence_ticks,
+        calibration = calibration_variant(spec.detection.calibration),
         tolerance = spec.training.progress_tolerance as f32,
     );
 }
@@ -447,5 +449,12 @@ fn gate_variant(mode: GateMode) -> &'static str {
         GateMode::Gate => "Gate",
         GateMode::Weight => "Weight",
         GateMode::None => "None",
+    }
+}
+
+fn calibration_variant(rule: CalibrationRule) -> &'static str {
+    match rule {
+        CalibrationRule::Relationship => "Relationship",
+        CalibrationRule::Detector => "Detector",
     }
 }

@@ -13,6 +13,8 @@
 
 use std::fmt::Write;
 
+use firmware_like_runtime::tables::CalibrationRule;
+
 use crate::model::TaskSpec;
 
 /// Version tag of the canonical form; bump it only together with a bundle format change.
@@ -68,6 +70,14 @@ pub fn canonical_text(spec: &TaskSpec) -> String {
             &spec.detection.persistence_ticks,
         );
     }
+    // Added later in the same way. Compared with the rule every spec had before the field
+    // existed (not with the current default), so a hash always says which rule calibrated.
+    if spec.detection.calibration != CalibrationRule::Relationship {
+        line(
+            "detection.calibration",
+            &spec.detection.calibration.as_str(),
+        );
+    }
     line(
         "training.progress_tolerance",
         &float(spec.training.progress_tolerance),
@@ -113,7 +123,7 @@ kind = "movable_object"
     fn formatting_defaults_and_description_do_not_change_the_hash() {
         let base = parse_spec("a.toml", SPEC).unwrap().spec_hash();
         let explicit = format!(
-            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\npersistence_ticks = 1\n",
+            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\npersistence_ticks = 1\ncalibration = \"relationship\"\n",
             SPEC.replace("Move the cup.", "Move the red cup.")
         );
         assert_eq!(parse_spec("b.toml", &explicit).unwrap().spec_hash(), base);
@@ -127,6 +137,7 @@ kind = "movable_object"
             format!("{SPEC}[budget]\nknn_k = 8\n"),
             format!("{SPEC}[detection]\nalpha = 0.2\n"),
             format!("{SPEC}[detection]\npersistence_ticks = 3\n"),
+            format!("{SPEC}[detection]\ncalibration = \"detector\"\n"),
             format!("{SPEC}[training]\nprogress_tolerance = 0.2\n"),
             SPEC.replace("name = \"demo\"", "name = \"demo2\""),
         ] {

@@ -2,7 +2,7 @@
 //! expanded. Only [`crate::parse_spec`] builds one, so holding a [`TaskSpec`] means every rule
 //! of `task-specs/README.md` holds.
 
-use firmware_like_runtime::tables::{EntityKind, GateMode};
+use firmware_like_runtime::tables::{CalibrationRule, EntityKind, GateMode};
 
 /// Defaults of the optional fields (documented in `task-specs/README.md`).
 pub mod defaults {
@@ -40,6 +40,8 @@ pub mod defaults {
     pub const GATE_MODE: &str = "gate";
     /// `detection.persistence_ticks`: the paper's instantaneous rule.
     pub const PERSISTENCE_TICKS: u16 = 1;
+    /// `detection.calibration`: the paper's per-relationship rule.
+    pub const CALIBRATION: super::CalibrationRule = super::CalibrationRule::Relationship;
     /// `training.progress_tolerance`: progress bins of width 0.1.
     pub const PROGRESS_TOLERANCE: f64 = 0.1;
 }
@@ -118,6 +120,8 @@ pub struct DetectionSpec {
     pub gate_mode: GateMode,
     /// Consecutive evaluated ticks a relationship's rule must hold before it fires.
     pub persistence_ticks: u16,
+    /// What the conformal thresholds bound: each relationship, or the whole detector.
+    pub calibration: CalibrationRule,
 }
 
 /// Training settings the model depends on.

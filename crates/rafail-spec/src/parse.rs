@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use std::ops::Range;
 
 use firmware_like_runtime::limits;
-use firmware_like_runtime::tables::{EntityKind, GateMode};
+use firmware_like_runtime::tables::{CalibrationRule, EntityKind, GateMode};
 use serde::Deserialize;
 use toml::Spanned;
 use toml::de::{DeTable, DeValue};
@@ -80,6 +80,7 @@ struct RawDetection {
     alpha: Option<Spanned<f64>>,
     gate_mode: Option<Spanned<String>>,
     persistence_ticks: Option<Spanned<i64>>,
+    calibration: Option<Spanned<String>>,
 }
 
 #[derive(Deserialize)]
@@ -698,6 +699,7 @@ impl Checker<'_> {
             alpha: None,
             gate_mode: None,
             persistence_ticks: None,
+            calibration: None,
         });
         let theta_imp = self.unit_interval(
             &raw.theta_imp,
@@ -749,11 +751,28 @@ impl Checker<'_> {
                 }
             }
         };
+        let calibration = match &raw.calibration {
+            None => defaults::CALIBRATION,
+            Some(rule) => CalibrationRule::from_name(rule.get_ref()).unwrap_or_else(|| {
+                self.error(
+                    &rule.span(),
+                    "detection.calibration",
+                    format!("unknown calibration rule `{}`", rule.get_ref()),
+                    format!(
+                        "use one of {}: `relationship` bounds each relationship's false-alarm \
+                         rate by alpha (the paper's rule), `detector` the whole detector's",
+                        spellings(CalibrationRule::ALL.map(CalibrationRule::as_str))
+                    ),
+                );
+                defaults::CALIBRATION
+            }),
+        };
         DetectionSpec {
             theta_imp,
             alpha,
             gate_mode,
             persistence_ticks,
+            calibration,
         }
     }
 
@@ -947,6 +966,14 @@ kind = "movable_object"
         assert_eq!(spec.budget.encoder_widths, defaults::ENCODER_WIDTHS);
         assert_eq!(spec.budget.deadline_ns(), 10_000_000);
         assert_eq!(spec.detection.gate_mode, GateMode::Gate);
+        assert_eq!(spec.detection.calibration, CalibrationRule::Relationship);
+    }
+
+    #[test]
+    fn calibration_rule_is_parsed() {
+        let input = format!("{MINIMAL}\n[detection]\ncalibration = \"detector\"\n");
+        let spec = parse_spec("demo.toml", &input).unwrap();
+        assert_eq!(spec.detection.calibration, CalibrationRule::Detector);
     }
 
     #[test]
