@@ -23,6 +23,11 @@ pub struct SimArgs {
     /// Rollouts with induced variations per task.
     #[arg(long, default_value_t = 60)]
     pub rollouts: usize,
+    /// Extra demonstrations per task in `fresh-demos.zarr`, drawn like `demos.zarr`'s from
+    /// disjoint seeds: never for training or calibration, they measure the detector's
+    /// false-alarm rate (0: no such store).
+    #[arg(long, default_value_t = 0)]
+    pub fresh_demos: usize,
     /// Seed of the whole run; same seed, same bytes.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
@@ -130,8 +135,10 @@ pub fn run(args: SimArgs) -> ExitCode {
     let counts = Counts {
         demos: args.demos,
         rollouts: args.rollouts,
+        fresh_demos: args.fresh_demos,
     };
-    let bar = ProgressBar::new((tasks.len() * (counts.demos + counts.rollouts)) as u64);
+    let per_task = counts.demos + counts.rollouts + counts.fresh_demos;
+    let bar = ProgressBar::new((tasks.len() * per_task) as u64);
     bar.set_style(
         ProgressStyle::with_template(
             "{msg:12} [{bar:30}] {pos}/{len} episodes  {elapsed_precise} (eta {eta})",
@@ -150,8 +157,16 @@ pub fn run(args: SimArgs) -> ExitCode {
             out.join(table.name)
         };
         match generate(table, &scenario, counts, args.seed, &dir, &|| bar.inc(1)) {
-            Ok((demos, rollouts)) => {
-                for (store, stats) in [("demos", &demos), ("rollouts", &rollouts)] {
+            Ok(generated) => {
+                let stores = [
+                    ("demos", Some(&generated.demos)),
+                    ("rollouts", Some(&generated.rollouts)),
+                    ("fresh-demos", generated.fresh_demos.as_ref()),
+                ];
+                for (store, stats) in stores
+                    .into_iter()
+                    .filter_map(|(store, stats)| Some((store, stats?)))
+                {
                     let line = format!(
                         "{}: {}/{store}.zarr: {}",
                         table.name,

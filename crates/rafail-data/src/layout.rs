@@ -1,5 +1,6 @@
 //! What a store holds, in memory: its [`StoreLayout`] (the shapes shared by every episode) and
-//! one [`Episode`], plus the array and attribute names of the format ([`names`]).
+//! one [`Episode`] with its optional [`EpisodeVariation`], plus the array and attribute names
+//! of the format ([`names`]).
 
 use std::fmt;
 
@@ -33,6 +34,16 @@ pub mod names {
     pub const ATTR_ENTITIES: &str = "entities";
     /// Root attribute: frames per second.
     pub const ATTR_FPS: &str = "fps";
+    /// `u8 [E]`, optional: the episode's rollout mode, an index into [`ATTR_ROLLOUT_MODES`].
+    pub const ROLLOUT_MODE: &str = "meta/rollout_mode";
+    /// `f32 [E]`, optional: the magnitude drawn for the episode's mode, in the mode's unit;
+    /// NaN where none was drawn.
+    pub const PERTURBATION: &str = "meta/perturbation";
+    /// `u8 [E]`, optional: the number of distractor objects placed in the scene.
+    pub const DISTRACTORS: &str = "meta/distractors";
+    /// Root attribute (with `meta/rollout_mode`): the mode names, a JSON list of strings,
+    /// demonstrations included as their own mode.
+    pub const ATTR_ROLLOUT_MODES: &str = "rollout_modes";
     /// Optional root attribute written by this crate: R, the number of relationships, so that
     /// `meta/failure_relationship` can be checked in stores without `data/importance`.
     pub const ATTR_NUM_RELATIONSHIPS: &str = "num_relationships";
@@ -87,6 +98,29 @@ pub struct StoreLayout {
     pub ground_truth: bool,
     /// Zarr format version.
     pub zarr_format: ZarrFormat,
+    /// The rollout mode names (root attribute `rollout_modes`), when the store records each
+    /// episode's [`EpisodeVariation`]. The writer then writes `meta/rollout_mode`,
+    /// `meta/perturbation` and `meta/distractors`, and every episode must name its mode.
+    pub rollout_modes: Option<Vec<String>>,
+}
+
+/// Per-episode variation of a simulated episode (optional in a store, METHOD.md 5).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EpisodeVariation {
+    /// `meta/rollout_mode` mapped through the root attribute `rollout_modes`.
+    pub mode: Option<String>,
+    /// `meta/perturbation`: the magnitude drawn for the mode, in the mode's unit; `None` when
+    /// absent or NaN (nothing drawn).
+    pub perturbation: Option<f32>,
+    /// `meta/distractors`: distractor objects placed.
+    pub distractors: Option<u8>,
+}
+
+impl EpisodeVariation {
+    /// Whether nothing is known (a store without the variation arrays).
+    pub fn is_empty(&self) -> bool {
+        self == &EpisodeVariation::default()
+    }
 }
 
 /// One episode, every per-frame array flattened row-major by step.
@@ -114,4 +148,7 @@ pub struct Episode {
     pub progress: Option<Vec<f32>>,
     /// `steps * R` importances, when the layout has ground truth.
     pub importance: Option<Vec<f32>>,
+    /// The episode's variation: all `None` unless the layout has `rollout_modes`, then the
+    /// mode and the distractor count are required.
+    pub variation: EpisodeVariation,
 }

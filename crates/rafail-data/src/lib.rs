@@ -15,8 +15,12 @@
 //! | `meta/episode_ends` | `i64 [E]` | cumulative ends, strictly increasing, last = T |
 //! | `meta/episode_success` | `u8 [E]` | optional (default 1) |
 //! | `meta/failure_step`, `meta/failure_relationship` | `i64 [E]` | optional (default -1 = none) |
+//! | `meta/rollout_mode` | `u8 [E]` | optional: index into the root attribute `rollout_modes` |
+//! | `meta/perturbation` | `f32 [E]` | optional: the mode's drawn magnitude, NaN where none |
+//! | `meta/distractors` | `u8 [E]` | optional: distractor objects placed |
 //!
-//! Root group attributes: `task` (spec name), `entities` (names), `fps`.
+//! Root group attributes: `task` (spec name), `entities` (names), `fps`, and with
+//! `meta/rollout_mode` the mode names `rollout_modes` (demonstrations are mode `demo`).
 //!
 //! Modules:
 //! - [`layout`]: the in-memory shapes, [`StoreLayout`] and [`Episode`], and the array names;
@@ -39,8 +43,8 @@ pub mod writer;
 mod zarr;
 
 pub use error::DataError;
-pub use layout::{Episode, StoreLayout, ZarrFormat};
+pub use layout::{Episode, EpisodeVariation, StoreLayout, ZarrFormat};
 pub use reader::{EpisodeLabels, EpisodeStore, Frame};
 pub use render::{entity_colour, frame_png_size, render_frame_png};
-pub use summary::{EntityPoints, FailureRecord, StoreSummary};
+pub use summary::{EntityPoints, FailureRecord, ModeSummary, StoreSummary};
 pub use writer::StoreWriter;

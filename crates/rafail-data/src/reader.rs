@@ -3,7 +3,8 @@
 //! Any zarr v2 or v3 store in the format is read, whoever wrote it (this crate, Python `zarr`,
 //! DP3/ManiFlow tools with Blosc). [`EpisodeStore::open`] checks the metadata of every array
 //! (presence, dtype, rank, shapes consistent with each other), the root attributes, the episode
-//! ends and labels, and scans the values that would poison training silently: non-finite
+//! ends and labels (and the optional variation arrays `meta/rollout_mode`, `meta/perturbation`,
+//! `meta/distractors`, each on its own), and scans the values that would poison training silently: non-finite
 //! points, states or ground truth, and entity indices beyond the store's entities. Image and
 //! depth values are not scanned (any byte is a valid colour; depth is only displayed). The
 //! scan reads the store once, in blocks of frames, and also counts the points of each entity
@@ -22,7 +23,7 @@ use serde_json::{Map, Value};
 use zarrs::array::ElementOwned;
 
 use crate::error::DataError;
-use crate::layout::{BACKGROUND, Episode, STATE_DIM, StoreLayout, names};
+use crate::layout::{BACKGROUND, Episode, EpisodeVariation, STATE_DIM, StoreLayout, names};
 use crate::zarr::{self, Dtype, Store, ZArray};
 
 /// Point values decoded per validation block (at least one chunk): bounds the memory of the
@@ -59,6 +60,17 @@ pub struct Frame {
     pub importance: Option<Vec<f32>>,
 }
 
+/// The optional per-episode variation arrays, each read whole (E entries) when present.
+#[derive(Debug, Default)]
+struct Variations {
+    /// `meta/rollout_mode`, every value an index into the layout's `rollout_modes`.
+    mode: Option<Vec<u8>>,
+    /// `meta/perturbation`, NaN or finite.
+    perturbation: Option<Vec<f32>>,
+    /// `meta/distractors`.
+    distractors: Option<Vec<u8>>,
+}
+
 #[derive(Debug)]
 struct Arrays {
     point_cloud: ZArray,
@@ -84,6 +96,7 @@ pub struct EpisodeStore {
     /// Cumulative episode ends.
     ends: Vec<usize>,
     labels: Vec<EpisodeLabels>,
+    variations: Variations,
     /// Points counted per stored entity value over the whole store.
     stored_points: Box<[u64; 256]>,
     /// The `num_relationships` attribute, when present.
@@ -101,6 +114,7 @@ impl EpisodeStore {
         let stored_entities = attr_entities(&attributes)?;
         let fps = attr_fps(&attributes)?;
         let num_relationships_attr = attr_num_relationships(&attributes)?;
+        let rollout_modes = attr_rollout_modes(&attributes)?;
 
         // Per-frame arrays: dtypes and shapes, all against T and N of data/point_cloud.
         let point_cloud = require(&store, names::POINT_CLOUD)?;
@@ -216,6 +230,7 @@ impl EpisodeStore {
 
         let ends = read_episode_ends(&store, frames)?;
         let labels = read_labels(&store, &ends, relationships)?;
+        let variations = read_variations(&store, ends.len(), rollout_modes.as_deref())?;
 
         let layout = StoreLayout {
             task,
@@ -227,6 +242,7 @@ impl EpisodeStore {
             depth_hw,
             ground_truth: progress.is_some(),
             zarr_format,
+            rollout_modes,
         };
         let mut entity_map = [BACKGROUND; 256];
         for (value, slot) in entity_map
@@ -244,6 +260,7 @@ impl EpisodeStore {
             channels,
             ends,
             labels,
+            variations,
             stored_points: Box::new([0; 256]),
             num_relationships_attr,
             arrays: Arrays {
@@ -372,6 +389,30 @@ impl EpisodeStore {
         Ok(self.labels[i])
     }
 
+    /// The variation of episode `e`: its rollout mode, drawn magnitude and distractor count,
+    /// each `None` when the store lacks the array (a perturbation also when it is NaN).
+    pub fn variation(&self, e: usize) -> Result<EpisodeVariation, DataError> {
+        self.check_episode(e)?;
+        let v = &self.variations;
+        Ok(EpisodeVariation {
+            mode: v.mode.as_ref().and_then(|modes| {
+                let names = self.layout.rollout_modes.as_ref()?;
+                names.get(usize::from(modes[e])).cloned()
+            }),
+            perturbation: v
+                .perturbation
+                .as_ref()
+                .map(|p| p[e])
+                .filter(|p| !p.is_nan()),
+            distractors: v.distractors.as_ref().map(|d| d[e]),
+        })
+    }
+
+    /// The rollout mode names (root attribute `rollout_modes`), when the store has them.
+    pub fn rollout_modes(&self) -> Option<&[String]> {
+        self.layout.rollout_modes.as_deref()
+    }
+
     /// The episode and step of global frame `frame`.
     pub fn locate(&self, frame: usize) -> Result<(usize, usize), DataError> {
         if frame >= self.frames() {
@@ -402,6 +443,7 @@ impl EpisodeStore {
             failure_relationship: labels.failure_relationship,
             progress: self.progress(range.clone())?,
             importance: self.importance(range)?,
+            variation: self.variation(i)?,
         })
     }
 
@@ -862,6 +904,81 @@ fn read_labels(
     Ok(labels)
 }
 
+/// The optional variation arrays, each `[E]` of its dtype; mode indices within `modes`,
+/// magnitudes finite or NaN.
+fn read_variations(
+    store: &Arc<Store>,
+    episodes: usize,
+    modes: Option<&[String]>,
+) -> Result<Variations, DataError> {
+    let mode = read_optional_episode_array::<u8>(store, names::ROLLOUT_MODE, Dtype::U8, episodes)?;
+    if let Some(values) = &mode {
+        check_mode_indices(values, modes)?;
+    }
+    let perturbation =
+        read_optional_episode_array::<f32>(store, names::PERTURBATION, Dtype::F32, episodes)?;
+    if let Some(values) = &perturbation
+        && let Some(i) = values.iter().position(|v| v.is_infinite())
+    {
+        return Err(DataError::invalid(
+            names::PERTURBATION,
+            format!("episode {i} has magnitude {}", values[i]),
+            "write the drawn magnitude in the mode's unit, or NaN where none was drawn",
+        ));
+    }
+    let distractors =
+        read_optional_episode_array::<u8>(store, names::DISTRACTORS, Dtype::U8, episodes)?;
+    Ok(Variations {
+        mode,
+        perturbation,
+        distractors,
+    })
+}
+
+/// The whole `[E]` array `name` of data type `dtype`, `None` when the store lacks it.
+fn read_optional_episode_array<T: ElementOwned>(
+    store: &Arc<Store>,
+    name: &str,
+    dtype: Dtype,
+    episodes: usize,
+) -> Result<Option<Vec<T>>, DataError> {
+    let Some(array) = zarr::open_array(store, name)? else {
+        return Ok(None);
+    };
+    zarr::check_dtype(&array, name, &[dtype])?;
+    let e = episodes as u64;
+    let expected = format!("[E={e}] (one entry per episode of meta/episode_ends)");
+    check_shape(&array, name, &[e], &expected)?;
+    let every_episode = 0..e;
+    read(&array, name, vec![every_episode]).map(Some)
+}
+
+/// Every `meta/rollout_mode` value indexes the `rollout_modes` names, which must exist.
+fn check_mode_indices(values: &[u8], modes: Option<&[String]>) -> Result<(), DataError> {
+    let Some(modes) = modes else {
+        return Err(DataError::attribute(
+            names::ATTR_ROLLOUT_MODES,
+            "is missing, but meta/rollout_mode indexes it",
+            "list the mode names, e.g. `attrs[\"rollout_modes\"] = [\"demo\", \"harmless\"]`, \
+             or remove meta/rollout_mode",
+        ));
+    };
+    match values.iter().position(|&v| usize::from(v) >= modes.len()) {
+        None => Ok(()),
+        Some(i) => Err(DataError::invalid(
+            names::ROLLOUT_MODE,
+            format!(
+                "episode {i} has mode {}, beyond the {} names of the root attribute \
+                 `rollout_modes` ({})",
+                values[i],
+                modes.len(),
+                modes.join(", ")
+            ),
+            "mode values index the `rollout_modes` list from 0",
+        )),
+    }
+}
+
 /// `relationships` = 0 means R is unknown: only the lower bound is checked.
 fn check_failure_relationships(
     labels: &[EpisodeLabels],
@@ -979,6 +1096,45 @@ fn attr_num_relationships(attributes: &Map<String, Value>) -> Result<Option<usiz
     }
 }
 
+fn attr_rollout_modes(attributes: &Map<String, Value>) -> Result<Option<Vec<String>>, DataError> {
+    let Some(value) = attributes.get(names::ATTR_ROLLOUT_MODES) else {
+        return Ok(None);
+    };
+    let help = "list the mode names that meta/rollout_mode indexes, e.g. \
+                `attrs[\"rollout_modes\"] = [\"demo\", \"harmless\"]`, or remove it";
+    let not_list = || {
+        DataError::attribute(
+            names::ATTR_ROLLOUT_MODES,
+            format!("is {value}, not a list of non-empty names"),
+            help,
+        )
+    };
+    let list = value.as_array().ok_or_else(not_list)?;
+    let mut modes: Vec<String> = Vec::with_capacity(list.len());
+    for item in list {
+        let name = item
+            .as_str()
+            .filter(|s| !s.is_empty())
+            .ok_or_else(not_list)?;
+        if modes.iter().any(|m| m == name) {
+            return Err(DataError::attribute(
+                names::ATTR_ROLLOUT_MODES,
+                format!("lists `{name}` twice"),
+                "mode names must be unique",
+            ));
+        }
+        modes.push(name.to_string());
+    }
+    if modes.is_empty() || modes.len() > 256 {
+        return Err(DataError::attribute(
+            names::ATTR_ROLLOUT_MODES,
+            format!("has {} names", modes.len()),
+            "give 1 to 256 names (meta/rollout_mode is a u8 index)",
+        ));
+    }
+    Ok(Some(modes))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1047,6 +1203,28 @@ mod tests {
         );
         assert!(attr_num_relationships(&attrs(json!({"num_relationships": 0}))).is_err());
         assert!(attr_num_relationships(&attrs(json!({"num_relationships": "3"}))).is_err());
+    }
+
+    #[test]
+    fn rollout_modes_are_optional_unique_non_empty_names() {
+        assert_eq!(attr_rollout_modes(&attrs(json!({}))), Ok(None));
+        assert_eq!(
+            attr_rollout_modes(&attrs(json!({"rollout_modes": ["demo", "harmless"]}))),
+            Ok(Some(vec!["demo".to_string(), "harmless".to_string()]))
+        );
+        for bad in [
+            json!({"rollout_modes": []}),
+            json!({"rollout_modes": ["demo", ""]}),
+            json!({"rollout_modes": "demo"}),
+            json!({"rollout_modes": ["demo", "demo"]}),
+        ] {
+            let err = attr_rollout_modes(&attrs(bad.clone())).expect_err("bad modes");
+            assert_eq!(err.array(), Some("rollout_modes"), "{bad}");
+        }
+        let modes = ["demo".to_string(), "harmless".to_string()];
+        assert!(check_mode_indices(&[0, 1, 1], Some(&modes)).is_ok());
+        assert!(check_mode_indices(&[0, 2], Some(&modes)).is_err());
+        assert!(check_mode_indices(&[0], None).is_err());
     }
 
     #[test]

@@ -331,6 +331,7 @@ mod tests {
             depth_hw: None,
             ground_truth: false,
             zarr_format: crate::ZarrFormat::V3,
+            rollout_modes: None,
         };
         let (width, height) = frame_png_size(&layout);
         assert_eq!(

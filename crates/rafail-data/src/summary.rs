@@ -22,6 +22,21 @@ pub struct FailureRecord {
     pub failure_relationship: i64,
 }
 
+/// The episodes of one rollout mode (stores with `meta/rollout_mode`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModeSummary {
+    /// Mode name (root attribute `rollout_modes`).
+    pub name: String,
+    /// Episodes of the mode.
+    pub episodes: usize,
+    /// Of them, failed.
+    pub failures: usize,
+    /// Of them, with at least one distractor (0 when the store has no `meta/distractors`).
+    pub with_distractors: usize,
+    /// Smallest and largest drawn magnitude (`meta/perturbation`), when any was drawn.
+    pub perturbation: Option<(f32, f32)>,
+}
+
 /// Mean points per frame of one entity.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EntityPoints {
@@ -68,6 +83,9 @@ pub struct StoreSummary {
     pub success_rate: f64,
     /// The failed episodes, in order.
     pub failures: Vec<FailureRecord>,
+    /// Per rollout mode, in the order of `rollout_modes`; empty when the store has no
+    /// `meta/rollout_mode`. Modes without episodes are left out.
+    pub modes: Vec<ModeSummary>,
     /// Per entity, in layout order.
     pub entity_points: Vec<EntityPoints>,
     /// Background points (value 255, or entities the task does not know) per frame.
@@ -107,6 +125,7 @@ impl EpisodeStore {
             }
         };
         let (counts, background) = self.entity_point_counts();
+        let modes = self.mode_summaries();
         StoreSummary {
             path: self.path().to_path_buf(),
             task: layout.task.clone(),
@@ -133,6 +152,7 @@ impl EpisodeStore {
                 successes as f64 / episodes as f64
             },
             failures,
+            modes,
             entity_points: layout
                 .entities
                 .iter()
@@ -144,6 +164,45 @@ impl EpisodeStore {
                 .collect(),
             background_points: per_frame(background),
         }
+    }
+}
+
+impl EpisodeStore {
+    fn mode_summaries(&self) -> Vec<ModeSummary> {
+        let Some(names) = self.rollout_modes() else {
+            return Vec::new();
+        };
+        let mut modes: Vec<ModeSummary> = names
+            .iter()
+            .map(|name| ModeSummary {
+                name: name.clone(),
+                episodes: 0,
+                failures: 0,
+                with_distractors: 0,
+                perturbation: None,
+            })
+            .collect();
+        for e in 0..self.len() {
+            // Both only fail for an index out of range, which cannot happen here.
+            let (Ok(variation), Ok(labels)) = (self.variation(e), self.labels(e)) else {
+                continue;
+            };
+            let Some(mode) = variation
+                .mode
+                .and_then(|name| modes.iter_mut().find(|m| m.name == name))
+            else {
+                continue;
+            };
+            mode.episodes += 1;
+            mode.failures += usize::from(!labels.success);
+            mode.with_distractors += usize::from(variation.distractors.unwrap_or(0) > 0);
+            if let Some(p) = variation.perturbation {
+                let (lo, hi) = mode.perturbation.unwrap_or((p, p));
+                mode.perturbation = Some((lo.min(p), hi.max(p)));
+            }
+        }
+        modes.retain(|m| m.episodes > 0);
+        modes
     }
 }
 
@@ -226,6 +285,33 @@ impl fmt::Display for StoreSummary {
             self.background_points,
             share(self.background_points)
         )?;
+
+        if !self.modes.is_empty() {
+            let width = self
+                .modes
+                .iter()
+                .map(|m| m.name.len())
+                .chain(["rollout mode".len()])
+                .max()
+                .unwrap_or(12);
+            writeln!(f)?;
+            writeln!(
+                f,
+                "{:<width$}  episodes  failed  with distractors  perturbation",
+                "rollout mode"
+            )?;
+            for mode in &self.modes {
+                let range = match mode.perturbation {
+                    Some((lo, hi)) => format!("{lo:.3} .. {hi:.3}"),
+                    None => "-".to_string(),
+                };
+                writeln!(
+                    f,
+                    "{:<width$}  {:>8}  {:>6}  {:>16}  {range}",
+                    mode.name, mode.episodes, mode.failures, mode.with_distractors
+                )?;
+            }
+        }
 
         writeln!(f)?;
         if self.failures.is_empty() {

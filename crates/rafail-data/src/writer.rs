@@ -2,8 +2,9 @@
 //!
 //! Streaming: each per-frame array keeps at most one chunk of frames in memory; a chunk is
 //! encoded and written as soon as it is full, and the arrays' shapes are only fixed (metadata
-//! written) by [`StoreWriter::finish`]. The per-episode label arrays (`meta/...`, E entries)
-//! are small and written at the end too. A writer dropped without `finish` therefore leaves a
+//! written) by [`StoreWriter::finish`]. The per-episode label arrays (`meta/...`, E entries,
+//! including the optional variation arrays `meta/rollout_mode`, `meta/perturbation` and
+//! `meta/distractors` of a layout with `rollout_modes`) are small and written at the end too. A writer dropped without `finish` therefore leaves a
 //! store without `meta/episode_ends`, which the reader refuses, never a store that silently
 //! misses its last episodes.
 //!
@@ -20,7 +21,7 @@ use zarrs::array::Element;
 use zarrs::filesystem::FilesystemStore;
 
 use crate::error::DataError;
-use crate::layout::{BACKGROUND, Episode, STATE_DIM, StoreLayout, names};
+use crate::layout::{BACKGROUND, Episode, EpisodeVariation, STATE_DIM, StoreLayout, names};
 use crate::zarr::{self, ArraySpec, Dtype, Store, ZArray};
 
 /// At most this many frames per chunk (DP3 stores use chunks of about this size).
@@ -188,6 +189,11 @@ pub struct StoreWriter {
     success: Vec<u8>,
     failure_step: Vec<i64>,
     failure_relationship: Vec<i64>,
+    /// Per episode, when the layout has `rollout_modes`: mode index, magnitude (NaN for none)
+    /// and distractor count.
+    rollout_mode: Vec<u8>,
+    perturbation: Vec<f32>,
+    distractors: Vec<u8>,
     frames: u64,
 }
 
@@ -212,6 +218,9 @@ impl StoreWriter {
                 names::ATTR_NUM_RELATIONSHIPS.into(),
                 json!(layout.relationships),
             );
+        }
+        if let Some(modes) = &layout.rollout_modes {
+            attributes.insert(names::ATTR_ROLLOUT_MODES.into(), json!(modes));
         }
         zarr::store_group(&store, layout.zarr_format, "/", attributes)?;
         zarr::store_group(&store, layout.zarr_format, "/data", Map::new())?;
@@ -319,6 +328,9 @@ impl StoreWriter {
             success: Vec::new(),
             failure_step: Vec::new(),
             failure_relationship: Vec::new(),
+            rollout_mode: Vec::new(),
+            perturbation: Vec::new(),
+            distractors: Vec::new(),
             frames: 0,
         })
     }
@@ -370,6 +382,17 @@ impl StoreWriter {
         self.success.push(u8::from(episode.success));
         self.failure_step.push(episode.failure_step);
         self.failure_relationship.push(episode.failure_relationship);
+        if let Some(modes) = &self.layout.rollout_modes {
+            let variation = &episode.variation;
+            // validate_episode checked that the mode is listed and the count is given.
+            let mode = variation.mode.as_deref().unwrap_or_default();
+            let index = modes.iter().position(|m| m == mode).unwrap_or_default();
+            self.rollout_mode.push(index as u8);
+            self.perturbation
+                .push(variation.perturbation.unwrap_or(f32::NAN));
+            self.distractors
+                .push(variation.distractors.unwrap_or_default());
+        }
         Ok(())
     }
 
@@ -420,7 +443,34 @@ impl StoreWriter {
             Dtype::I64,
             &self.failure_relationship,
             json!(-1),
-        )
+        )?;
+        if layout.rollout_modes.is_some() {
+            store_episode_array(
+                store,
+                layout,
+                names::ROLLOUT_MODE,
+                Dtype::U8,
+                &self.rollout_mode,
+                json!(0),
+            )?;
+            store_episode_array(
+                store,
+                layout,
+                names::PERTURBATION,
+                Dtype::F32,
+                &self.perturbation,
+                json!("NaN"),
+            )?;
+            store_episode_array(
+                store,
+                layout,
+                names::DISTRACTORS,
+                Dtype::U8,
+                &self.distractors,
+                json!(0),
+            )?;
+        }
+        Ok(())
     }
 
     fn validate_episode(&self, episode: &Episode) -> Result<(), DataError> {
@@ -567,6 +617,7 @@ impl StoreWriter {
                 },
             );
         }
+        validate_variation(index, layout.rollout_modes.as_deref(), &episode.variation)?;
         if episode.success && (failure_step != -1 || relationship != -1) {
             return err(
                 "success",
@@ -578,6 +629,61 @@ impl StoreWriter {
         }
         Ok(())
     }
+}
+
+/// The variation fits the layout: none without `rollout_modes`; with them, a listed mode, a
+/// distractor count and a finite magnitude (or none).
+fn validate_variation(
+    index: usize,
+    modes: Option<&[String]>,
+    variation: &EpisodeVariation,
+) -> Result<(), DataError> {
+    let err = |field: &str, problem: String| Err(DataError::episode(index, field, problem));
+    let Some(modes) = modes else {
+        if variation.is_empty() {
+            return Ok(());
+        }
+        return err(
+            "variation",
+            format!(
+                "is {variation:?}, but the layout has no rollout_modes; set \
+                 layout.rollout_modes to the mode names, or leave the variation empty"
+            ),
+        );
+    };
+    match variation.mode.as_deref() {
+        None => {
+            return err(
+                "variation.mode",
+                "is None, but the layout has rollout_modes; every episode names its mode".into(),
+            );
+        }
+        Some(mode) if !modes.iter().any(|m| m == mode) => {
+            return err(
+                "variation.mode",
+                format!(
+                    "`{mode}` is not among the layout's rollout_modes ({})",
+                    modes.join(", ")
+                ),
+            );
+        }
+        Some(_) => {}
+    }
+    if variation.distractors.is_none() {
+        return err(
+            "variation.distractors",
+            "is None, but the layout has rollout_modes; give the count (0 for none)".into(),
+        );
+    }
+    if let Some(value) = variation.perturbation
+        && !value.is_finite()
+    {
+        return err(
+            "variation.perturbation",
+            format!("is {value}; use a finite magnitude, or None where none was drawn"),
+        );
+    }
+    Ok(())
 }
 
 fn check_len(
@@ -650,11 +756,42 @@ fn validate_layout(layout: &StoreLayout) -> Result<(), DataError> {
             ));
         }
     }
+    if let Some(modes) = &layout.rollout_modes {
+        validate_mode_names(modes)?;
+    }
     if layout.ground_truth && layout.relationships == 0 {
         return Err(DataError::layout(
             "relationships",
             "is 0 but ground_truth is set; data/importance needs one column per relationship",
         ));
+    }
+    Ok(())
+}
+
+/// 1 to 256 unique, non-empty names: `meta/rollout_mode` is a u8 index into them.
+fn validate_mode_names(modes: &[String]) -> Result<(), DataError> {
+    if modes.is_empty() || modes.len() > 256 {
+        return Err(DataError::layout(
+            "rollout_modes",
+            format!(
+                "has {} names; give 1 to 256 (meta/rollout_mode is a u8 index), or None",
+                modes.len()
+            ),
+        ));
+    }
+    for (i, name) in modes.iter().enumerate() {
+        if name.is_empty() {
+            return Err(DataError::layout(
+                "rollout_modes",
+                format!("name {i} is empty"),
+            ));
+        }
+        if modes[..i].contains(name) {
+            return Err(DataError::layout(
+                "rollout_modes",
+                format!("`{name}` appears twice"),
+            ));
+        }
     }
     Ok(())
 }
@@ -722,9 +859,24 @@ mod tests {
             depth_hw: None,
             ground_truth: true,
             zarr_format: crate::ZarrFormat::V3,
+            rollout_modes: Some(vec!["demo".into(), "harmless".into()]),
         };
         assert_eq!(validate_layout(&good), Ok(()));
-        let cases: [(&str, StoreLayout); 5] = [
+        let cases: [(&str, StoreLayout); 7] = [
+            (
+                "rollout_modes",
+                StoreLayout {
+                    rollout_modes: Some(vec![]),
+                    ..good.clone()
+                },
+            ),
+            (
+                "rollout_modes",
+                StoreLayout {
+                    rollout_modes: Some(vec!["demo".into(), "demo".into()]),
+                    ..good.clone()
+                },
+            ),
             (
                 "task",
                 StoreLayout {

@@ -52,6 +52,7 @@ fn recorded_episode(task: &'static firmware_like_runtime::tables::TaskTable) -> 
         rafail_sim::generate::Counts {
             demos: 1,
             rollouts: 0,
+            fresh_demos: 0,
         },
         21,
         &dir,

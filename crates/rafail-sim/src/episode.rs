@@ -13,6 +13,10 @@
 //! of the deciding physical event the monitor saw (grasp missed, object slipped out, released
 //! off target, ball spilled, cup tipped), with the relationship that event concerns. Progress
 //! is phase based (0..1, monotone) and importance says which pairs matter in the current phase.
+//!
+//! Each recording also keeps what was varied: its [`Mode`], the magnitude drawn for the mode
+//! ([`Recording::perturbation`], see [`Mode::perturbation_unit`]) and the distractor count.
+//! They are noted where the draws happen, so recording them changes no random draw.
 
 use std::f32::consts::PI;
 
@@ -83,6 +87,20 @@ pub enum Mode {
 }
 
 impl Mode {
+    /// Every mode, in the order of the stores' `rollout_modes` attribute (the index written to
+    /// `meta/rollout_mode`).
+    pub const ALL: [Mode; 9] = [
+        Mode::Demo,
+        Mode::Harmless,
+        Mode::OodPlacement,
+        Mode::OffCentreGrasp,
+        Mode::EarlyRelease,
+        Mode::FastTransport,
+        Mode::WrongPlace,
+        Mode::LowTilt,
+        Mode::Tipping,
+    ];
+
     /// Name used in logs and reports.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -95,6 +113,28 @@ impl Mode {
             Mode::WrongPlace => "wrong_place",
             Mode::LowTilt => "low_tilt",
             Mode::Tipping => "tipping",
+        }
+    }
+
+    /// What [`Recording::perturbation`] holds for this mode, with its unit. Every mode but
+    /// `harmless` may also get a mild shift and distractors; the perturbation is the mode's own
+    /// magnitude only.
+    pub fn perturbation_unit(self) -> &'static str {
+        match self {
+            Mode::Demo => "none",
+            Mode::Harmless => {
+                "largest mild shift of a placed object beyond its region's edge, m (none when \
+                 no object was shifted)"
+            }
+            Mode::OodPlacement => "largest distance of a placed object beyond its region's edge, m",
+            Mode::OffCentreGrasp => "grasp offset from the object's centre, m",
+            Mode::EarlyRelease => {
+                "fraction of the transport (uprighting: of the turn) at which the gripper opens"
+            }
+            Mode::FastTransport => "speed factor of lift and transport (uprighting: turn)",
+            Mode::WrongPlace => "horizontal offset of the place or pour target, m",
+            Mode::LowTilt => "pour tilt, degrees",
+            Mode::Tipping => "tilt left from upright at release, degrees",
         }
     }
 
@@ -290,6 +330,11 @@ pub struct Recording {
     pub failure_relationship: i64,
     /// The variation of this episode.
     pub mode: Mode,
+    /// The magnitude drawn for `mode`, in its unit ([`Mode::perturbation_unit`]); `None`
+    /// when nothing was drawn (demonstrations, harmless rollouts without a shift).
+    pub perturbation: Option<f32>,
+    /// Distractor objects placed.
+    pub distractors: u8,
     /// What the monitor saw (for logs): `(step, what)`.
     pub events: Vec<(usize, String)>,
 }
@@ -434,16 +479,22 @@ impl<'a> EpisodeRunner<'a> {
         let o = &scenario.objects;
         let r = &scenario.regions;
         let m = &scenario.rollouts;
-        let place = |region: &Region, rng: &mut ChaCha8Rng| -> [f32; 2] {
+        // The largest distance beyond a region drawn while placing (out-of-region or mild).
+        let mut shift: Option<f32> = None;
+        let mut beyond = |distance: f32| {
+            shift = Some(shift.map_or(distance, |s| s.max(distance)));
+            distance
+        };
+        let mut place = |region: &Region, rng: &mut ChaCha8Rng| -> [f32; 2] {
             match mode {
                 Mode::OodPlacement => outside_region(
                     region,
-                    rng.random_range(m.ood_distance[0]..=m.ood_distance[1]),
+                    beyond(rng.random_range(m.ood_distance[0]..=m.ood_distance[1])),
                     rng,
                 ),
                 Mode::Demo => region_point(region, rng),
                 _ if rng.random::<f32>() < 0.3 => {
-                    outside_region(region, rng.random_range(0.0..=m.mild_shift), rng)
+                    outside_region(region, beyond(rng.random_range(0.0..=m.mild_shift)), rng)
                 }
                 _ => region_point(region, rng),
             }
@@ -488,9 +539,12 @@ impl<'a> EpisodeRunner<'a> {
         };
         let distractors = mode != Mode::Demo
             && rng.random::<f32>() < m.distractor_prob.max(flag(mode == Mode::Harmless) * 0.7);
+        let mut distractor_count = 0;
         if distractors {
             let d = &scenario.distractors;
-            for i in 0..rng.random_range(1..=d.max_count.max(1)) {
+            let count = rng.random_range(1..=d.max_count.max(1));
+            distractor_count = u8::try_from(count).unwrap_or(u8::MAX);
+            for i in 0..count {
                 let p = region_point(&d.region, &mut rng);
                 let size = rng.random_range(d.min_size..=d.max_size);
                 let material = 6 + (i % 3) as u8;
@@ -512,6 +566,9 @@ impl<'a> EpisodeRunner<'a> {
             failure_step: -1,
             failure_relationship: -1,
             mode,
+            // The other modes' magnitudes are drawn by the controller, which notes them.
+            perturbation: shift.filter(|_| matches!(mode, Mode::Harmless | Mode::OodPlacement)),
+            distractors: distractor_count,
             events: Vec::new(),
         };
         Ok(EpisodeRunner {
@@ -858,6 +915,7 @@ impl<'a> EpisodeRunner<'a> {
         if self.mode == Mode::OffCentreGrasp {
             let angle = self.rng.random_range(0.0..2.0 * PI);
             let d = self.rng.random_range(m.off_centre[0]..=m.off_centre[1]);
+            self.recording.perturbation = Some(d);
             estimate += Vec3::new(angle.cos(), angle.sin(), 0.0) * d;
         }
         let noise = self.noise();
@@ -948,14 +1006,20 @@ impl<'a> EpisodeRunner<'a> {
     fn fast_factor(&mut self) -> f32 {
         if self.mode == Mode::FastTransport {
             let f = self.scenario.rollouts.fast_factor;
-            self.rng.random_range(f[0]..=f[1])
+            let factor = self.rng.random_range(f[0]..=f[1]);
+            self.recording.perturbation = Some(factor);
+            factor
         } else {
             1.0
         }
     }
 
     fn early_release(&mut self) -> Option<f32> {
-        (self.mode == Mode::EarlyRelease).then(|| self.rng.random_range(0.25..0.75))
+        let at = (self.mode == Mode::EarlyRelease).then(|| self.rng.random_range(0.25..0.75));
+        if at.is_some() {
+            self.recording.perturbation = at;
+        }
+        at
     }
 
     fn wrong_place_offset(&mut self) -> Vec3 {
@@ -964,7 +1028,9 @@ impl<'a> EpisodeRunner<'a> {
         }
         let range = self.scenario.rollouts.wrong_place_offset;
         let angle = self.rng.random_range(0.0..2.0 * PI);
-        Vec3::new(angle.cos(), angle.sin(), 0.0) * self.rng.random_range(range[0]..=range[1])
+        let distance = self.rng.random_range(range[0]..=range[1]);
+        self.recording.perturbation = Some(distance);
+        Vec3::new(angle.cos(), angle.sin(), 0.0) * distance
     }
 
     fn run_pickplace(&mut self) {
@@ -1025,7 +1091,11 @@ impl<'a> EpisodeRunner<'a> {
         let fast = self.fast_factor();
         self.lift(rotation, fast);
         let tilt = match self.mode {
-            Mode::LowTilt => self.rng.random_range(m.low_tilt_deg[0]..=m.low_tilt_deg[1]),
+            Mode::LowTilt => {
+                let tilt = self.rng.random_range(m.low_tilt_deg[0]..=m.low_tilt_deg[1]);
+                self.recording.perturbation = Some(tilt);
+                tilt
+            }
             _ => c.pour_tilt_deg + gaussian(&mut self.rng) * 4.0,
         }
         .to_radians();
@@ -1107,10 +1177,11 @@ impl<'a> EpisodeRunner<'a> {
         let full = Rot3::from_rotation_arc(cup_axis.normalize(), Vec3::Z);
         let turn = match self.mode {
             Mode::Tipping => {
-                let residual = self
+                let residual_deg = self
                     .rng
-                    .random_range(m.tipping_tilt_deg[0]..=m.tipping_tilt_deg[1])
-                    .to_radians();
+                    .random_range(m.tipping_tilt_deg[0]..=m.tipping_tilt_deg[1]);
+                self.recording.perturbation = Some(residual_deg);
+                let residual = residual_deg.to_radians();
                 let (axis, angle) = full.to_axis_angle();
                 Rot3::from_axis_angle(axis, (angle - residual).max(0.0))
             }
@@ -1245,6 +1316,11 @@ mod tests {
             let r = EpisodeRunner::new(table, &s, Mode::Demo, 1).unwrap().run();
             assert!(r.success, "{} demo failed: {:?}", table.name, r.events);
             assert_eq!((r.failure_step, r.failure_relationship), (-1, -1));
+            // Nothing is varied in a demonstration.
+            assert_eq!(
+                (r.mode, r.perturbation, r.distractors),
+                (Mode::Demo, None, 0)
+            );
             let n = s.sampling.points_per_frame;
             assert!(r.steps > 50, "{} has only {} steps", table.name, r.steps);
             assert_eq!(r.point_cloud.len(), r.steps * n);
@@ -1285,6 +1361,13 @@ mod tests {
         let (a, b, c) = (run(3), run(3), run(4));
         assert_eq!(a, b);
         assert_ne!(a.point_cloud, c.point_cloud);
+        // Harmless: the perturbation is a mild shift (or none), the distractors the scenario's.
+        for r in [&a, &c] {
+            assert_eq!(r.mode, Mode::Harmless);
+            let shift = r.perturbation.unwrap_or(0.0);
+            assert!((0.0..=s.rollouts.mild_shift).contains(&shift), "{shift}");
+            assert!(usize::from(r.distractors) <= s.distractors.max_count);
+        }
     }
 
     #[test]
@@ -1295,6 +1378,8 @@ mod tests {
             .unwrap()
             .run();
         assert!(!r.success);
+        // The drawn offset is recorded, in metres.
+        assert_eq!(r.perturbation, Some(0.2));
         let cylinder_bowl = rafail::pickplace::TASK
             .relationship_index("cylinder-bowl")
             .unwrap() as i64;
@@ -1310,10 +1395,32 @@ mod tests {
             .unwrap()
             .run();
         assert!(!r.success);
+        assert_eq!(r.perturbation, Some(20.0), "the tilt in degrees");
         let cup_ball = rafail::pouring::TASK
             .relationship_index("cup-ball")
             .unwrap() as i64;
         assert_eq!(r.failure_relationship, cup_ball, "{:?}", r.events);
+    }
+
+    #[test]
+    fn out_of_region_placement_records_its_distance() {
+        let mut s = small();
+        s.rollouts.ood_distance = [0.03, 0.03];
+        let r = EpisodeRunner::new(&rafail::uprighting::TASK, &s, Mode::OodPlacement, 6)
+            .unwrap()
+            .run();
+        assert_eq!(r.mode, Mode::OodPlacement);
+        assert_eq!(r.perturbation, Some(0.03));
+    }
+
+    #[test]
+    fn every_mode_has_a_name_and_a_unit() {
+        let names: Vec<&str> = Mode::ALL.iter().map(|m| m.as_str()).collect();
+        assert_eq!(names[0], "demo");
+        for (i, name) in names.iter().enumerate() {
+            assert!(!names[..i].contains(name), "{name} twice");
+            assert!(!Mode::ALL[i].perturbation_unit().is_empty());
+        }
     }
 
     #[test]

@@ -1,7 +1,12 @@
-//! Demonstrations and rollouts of one task, simulated in parallel and written in order.
+//! Demonstrations, rollouts and fresh demonstrations of one task, simulated in parallel and
+//! written in order.
 //!
-//! Every episode has its own seed derived from (run seed, task, demo/rollout, index), so the
-//! result does not depend on the number of threads or on scheduling: same seed, same bytes.
+//! Every episode has its own seed derived from (run seed, task, [`Stream`], index, attempt), so
+//! the result does not depend on the number of threads or on scheduling: same seed, same bytes.
+//! Fresh demonstrations (`fresh-demos.zarr`) are drawn like `demos.zarr`'s but from their own
+//! stream, so their seeds are disjoint from every demonstration and rollout seed; they are
+//! never for training or calibration, only to measure the detector's false-alarm rate on
+//! demonstrations it has not seen.
 //! Episodes are simulated in batches (rayon) and appended to the store in index order, which
 //! bounds memory to one batch.
 
@@ -14,14 +19,51 @@ use rafail_data::{Episode, StoreLayout, StoreWriter, ZarrFormat};
 
 use crate::episode::{EpisodeRunner, Mode, Recording};
 use crate::scenario::Scenario;
+use rafail_data::EpisodeVariation;
 
 /// How many episodes to make.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Counts {
     /// Successful demonstrations.
     pub demos: usize,
     /// Rollouts with induced variations.
     pub rollouts: usize,
+    /// Successful demonstrations for `fresh-demos.zarr` (0: no such store).
+    pub fresh_demos: usize,
+}
+
+/// The seed stream of an episode: the streams' seeds never share inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stream {
+    /// `demos.zarr`.
+    Demo,
+    /// `rollouts.zarr`.
+    Rollout,
+    /// `fresh-demos.zarr`.
+    FreshDemo,
+}
+
+impl Stream {
+    /// The salt in bits 40.. of the index input: 0 and 1 are the demonstration and rollout
+    /// values of the former `rollout: bool` (their seeds are unchanged), 2 is new.
+    fn salt(self) -> u64 {
+        match self {
+            Stream::Demo => 0,
+            Stream::Rollout => 1,
+            Stream::FreshDemo => 2,
+        }
+    }
+}
+
+/// The summary of each store [`generate`] wrote.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Generated {
+    /// `demos.zarr`.
+    pub demos: StoreStats,
+    /// `rollouts.zarr`.
+    pub rollouts: StoreStats,
+    /// `fresh-demos.zarr`, when `Counts::fresh_demos > 0`.
+    pub fresh_demos: Option<StoreStats>,
 }
 
 /// Demonstration attempts before giving up on one demonstration slot.
@@ -50,12 +92,19 @@ fn mix(mut x: u64) -> u64 {
     x ^ (x >> 31)
 }
 
-/// The seed of one episode.
-pub fn episode_seed(seed: u64, task: &str, rollout: bool, index: usize, attempt: u64) -> u64 {
+/// The seed of one episode: `index` (below 2^40) and the stream's salt make distinct inputs,
+/// and `mix` is a bijection, so within one attempt number the streams' seeds are distinct;
+/// across attempt numbers a repeat needs a 64-bit collision.
+pub fn episode_seed(seed: u64, task: &str, stream: Stream, index: usize, attempt: u64) -> u64 {
     let task_hash = task.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
         (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
     });
-    mix(mix(mix(seed ^ task_hash) ^ (u64::from(rollout) << 40 | index as u64)) ^ attempt)
+    mix(mix(mix(seed ^ task_hash) ^ (stream.salt() << 40 | index as u64)) ^ attempt)
+}
+
+/// The names of the stores' `rollout_modes` attribute: [`Mode::ALL`], demonstrations included.
+pub fn rollout_modes() -> Vec<String> {
+    Mode::ALL.iter().map(|m| m.as_str().to_owned()).collect()
 }
 
 /// The store layout the simulator writes for `table`.
@@ -71,6 +120,7 @@ pub fn layout(table: &TaskTable, scenario: &Scenario) -> StoreLayout {
         depth_hw: camera.store_depth.then_some((camera.height, camera.width)),
         ground_truth: true,
         zarr_format: ZarrFormat::V3,
+        rollout_modes: Some(rollout_modes()),
     }
 }
 
@@ -87,14 +137,21 @@ fn to_episode(recording: Recording) -> Episode {
         failure_relationship: recording.failure_relationship,
         progress: Some(recording.progress),
         importance: Some(recording.importance),
+        variation: EpisodeVariation {
+            mode: Some(recording.mode.as_str().to_owned()),
+            perturbation: recording.perturbation,
+            distractors: Some(recording.distractors),
+        },
     }
 }
 
-/// One successful demonstration for slot `index` (redrawn until the physics succeeds).
+/// One successful demonstration for slot `index` of `stream` (redrawn until the physics
+/// succeeds).
 fn demonstration(
     table: &TaskTable,
     scenario: &Scenario,
     seed: u64,
+    stream: Stream,
     index: usize,
 ) -> Result<(Recording, usize), String> {
     for attempt in 0..DEMO_ATTEMPTS {
@@ -102,7 +159,7 @@ fn demonstration(
             table,
             scenario,
             Mode::Demo,
-            episode_seed(seed, table.name, false, index, attempt),
+            episode_seed(seed, table.name, stream, index, attempt),
         )?;
         let recording = runner.run();
         if recording.success {
@@ -122,7 +179,7 @@ fn rollout(
     index: usize,
 ) -> Result<Recording, String> {
     use rand::SeedableRng;
-    let episode = episode_seed(seed, table.name, true, index, 0);
+    let episode = episode_seed(seed, table.name, Stream::Rollout, index, 0);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(episode ^ 0x5eed);
     let task = crate::episode::SimTask::from_name(table.name)
         .ok_or_else(|| format!("no simulated scene for task `{}`", table.name))?;
@@ -183,7 +240,9 @@ fn write_store(
     Ok(stats)
 }
 
-/// Simulates `counts` episodes of `table` and writes `out/demos.zarr` and `out/rollouts.zarr`.
+/// Simulates `counts` episodes of `table` and writes `out/demos.zarr`, `out/rollouts.zarr`
+/// and, when `counts.fresh_demos > 0`, `out/fresh-demos.zarr` (without, a `fresh-demos.zarr`
+/// left by an earlier run is removed, so that `out` holds this run's stores only).
 pub fn generate(
     table: &TaskTable,
     scenario: &Scenario,
@@ -191,7 +250,7 @@ pub fn generate(
     seed: u64,
     out: &Path,
     progress: &(dyn Fn() + Sync),
-) -> Result<(StoreStats, StoreStats), String> {
+) -> Result<Generated, String> {
     scenario.validate()?;
     crate::episode::SimTask::from_name(table.name).ok_or_else(|| {
         format!(
@@ -205,7 +264,7 @@ pub fn generate(
         table,
         scenario,
         counts.demos,
-        &|index| demonstration(table, scenario, seed, index),
+        &|index| demonstration(table, scenario, seed, Stream::Demo, index),
         progress,
     )?;
     let rollouts = write_store(
@@ -216,5 +275,124 @@ pub fn generate(
         &|index| rollout(table, scenario, seed, index).map(|r| (r, 0)),
         progress,
     )?;
-    Ok((demos, rollouts))
+    let fresh_path = out.join("fresh-demos.zarr");
+    let fresh_demos = if counts.fresh_demos > 0 {
+        Some(write_store(
+            &fresh_path,
+            table,
+            scenario,
+            counts.fresh_demos,
+            &|index| demonstration(table, scenario, seed, Stream::FreshDemo, index),
+            progress,
+        )?)
+    } else {
+        if fresh_path.exists() {
+            std::fs::remove_dir_all(&fresh_path)
+                .map_err(|e| format!("{}: cannot remove: {e}", fresh_path.display()))?;
+        }
+        None
+    };
+    Ok(Generated {
+        demos,
+        rollouts,
+        fresh_demos,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashSet;
+
+    use rafail_data::EpisodeStore;
+
+    use super::*;
+
+    #[test]
+    fn demonstration_and_rollout_seeds_are_those_of_before_fresh_demos() {
+        // Values of the former `episode_seed(seed, task, rollout: bool, index, attempt)`:
+        // adding the fresh stream must not move any existing episode.
+        assert_eq!(
+            episode_seed(7, "pickplace", Stream::Demo, 0, 0),
+            0x6d37_7179_98d6_625d
+        );
+        assert_eq!(
+            episode_seed(7, "pickplace", Stream::Demo, 3, 2),
+            0xf20d_a5e5_6e3f_992a
+        );
+        assert_eq!(
+            episode_seed(7, "pouring", Stream::Rollout, 5, 0),
+            0x10fa_4b92_c43a_3677
+        );
+    }
+
+    #[test]
+    fn fresh_demonstration_seeds_are_disjoint_from_the_others() {
+        // Every seed a run of 1000 slots per store can use (all redraw attempts included).
+        for task in ["pickplace", "pouring", "uprighting"] {
+            let seeds = |stream, attempts| -> HashSet<u64> {
+                (0..1000)
+                    .flat_map(|i| (0..attempts).map(move |a| episode_seed(7, task, stream, i, a)))
+                    .collect()
+            };
+            let fresh = seeds(Stream::FreshDemo, DEMO_ATTEMPTS);
+            assert_eq!(fresh.len(), 1000 * DEMO_ATTEMPTS as usize);
+            assert!(fresh.is_disjoint(&seeds(Stream::Demo, DEMO_ATTEMPTS)));
+            assert!(fresh.is_disjoint(&seeds(Stream::Rollout, 1)));
+        }
+    }
+
+    /// A quarter-resolution camera, as the episode tests use.
+    fn small() -> Scenario {
+        let mut s = Scenario::default();
+        let c = &mut s.camera;
+        (c.width, c.height, c.rgb_width, c.rgb_height) = (80, 72, 24, 24);
+        (c.fx, c.fy, c.cx, c.cy) = (c.fx / 4.0, c.fy / 4.0, c.cx / 4.0, c.cy / 4.0);
+        s
+    }
+
+    #[test]
+    fn fresh_demonstrations_are_written_only_when_asked_for() {
+        let out = std::env::temp_dir().join(format!("rafail-sim-fresh-{}", std::process::id()));
+        let table = &rafail::pickplace::TASK;
+        let counts = Counts {
+            demos: 1,
+            rollouts: 0,
+            fresh_demos: 1,
+        };
+        let generated = generate(table, &small(), counts, 3, &out, &|| {}).unwrap();
+        let fresh_stats = generated.fresh_demos.expect("fresh-demos stats");
+        assert_eq!((fresh_stats.episodes, fresh_stats.successes), (1, 1));
+        let demos = EpisodeStore::open(&out.join("demos.zarr")).unwrap();
+        let fresh = EpisodeStore::open(&out.join("fresh-demos.zarr")).unwrap();
+        assert_eq!(fresh.rollout_modes(), Some(&rollout_modes()[..]));
+        for store in [&demos, &fresh] {
+            let variation = store.variation(0).unwrap();
+            assert_eq!(variation.mode.as_deref(), Some("demo"));
+            assert_eq!(
+                (variation.perturbation, variation.distractors),
+                (None, Some(0))
+            );
+        }
+        // Another seed, another scene.
+        let (a, b) = (demos.episode(0).unwrap(), fresh.episode(0).unwrap());
+        assert_ne!(a.point_cloud, b.point_cloud);
+
+        // Without fresh demonstrations, the earlier store does not linger.
+        let counts = Counts {
+            fresh_demos: 0,
+            ..counts
+        };
+        let generated = generate(table, &small(), counts, 3, &out, &|| {}).unwrap();
+        assert_eq!(generated.fresh_demos, None);
+        assert!(!out.join("fresh-demos.zarr").exists());
+        assert_eq!(
+            EpisodeStore::open(&out.join("demos.zarr"))
+                .unwrap()
+                .episode(0)
+                .unwrap(),
+            a,
+            "the demonstrations do not depend on fresh_demos"
+        );
+        std::fs::remove_dir_all(&out).unwrap();
+    }
 }

@@ -58,6 +58,7 @@ pub fn write_store(
         depth_hw: None,
         ground_truth,
         zarr_format: ZarrFormat::V3,
+        rollout_modes: None,
     };
     let mut writer = StoreWriter::create(path, layout).expect("create store");
     for (e, &(steps, success)) in episodes.iter().enumerate() {
@@ -83,6 +84,7 @@ pub fn write_store(
                     .flat_map(|s| (0..r).map(move |k| importance(s, steps, k, r)))
                     .collect()
             }),
+            variation: Default::default(),
         };
         writer.append(&episode).expect("append episode");
     }

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use rafail_data::{Episode, StoreLayout, StoreWriter, ZarrFormat};
+use rafail_data::{Episode, EpisodeVariation, StoreLayout, StoreWriter, ZarrFormat};
 use serde_json::{Value, json};
 use zarrs::array::{Array, ArrayMetadata, ArrayMetadataV2, ArrayMetadataV3, Element};
 use zarrs::filesystem::FilesystemStore;
@@ -15,6 +15,9 @@ mod scratch;
 pub use scratch::Scratch;
 
 pub const ENTITIES: [&str; 3] = ["gripper", "cylinder", "bowl"];
+
+/// The rollout modes of [`full_layout`].
+pub const MODES: [&str; 3] = ["demo", "harmless", "off_centre_grasp"];
 
 /// A pickplace-like layout with every optional array.
 pub fn full_layout(format: ZarrFormat) -> StoreLayout {
@@ -28,6 +31,7 @@ pub fn full_layout(format: ZarrFormat) -> StoreLayout {
         depth_hw: Some((3, 2)),
         ground_truth: true,
         zarr_format: format,
+        rollout_modes: Some(MODES.iter().map(|s| s.to_string()).collect()),
     }
 }
 
@@ -37,6 +41,7 @@ pub fn minimal_layout(format: ZarrFormat) -> StoreLayout {
         image_hw: None,
         depth_hw: None,
         ground_truth: false,
+        rollout_modes: None,
         ..full_layout(format)
     }
 }
@@ -60,6 +65,19 @@ impl Rng {
     /// Uniform in [-1, 1).
     pub fn unit(&mut self) -> f32 {
         (self.next_u64() >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+}
+
+/// The variation [`episode`] gives seed `seed` under `modes`: mode `seed % len`, a magnitude
+/// of `seed / 4` for odd seeds (none for even ones), `seed % 4` distractors.
+pub fn variation(modes: Option<&[String]>, seed: u64) -> EpisodeVariation {
+    match modes {
+        None => EpisodeVariation::default(),
+        Some(modes) => EpisodeVariation {
+            mode: Some(modes[seed as usize % modes.len()].clone()),
+            perturbation: (seed % 2 == 1).then_some(seed as f32 / 4.0),
+            distractors: Some((seed % 4) as u8),
+        },
     }
 }
 
@@ -112,6 +130,7 @@ pub fn episode(layout: &StoreLayout, seed: u64, steps: usize, failed: bool) -> E
         failure_relationship: if failed { 1 } else { -1 },
         progress,
         importance,
+        variation: variation(layout.rollout_modes.as_deref(), seed),
     }
 }
 

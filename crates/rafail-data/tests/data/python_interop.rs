@@ -155,6 +155,7 @@ fn check_python_store(path: &Path, format: ZarrFormat) {
                 );
                 assert_eq!(episode.progress, None);
                 assert_eq!(episode.depth, None);
+                assert!(episode.variation.is_empty(), "{:?}", episode.variation);
             }
             ZarrFormat::V3 => {
                 assert_eq!(episode.success, e == 0);
@@ -162,6 +163,20 @@ fn check_python_store(path: &Path, format: ZarrFormat) {
                 assert_eq!(
                     (episode.failure_step, episode.failure_relationship),
                     expected
+                );
+                let expected = if e == 0 {
+                    ("harmless", None, 3)
+                } else {
+                    ("wrong_place", Some(0.125), 0)
+                };
+                let variation = &episode.variation;
+                assert_eq!(
+                    (
+                        variation.mode.as_deref(),
+                        variation.perturbation,
+                        variation.distractors
+                    ),
+                    (Some(expected.0), expected.1, Some(expected.2))
                 );
                 let progress = episode.progress.as_ref().expect("progress");
                 let importance = episode.importance.as_ref().expect("importance");
@@ -281,7 +296,15 @@ fn python_zarr_reads_stores_written_here() {
             ("meta/episode_success", "uint8", vec![2], 1.0),
             ("meta/failure_step", "int64", vec![2], -1.0 + 30.0),
             ("meta/failure_relationship", "int64", vec![2], -1.0 + 1.0),
+            // Seeds 11 and 12: modes 2 and 0, magnitudes 2.75 and NaN, 3 and 0 distractors.
+            ("meta/rollout_mode", "uint8", vec![2], 2.0),
+            ("meta/perturbation", "float32", vec![2], 2.75),
+            ("meta/distractors", "uint8", vec![2], 3.0),
         ];
+        assert_eq!(
+            report["attributes"]["rollout_modes"],
+            serde_json::json!(MODES)
+        );
         for (name, dtype, shape, sum) in expected {
             let array = &report["arrays"][name];
             assert_eq!(array["dtype"], dtype, "{format:?} {name}");

@@ -109,10 +109,17 @@ fn optional_arrays_may_be_absent() {
             "meta/episode_success",
             "meta/failure_step",
             "meta/failure_relationship",
+            "meta/rollout_mode",
+            "meta/perturbation",
+            "meta/distractors",
         ] {
             remove_array(&path, name);
         }
+        edit_root_attributes(&path, format, |attrs| {
+            attrs.remove("rollout_modes");
+        });
         let store = EpisodeStore::open(&path).expect("store without optional arrays");
+        assert_eq!(store.rollout_modes(), None);
         let layout = store.layout();
         assert_eq!(
             (layout.image_hw, layout.depth_hw, layout.ground_truth),
@@ -124,8 +131,96 @@ fn optional_arrays_may_be_absent() {
             let labels = store.labels(i).expect("labels");
             assert!(labels.success, "no labels means all successes");
             assert_eq!((labels.failure_step, labels.failure_relationship), (-1, -1));
+            let variation = store.variation(i).expect("variation");
+            assert_eq!(variation, rafail_data::EpisodeVariation::default());
+            assert_eq!(store.episode(i).expect("episode").variation, variation);
         }
     }
+}
+
+#[test]
+fn variation_arrays_are_optional_one_by_one() {
+    let scratch = Scratch::new("optional-variation");
+    let layout = full_layout(ZarrFormat::V3);
+    let path = scratch.path("store");
+    write_store(&path, &layout, &small_episodes(&layout));
+    remove_array(&path, "meta/rollout_mode");
+    remove_array(&path, "meta/perturbation");
+    let store = EpisodeStore::open(&path).expect("only meta/distractors");
+    let variation = store.variation(2).expect("variation");
+    assert_eq!((variation.mode, variation.perturbation), (None, None));
+    assert_eq!(variation.distractors, Some(2));
+    // The names alone (no meta/rollout_mode) are listed but map no episode.
+    assert_eq!(store.rollout_modes().map(<[String]>::len), Some(3));
+}
+
+#[test]
+fn variation_values_and_lengths() {
+    expect_error(
+        "mode-beyond-names",
+        "meta/rollout_mode",
+        "episode 2 has mode 3, beyond the 3 names",
+        put_u8s("meta/rollout_mode", [0, 1, 3]),
+        |err| matches!(err, DataError::InvalidValue { array, .. } if array == "meta/rollout_mode"),
+    );
+    expect_error(
+        "mode-without-names",
+        "root attribute `rollout_modes`",
+        "is missing, but meta/rollout_mode indexes it",
+        |root, format| {
+            edit_root_attributes(root, format, |attrs| {
+                attrs.remove("rollout_modes");
+            });
+        },
+        |err| matches!(err, DataError::Attribute { .. }),
+    );
+    expect_error(
+        "mode-names-not-a-list",
+        "root attribute `rollout_modes`",
+        "not a list of non-empty names",
+        |root, format| {
+            edit_root_attributes(root, format, |attrs| {
+                attrs.insert("rollout_modes".into(), serde_json::json!("demo"));
+            });
+        },
+        |err| matches!(err, DataError::Attribute { .. }),
+    );
+    expect_error(
+        "perturbation-infinite",
+        "meta/perturbation",
+        "episode 1 has magnitude inf",
+        |root, format| {
+            let values = [f32::NAN, f32::INFINITY, 0.5];
+            put_array(root, format, "meta/perturbation", "float32", &[3], &values);
+        },
+        |err| matches!(err, DataError::InvalidValue { .. }),
+    );
+    for (name, dtype) in [
+        ("meta/rollout_mode", "uint8"),
+        ("meta/perturbation", "float32"),
+        ("meta/distractors", "uint8"),
+    ] {
+        expect_error(
+            &format!("length-{}", name.replace('/', "-")),
+            name,
+            "E=3",
+            |root, format| {
+                if dtype == "uint8" {
+                    put_array(root, format, name, dtype, &[2], &[0u8; 2]);
+                } else {
+                    put_array(root, format, name, dtype, &[4], &[0.5f32; 4]);
+                }
+            },
+            |err| matches!(err, DataError::WrongShape { array, .. } if array == name),
+        );
+    }
+    expect_error(
+        "dtype-meta-distractors",
+        "meta/distractors",
+        "data type is",
+        |root, format| put_array(root, format, "meta/distractors", "int64", &[3], &[0i64; 3]),
+        |err| matches!(err, DataError::WrongDtype { .. }),
+    );
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! Writer -> reader round trips, byte-determinism, writer argument checks and the summary.
 
 use crate::common::*;
-use rafail_data::{DataError, EpisodeStore, StoreWriter, ZarrFormat};
+use rafail_data::{DataError, EpisodeStore, EpisodeVariation, StoreWriter, ZarrFormat};
 
 #[test]
 fn round_trip_equal_in_both_formats() {
@@ -32,6 +32,73 @@ fn round_trip_equal_in_both_formats() {
             assert_eq!(store.locate(75).expect("locate"), (1, 5));
         }
     }
+}
+
+#[test]
+fn variations_are_written_read_and_summarised() {
+    let scratch = Scratch::new("variations");
+    for format in FORMATS {
+        let layout = full_layout(format);
+        let path = scratch.path(&format!("{format:?}"));
+        // Seeds 100..=102: harmless without magnitude, off_centre_grasp 25.25 with 1
+        // distractor (failed), demo with 2 distractors.
+        write_store(&path, &layout, &small_episodes(&layout));
+        let (shape, modes) = get_array::<u8>(&path, "meta/rollout_mode");
+        assert_eq!((shape, modes), (vec![3], vec![1, 2, 0]));
+        let (_, magnitudes) = get_array::<f32>(&path, "meta/perturbation");
+        assert!(
+            magnitudes[0].is_nan() && magnitudes[2].is_nan(),
+            "{magnitudes:?}"
+        );
+        assert_eq!(magnitudes[1], 25.25);
+        let (_, distractors) = get_array::<u8>(&path, "meta/distractors");
+        assert_eq!(distractors, vec![0, 1, 2]);
+
+        let store = EpisodeStore::open(&path).expect("open");
+        assert_eq!(
+            store.rollout_modes(),
+            Some(&layout.rollout_modes.clone().unwrap()[..])
+        );
+        let expected = EpisodeVariation {
+            mode: Some("off_centre_grasp".into()),
+            perturbation: Some(25.25),
+            distractors: Some(1),
+        };
+        assert_eq!(store.variation(1).expect("variation"), expected);
+        assert_eq!(store.variation(0).expect("variation").perturbation, None);
+        assert!(matches!(
+            store.variation(3),
+            Err(DataError::OutOfRange { .. })
+        ));
+
+        let summary = store.summary();
+        let rows: Vec<_> = summary
+            .modes
+            .iter()
+            .map(|m| (m.name.as_str(), m.episodes, m.failures, m.with_distractors))
+            .collect();
+        assert_eq!(
+            rows,
+            [
+                ("demo", 1, 0, 1),
+                ("harmless", 1, 0, 0),
+                ("off_centre_grasp", 1, 1, 1)
+            ]
+        );
+        assert_eq!(summary.modes[2].perturbation, Some((25.25, 25.25)));
+        let text = summary.to_string();
+        assert!(text.contains("rollout mode"), "{text}");
+        assert!(text.contains("25.250 .. 25.250"), "{text}");
+    }
+    // Without the arrays there is no mode table.
+    let layout = minimal_layout(ZarrFormat::V3);
+    let path = scratch.path("none");
+    write_store(&path, &layout, &small_episodes(&layout));
+    let store = EpisodeStore::open(&path).expect("open");
+    assert_eq!(store.rollout_modes(), None);
+    assert!(store.variation(0).expect("variation").is_empty());
+    assert!(!store.summary().to_string().contains("rollout mode"));
+    assert!(!path.join("meta/rollout_mode").exists());
 }
 
 #[test]
@@ -160,6 +227,19 @@ fn writer_refuses_episodes_that_do_not_fit() {
         ),
         ("success", Box::new(|e| e.failure_step = 1)),
         (
+            "variation.mode",
+            Box::new(|e| e.variation.mode = Some("tipping".into())),
+        ),
+        ("variation.mode", Box::new(|e| e.variation.mode = None)),
+        (
+            "variation.distractors",
+            Box::new(|e| e.variation.distractors = None),
+        ),
+        (
+            "variation.perturbation",
+            Box::new(|e| e.variation.perturbation = Some(f32::NAN)),
+        ),
+        (
             "steps",
             Box::new(|e| {
                 *e = rafail_data::Episode {
@@ -184,6 +264,19 @@ fn writer_refuses_episodes_that_do_not_fit() {
     writer.finish().expect("finish");
     let store = EpisodeStore::open(&scratch.path("store")).expect("open");
     assert_eq!(store.episode(0).expect("episode"), good);
+
+    // A variation without rollout_modes in the layout is a mistake, not silently dropped.
+    let minimal = minimal_layout(ZarrFormat::V3);
+    let mut writer =
+        StoreWriter::create(&scratch.path("minimal"), minimal.clone()).expect("create");
+    let mut bad = episode(&minimal, 1, 4, false);
+    bad.variation.distractors = Some(2);
+    let err = writer.append(&bad).expect_err("variation without modes");
+    assert!(
+        matches!(&err, DataError::InvalidEpisode { field, .. } if field == "variation"),
+        "{err}"
+    );
+    assert!(err.to_string().contains("no rollout_modes"), "{err}");
 }
 
 #[test]
@@ -201,10 +294,13 @@ fn writer_refuses_bad_layouts_and_existing_stores() {
     no_relationships.relationships = 0;
     let mut fps = good.clone();
     fps.fps = f32::NAN;
+    let mut modes = good.clone();
+    modes.rollout_modes = Some(vec!["demo".into(), String::new()]);
     for (field, layout) in [
         ("entities", duplicate),
         ("relationships", no_relationships),
         ("fps", fps),
+        ("rollout_modes", modes),
     ] {
         let err = StoreWriter::create(&scratch.path(field), layout).expect_err(field);
         assert!(

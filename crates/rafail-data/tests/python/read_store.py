@@ -4,7 +4,8 @@
     python3 read_store.py STORE
 
 Output: {"zarr_format": 2|3, "attributes": {...}, "arrays": {NAME: {"shape": [...],
-"dtype": "float32", "sum": float64 sum of all values}}}, for every array under data/ and meta/.
+"dtype": "float32", "sum": float64 sum of all values, NaN skipped}}}, for every array under
+data/ and meta/.
 `tests/python_interop.rs` runs it on stores written by rafail-data, to check that Python tools
 (DP3/ManiFlow loaders) read them, and compares with the sums of what was written.
 """
@@ -28,7 +29,8 @@ def main():
             arrays[f"{group_name}/{name}"] = {
                 "shape": list(values.shape),
                 "dtype": str(values.dtype),
-                "sum": float(np.asarray(values, dtype=np.float64).sum()),
+                # NaN marks "none" in meta/perturbation; JSON has no NaN.
+                "sum": float(np.nansum(np.asarray(values, dtype=np.float64))),
             }
     print(
         json.dumps(

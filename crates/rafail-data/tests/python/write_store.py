@@ -5,7 +5,8 @@
 
 creates OUT_DIR/v2.zarr (zarr format 2, numcodecs Blosc like DP3/ManiFlow, no label or ground
 truth arrays: a plain demonstration set, extra colour channels in the point cloud) and
-OUT_DIR/v3.zarr (zarr format 3 with zarr's default zstd compression, every optional array).
+OUT_DIR/v3.zarr (zarr format 3 with zarr's default zstd compression, every optional array,
+the rollout modes included).
 Both hold task `pickplace` with the entities in another order than the spec
 (bowl, gripper, cylinder), so the reader's remapping by name is exercised.
 
@@ -70,6 +71,9 @@ def attributes():
     return {"task": "pickplace", "entities": ENTITIES, "fps": 10}
 
 
+ROLLOUT_MODES = ["demo", "harmless", "wrong_place"]
+
+
 def write_v2(path):
     root = zarr.open_group(path, mode="w", zarr_format=2)
     root.attrs.update(attributes())
@@ -93,6 +97,7 @@ def write_v2(path):
 def write_v3(path):
     root = zarr.open_group(path, mode="w", zarr_format=3)
     root.attrs.update(attributes())
+    root.attrs["rollout_modes"] = ROLLOUT_MODES
     arrays = {
         "data/point_cloud": (point_cloud(4), (3, N, 4)),
         "data/point_entity": (point_entity(), (3, N)),
@@ -105,6 +110,9 @@ def write_v3(path):
         "meta/episode_success": (np.array([1, 0], dtype=np.uint8), (2,)),
         "meta/failure_step": (np.array([-1, 2], dtype=np.int64), (2,)),
         "meta/failure_relationship": (np.array([-1, 1], dtype=np.int64), (2,)),
+        "meta/rollout_mode": (np.array([1, 2], dtype=np.uint8), (2,)),
+        "meta/perturbation": (np.array([np.nan, 0.125], dtype=np.float32), (2,)),
+        "meta/distractors": (np.array([3, 0], dtype=np.uint8), (2,)),
     }
     for name, (data, chunks) in arrays.items():
         # compressors left at zarr's default: zstd for format 3.

@@ -56,7 +56,11 @@ pub fn simulated(demos: usize, seed: u64, name: &str) -> Data {
     rafail_sim::generate::generate(
         rafail::task("pickplace").unwrap(),
         &rafail_sim::scenario::Scenario::default(),
-        rafail_sim::generate::Counts { demos, rollouts: 0 },
+        rafail_sim::generate::Counts {
+            demos,
+            rollouts: 0,
+            fresh_demos: 0,
+        },
         seed,
         &dir,
         &|| {},

@@ -129,6 +129,7 @@ pub fn write_store(path: &Path, episodes: &[(usize, Option<usize>)]) {
         depth_hw: None,
         ground_truth: true,
         zarr_format: ZarrFormat::V3,
+        rollout_modes: None,
     };
     let mut writer = StoreWriter::create(path, layout).unwrap();
     let mut o = Box::<Obs>::default();
@@ -145,6 +146,7 @@ pub fn write_store(path: &Path, episodes: &[(usize, Option<usize>)]) {
             failure_relationship: if alarm.is_some() { 0 } else { -1 },
             progress: Some(Vec::new()),
             importance: Some(Vec::new()),
+            variation: Default::default(),
         };
         for step in 0..steps {
             synthetic::fill(
