@@ -123,18 +123,27 @@ impl Mode {
         match self {
             Mode::Demo => "none",
             Mode::Harmless => {
-                "largest mild shift of a placed object beyond its region's edge, m (none when \
-                 no object was shifted)"
+                "largest mild shift of a placed object beyond its region's edge (along a ray \
+                 from the region's centre), m; none when no object was shifted"
             }
-            Mode::OodPlacement => "largest distance of a placed object beyond its region's edge, m",
-            Mode::OffCentreGrasp => "grasp offset from the object's centre, m",
+            Mode::OodPlacement => {
+                "largest distance of a placed object beyond its region's edge (along a ray from \
+                 the region's centre), m"
+            }
+            Mode::OffCentreGrasp => "horizontal offset of the grasp from the object's centre, m",
             Mode::EarlyRelease => {
                 "fraction of the transport (uprighting: of the turn) at which the gripper opens"
             }
-            Mode::FastTransport => "speed factor of lift and transport (uprighting: turn)",
-            Mode::WrongPlace => "horizontal offset of the place or pour target, m",
+            Mode::FastTransport => {
+                "speed factor: the transport (uprighting: the turn) runs this many times faster, \
+                 the lift its square root"
+            }
+            Mode::WrongPlace => "horizontal offset of the place (pouring: pour) position, m",
             Mode::LowTilt => "pour tilt, degrees",
-            Mode::Tipping => "tilt left from upright at release, degrees",
+            Mode::Tipping => {
+                "tilt left from upright when the cup is released, degrees (the release height \
+                 drawn with it is not recorded)"
+            }
         }
     }
 
