@@ -26,6 +26,51 @@ pub struct TrainConfig {
     pub rnd: RndConfig,
     /// Auxiliary estimator.
     pub estimator: EstimatorConfig,
+    /// Threshold calibration (the rule itself is the spec's `detection.calibration`).
+    pub calibration: CalibrationConfig,
+    /// Extra models trained beside the deployed one, for evaluation rows.
+    pub variants: VariantsConfig,
+}
+
+/// `[calibration]`: settings of the detector-level rule (`detection.calibration = "detector"`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrationConfig {
+    /// Quantile of a relationship's RND scores on the training frames of its scorer that is
+    /// its scale `c_k` (`conformal::training_scale`). 0.95: the detector's statistic lives in
+    /// the upper tail (an episode maximum), so the scales should equalise the relationships'
+    /// tails, not their bulk (a median would); the single largest frame (1.0) would let one
+    /// outlying training frame set a relationship's scale. In-sample scores are low for every
+    /// relationship alike, so only the ratio between relationships matters. Any value keeps
+    /// the guarantee: the scales never see the calibration episodes.
+    pub scale_quantile: f32,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        CalibrationConfig {
+            scale_quantile: 0.95,
+        }
+    }
+}
+
+/// `[variants]`: models trained beside the deployed one, for `rafail eval`'s rows.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VariantsConfig {
+    /// `RAFAIL (gate, untrained encoder)`: the relationship encoder left at its seeded
+    /// initialisation, RND scorers (deployed and per fold) trained on its latents, calibrated
+    /// as usual with the same fold estimators as the deployed model. Costs `folds + 1` RND
+    /// trainings and the calibration replays.
+    pub untrained_encoder: bool,
+}
+
+impl Default for VariantsConfig {
+    fn default() -> Self {
+        VariantsConfig {
+            untrained_encoder: true,
+        }
+    }
 }
 
 /// How the thresholds are calibrated (METHOD.md 2.F).
@@ -162,6 +207,12 @@ impl TrainConfig {
                 return Err(format!("{name} must be a positive number (got {value})"));
             }
         }
+        let q = self.calibration.scale_quantile;
+        if !(q > 0.0 && q <= 1.0) {
+            return Err(format!(
+                "calibration.scale_quantile must lie in (0, 1] (got {q}); 0.95 is the default"
+            ));
+        }
         if !(self.encoder.jitter_m >= 0.0 && self.encoder.yaw_deg >= 0.0) {
             return Err("encoder.jitter_m and encoder.yaw_deg must be >= 0".into());
         }
@@ -182,5 +233,10 @@ mod tests {
         assert!(err.contains("unknown field `step`"), "{err}");
         let err = TrainConfig::from_toml("[rnd]\nlearning_rate = -1.0\n").unwrap_err();
         assert!(err.contains("rnd.learning_rate"), "{err}");
+        let err = TrainConfig::from_toml("[calibration]\nscale_quantile = 0.0\n").unwrap_err();
+        assert!(err.contains("calibration.scale_quantile"), "{err}");
+        let config = TrainConfig::from_toml("[variants]\nuntrained_encoder = false\n").unwrap();
+        assert!(!config.variants.untrained_encoder);
+        assert!(TrainConfig::default().variants.untrained_encoder);
     }
 }

@@ -1,10 +1,19 @@
-//! Split conformal calibration (METHOD.md 2.F): per relationship, the finite-sample quantile of
-//! the calibration episodes' maximum gated score; with a persistence of `m` ticks
-//! (`detection.persistence_ticks`), of their maximum over time of the running minimum of `m`
-//! consecutive gated scores: a relationship fires on an episode exactly when that statistic
-//! exceeds its threshold, so the alpha bound covers the rule the detector runs.
+//! Split conformal calibration (METHOD.md 2.F), under either rule of `detection.calibration`
+//! ([`calibrate`]):
+//!
+//! - `relationship` (the paper's): per relationship, the finite-sample quantile of the
+//!   calibration episodes' maximum gated score; with a persistence of `m` ticks
+//!   (`detection.persistence_ticks`), of their maximum over time of the running minimum of `m`
+//!   consecutive gated scores. A relationship fires on an episode exactly when that statistic
+//!   exceeds its threshold, so alpha bounds each relationship; the detector only by `R * alpha`.
+//! - `detector`: one quantile `theta` of the episode statistic `S = max_k stat_k / c_k` (the same
+//!   per-relationship statistic over a scale `c_k` fitted on training data only,
+//!   [`training_scale`]), deployed as the thresholds `theta * c_k`. The detector fires on an
+//!   episode exactly when `S > theta` (up to one float rounding at a tie), so alpha bounds the
+//!   whole detector, and the runtime needs no other rule.
 
-use firmware_like_runtime::tables::GateMode;
+use firmware_like_runtime::tables::{CalibrationRule, GateMode};
+use serde::Serialize;
 
 use crate::replay::StepRecord;
 
@@ -98,26 +107,620 @@ pub fn episode_statistics(
     steps: &[StepRecord],
     k: usize,
 ) -> (f32, f32) {
-    let (gated, ungated): (Vec<f32>, Vec<f32>) = steps
-        .iter()
-        .map(|s| {
-            if s.observed[k] {
-                (
-                    gated_score(mode, theta_imp, s.importance[k], s.score[k]),
-                    s.score[k],
-                )
-            } else {
-                (0.0, 0.0)
-            }
-        })
-        .unzip();
     let m = usize::from(persistence_ticks);
-    (persistent_max(&gated, m), persistent_max(&ungated, m))
+    let value = |s: &StepRecord, gated: bool| match (s.observed[k], gated) {
+        (false, _) => 0.0,
+        (true, true) => gated_score(mode, theta_imp, s.importance[k], s.score[k]),
+        (true, false) => s.score[k],
+    };
+    // One buffer for both (calibration calls this per episode and relationship).
+    let mut values: Vec<f32> = steps.iter().map(|s| value(s, true)).collect();
+    let gated = persistent_max(&values, m);
+    for (v, s) in values.iter_mut().zip(steps) {
+        *v = value(s, false);
+    }
+    (gated, persistent_max(&values, m))
+}
+
+/// One relationship's threshold under the per-relationship rule.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RelationshipQuantile {
+    /// The split-CP quantile of [`RelationshipQuantile::statistics`] (before the positive floor
+    /// the bundle's thresholds get).
+    pub quantile: Quantile,
+    /// No calibration step passed the gate: the quantile is of the ungated statistics.
+    pub ungated_fallback: bool,
+    /// The calibration episodes' statistics the quantile was taken of, gated or (fallback)
+    /// ungated ([`episode_statistics`]).
+    pub statistics: Vec<f32>,
+}
+
+/// Relationship `k`'s split-CP threshold from the calibration `traces` (the paper's rule). A
+/// relationship whose importance never passed the gate on a calibration episode has no gated
+/// evidence; its threshold falls back to the quantile of the ungated statistics (conservative:
+/// they are at least the gated ones).
+pub fn relationship_quantile(
+    mode: GateMode,
+    theta_imp: f32,
+    persistence_ticks: u16,
+    traces: &[Vec<StepRecord>],
+    k: usize,
+    alpha: f32,
+) -> Result<RelationshipQuantile, String> {
+    let (gated, ungated): (Vec<f32>, Vec<f32>) = traces
+        .iter()
+        .map(|steps| episode_statistics(mode, theta_imp, persistence_ticks, steps, k))
+        .unzip();
+    let quantile = |stats: &[f32]| {
+        split_quantile(stats, alpha).ok_or_else(|| {
+            format!(
+                "relationship {k}: no calibration quantile at alpha {alpha} (no episodes, \
+                 non-finite scores or alpha outside (0, 1))"
+            )
+        })
+    };
+    let q = quantile(&gated)?;
+    Ok(if q.threshold > 0.0 {
+        RelationshipQuantile {
+            quantile: q,
+            ungated_fallback: false,
+            statistics: gated,
+        }
+    } else {
+        RelationshipQuantile {
+            quantile: quantile(&ungated)?,
+            ungated_fallback: true,
+            statistics: ungated,
+        }
+    })
+}
+
+/// The detector rule's episode statistics of one episode, `(gated, ungated)`: the maximum over
+/// relationships of [`episode_statistics`] divided by the relationship's scale. Dividing after
+/// the persistent maximum equals dividing every step first (division by a positive number is
+/// monotone, also in floating point), so this is the persistent maximum over time of
+/// `gated_k(t) / c_k`, maximised over `k`.
+pub fn detector_statistics(
+    mode: GateMode,
+    theta_imp: f32,
+    persistence_ticks: u16,
+    steps: &[StepRecord],
+    scales: &[f32],
+) -> (f32, f32) {
+    scales
+        .iter()
+        .enumerate()
+        .map(|(k, &c)| {
+            let (g, u) = episode_statistics(mode, theta_imp, persistence_ticks, steps, k);
+            (g / c, u / c)
+        })
+        .fold((0.0, 0.0), |(g, u), (gk, uk)| (g.max(gk), u.max(uk)))
+}
+
+/// A relationship's scale `c_k` for the detector rule: the `quantile`-th empirical quantile
+/// (nearest rank: the `ceil(quantile * n)`-th smallest) of its RND scores on training frames,
+/// NaNs left out, floored at `f32::MIN_POSITIVE` so that it can divide. `None` without a finite
+/// score or for `quantile` outside `(0, 1]`. Only its independence of the calibration episodes
+/// matters for the guarantee; the quantile decides how the relationships share the alarms.
+pub fn training_scale(scores: &[f32], quantile: f32) -> Option<f32> {
+    let mut finite: Vec<f32> = scores.iter().copied().filter(|s| s.is_finite()).collect();
+    if finite.is_empty() || !(quantile > 0.0 && quantile <= 1.0) {
+        return None;
+    }
+    finite.sort_by(f32::total_cmp);
+    let rank = (f64::from(quantile) * finite.len() as f64).ceil() as usize;
+    Some(finite[rank.clamp(1, finite.len()) - 1].max(f32::MIN_POSITIVE))
+}
+
+/// Thresholds of a calibration rule and how they were obtained ([`calibrate`]).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Calibrated {
+    /// Per relationship, positive (the bundle's).
+    pub thresholds: Vec<f32>,
+    /// The miscoverage the thresholds guarantee (relationship rule: the worst relationship's).
+    pub achieved_alpha: f32,
+    /// 1-based rank of the quantile (detector rule), the largest over relationships
+    /// (relationship rule).
+    pub rank: usize,
+    /// Too few episodes for alpha: the largest statistic was used (for some relationship).
+    pub clamped: bool,
+    /// Per relationship: nothing passed the gate, the ungated statistic was used (detector
+    /// rule: the same for every relationship, the episode statistic's fallback).
+    pub ungated_fallback: Vec<bool>,
+    /// `theta`, the quantile of the episode statistics (detector rule only).
+    pub detector_threshold: Option<f32>,
+    /// The episode statistic `S` of each calibration episode that `theta` was taken of
+    /// (detector rule; gated, or ungated on the fallback), else empty.
+    pub episode_statistics: Vec<f32>,
+}
+
+/// Per-relationship thresholds for a decision rule (`mode`, `theta_imp`, `persistence_ticks`)
+/// under a calibration `rule`, from the held-out records `traces` of the calibration episodes.
+/// `fold_scales[i]` = the scales `c_k` of the model that scored `traces[i]` and
+/// `deployed_scales` = those of the deployed model (both used by the detector rule only: the
+/// per-relationship rule ignores them, and they may be empty).
+///
+/// Detector rule: `theta` = the split-CP quantile of `S_i = max_k stat_k(i) / fold_scales[i][k]`,
+/// thresholds `theta * deployed_scales[k]`; when `theta` is 0 (nothing passed the gate) the
+/// ungated statistic's quantile, as the per-relationship rule falls back per relationship.
+#[allow(clippy::too_many_arguments)]
+pub fn calibrate(
+    rule: CalibrationRule,
+    mode: GateMode,
+    theta_imp: f32,
+    persistence_ticks: u16,
+    traces: &[Vec<StepRecord>],
+    fold_scales: &[Vec<f32>],
+    deployed_scales: &[f32],
+    alpha: f32,
+) -> Result<Calibrated, String> {
+    let r = relationship_count(traces)?;
+    match rule {
+        CalibrationRule::Relationship => {
+            let per_k = (0..r)
+                .map(|k| {
+                    relationship_quantile(mode, theta_imp, persistence_ticks, traces, k, alpha)
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(Calibrated {
+                thresholds: per_k
+                    .iter()
+                    .map(|q| q.quantile.threshold.max(f32::MIN_POSITIVE))
+                    .collect(),
+                achieved_alpha: per_k
+                    .iter()
+                    .fold(alpha, |a, q| a.max(q.quantile.achieved_alpha)),
+                rank: per_k.iter().map(|q| q.quantile.rank).max().unwrap_or(0),
+                clamped: per_k.iter().any(|q| q.quantile.clamped),
+                ungated_fallback: per_k.iter().map(|q| q.ungated_fallback).collect(),
+                detector_threshold: None,
+                episode_statistics: Vec::new(),
+            })
+        }
+        CalibrationRule::Detector => {
+            check_scales(r, traces.len(), fold_scales, deployed_scales)?;
+            let (gated, ungated): (Vec<f32>, Vec<f32>) = traces
+                .iter()
+                .zip(fold_scales)
+                .map(|(steps, scales)| {
+                    detector_statistics(mode, theta_imp, persistence_ticks, steps, scales)
+                })
+                .unzip();
+            let quantile = |stats: &[f32]| {
+                split_quantile(stats, alpha).ok_or_else(|| {
+                    format!(
+                        "no detector-level calibration quantile at alpha {alpha} (no episodes, \
+                         non-finite scores or alpha outside (0, 1))"
+                    )
+                })
+            };
+            let q = quantile(&gated)?;
+            let (q, fallback, statistics) = if q.threshold > 0.0 {
+                (q, false, gated)
+            } else {
+                (quantile(&ungated)?, true, ungated)
+            };
+            Ok(Calibrated {
+                thresholds: deployed_scales
+                    .iter()
+                    .map(|&c| (q.threshold * c).max(f32::MIN_POSITIVE))
+                    .collect(),
+                achieved_alpha: alpha.max(q.achieved_alpha),
+                rank: q.rank,
+                clamped: q.clamped,
+                ungated_fallback: vec![fallback; r],
+                detector_threshold: Some(q.threshold),
+                episode_statistics: statistics,
+            })
+        }
+    }
+}
+
+/// The relationships of the calibration traces (every step must have as many).
+fn relationship_count(traces: &[Vec<StepRecord>]) -> Result<usize, String> {
+    let r = traces
+        .iter()
+        .flatten()
+        .next()
+        .map(|s| s.score.len())
+        .ok_or("no calibration steps: calibration needs at least one held-out episode")?;
+    for (i, trace) in traces.iter().enumerate() {
+        for (t, s) in trace.iter().enumerate() {
+            if s.score.len() != r || s.importance.len() != r || s.observed.len() != r {
+                return Err(format!(
+                    "calibration trace {i}, step {t}: {} scores, {} importances, {} observed \
+                     flags where the first step has {r} relationships",
+                    s.score.len(),
+                    s.importance.len(),
+                    s.observed.len()
+                ));
+            }
+        }
+    }
+    Ok(r)
+}
+
+/// The detector rule's scales: one set per calibration trace and the deployed set, each with
+/// `r` finite positive values.
+fn check_scales(
+    r: usize,
+    episodes: usize,
+    fold_scales: &[Vec<f32>],
+    deployed_scales: &[f32],
+) -> Result<(), String> {
+    if fold_scales.len() != episodes {
+        return Err(format!(
+            "detector calibration needs the scales of the model behind each of the {episodes} \
+             calibration traces; got {} sets (a training report written before \
+             detection.calibration existed has none: retrain)",
+            fold_scales.len()
+        ));
+    }
+    let sets = fold_scales
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            (
+                format!("fold scales of calibration trace {i}"),
+                s.as_slice(),
+            )
+        })
+        .chain([("deployed scales".to_string(), deployed_scales)]);
+    for (name, scales) in sets {
+        if scales.len() != r {
+            return Err(format!(
+                "{name}: {} values for {r} relationships",
+                scales.len()
+            ));
+        }
+        if let Some(bad) = scales.iter().find(|c| !(c.is_finite() && **c > 0.0)) {
+            return Err(format!(
+                "{name}: scale {bad} is not a finite positive number"
+            ));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
+    use firmware_like_runtime::decision::{Streak, attribute, decide};
+    use firmware_like_runtime::report::RelationshipReport;
+
     use super::*;
+
+    /// A 64-bit LCG: deterministic draws without a dependency on the rand crate's streams.
+    struct Lcg(u64);
+
+    impl Lcg {
+        /// Uniform in [0, 1).
+        fn uniform(&mut self) -> f32 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (self.0 >> 40) as f32 / (1u64 << 24) as f32
+        }
+
+        /// Exponential with mean `scale`.
+        fn exponential(&mut self, scale: f32) -> f32 {
+            -scale * (1.0 - self.uniform()).ln()
+        }
+    }
+
+    /// Fills `steps` with one simulated demonstration: per relationship exponential scores of
+    /// mean `scales[k]`, importance uniform (so the gate at 0.5 closes on about half the steps)
+    /// and 10% of the steps unobserved.
+    fn simulate(rng: &mut Lcg, scales: &[f32], steps: &mut [StepRecord]) {
+        for s in steps {
+            for (k, &scale) in scales.iter().enumerate() {
+                s.observed[k] = rng.uniform() > 0.1;
+                s.score[k] = if s.observed[k] {
+                    rng.exponential(scale)
+                } else {
+                    0.0
+                };
+                s.importance[k] = rng.uniform();
+            }
+        }
+    }
+
+    fn blank(r: usize, steps: usize) -> Vec<StepRecord> {
+        vec![
+            StepRecord {
+                progress: 0.0,
+                observed: vec![false; r],
+                score: vec![0.0; r],
+                importance: vec![0.0; r],
+                fired: vec![false; r],
+                alarm: None,
+            };
+            steps
+        ]
+    }
+
+    /// The runtime's verdict on an episode with `thresholds`: its decision rule, persistence
+    /// streaks and attribution tick by tick, as `Detector::evaluate` runs them. The first alarm
+    /// as (step, relationship).
+    fn runtime_alarm(
+        mode: GateMode,
+        persistence: u16,
+        steps: &[StepRecord],
+        thresholds: &[f32],
+    ) -> Option<(usize, usize)> {
+        // Arrays, not vectors: the coverage test runs this 40,000 times.
+        const MAX: usize = 8;
+        let r = thresholds.len();
+        let mut streaks = [Streak::default(); MAX];
+        let mut tick = [RelationshipReport::default(); MAX];
+        for (t, s) in steps.iter().enumerate() {
+            for k in 0..r {
+                let rel = &mut tick[k];
+                *rel = RelationshipReport::default();
+                if s.observed[k] {
+                    let (held, ratio) =
+                        decide(mode, 0.5, s.importance[k], s.score[k], thresholds[k]);
+                    rel.observed = true;
+                    rel.fired = streaks[k].update(held, persistence);
+                    rel.ratio = ratio;
+                } else {
+                    streaks[k].update(false, persistence);
+                }
+            }
+            if let Some(k) = attribute(&tick[..r]) {
+                return Some((t, usize::from(k)));
+            }
+        }
+        None
+    }
+
+    /// Exchangeable calibration/test draws: `n` calibration demonstrations and one test
+    /// demonstration from the same distribution, relationships whose scores differ in scale by
+    /// four orders of magnitude. Per draw, each rule calibrates on the `n` and the runtime's
+    /// rule runs the test demonstration. Returns the false-alarm rates (detector rule,
+    /// relationship rule, detector rule with scales leaked from the calibration episodes).
+    fn false_alarm_rates(scales: &[f32], n: usize, draws: usize, alpha: f32) -> [f64; 3] {
+        let (r, steps) = (scales.len(), 4);
+        let mut rng = Lcg(0x5eed ^ r as u64);
+        // The "trained" scales: a quantile of training frames' scores, drawn once, independent
+        // of every calibration draw (as the scorers' training frames are).
+        let c: Vec<f32> = scales
+            .iter()
+            .map(|&scale| {
+                let frames: Vec<f32> = (0..500).map(|_| rng.exponential(scale)).collect();
+                training_scale(&frames, 0.95).unwrap()
+            })
+            .collect();
+        let fold_scales = vec![c.clone(); n];
+        let mut traces: Vec<Vec<StepRecord>> = (0..=n).map(|_| blank(r, steps)).collect();
+        let (mut alarms, mut leak_draws) = ([0usize; 3], 0usize);
+        for draw in 0..draws {
+            for trace in &mut traces {
+                simulate(&mut rng, scales, trace);
+            }
+            let (calibration, test) = traces.split_at(n);
+            let rule = |rule, fold: &[Vec<f32>], deployed: &[f32]| {
+                calibrate(
+                    rule,
+                    GateMode::Gate,
+                    0.5,
+                    1,
+                    calibration,
+                    fold,
+                    deployed,
+                    alpha,
+                )
+                .unwrap()
+                .thresholds
+            };
+            let alarm = |thresholds: &[f32]| {
+                usize::from(runtime_alarm(GateMode::Gate, 1, &test[0], thresholds).is_some())
+            };
+            alarms[0] += alarm(&rule(CalibrationRule::Detector, &fold_scales, &c));
+            alarms[1] += alarm(&rule(CalibrationRule::Relationship, &[], &[]));
+            // The negative control, on every tenth draw (its effect is large): scales leaked
+            // from the calibration episodes, each its relationship's largest statistic.
+            if draw % 10 == 0 {
+                let leaked: Vec<f32> = (0..r)
+                    .map(|k| {
+                        calibration
+                            .iter()
+                            .map(|t| episode_statistics(GateMode::Gate, 0.5, 1, t, k).0)
+                            .fold(f32::MIN_POSITIVE, f32::max)
+                    })
+                    .collect();
+                let fold = vec![leaked.clone(); n];
+                alarms[2] += alarm(&rule(CalibrationRule::Detector, &fold, &leaked));
+                leak_draws += 1;
+            }
+        }
+        [
+            alarms[0] as f64 / draws as f64,
+            alarms[1] as f64 / draws as f64,
+            alarms[2] as f64 / leak_draws as f64,
+        ]
+    }
+
+    #[test]
+    fn detector_rule_bounds_the_detector_and_the_relationship_rule_does_not() {
+        // n = 12 (the paper's demonstrations, cross-fitted), alpha = 0.1: rank 12 of 12, so a
+        // continuous statistic alarms on a new exchangeable episode with probability
+        // 1/13 = 0.077 under the detector rule, and each relationship alone does under the
+        // relationship rule: 1 - (12/13)^R for the union of R independent relationships
+        // (0.213 for 3, 0.381 for 6).
+        // 10,000 draws per R (20,000 in all), in well under a second.
+        let (n, draws, alpha) = (12, 10_000, 0.1_f32);
+        // Binomial tolerance: 4 standard deviations of a rate alpha over `draws` (0.012).
+        let tolerance = 4.0 * (f64::from(alpha) * (1.0 - f64::from(alpha)) / draws as f64).sqrt();
+        let limit = f64::from(alpha) + tolerance;
+        for scales in [
+            &[0.01_f32, 1.0, 30.0][..],
+            &[0.002, 0.05, 1.0, 4.0, 25.0, 0.3][..],
+        ] {
+            let [detector, relationship, leaked] = false_alarm_rates(scales, n, draws, alpha);
+            println!(
+                "R = {}: detector rule {detector:.4}, relationship rule {relationship:.4}, \
+                 leaked scales {leaked:.4} (limit {limit:.4})",
+                scales.len()
+            );
+            assert!(detector <= limit, "detector rule: {detector} > {limit}");
+            // Not conservative either: within the tolerance of 1/13.
+            assert!((detector - 1.0 / 13.0).abs() <= tolerance, "{detector}");
+            assert!(
+                relationship > limit,
+                "relationship rule union: {relationship}"
+            );
+            // Scales fitted on the calibration episodes make S the union again.
+            assert!(leaked > limit, "leaked scales: {leaked}");
+        }
+    }
+
+    #[test]
+    fn detector_thresholds_fire_exactly_when_the_normalised_score_exceeds_theta() {
+        // The claim that lets the runtime stay as it is: with thresholds theta * c_k the
+        // runtime alarms exactly when some relationship's normalised gated score
+        // g_k s_k / c_k exceeds theta (with the same persistence), at the same step, and
+        // attributes the alarm to the largest normalised score.
+        let mut rng = Lcg(77);
+        let scales = [0.02_f32, 3.0, 0.5, 40.0];
+        let (r, n) = (scales.len(), 9);
+        let c: Vec<f32> = scales.iter().map(|&s| 1.3 * s).collect();
+        let mut checked = [0usize; 2];
+        for mode in [GateMode::Gate, GateMode::Weight] {
+            for persistence in [1_u16, 3] {
+                let mut traces: Vec<Vec<StepRecord>> = (0..n).map(|_| blank(r, 12)).collect();
+                for trace in &mut traces {
+                    simulate(&mut rng, &scales, trace);
+                }
+                let cal = calibrate(
+                    CalibrationRule::Detector,
+                    mode,
+                    0.5,
+                    persistence,
+                    &traces,
+                    &vec![c.clone(); n],
+                    &c,
+                    0.2,
+                )
+                .unwrap();
+                let theta = cal.detector_threshold.unwrap();
+                for (k, (&t, &ck)) in cal.thresholds.iter().zip(&c).enumerate() {
+                    assert_eq!(t, theta * ck, "relationship {k}");
+                }
+                let mut test = blank(r, 12);
+                for _ in 0..300 {
+                    simulate(&mut rng, &scales, &mut test);
+                    let runtime = runtime_alarm(mode, persistence, &test, &cal.thresholds);
+                    let normalised = |s: &StepRecord, k: usize| {
+                        if s.observed[k] {
+                            gated_score(mode, 0.5, s.importance[k], s.score[k]) / c[k]
+                        } else {
+                            0.0
+                        }
+                    };
+                    let m = usize::from(persistence);
+                    // First step that ends a run of `m` normalised scores over theta.
+                    let first = (0..test.len()).find_map(|t| {
+                        let over = |k: usize| {
+                            t + 1 >= m
+                                && test[t + 1 - m..=t].iter().all(|s| normalised(s, k) > theta)
+                        };
+                        let fired: Vec<usize> = (0..r).filter(|&k| over(k)).collect();
+                        let best = fired.into_iter().max_by(|&a, &b| {
+                            normalised(&test[t], a)
+                                .total_cmp(&normalised(&test[t], b))
+                                .then(b.cmp(&a))
+                        })?;
+                        Some((t, best))
+                    });
+                    assert_eq!(runtime, first, "{mode:?} persistence {persistence}");
+                    let (stat, _) = detector_statistics(mode, 0.5, persistence, &test, &c);
+                    assert_eq!(runtime.is_some(), stat > theta);
+                    checked[usize::from(runtime.is_some())] += 1;
+                }
+            }
+        }
+        // Both outcomes occurred often enough for the comparison to mean something.
+        assert!(checked.iter().all(|&c| c > 100), "{checked:?}");
+    }
+
+    #[test]
+    fn detector_rule_falls_back_to_ungated_and_refuses_missing_scales() {
+        let mut rng = Lcg(3);
+        let scales = [1.0_f32, 2.0];
+        let mut traces: Vec<Vec<StepRecord>> = (0..5).map(|_| blank(2, 6)).collect();
+        for trace in &mut traces {
+            simulate(&mut rng, &scales, trace);
+            trace.iter_mut().for_each(|s| s.importance.fill(0.1)); // never gated in
+        }
+        let c = vec![vec![1.0, 4.0]; 5];
+        let cal = calibrate(
+            CalibrationRule::Detector,
+            GateMode::Gate,
+            0.5,
+            1,
+            &traces,
+            &c,
+            &[2.0, 8.0],
+            0.1,
+        )
+        .unwrap();
+        assert_eq!(cal.ungated_fallback, vec![true, true]);
+        let ungated: Vec<f32> = traces
+            .iter()
+            .map(|t| detector_statistics(GateMode::Gate, 0.5, 1, t, &c[0]).1)
+            .collect();
+        let theta = ungated.iter().copied().fold(0.0, f32::max); // rank 6 > 5: the largest
+        assert_eq!(cal.detector_threshold, Some(theta));
+        assert_eq!(cal.episode_statistics, ungated);
+        assert_eq!(cal.thresholds, vec![2.0 * theta, 8.0 * theta]);
+        assert!(cal.clamped && cal.rank == 6 && cal.achieved_alpha == 1.0 / 6.0);
+        let err = |fold: &[Vec<f32>], deployed: &[f32]| {
+            calibrate(
+                CalibrationRule::Detector,
+                GateMode::Gate,
+                0.5,
+                1,
+                &traces,
+                fold,
+                deployed,
+                0.1,
+            )
+            .unwrap_err()
+        };
+        assert!(err(&[], &[1.0, 1.0]).contains("retrain"));
+        assert!(err(&c, &[1.0]).contains("deployed scales: 1 values for 2"));
+        assert!(err(&c, &[1.0, 0.0]).contains("not a finite positive"));
+        // The relationship rule needs no scales and falls back per relationship.
+        let cal = calibrate(
+            CalibrationRule::Relationship,
+            GateMode::Gate,
+            0.5,
+            1,
+            &traces,
+            &[],
+            &[],
+            0.1,
+        )
+        .unwrap();
+        assert_eq!(cal.ungated_fallback, vec![true, true]);
+        assert_eq!(
+            (cal.detector_threshold, cal.episode_statistics.len()),
+            (None, 0)
+        );
+    }
+
+    #[test]
+    fn training_scale_is_the_nearest_rank_quantile() {
+        let scores: Vec<f32> = (1..=20).map(|i| i as f32).collect();
+        assert_eq!(training_scale(&scores, 0.95), Some(19.0)); // ceil(19.0) = 19th
+        assert_eq!(training_scale(&scores, 0.5), Some(10.0));
+        assert_eq!(training_scale(&scores, 1.0), Some(20.0));
+        assert_eq!(training_scale(&[f32::NAN, 2.0, 1.0], 1.0), Some(2.0));
+        assert_eq!(training_scale(&[0.0], 0.5), Some(f32::MIN_POSITIVE));
+        assert_eq!(training_scale(&[f32::NAN], 0.5), None);
+        assert_eq!(training_scale(&scores, 0.0), None);
+    }
 
     #[test]
     fn persistent_max_is_the_best_window_minimum() {

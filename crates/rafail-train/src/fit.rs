@@ -306,7 +306,7 @@ pub fn train_encoder(
         ));
     }
     let ad = device.clone().autodiff();
-    let encoder = seeded_init(&ad, seed, || PairEncoder::new(shapes, &ad));
+    let encoder = initial_encoder(&ad, shapes, seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4c0_de00);
     let index = BinIndex::new(demos, labels, tolerance);
     let mut curve = LossCurve {
@@ -336,6 +336,18 @@ pub fn train_encoder(
         |step, loss| record_step(&mut curve, on_step, step, config.steps, loss),
     )?;
     Ok((encoder, curve))
+}
+
+/// The relationship encoder's seeded initialisation on `device`: where [`train_encoder`] starts
+/// from, and (in inference mode, [`untrained_encoder`]) the untrained-encoder variant.
+fn initial_encoder(device: &Device, shapes: &Shapes, seed: u64) -> PairEncoder {
+    seeded_init(device, seed, || PairEncoder::new(shapes, device))
+}
+
+/// The relationship encoder [`train_encoder`] would start from with `seed`, untrained, for
+/// inference: what the untrained-encoder variant scores with.
+pub fn untrained_encoder(device: &Device, shapes: &Shapes, seed: u64) -> PairEncoder {
+    initial_encoder(&device.clone().autodiff(), shapes, seed).valid()
 }
 
 /// How [`fit_triplet_encoder`] trains, besides the data.
@@ -555,6 +567,43 @@ pub fn train_rnds(
         })
         .collect();
     Ok((rnds, curve))
+}
+
+/// Per relationship, the scores of `rnds` on every observed frame of `demos` with their
+/// latents (`[frame][relationship][L]`, as for [`train_rnds`]) and progress labels: the frames
+/// the scorers were trained on when these are their training demonstrations. The detector
+/// rule's scales are a quantile of them (`conformal::training_scale`); no replay needed.
+pub fn training_scores(
+    device: &Device,
+    rnds: &[Rnd],
+    demos: &[EpisodeData],
+    latents: &[Vec<f32>],
+    labels: &[FrameLabels],
+) -> Vec<Vec<f32>> {
+    let r = rnds.len();
+    rnds.iter()
+        .enumerate()
+        .map(|(k, rnd)| {
+            let latent = rnd.mean.len();
+            let mut z = Vec::new();
+            let mut p = Vec::new();
+            for ((demo, lat), label) in demos.iter().zip(latents).zip(labels) {
+                for t in 0..demo.frames {
+                    if demo.is_observed(t, k) {
+                        z.extend_from_slice(&lat[(t * r + k) * latent..][..latent]);
+                        p.push(label.progress[t]);
+                    }
+                }
+            }
+            let n = p.len();
+            if n == 0 {
+                return Vec::new();
+            }
+            let z = Tensor::<2>::from_data(TensorData::new(z, [n, latent]), device);
+            let p = Tensor::<2>::from_data(TensorData::new(p, [n, 1]), device);
+            floats(rnd.score(z, p))
+        })
+        .collect()
 }
 
 /// Latents `[frame][relationship][L]` of an episode (zeros where unobserved) computed by the

@@ -9,7 +9,8 @@
 //! - [`rnd`]: the FiLM-RND scorer and the estimator MLP in burn, and their export;
 //! - [`fit`]: the optimisation loops (triplet mining, RND, estimator);
 //! - [`replay`]: episodes through the runtime detector (calibration, parity checks);
-//! - [`conformal`]: the split-CP quantile;
+//! - [`conformal`]: split-CP thresholds under either calibration rule (per relationship, or
+//!   one for the whole detector over per-relationship scales);
 //! - [`report`]: `training-report/` (loss curves, labeler quality, calibration).
 //!
 //! The labelers are `rafail_labelers`, the preference annotation `rafail_annotate`.
@@ -31,5 +32,5 @@ pub mod rnd;
 mod trainable;
 
 pub use config::TrainConfig;
-pub use pipeline::{Preferences, Stage, Trained, TrainingReport, train};
+pub use pipeline::{Preferences, Stage, Trained, TrainingReport, VariantReport, train};
 pub use report::write_report;

@@ -12,26 +12,38 @@
 //! networks. Either way scores come from the runtime detector (so thresholds are calibrated on
 //! the deployed arithmetic), and the held-out per-step records go into the report, where
 //! `rafail eval` recalibrates its ablations from them.
+//!
+//! The thresholds follow the spec's `detection.calibration` (`conformal::calibrate`). For the
+//! detector rule every scorer (deployed, and each fold's) gets per-relationship scales `c_k`
+//! from the frames of the demonstrations it was trained on, never from the episodes it scores;
+//! the report keeps the scales beside the traces so either rule can be recomputed.
+//! `variants.untrained_encoder` repeats RND training and calibration with the encoder at its
+//! seeded initialisation (the same fold estimators), for `RAFAIL (gate, untrained encoder)`.
 
 use std::path::Path;
 use std::time::Instant;
 
 use burn::tensor::Device;
 use firmware_like_runtime::bundle::{Bundle, Calibration, Shapes};
-use firmware_like_runtime::tables::TaskTable;
+use firmware_like_runtime::tables::{CalibrationRule, TaskTable};
 use rafail_annotate::{AnnotateOptions, Annotator, Preference};
 use rafail_data::EpisodeStore;
 use rafail_labelers::{EpisodeImages, LossCurve, TrainStep, spearman};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize, Serializer};
 
 use crate::config::{CalibrationMethod, SplitConfig, TrainConfig};
-use crate::conformal::{episode_statistics, split_quantile};
+use crate::conformal::{
+    Calibrated, calibrate, episode_statistics, relationship_quantile, training_scale,
+};
 use crate::data::{EpisodeData, load_episode, store_hash};
 use crate::encoder::PairEncoder;
-use crate::fit::{FrameLabels, embed_native, train_encoder, train_estimator, train_rnds};
+use crate::fit::{
+    FrameLabels, embed_native, train_encoder, train_estimator, train_rnds, training_scores,
+    untrained_encoder,
+};
 use crate::replay::{StepRecord, replay};
 use crate::rnd::{Estimator, Rnd};
 
@@ -55,11 +67,14 @@ pub enum Stage {
     /// Conformal calibration (with cross-fitting: training each fold's RND scorers, then
     /// scoring the held-out folds).
     Calibrate,
+    /// The untrained-encoder variant (`variants.untrained_encoder`; skipped when off): its RND
+    /// scorers, deployed and per fold, and its calibration replays.
+    UntrainedEncoder,
 }
 
 impl Stage {
     /// Every stage in order.
-    pub const ALL: [Stage; 8] = [
+    pub const ALL: [Stage; 9] = [
         Stage::Load,
         Stage::Annotate,
         Stage::Importance,
@@ -68,6 +83,7 @@ impl Stage {
         Stage::Rnd,
         Stage::Estimator,
         Stage::Calibrate,
+        Stage::UntrainedEncoder,
     ];
 
     /// Lower-case name.
@@ -81,6 +97,7 @@ impl Stage {
             Stage::Rnd => "rnd",
             Stage::Estimator => "estimator",
             Stage::Calibrate => "calibrate",
+            Stage::UntrainedEncoder => "untrained encoder",
         }
     }
 }
@@ -117,11 +134,15 @@ pub struct RelationshipCalibration {
     pub name: String,
     /// Each calibration episode's statistic: its maximum gated score, with a persistence of
     /// more than one tick its maximum over time of the running minimum of that many
-    /// (`conformal::episode_statistics`).
+    /// (`conformal::episode_statistics`; the ungated one on the fallback). Under the detector
+    /// rule these are unnormalised: its quantile is of their maximum over relationships, each
+    /// divided by the fold's scale.
     pub episode_maxima: Vec<f32>,
-    /// The threshold.
+    /// The threshold (relationship rule: before the bundle's positive floor; detector rule:
+    /// the bundle's `theta * c_k`).
     pub threshold: f32,
-    /// 1-based rank of the threshold among the maxima.
+    /// 1-based rank of the threshold among the maxima (detector rule: of `theta` among the
+    /// episode statistics).
     pub rank: usize,
     /// The quantile was clamped to the largest score (too few episodes for alpha).
     pub clamped: bool,
@@ -165,8 +186,45 @@ pub struct TrainingReport {
     pub achieved_alpha: f32,
     /// Calibration per relationship.
     pub calibration: Vec<RelationshipCalibration>,
+    /// The spec's `detection.calibration`, the rule the bundle's thresholds follow
+    /// (`relationship` or `detector`).
+    #[serde(serialize_with = "rule_name")]
+    pub calibration_rule: CalibrationRule,
+    /// The deployed scorers' per-relationship scales `c_k`
+    /// (`conformal::training_scale` of their scores on every training demonstration's frames;
+    /// the detector rule's thresholds are `detector_threshold * scales`).
+    pub scales: Vec<f32>,
+    /// Per calibration episode (order of `calibration_episodes`), the scales of the scorers
+    /// that produced its held-out trace (its fold's, fitted on the other folds; with `split`
+    /// the deployed scorers', fitted on the training split).
+    pub fold_scales: Vec<Vec<f32>>,
+    /// `theta`, the detector rule's quantile of the episode statistic (detector rule only).
+    pub detector_threshold: Option<f32>,
+    /// The untrained-encoder variant (`variants.untrained_encoder`).
+    pub untrained_encoder: Option<VariantReport>,
     /// The configuration used.
     pub config: TrainConfig,
+}
+
+/// A variant model's calibration, for `rafail eval`'s rows (same fields as the deployed
+/// model's in [`TrainingReport`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VariantReport {
+    /// Its bundle's thresholds, under the spec's calibration rule.
+    pub thresholds: Vec<f32>,
+    /// Its deployed scorers' scales.
+    pub scales: Vec<f32>,
+    /// Per calibration episode, the scales of its fold's scorers.
+    pub fold_scales: Vec<Vec<f32>>,
+    /// Per calibration episode, its held-out per-step records.
+    pub calibration_traces: Vec<Vec<StepRecord>>,
+    /// Achieved alpha of its thresholds.
+    pub achieved_alpha: f32,
+}
+
+/// `CalibrationRule` by its spec spelling.
+fn rule_name<S: Serializer>(rule: &CalibrationRule, serializer: S) -> Result<S::Ok, S::Error> {
+    serializer.serialize_str(rule.as_str())
 }
 
 /// The result of [`train`].
@@ -174,6 +232,9 @@ pub struct TrainingReport {
 pub struct Trained {
     /// The model bundle.
     pub bundle: Bundle,
+    /// The untrained-encoder variant's bundle (`variants.untrained_encoder`): the same
+    /// estimator, its own RND scorers and thresholds, the encoder at its seeded initialisation.
+    pub untrained_encoder: Option<Bundle>,
     /// The report.
     pub report: TrainingReport,
 }
@@ -414,23 +475,36 @@ pub fn train(
         CalibrationMethod::Split => 0,
         CalibrationMethod::CrossFit => 1,
     };
-    let provisional_calibration = Calibration {
-        alpha,
-        achieved_alpha: alpha,
-        episodes: cal_idx.len() as u32,
-        method: method_code,
-        data_hash,
+    let setup = CalibrationSetup {
+        task,
+        shapes: &shapes,
+        device,
+        config,
+        episodes: &episodes,
+        train_idx: &train_idx,
+        train_demos: &train_demos,
+        train_labels: &train_labels,
+        cal_idx: &cal_idx,
+        folds: &folds,
+        provisional: Calibration {
+            alpha,
+            achieved_alpha: alpha,
+            episodes: cal_idx.len() as u32,
+            method: method_code,
+            data_hash,
+        },
     };
-    // Held-out records of every calibration episode, in `cal_idx` order.
-    let mut records: Vec<Option<Vec<StepRecord>>> = vec![None; cal_idx.len()];
-    let position = |e: usize| cal_idx.iter().position(|&c| c == e).expect("fold member");
+    let r = task.relationships.len();
+    // The deployed scorers' scales, from the frames they were trained on.
+    let scales = setup.scales(&networks.rnds, &train_demos, &latents, &train_labels)?;
+    let mut held_out = HeldOut::new(cal_idx.len());
+    let mut fold_estimators = Vec::new();
     let mut replayed = 0;
     match config.split.method {
         CalibrationMethod::Split => {
-            let provisional = networks.bundle(task, vec![1.0; r], provisional_calibration);
-            for (i, &e) in cal_idx.iter().enumerate() {
-                records[i] = Some(replay(task, &provisional, &episodes[e], None)?);
-                replayed += 1;
+            let provisional = networks.bundle(task, vec![1.0; r], setup.provisional);
+            setup.replay_members(&provisional, &cal_idx, &scales, &mut held_out, &mut |n| {
+                replayed += n;
                 on_event(
                     Stage::Calibrate,
                     Some(TrainStep {
@@ -439,7 +513,7 @@ pub fn train(
                         loss: 0.0,
                     }),
                 );
-            }
+            })?;
         }
         CalibrationMethod::CrossFit => {
             let encoder_steps = if config.split.cross_fit_encoder {
@@ -450,9 +524,7 @@ pub fn train(
             let fold_steps = encoder_steps + config.rnd.steps + config.estimator.steps;
             let total = folds.len() * fold_steps + cal_idx.len();
             for (f, fold) in folds.iter().enumerate() {
-                let keep: Vec<usize> = (0..train_idx.len())
-                    .filter(|&i| !fold.contains(&train_idx[i]))
-                    .collect();
+                let keep = setup.kept(fold);
                 let keep_demos: Vec<EpisodeData> =
                     keep.iter().map(|&i| train_demos[i].clone()).collect();
                 let keep_labels: Vec<FrameLabels> =
@@ -507,45 +579,41 @@ pub fn train(
                     config.seed,
                     &mut |s| progress(s, encoder_steps + config.rnd.steps),
                 )?;
+                let fold_scales =
+                    setup.scales(&fold_rnds, &keep_demos, &fold_latents, &keep_labels)?;
                 let fold_bundle = networks.bundle_with(
                     task,
                     fold_encoder.as_ref().unwrap_or(&networks.encoder),
                     &fold_rnds,
                     &fold_estimator,
                     vec![1.0; r],
-                    provisional_calibration,
+                    setup.provisional,
                 );
-                for &e in fold {
-                    records[position(e)] = Some(replay(task, &fold_bundle, &episodes[e], None)?);
-                    replayed += 1;
-                    on_event(
-                        Stage::Calibrate,
-                        Some(TrainStep {
-                            step: (f + 1) * fold_steps + replayed,
-                            total_steps: total,
-                            loss: 0.0,
-                        }),
-                    );
-                }
+                setup.replay_members(
+                    &fold_bundle,
+                    fold,
+                    &fold_scales,
+                    &mut held_out,
+                    &mut |n| {
+                        replayed += n;
+                        on_event(
+                            Stage::Calibrate,
+                            Some(TrainStep {
+                                step: (f + 1) * fold_steps + replayed,
+                                total_steps: total,
+                                loss: 0.0,
+                            }),
+                        );
+                    },
+                )?;
+                fold_estimators.push(fold_estimator);
             }
         }
     }
-    let records: Vec<Vec<StepRecord>> = records
-        .into_iter()
-        .map(|r| r.expect("every calibration episode is in one fold"))
-        .collect();
-    let mut gated = vec![Vec::new(); r];
-    let mut ungated = vec![Vec::new(); r];
+    let (records, fold_scales) = held_out.finish();
     let mut est_spearman = Vec::new();
     let mut est_agree = vec![(0usize, 0usize); r];
     for (steps, &e) in records.iter().zip(&cal_idx) {
-        for k in 0..r {
-            let d = &task.detection;
-            let (g, u) =
-                episode_statistics(d.gate_mode, d.theta_imp, d.persistence_ticks, steps, k);
-            gated[k].push(g);
-            ungated[k].push(u);
-        }
         if let (Some(tp), Some(ti)) = (&episodes[e].true_progress, &episodes[e].true_importance) {
             let p: Vec<f32> = steps.iter().map(|s| s.progress).collect();
             est_spearman.push(spearman(&p, tp));
@@ -559,46 +627,29 @@ pub fn train(
             }
         }
     }
-    let mut thresholds = Vec::with_capacity(r);
-    let mut calibration = Vec::with_capacity(r);
-    let mut achieved_alpha = alpha;
-    for k in 0..r {
-        let q = split_quantile(&gated[k], alpha)
-            .ok_or_else(|| format!("calibration scores of relationship {k} are not finite"))?;
-        // A relationship whose importance never passed the gate on a calibration episode has
-        // no gated evidence; its threshold falls back to the ungated maxima (conservative).
-        let (q, fallback) = if q.threshold > 0.0 {
-            (q, false)
-        } else {
-            (
-                split_quantile(&ungated[k], alpha).expect("finite scores"),
-                true,
-            )
-        };
-        achieved_alpha = achieved_alpha.max(q.achieved_alpha);
-        thresholds.push(q.threshold.max(f32::MIN_POSITIVE));
-        calibration.push(RelationshipCalibration {
-            name: task.relationships[k].name.to_string(),
-            episode_maxima: if fallback {
-                ungated[k].clone()
-            } else {
-                gated[k].clone()
-            },
-            threshold: q.threshold,
-            rank: q.rank,
-            clamped: q.clamped,
-            ungated_fallback: fallback,
-        });
-    }
+    let calibrated = setup.calibrate(&records, &fold_scales, &scales)?;
+    let calibration = relationship_report(task, &records, &calibrated)?;
     let bundle = networks.bundle(
         task,
-        thresholds,
+        calibrated.thresholds.clone(),
         Calibration {
-            achieved_alpha,
-            ..provisional_calibration
+            achieved_alpha: calibrated.achieved_alpha,
+            ..setup.provisional
         },
     );
     lap(Stage::Calibrate, &mut seconds);
+
+    let untrained = if config.variants.untrained_encoder {
+        on_event(Stage::UntrainedEncoder, None);
+        let variant = untrained_variant(&setup, &networks, &fold_estimators, &mut |step| {
+            on_event(Stage::UntrainedEncoder, Some(step));
+        })?;
+        lap(Stage::UntrainedEncoder, &mut seconds);
+        Some(variant)
+    } else {
+        None
+    };
+    let (untrained_bundle, untrained_report) = untrained.unzip();
 
     let quality = quality(task, &episodes, &labels, &successes).map(|mut q| {
         q.estimator_progress_spearman = est_spearman;
@@ -610,6 +661,7 @@ pub fn train(
     });
     Ok(Trained {
         bundle,
+        untrained_encoder: untrained_bundle,
         report: TrainingReport {
             task: task.name.to_string(),
             data: data.display().to_string(),
@@ -624,11 +676,321 @@ pub fn train(
             seconds,
             quality,
             alpha,
-            achieved_alpha,
+            achieved_alpha: calibrated.achieved_alpha,
             calibration,
+            calibration_rule: task.detection.calibration,
+            scales,
+            fold_scales,
+            detector_threshold: calibrated.detector_threshold,
+            untrained_encoder: untrained_report,
             config: config.clone(),
         },
     })
+}
+
+/// What the calibration of the deployed model and of its variants shares: who is in which
+/// fold, the training data, the provisional calibration record of the scoring bundles.
+struct CalibrationSetup<'a> {
+    task: &'static TaskTable,
+    shapes: &'a Shapes,
+    device: &'a Device,
+    config: &'a TrainConfig,
+    episodes: &'a [EpisodeData],
+    train_idx: &'a [usize],
+    train_demos: &'a [EpisodeData],
+    train_labels: &'a [FrameLabels],
+    cal_idx: &'a [usize],
+    folds: &'a [Vec<usize>],
+    provisional: Calibration,
+}
+
+impl CalibrationSetup<'_> {
+    /// Positions in the training split of the demonstrations outside `fold`.
+    fn kept(&self, fold: &[usize]) -> Vec<usize> {
+        (0..self.train_idx.len())
+            .filter(|&i| !fold.contains(&self.train_idx[i]))
+            .collect()
+    }
+
+    /// The detector rule's scales of `rnds` from the demonstrations they were trained on.
+    fn scales(
+        &self,
+        rnds: &[Rnd],
+        demos: &[EpisodeData],
+        latents: &[Vec<f32>],
+        labels: &[FrameLabels],
+    ) -> Result<Vec<f32>, String> {
+        let quantile = self.config.calibration.scale_quantile;
+        training_scores(self.device, rnds, demos, latents, labels)
+            .iter()
+            .enumerate()
+            .map(|(k, scores)| {
+                training_scale(scores, quantile).ok_or_else(|| {
+                    format!(
+                        "relationship {}: no finite RND score on its training frames to fit \
+                         its scale",
+                        self.task.relationships[k].name
+                    )
+                })
+            })
+            .collect()
+    }
+
+    /// Replays the calibration episodes `members` through `bundle` (whose scorers have
+    /// `scales`) into `held_out`; `on_replayed(1)` after each.
+    fn replay_members(
+        &self,
+        bundle: &Bundle,
+        members: &[usize],
+        scales: &[f32],
+        held_out: &mut HeldOut,
+        on_replayed: &mut dyn FnMut(usize),
+    ) -> Result<(), String> {
+        for &e in members {
+            let position = self
+                .cal_idx
+                .iter()
+                .position(|&c| c == e)
+                .expect("fold member");
+            let steps = replay(self.task, bundle, &self.episodes[e], None)?;
+            held_out.records[position] = Some((steps, scales.to_vec()));
+            on_replayed(1);
+        }
+        Ok(())
+    }
+
+    /// The spec's calibration rule on held-out records.
+    fn calibrate(
+        &self,
+        records: &[Vec<StepRecord>],
+        fold_scales: &[Vec<f32>],
+        scales: &[f32],
+    ) -> Result<Calibrated, String> {
+        let d = &self.task.detection;
+        calibrate(
+            d.calibration,
+            d.gate_mode,
+            d.theta_imp,
+            d.persistence_ticks,
+            records,
+            fold_scales,
+            scales,
+            d.alpha,
+        )
+    }
+}
+
+/// Held-out records of the calibration episodes (order of `calibration_episodes`), each with
+/// the scales of the model that scored it, filled fold by fold.
+struct HeldOut {
+    records: Vec<Option<(Vec<StepRecord>, Vec<f32>)>>,
+}
+
+impl HeldOut {
+    fn new(episodes: usize) -> HeldOut {
+        HeldOut {
+            records: vec![None; episodes],
+        }
+    }
+
+    /// `(records, fold_scales)`, in calibration-episode order.
+    fn finish(self) -> (Vec<Vec<StepRecord>>, Vec<Vec<f32>>) {
+        self.records
+            .into_iter()
+            .map(|r| r.expect("every calibration episode is in one fold"))
+            .unzip()
+    }
+}
+
+/// The per-relationship rows of the training report. Relationship rule: each relationship's
+/// quantile of its statistics. Detector rule: its (unnormalised) statistics, its deployed
+/// threshold `theta * c_k` and the detector quantile's rank.
+fn relationship_report(
+    task: &TaskTable,
+    records: &[Vec<StepRecord>],
+    calibrated: &Calibrated,
+) -> Result<Vec<RelationshipCalibration>, String> {
+    let d = &task.detection;
+    (0..task.relationships.len())
+        .map(|k| {
+            let q = relationship_quantile(
+                d.gate_mode,
+                d.theta_imp,
+                d.persistence_ticks,
+                records,
+                k,
+                d.alpha,
+            )?;
+            let name = task.relationships[k].name.to_string();
+            Ok(match d.calibration {
+                CalibrationRule::Relationship => RelationshipCalibration {
+                    name,
+                    episode_maxima: q.statistics,
+                    threshold: q.quantile.threshold,
+                    rank: q.quantile.rank,
+                    clamped: q.quantile.clamped,
+                    ungated_fallback: q.ungated_fallback,
+                },
+                CalibrationRule::Detector => {
+                    let fallback = calibrated.ungated_fallback[k];
+                    RelationshipCalibration {
+                        name,
+                        episode_maxima: records
+                            .iter()
+                            .map(|steps| {
+                                let (g, u) = episode_statistics(
+                                    d.gate_mode,
+                                    d.theta_imp,
+                                    d.persistence_ticks,
+                                    steps,
+                                    k,
+                                );
+                                if fallback { u } else { g }
+                            })
+                            .collect(),
+                        threshold: calibrated.thresholds[k],
+                        rank: calibrated.rank,
+                        clamped: calibrated.clamped,
+                        ungated_fallback: fallback,
+                    }
+                }
+            })
+        })
+        .collect()
+}
+
+/// The untrained-encoder variant: the relationship encoder at its seeded initialisation, RND
+/// scorers (deployed and per fold) trained on its latents, each fold replayed with the deployed
+/// model's fold estimator (`fold_estimators`, in fold order; the estimator does not read the
+/// encoder, so it is reused, not retrained), calibrated under the spec's rule.
+fn untrained_variant(
+    setup: &CalibrationSetup<'_>,
+    networks: &Networks,
+    fold_estimators: &[Estimator],
+    on_step: &mut dyn FnMut(TrainStep),
+) -> Result<(Bundle, VariantReport), String> {
+    let (task, config) = (setup.task, setup.config);
+    let r = task.relationships.len();
+    let encoder = untrained_encoder(setup.device, setup.shapes, config.seed);
+    let latents = latents_of(task, setup.shapes, &encoder, setup.train_demos)?;
+    let cross_fit = config.split.method == CalibrationMethod::CrossFit;
+    let trainings = if cross_fit { setup.folds.len() + 1 } else { 1 };
+    let mut progress = VariantProgress {
+        done: 0,
+        total: trainings * config.rnd.steps + setup.cal_idx.len(),
+        on_step,
+    };
+    let rnds = progress.train_rnds(setup, setup.train_demos, &latents, setup.train_labels)?;
+    let scales = setup.scales(&rnds, setup.train_demos, &latents, setup.train_labels)?;
+    let mut held_out = HeldOut::new(setup.cal_idx.len());
+    if cross_fit {
+        for (fold, estimator) in setup.folds.iter().zip(fold_estimators) {
+            let keep = setup.kept(fold);
+            let keep_demos: Vec<EpisodeData> =
+                keep.iter().map(|&i| setup.train_demos[i].clone()).collect();
+            let keep_labels: Vec<FrameLabels> = keep
+                .iter()
+                .map(|&i| setup.train_labels[i].clone())
+                .collect();
+            let keep_latents: Vec<Vec<f32>> = keep.iter().map(|&i| latents[i].clone()).collect();
+            let fold_rnds = progress.train_rnds(setup, &keep_demos, &keep_latents, &keep_labels)?;
+            let fold_scales = setup.scales(&fold_rnds, &keep_demos, &keep_latents, &keep_labels)?;
+            let bundle = networks.bundle_with(
+                task,
+                &encoder,
+                &fold_rnds,
+                estimator,
+                vec![1.0; r],
+                setup.provisional,
+            );
+            setup.replay_members(&bundle, fold, &fold_scales, &mut held_out, &mut |n| {
+                progress.advance(n);
+            })?;
+        }
+    } else {
+        let bundle = networks.bundle_with(
+            task,
+            &encoder,
+            &rnds,
+            &networks.estimator,
+            vec![1.0; r],
+            setup.provisional,
+        );
+        setup.replay_members(&bundle, setup.cal_idx, &scales, &mut held_out, &mut |n| {
+            progress.advance(n);
+        })?;
+    }
+    let (records, fold_scales) = held_out.finish();
+    let calibrated = setup.calibrate(&records, &fold_scales, &scales)?;
+    let bundle = networks.bundle_with(
+        task,
+        &encoder,
+        &rnds,
+        &networks.estimator,
+        calibrated.thresholds.clone(),
+        Calibration {
+            achieved_alpha: calibrated.achieved_alpha,
+            ..setup.provisional
+        },
+    );
+    Ok((
+        bundle,
+        VariantReport {
+            thresholds: calibrated.thresholds,
+            scales,
+            fold_scales,
+            calibration_traces: records,
+            achieved_alpha: calibrated.achieved_alpha,
+        },
+    ))
+}
+
+/// The untrained-encoder stage's progress: RND steps and replays, counted together.
+struct VariantProgress<'a> {
+    done: usize,
+    total: usize,
+    on_step: &'a mut dyn FnMut(TrainStep),
+}
+
+impl VariantProgress<'_> {
+    fn advance(&mut self, steps: usize) {
+        self.done += steps;
+        (self.on_step)(TrainStep {
+            step: self.done,
+            total_steps: self.total,
+            loss: 0.0,
+        });
+    }
+
+    /// One RND training, its steps reported as the stage's.
+    fn train_rnds(
+        &mut self,
+        setup: &CalibrationSetup<'_>,
+        demos: &[EpisodeData],
+        latents: &[Vec<f32>],
+        labels: &[FrameLabels],
+    ) -> Result<Vec<Rnd>, String> {
+        let (before, total) = (self.done, self.total);
+        let on_step = &mut *self.on_step;
+        let (rnds, _) = train_rnds(
+            setup.device,
+            setup.shapes,
+            demos,
+            latents,
+            labels,
+            &setup.config.rnd,
+            setup.config.seed,
+            &mut |s| {
+                on_step(TrainStep {
+                    step: before + s.step,
+                    total_steps: total,
+                    loss: s.loss,
+                });
+            },
+        )?;
+        self.done += setup.config.rnd.steps;
+        Ok(rnds)
+    }
 }
 
 /// The runtime encoder's latents of `demos` with `encoder`'s exported weights.

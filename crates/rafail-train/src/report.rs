@@ -7,6 +7,8 @@ use std::path::Path;
 use plotters::prelude::*;
 use rafail_labelers::LossCurve;
 
+use firmware_like_runtime::tables::CalibrationRule;
+
 use crate::config::CalibrationMethod;
 use crate::pipeline::TrainingReport;
 
@@ -99,12 +101,13 @@ fn markdown(report: &TrainingReport) -> String {
     }
     let _ = writeln!(
         md,
-        "\n## Calibration ({}, alpha {} target, {} achieved)\n\n{}\n\n| relationship | threshold | rank | episode maxima | note |\n|---|---:|---:|---|---|",
+        "\n## Calibration ({}, {} rule, alpha {} target, {} achieved)\n\n{}\n",
         match report.calibration_method {
             CalibrationMethod::Split => "split conformal".to_string(),
             CalibrationMethod::CrossFit =>
                 format!("cross-fitted conformal, {} folds", report.folds.len()),
         },
+        report.calibration_rule.as_str(),
         report.alpha,
         report.achieved_alpha,
         match report.calibration_method {
@@ -129,6 +132,21 @@ fn markdown(report: &TrainingReport) -> String {
             ),
         }
     );
+    let _ = writeln!(md, "{}\n", guarantee(report));
+    if let Some(theta) = report.detector_threshold {
+        let _ = writeln!(
+            md,
+            "Detector threshold theta = {theta:.5} on the episode statistic S = max over \
+             relationships of the persistent maximum of gated score / c_k; deployed thresholds \
+             theta * c_k. Scales c_k (quantile {} of each scorer's RND scores on its own \
+             training frames): deployed {:?}; per calibration episode (its fold's scorers) {:?}.\n",
+            report.config.calibration.scale_quantile, report.scales, report.fold_scales
+        );
+    }
+    let _ = writeln!(
+        md,
+        "| relationship | threshold | rank | episode maxima | note |\n|---|---:|---:|---|---|"
+    );
     for c in &report.calibration {
         let note = match (c.clamped, c.ungated_fallback) {
             (true, true) => {
@@ -144,12 +162,73 @@ fn markdown(report: &TrainingReport) -> String {
             c.name, c.threshold, c.rank, c.episode_maxima
         );
     }
+    if let Some(v) = &report.untrained_encoder {
+        let _ = writeln!(
+            md,
+            "\n## Untrained-encoder variant\n\nThe relationship encoder left at its seeded \
+             initialisation; RND scorers (deployed and per fold) trained on its latents; the \
+             same fold estimators; calibrated by the same rule. Thresholds {:?} (achieved alpha \
+             {}), scales {:?}.",
+            v.thresholds, v.achieved_alpha, v.scales
+        );
+    }
     let _ = writeln!(
         md,
         "\n## Configuration\n\n```toml\n{}```",
         report.config.to_toml()
     );
     md
+}
+
+/// What the thresholds guarantee, exactly (METHOD.md 2.F), for the report's rule and method.
+pub fn guarantee(report: &TrainingReport) -> String {
+    let n = report.calibration_episodes.len();
+    let r = report.calibration.len();
+    let a = report.achieved_alpha;
+    let bound = match report.calibration_rule {
+        CalibrationRule::Relationship => format!(
+            "**What alpha bounds (relationship rule).** Each relationship's threshold is the \
+             ceil((n+1)(1-alpha))-th smallest of its n = {n} calibration statistics, so on a new \
+             demonstration exchangeable with the calibration ones each relationship alone fires \
+             with probability at most {a:.4}. The detector alarms when any of the {r} \
+             relationships fires: its own false-alarm rate is bounded only by R * alpha = \
+             {:.4} (union bound).",
+            (r as f32 * a).min(1.0)
+        ),
+        CalibrationRule::Detector => format!(
+            "**What alpha bounds (detector rule).** One threshold theta, the \
+             ceil((n+1)(1-alpha))-th smallest of the n = {n} calibration episodes' statistics S, \
+             deployed as theta * c_k per relationship (the detector fires exactly when S > theta): \
+             P(false alarm on a new demonstration exchangeable with the calibration ones) <= \
+             {a:.4}, marginally (over the calibration draw and the new demonstration), per \
+             episode, for the whole detector, provided the scorers and the scales c_k did not \
+             see those episodes."
+        ),
+    };
+    let who = match report.calibration_method {
+        CalibrationMethod::Split => {
+            "With `split` that holds for the deployed model itself: its encoder, scorers, \
+             estimator and scales were fitted on the training split only."
+                .to_string()
+        }
+        CalibrationMethod::CrossFit => format!(
+            "With cross-fitting that holds for each fold's model on its held-out fold (its RND \
+             scorers, estimator and scales were fitted on the other folds{}). The deployed model, \
+             retrained on every demonstration and given thresholds from the folds' statistics, \
+             carries no finite-sample guarantee: `rafail eval` measures its false-alarm rate on \
+             fresh demonstrations.",
+            if report.config.split.cross_fit_encoder {
+                ", and so was its encoder"
+            } else {
+                "; the shared encoder saw every demonstration, so even this holds only as far as \
+                 the encoder's latents do not depend on the held-out fold"
+            }
+        ),
+    };
+    format!(
+        "{bound} {who} The labelers, trained on preferences over every demonstration, are \
+         taken as fixed."
+    )
 }
 
 /// Registers the embedded Noto Sans as plotters' `sans-serif` (once per process): plotters lays

@@ -29,6 +29,7 @@ fn demo_store(dir: &std::path::Path) -> PathBuf {
         rafail_sim::generate::Counts {
             demos: 2,
             rollouts: 0,
+            fresh_demos: 0,
         },
         11,
         dir,

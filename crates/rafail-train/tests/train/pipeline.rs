@@ -1,11 +1,15 @@
 //! `rafail_train::train` end to end on a small simulated store with a quick configuration:
 //! every loss goes down, the bundle loads into the detector and replays, the thresholds come
-//! from the calibration episodes, and the report files are written.
+//! from the calibration episodes under either calibration rule, the untrained-encoder variant
+//! shares the estimators, and the report files are written.
 
 use burn::tensor::Device;
-use firmware_like_runtime::bundle::Bundle;
+use firmware_like_runtime::bundle::{Bundle, Shapes};
+use firmware_like_runtime::tables::{CalibrationRule, Detection, TaskTable};
+use rafail_train::conformal::calibrate;
+use rafail_train::replay::StepRecord;
 use rafail_train::report::first_last;
-use rafail_train::{Preferences, TrainConfig, train, write_report};
+use rafail_train::{Preferences, TrainConfig, TrainingReport, train, write_report};
 
 fn quick_config() -> TrainConfig {
     let mut config = TrainConfig::default();
@@ -20,6 +24,33 @@ fn quick_config() -> TrainConfig {
     config
 }
 
+/// The thresholds `conformal::calibrate` gives under `rule` from a report's traces and scales
+/// (what `rafail eval` recomputes either rule from).
+fn recalibrate(task: &TaskTable, report: &TrainingReport, rule: CalibrationRule) -> Vec<f32> {
+    let d = &task.detection;
+    calibrate(
+        rule,
+        d.gate_mode,
+        d.theta_imp,
+        d.persistence_ticks,
+        &report.calibration_traces,
+        &report.fold_scales,
+        &report.scales,
+        d.alpha,
+    )
+    .unwrap()
+    .thresholds
+}
+
+/// Per calibration episode, its fold's index (`report.folds`).
+fn fold_of(report: &TrainingReport) -> Vec<usize> {
+    report
+        .calibration_episodes
+        .iter()
+        .map(|e| report.folds.iter().position(|f| f.contains(e)).unwrap())
+        .collect()
+}
+
 #[test]
 fn small_store_trains_calibrates_and_replays() {
     let task = rafail::task("pickplace").unwrap();
@@ -31,6 +62,7 @@ fn small_store_trains_calibrates_and_replays() {
         rafail_sim::generate::Counts {
             demos: 5,
             rollouts: 0,
+            fresh_demos: 0,
         },
         5,
         &dir,
@@ -55,6 +87,7 @@ fn small_store_trains_calibrates_and_replays() {
     .unwrap();
     assert_eq!(stages, rafail_train::Stage::ALL.to_vec());
     let report = &trained.report;
+    println!("seconds per stage: {:?}", report.seconds);
     for curve in &report.curves {
         let (first, last) = first_last(&curve.total);
         println!("{}: {first:.5} -> {last:.5}", curve.name);
@@ -116,6 +149,67 @@ fn small_store_trains_calibrates_and_replays() {
                 .all(|t| t.iter().all(|s| s.score.len() == r))
         );
     }
+    // Relationship rule (the shipped specs'): the report's traces reproduce the thresholds
+    // through `calibrate`.
+    assert_eq!(report.calibration_rule, CalibrationRule::Relationship);
+    assert_eq!(report.detector_threshold, None);
+    assert_eq!(
+        recalibrate(task, report, CalibrationRule::Relationship),
+        trained.bundle.thresholds
+    );
+    assert_eq!(report.scales.len(), r);
+    assert!(report.scales.iter().all(|&c| c > 0.0 && c.is_finite()));
+    // Scales belong to the scorers: one set per fold, none equal to the deployed scorers'.
+    let folds = fold_of(report);
+    assert_eq!(report.fold_scales.len(), 5);
+    for (i, scales) in report.fold_scales.iter().enumerate() {
+        assert_ne!(
+            scales, &report.scales,
+            "episode {i} has the deployed scales"
+        );
+        for (j, other) in report.fold_scales.iter().enumerate() {
+            assert_eq!(folds[i] == folds[j], scales == other, "episodes {i}, {j}");
+        }
+    }
+    // The untrained-encoder variant: the encoder at the trained one's seeded initialisation,
+    // its own RND scorers, the same estimator; its held-out traces come from the same fold
+    // estimators (progress and importance equal the deployed model's), its scores do not.
+    let untrained = trained
+        .untrained_encoder
+        .as_ref()
+        .expect("variant on by default");
+    let variant = report.untrained_encoder.as_ref().unwrap();
+    let shapes = Shapes::of(task);
+    let init = rafail_train::fit::untrained_encoder(&Device::flex(), &shapes, config.seed);
+    assert_eq!(
+        untrained.encoder,
+        init.export(&shapes.encoder_layout().unwrap())
+    );
+    assert_ne!(untrained.encoder, trained.bundle.encoder);
+    assert_ne!(untrained.rnd, trained.bundle.rnd);
+    assert_eq!(untrained.estimator, trained.bundle.estimator);
+    assert_eq!(untrained.thresholds, variant.thresholds);
+    assert_eq!(
+        (variant.calibration_traces.len(), variant.fold_scales.len()),
+        (5, 5)
+    );
+    assert_eq!(variant.scales.len(), r);
+    let same = |a: &[StepRecord], b: &[StepRecord], what: fn(&StepRecord) -> Vec<f32>| {
+        a.iter().zip(b).all(|(x, y)| what(x) == what(y))
+    };
+    for (v, m) in variant
+        .calibration_traces
+        .iter()
+        .zip(&report.calibration_traces)
+    {
+        assert!(same(v, m, |s| vec![s.progress]) && same(v, m, |s| s.importance.clone()));
+        assert!(
+            !same(v, m, |s| s.score.clone()),
+            "variant scores equal the trained encoder's"
+        );
+    }
+    let mut detector = rafail::pickplace::Detector::boxed(&rafail::pickplace::TASK).unwrap();
+    detector.load(&untrained.to_bytes()).unwrap();
     // The bundle file round-trips and loads into the compiled detector.
     let bytes = trained.bundle.to_bytes();
     assert_eq!(Bundle::from_bytes(&bytes).unwrap(), trained.bundle);
@@ -153,12 +247,26 @@ fn small_store_trains_calibrates_and_replays() {
         serde_json::from_value(json["calibration_traces"].clone()).unwrap();
     assert_eq!(traces.len(), 5);
     assert_eq!(traces[0][3].score, heldout[3].score);
+    assert_eq!(json["calibration_rule"], "relationship");
+    let variant_json: rafail_train::pipeline::VariantReport =
+        serde_json::from_value(json["untrained_encoder"].clone()).unwrap();
+    assert_eq!(variant_json.thresholds, variant.thresholds);
     // Cross-fitting the encoder too changes the held-out records and so the thresholds, and
-    // nothing the deployed detector runs.
+    // nothing the deployed detector runs. This run also takes the detector rule (a table like
+    // the compiled one but for `detection.calibration`; same hash, so its bundles load) and
+    // leaves the variant out.
     let mut with_encoders = config.clone();
     with_encoders.split.cross_fit_encoder = true;
+    with_encoders.variants.untrained_encoder = false;
+    let detector_task: &'static TaskTable = Box::leak(Box::new(TaskTable {
+        detection: Detection {
+            calibration: CalibrationRule::Detector,
+            ..task.detection
+        },
+        ..*task
+    }));
     let refit = train(
-        task,
+        detector_task,
         &data,
         Preferences::Oracle,
         &with_encoders,
@@ -169,6 +277,20 @@ fn small_store_trains_calibrates_and_replays() {
     assert_eq!(refit.bundle.encoder, trained.bundle.encoder);
     assert_eq!(refit.bundle.rnd, trained.bundle.rnd);
     assert_eq!(refit.bundle.estimator, trained.bundle.estimator);
+    assert!(refit.untrained_encoder.is_none() && refit.report.untrained_encoder.is_none());
+    let rr = &refit.report;
+    assert_eq!(rr.calibration_rule, CalibrationRule::Detector);
+    let theta = rr.detector_threshold.expect("detector rule");
+    assert!(theta > 0.0);
+    let expected: Vec<f32> = rr.scales.iter().map(|&c| theta * c).collect();
+    assert_eq!(refit.bundle.thresholds, expected);
+    assert_eq!(recalibrate(task, rr, CalibrationRule::Detector), expected);
+    let guarantee = rafail_train::report::guarantee(rr);
+    assert!(
+        guarantee.contains("P(false alarm on a new demonstration exchangeable"),
+        "{guarantee}"
+    );
+    assert!(rafail_train::report::guarantee(report).contains("R * alpha"));
     let refit_trace = &refit.report.calibration_traces[0];
     assert!(
         refit_trace
