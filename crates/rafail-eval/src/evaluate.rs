@@ -1,29 +1,42 @@
 //! [`evaluate`]: a trained bundle on a labelled rollout store. Every rollout is replayed through
 //! the runtime detector (native engine, logical 10 Hz clock, importance and progress from the
-//! bundle's estimator); the detector's own latched alarm is the `RAFAIL (gate)` row and the
-//! ablations are recomputed offline from the same recorded scores with thresholds calibrated
-//! for their own statistic on the calibration demonstrations.
+//! bundle's estimator); the detector's own latched alarm is the `RAFAIL (gate)` row (its
+//! thresholds calibrated under the bundle's rule, the spec's `detection.calibration`). The other
+//! calibration rule's row and the ablations are recomputed offline from the same recorded scores
+//! with thresholds from `rafail_train::conformal::calibrate` on the held-out calibration records
+//! (the ablations under the bundle's rule, each for its own statistic). [`evaluate_with`] adds
+//! the [`Extras`]: the untrained-encoder variant's row, and the false-alarm rate on fresh
+//! demonstrations per calibration rule ([`Coverage`]).
 //!
-//! Who sees which data: rollouts are only scored, never used to train or calibrate; a rollout
-//! store the bundle was calibrated on is refused, and calibration demonstrations must be the
-//! store the bundle records.
+//! Who sees which data: rollouts and fresh demonstrations are only scored, never used to train
+//! or calibrate; a rollout or fresh-demonstration store the bundle was calibrated on is refused,
+//! and calibration demonstrations must be the store the bundle records.
 
 use std::path::Path;
 
 use firmware_like_runtime::bundle::Bundle;
-use firmware_like_runtime::tables::{GateMode, TaskTable};
+use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
 use rafail_data::EpisodeStore;
+use rafail_train::conformal::Calibrated;
 use rafail_train::data::{load_episode, store_hash};
 use rafail_train::replay::{StepRecord, replay};
 use serde::Serialize;
 
 use crate::method::{
-    MethodEval, Rule, Thresholds, detector_verdict, episode_maxima, float_list, latch, thresholds,
+    MethodEval, Rule, Scales, calibrate, describe_calibration, detector_verdict, float_list, latch,
 };
-use crate::metrics::Confusion;
+use crate::metrics::{Confusion, clopper_pearson};
 
 /// The detector's row.
 pub const GATE: &str = "RAFAIL (gate)";
+/// The detector's rule with per-relationship thresholds (the paper's calibration), when the
+/// bundle is detector-calibrated.
+pub const RELATIONSHIP_CALIBRATION: &str = "RAFAIL (gate, relationship calibration)";
+/// The detector's rule with one detector-level threshold, when the bundle is
+/// relationship-calibrated.
+pub const DETECTOR_CALIBRATION: &str = "RAFAIL (gate, detector calibration)";
+/// The same pipeline with the relationship encoder left at its seeded initialisation.
+pub const UNTRAINED_ENCODER: &str = "RAFAIL (gate, untrained encoder)";
 /// Ablation: `f = [r * s > theta]`.
 pub const WEIGHT: &str = "RAFAIL (weight)";
 /// Ablation: the gate with `theta_imp = 0`.
@@ -36,29 +49,66 @@ pub const NO_PERSISTENCE: &str = "RAFAIL (gate, persistence 1)";
 pub const WITH_PERSISTENCE: &str = "RAFAIL (gate, persistence 3)";
 /// The persistence of the [`WITH_PERSISTENCE`] row (0.3 s at 10 Hz).
 pub const STUDIED_PERSISTENCE: u16 = 3;
+/// Confidence of the fresh-demonstration false-alarm intervals.
+pub const COVERAGE_CONFIDENCE: f64 = 0.95;
 
 /// The calibration alphas of the sweep plot.
 pub const SWEEP_ALPHAS: [f32; 10] = [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5];
 
 /// The demonstrations the bundle was calibrated on (the training report's
-/// `calibration_episodes` of its demonstration store), for calibrating the ablations.
+/// `calibration_episodes` of its demonstration store), for calibrating the other rows.
 #[derive(Clone, Copy, Debug)]
 pub struct CalibrationData<'a> {
     /// The demonstration store (its fingerprint must be the bundle's `data_hash`).
     pub demos: &'a Path,
     /// Calibration episode indices in that store (successful demonstrations).
     pub episodes: &'a [usize],
-    /// Target miscoverage of the ablations' thresholds.
+    /// Target miscoverage of the recalibrated rows' thresholds.
     pub alpha: f32,
     /// The held-out per-step records of `episodes` from training (the training report's
     /// `calibration_traces`). Required for a cross-fitted bundle, whose deployed scorers trained
     /// on every demonstration: replaying them would give in-sample scores. Without them (split
     /// calibration) the episodes are replayed through the bundle.
     pub heldout: Option<&'a [Vec<StepRecord>]>,
+    /// The deployed model's per-relationship scales `c_k` (the training report's `scales`),
+    /// needed by the detector-level calibration rule; `None` (a report written before the rule
+    /// existed) leaves the rows that need it out, with a note.
+    pub scales: Option<&'a [f32]>,
+    /// Per calibration episode (in `episodes` order), the scales of the model that scored its
+    /// held-out record (the training report's `fold_scales`). Without held-out records the
+    /// episodes are replayed through the bundle, so `scales` applies to each when this is
+    /// `None`.
+    pub fold_scales: Option<&'a [Vec<f32>]>,
+}
+
+/// What [`evaluate_with`] adds to [`evaluate`].
+#[derive(Clone, Copy, Default)]
+pub struct Extras<'a> {
+    /// A store of fresh demonstrations (`rafail sim --fresh-demos`: the demonstration
+    /// distribution, never used for training or calibration): the false-alarm rate on them per
+    /// calibration rule ([`TaskEval::coverage`]).
+    pub fresh_demos: Option<&'a Path>,
+    /// The untrained-encoder variant (the training report's `untrained_encoder`: its bundle and
+    /// its calibration data): the [`UNTRAINED_ENCODER`] row, with the variant's own thresholds.
+    pub untrained_encoder: Option<(&'a Bundle, CalibrationData<'a>)>,
+}
+
+impl std::fmt::Debug for Extras<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Extras")
+            .field("fresh_demos", &self.fresh_demos)
+            .field(
+                "untrained_encoder",
+                &self
+                    .untrained_encoder
+                    .map(|(b, cal)| (b.task.as_str(), cal)),
+            )
+            .finish()
+    }
 }
 
 /// Ground truth of one rollout.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct EpisodeTruth {
     /// Episode index in the rollout store.
     pub episode: usize,
@@ -70,6 +120,12 @@ pub struct EpisodeTruth {
     pub failure_relationship: Option<String>,
     /// Steps.
     pub length: usize,
+    /// Rollout mode (`meta/rollout_mode`), `None` when the store has none.
+    pub mode: Option<String>,
+    /// Drawn perturbation magnitude in the mode's unit (`meta/perturbation`).
+    pub perturbation: Option<f32>,
+    /// Distractor objects in the scene (`meta/distractors`).
+    pub distractors: Option<u8>,
 }
 
 /// One relationship at one step of a replay.
@@ -103,12 +159,41 @@ pub struct EpisodeTrace {
 pub struct SweepPoint {
     /// Target alpha.
     pub alpha: f32,
-    /// Achieved alpha (worst over relationships).
+    /// Achieved alpha (relationship rule: the worst relationship's).
     pub achieved_alpha: f32,
     /// TPR on the rollouts.
     pub tpr: f64,
     /// FPR on the rollouts.
     pub fpr: f64,
+}
+
+/// The false-alarm rate of one calibration rule's thresholds on fresh demonstrations: the
+/// direct check of the conformal claim.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Coverage {
+    /// The calibration rule (`detector` or `relationship`).
+    pub rule: String,
+    /// The row whose thresholds were applied.
+    pub method: String,
+    /// The thresholds are the bundle's (otherwise recalibrated from the held-out records).
+    pub deployed: bool,
+    /// Fresh demonstrations the detector alarmed on.
+    pub false_alarms: usize,
+    /// Fresh demonstrations replayed.
+    pub demos: usize,
+    /// `false_alarms / demos` (NaN without demonstrations).
+    pub rate: f64,
+    /// 95% Clopper-Pearson interval of the rate (`[NaN, NaN]` without demonstrations).
+    pub interval: [f64; 2],
+    /// The rule's target alpha.
+    pub target_alpha: f32,
+    /// The alpha its thresholds achieve (at least `1 / (n + 1)`).
+    pub achieved_alpha: f32,
+    /// The false-alarm rate of the whole detector the rule claims: the achieved alpha
+    /// (detector rule), the union bound `min(1, R * achieved alpha)` (relationship rule).
+    pub claimed_bound: f64,
+    /// How `claimed_bound` follows from the rule.
+    pub bound: String,
 }
 
 /// The evaluation of one task.
@@ -120,19 +205,23 @@ pub struct TaskEval {
     pub relationships: Vec<String>,
     /// Rollout store path.
     pub rollouts: String,
+    /// The bundle's calibration rule (`detection.calibration`: `relationship` or `detector`).
+    pub calibration_rule: String,
     /// Longest successful rollout, in steps: the delay normaliser. When no rollout succeeded,
     /// the longest calibration demonstration (see `max_success_len_from`); 0 when neither.
     pub max_success_len: usize,
     /// Where `max_success_len` comes from.
     pub max_success_len_from: String,
-    /// The rows: the detector first, then the ablations (when calibration data was given).
+    /// The rows: the detector first, then the other calibration rule, the untrained encoder
+    /// and the ablations (those that were given their data).
     pub methods: Vec<MethodEval>,
     /// Ground truth per rollout, in store order.
     pub episodes: Vec<EpisodeTruth>,
     /// Per rollout replay records (scores, gate thresholds, importances) for plotting.
     #[serde(skip)]
     pub traces: Vec<EpisodeTrace>,
-    /// The detector rule's TPR/FPR over [`SWEEP_ALPHAS`] (empty without calibration data).
+    /// The detector rule's TPR/FPR over [`SWEEP_ALPHAS`] under the bundle's calibration rule
+    /// (empty without calibration data).
     pub alpha_sweep: Vec<SweepPoint>,
     /// Rollouts where the offline recomputation of the detector's rule disagrees with its
     /// latched alarm (empty unless something is broken).
@@ -140,14 +229,17 @@ pub struct TaskEval {
     /// Largest relative difference between the bundle's thresholds and the detector rule's
     /// thresholds recomputed from the calibration demonstrations at the bundle's alpha.
     pub gate_threshold_deviation: Option<f32>,
-    /// Calibration demonstrations used for the ablations (0 without).
+    /// Calibration demonstrations used for the recalibrated rows (0 without).
     pub calibration_episodes: usize,
+    /// The fresh-demonstration store (`Extras::fresh_demos`).
+    pub fresh_demos: Option<String>,
+    /// False alarms on the fresh demonstrations, per calibration rule (the bundle's first).
+    pub coverage: Vec<Coverage>,
     /// Things the report must say (rows omitted and why, fallbacks).
     pub notes: Vec<String>,
 }
 
-/// Evaluates `bundle` on the rollouts in `rollouts` (see the module docs). `on_episode(done,
-/// total)` reports progress over the calibration demonstrations and the rollouts.
+/// [`evaluate_with`] without [`Extras`].
 pub fn evaluate(
     task: &'static TaskTable,
     bundle: &Bundle,
@@ -155,49 +247,191 @@ pub fn evaluate(
     calibration: Option<CalibrationData<'_>>,
     on_episode: &mut dyn FnMut(usize, usize),
 ) -> Result<TaskEval, String> {
+    evaluate_with(
+        task,
+        bundle,
+        rollouts,
+        calibration,
+        Extras::default(),
+        on_episode,
+    )
+}
+
+/// `<base>` with `what` added inside its parentheses: `RAFAIL (gate)` + `untrained encoder` =
+/// `RAFAIL (gate, untrained encoder)`.
+pub fn variant_name(base: &str, what: &str) -> String {
+    match base.strip_suffix(')') {
+        Some(open) => format!("{open}, {what})"),
+        None => format!("{base} ({what})"),
+    }
+}
+
+/// The other calibration rule.
+pub fn other_rule(rule: CalibrationRule) -> CalibrationRule {
+    match rule {
+        CalibrationRule::Relationship => CalibrationRule::Detector,
+        CalibrationRule::Detector => CalibrationRule::Relationship,
+    }
+}
+
+/// Checks that `bundle` belongs to `task` (name and threshold count).
+fn check_bundle(task: &TaskTable, bundle: &Bundle, what: &str) -> Result<(), String> {
     if bundle.task != task.name {
         return Err(format!(
-            "the bundle is for task `{}`, not `{}`",
+            "the {what} is for task `{}`, not `{}`",
             bundle.task, task.name
         ));
     }
     let r = task.relationships.len();
     if bundle.thresholds.len() != r {
         return Err(format!(
-            "the bundle has {} thresholds; task `{}` has {r} relationships",
+            "the {what} has {} thresholds; task `{}` has {r} relationships",
             bundle.thresholds.len(),
             task.name
         ));
     }
-    let store = EpisodeStore::open_for_task(rollouts, task)
-        .map_err(|e| format!("{}: {e}", rollouts.display()))?;
+    Ok(())
+}
+
+/// Opens a store to be scored only, refusing the bundle's own training data.
+fn open_unseen(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    path: &Path,
+) -> Result<EpisodeStore, String> {
+    let store =
+        EpisodeStore::open_for_task(path, task).map_err(|e| format!("{}: {e}", path.display()))?;
     if store_hash(&store)? == bundle.calibration.data_hash {
         return Err(format!(
-            "{}: the bundle was trained and calibrated on this very store (its fingerprint is \
-             the bundle's data_hash {:016x}); evaluate on rollouts the model has not seen",
-            rollouts.display(),
+            "{}: the bundle was trained and calibrated on this very store (its fingerprint is              the bundle's data_hash {:016x}); evaluate on data the model has not seen",
+            path.display(),
             bundle.calibration.data_hash
         ));
     }
-    let done_before = calibration.map_or(0, |cal| cal.episodes.len());
-    let total = done_before + store.len();
-    on_episode(0, total);
-    let demos = match calibration {
-        Some(cal) => Some(calibration_records(task, bundle, &cal, &mut |done, _| {
-            on_episode(done, total);
-        })?),
+    Ok(store)
+}
+
+/// The calibration episodes' held-out records with the scales for either rule.
+struct HeldOut {
+    records: Vec<Vec<StepRecord>>,
+    /// `(fold scales, deployed scales)`, when known.
+    scales: Option<(Vec<Vec<f32>>, Vec<f32>)>,
+    alpha: f32,
+}
+
+impl HeldOut {
+    fn new(records: Vec<Vec<StepRecord>>, cal: &CalibrationData<'_>) -> HeldOut {
+        let scales = match (cal.scales, cal.fold_scales, cal.heldout) {
+            (Some(deployed), Some(folds), _) => Some((folds.to_vec(), deployed.to_vec())),
+            // Replayed through the deployed bundle: its scales scored every episode.
+            (Some(deployed), None, None) => {
+                Some((vec![deployed.to_vec(); records.len()], deployed.to_vec()))
+            }
+            _ => None,
+        };
+        HeldOut {
+            records,
+            scales,
+            alpha: cal.alpha,
+        }
+    }
+
+    fn scales(&self) -> Option<Scales<'_>> {
+        self.scales
+            .as_ref()
+            .map(|(folds, deployed)| Scales { folds, deployed })
+    }
+
+    /// Whether `rule` can be calibrated (the detector rule needs the scales).
+    fn supports(&self, rule: CalibrationRule) -> bool {
+        rule == CalibrationRule::Relationship || self.scales.is_some()
+    }
+
+    fn calibrate(
+        &self,
+        calibration: CalibrationRule,
+        rule: Rule,
+        alpha: f32,
+    ) -> Result<Calibrated, String> {
+        calibrate(calibration, rule, &self.records, self.scales(), alpha)
+    }
+}
+
+/// Why a row needing the detector rule's scales is left out.
+fn no_scales(rows: &str) -> String {
+    format!(
+        "{rows} omitted: the detector-level calibration rule needs the scales c_k of the models          that scored the calibration episodes (the training report's `scales` and          `fold_scales`), and none were given"
+    )
+}
+
+/// Evaluates `bundle` on the rollouts in `rollouts` (see the module docs), with the rows and
+/// checks of `extras`. `on_episode(done, total)` reports progress over every replay: the
+/// calibration demonstrations (when replayed), the rollouts, the untrained encoder's rollouts
+/// and calibration demonstrations, and the fresh demonstrations, in that order.
+pub fn evaluate_with(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    rollouts: &Path,
+    calibration: Option<CalibrationData<'_>>,
+    extras: Extras<'_>,
+    on_episode: &mut dyn FnMut(usize, usize),
+) -> Result<TaskEval, String> {
+    check_bundle(task, bundle, "bundle")?;
+    if let Some((variant, _)) = extras.untrained_encoder {
+        check_bundle(task, variant, "untrained-encoder bundle")?;
+        if variant.calibration.data_hash != bundle.calibration.data_hash {
+            return Err(format!(
+                "the untrained-encoder bundle was trained on other demonstrations (data_hash                  {:016x}, the bundle's {:016x})",
+                variant.calibration.data_hash, bundle.calibration.data_hash
+            ));
+        }
+    }
+    let store = open_unseen(task, bundle, rollouts)?;
+    let fresh = extras
+        .fresh_demos
+        .map(|path| open_unseen(task, bundle, path).map(|s| (path, s)))
+        .transpose()?;
+
+    let replays_of = |cal: Option<&CalibrationData<'_>>| {
+        cal.map_or(0, |c| {
+            if c.heldout.is_some() {
+                0
+            } else {
+                c.episodes.len()
+            }
+        })
+    };
+    let variant_cal = extras.untrained_encoder.map(|(_, cal)| cal);
+    let total = replays_of(calibration.as_ref())
+        + store.len() * (1 + usize::from(variant_cal.is_some()))
+        + replays_of(variant_cal.as_ref())
+        + fresh.as_ref().map_or(0, |(_, s)| s.len());
+    let mut done = 0;
+    let mut tick = |n: usize| {
+        done += n;
+        on_episode(done, total);
+    };
+    tick(0);
+    let held = match calibration {
+        Some(cal) => {
+            let records = calibration_records(task, bundle, &cal, &mut |_, _| {
+                tick(usize::from(cal.heldout.is_none()));
+            })?;
+            Some(HeldOut::new(records, &cal))
+        }
         None => None,
     };
 
     let mut truths = Vec::with_capacity(store.len());
     let mut records: Vec<Vec<StepRecord>> = Vec::with_capacity(store.len());
+    let mut variant_records: Vec<Vec<StepRecord>> = Vec::new();
     for e in 0..store.len() {
-        let labels = store
-            .labels(e)
-            .map_err(|err| format!("{}: {err}", rollouts.display()))?;
+        let at = rollouts.display();
+        let labels = store.labels(e).map_err(|err| format!("{at}: {err}"))?;
+        let variation = store.variation(e).map_err(|err| format!("{at}: {err}"))?;
         let episode = load_episode(task, &store, e)?;
         let steps = replay(task, bundle, &episode, None)
-            .map_err(|err| format!("{} episode {e}: {err}", rollouts.display()))?;
+            .map_err(|err| format!("{at} episode {e}: {err}"))?;
         truths.push(EpisodeTruth {
             episode: e,
             success: labels.success,
@@ -207,13 +441,24 @@ pub fn evaluate(
                 .and_then(|k| task.relationships.get(k))
                 .map(|rel| rel.name.to_string()),
             length: steps.len(),
+            mode: variation.mode,
+            perturbation: variation.perturbation,
+            distractors: variation.distractors,
         });
         records.push(steps);
-        on_episode(done_before + e + 1, total);
+        tick(1);
+        if let Some((variant, _)) = extras.untrained_encoder {
+            variant_records.push(
+                replay(task, variant, &episode, None)
+                    .map_err(|err| format!("{at} episode {e} (untrained encoder): {err}"))?,
+            );
+            tick(1);
+        }
     }
 
     let mut notes = Vec::new();
     let detector = Rule::detector(task);
+    let bundle_rule = task.detection.calibration;
     let detector_name = match detector.mode {
         GateMode::Gate => GATE.to_string(),
         GateMode::Weight => WEIGHT.to_string(),
@@ -221,6 +466,10 @@ pub fn evaluate(
     };
     let mut gate_hyper = detector.describe();
     gate_hyper.extend([
+        (
+            "calibration rule".to_string(),
+            bundle_rule.as_str().to_string(),
+        ),
         ("thresholds".to_string(), float_list(&bundle.thresholds)),
         (
             "alpha (bundle)".to_string(),
@@ -236,7 +485,7 @@ pub fn evaluate(
         ("labels".to_string(), "bundle estimator".to_string()),
     ]);
     let mut methods = vec![MethodEval {
-        name: detector_name,
+        name: detector_name.clone(),
         hyperparameters: gate_hyper,
         verdicts: records.iter().map(|s| detector_verdict(s)).collect(),
     }];
@@ -248,92 +497,120 @@ pub fn evaluate(
         .map(|(e, _)| e)
         .collect();
 
+    // The other calibration rule's thresholds for the detector's rule, kept for the coverage.
+    let other = other_rule(bundle_rule);
+    let other_name = variant_name(&detector_name, &format!("{} calibration", other.as_str()));
+    let mut other_thresholds: Option<Calibrated> = None;
+    if let Some(held) = &held {
+        if held.supports(other) {
+            let c = held.calibrate(other, detector, held.alpha)?;
+            let mut hyper = detector.describe();
+            hyper.extend(calibration_hyper(&c, other, held.alpha, &calibration));
+            methods.push(MethodEval {
+                name: other_name.clone(),
+                hyperparameters: hyper,
+                verdicts: records
+                    .iter()
+                    .map(|s| latch(detector, &c.thresholds, s))
+                    .collect(),
+            });
+            other_thresholds = Some(c);
+        } else {
+            notes.push(no_scales(&format!("The {other_name} row is")));
+        }
+    }
+
+    if let Some((variant, cal)) = extras.untrained_encoder {
+        methods.push(untrained_row(
+            task,
+            variant,
+            &cal,
+            &detector_name,
+            &variant_records,
+            &mut tick,
+        )?);
+    }
+
     let mut alpha_sweep = Vec::new();
     let mut gate_threshold_deviation = None;
     let mut calibration_episodes = 0;
     let mut demo_max_len = 0;
-    match (&calibration, &demos) {
-        (Some(cal), Some(demos)) => {
-            calibration_episodes = demos.len();
-            demo_max_len = demos.iter().map(Vec::len).max().unwrap_or(0);
-            // Each ablation changes one thing of the detector's rule.
-            let mut ablations = Vec::new();
-            if detector.mode == GateMode::Gate {
-                let (name, persistence_ticks) = if detector.persistence_ticks > 1 {
-                    (NO_PERSISTENCE, 1)
-                } else {
-                    (WITH_PERSISTENCE, STUDIED_PERSISTENCE)
-                };
-                ablations.push((
-                    name,
-                    Rule {
-                        persistence_ticks,
-                        ..detector
-                    },
-                ));
-            }
-            if detector.mode != GateMode::Weight {
-                ablations.push((
-                    WEIGHT,
-                    Rule {
-                        mode: GateMode::Weight,
-                        ..detector
-                    },
-                ));
-            }
-            ablations.push((
-                THETA_IMP_ZERO,
-                Rule {
-                    mode: GateMode::Gate,
-                    theta_imp: 0.0,
-                    ..detector
-                },
-            ));
-            for (name, rule) in ablations {
-                let t = thresholds(&episode_maxima(rule, r, demos), cal.alpha)?;
+    match &held {
+        Some(held) if held.supports(bundle_rule) => {
+            calibration_episodes = held.records.len();
+            demo_max_len = held.records.iter().map(Vec::len).max().unwrap_or(0);
+            for (name, rule) in ablations(detector) {
+                let c = held.calibrate(bundle_rule, rule, held.alpha)?;
                 let mut hyper = rule.describe();
-                hyper.extend(calibration_hyper(&t, cal));
+                hyper.extend(calibration_hyper(&c, bundle_rule, held.alpha, &calibration));
                 methods.push(MethodEval {
                     name: name.to_string(),
                     hyperparameters: hyper,
                     verdicts: records
                         .iter()
-                        .map(|s| latch(rule, &t.thresholds, s))
+                        .map(|s| latch(rule, &c.thresholds, s))
                         .collect(),
                 });
             }
-            let gate_maxima = episode_maxima(detector, r, demos);
-            let recomputed = thresholds(&gate_maxima, bundle.calibration.alpha)?;
-            gate_threshold_deviation = Some(
-                recomputed
-                    .thresholds
-                    .iter()
-                    .zip(&bundle.thresholds)
-                    .map(|(a, b)| (a - b).abs() / b.abs().max(f32::MIN_POSITIVE))
-                    .fold(0.0, f32::max),
-            );
+            let recomputed = held.calibrate(bundle_rule, detector, bundle.calibration.alpha)?;
+            gate_threshold_deviation = Some(relative_deviation(&recomputed.thresholds, &bundle.thresholds));
             for alpha in SWEEP_ALPHAS {
-                let t = thresholds(&gate_maxima, alpha)?;
-                let c = Confusion::count(records.iter().zip(&truths).map(|(s, truth)| {
+                let c = held.calibrate(bundle_rule, detector, alpha)?;
+                let confusion = Confusion::count(records.iter().zip(&truths).map(|(s, truth)| {
                     (
                         truth.success,
-                        latch(detector, &t.thresholds, s).predicted_failure,
+                        latch(detector, &c.thresholds, s).predicted_failure,
                     )
                 }));
                 alpha_sweep.push(SweepPoint {
                     alpha,
-                    achieved_alpha: t.achieved_alpha,
-                    tpr: c.tpr(),
-                    fpr: c.fpr(),
+                    achieved_alpha: c.achieved_alpha,
+                    tpr: confusion.tpr(),
+                    fpr: confusion.fpr(),
                 });
             }
         }
-        _ => notes.push(format!(
-            "The ablation rows ({WEIGHT}, {THETA_IMP_ZERO}) and the alpha sweep are omitted: no \
-             calibration demonstrations were given, and their thresholds must be calibrated for \
-             their own score on the demonstrations the bundle was calibrated on (never on the \
-             rollouts)."
+        Some(held) => {
+            calibration_episodes = held.records.len();
+            demo_max_len = held.records.iter().map(Vec::len).max().unwrap_or(0);
+            notes.push(no_scales(&format!(
+                "The ablation rows ({WEIGHT}, {THETA_IMP_ZERO}, the persistence row) and the alpha                  sweep are"
+            )));
+        }
+        None => notes.push(format!(
+            "The other calibration rule's row, the ablation rows ({WEIGHT}, {THETA_IMP_ZERO}) and              the alpha sweep are omitted: no calibration demonstrations were given, and their              thresholds must be calibrated for their own score on the demonstrations the bundle              was calibrated on (never on the rollouts)."
         )),
+    }
+
+    let mut coverage = Vec::new();
+    if let Some((path, fresh)) = &fresh {
+        coverage = fresh_coverage(
+            task,
+            bundle,
+            path,
+            fresh,
+            &other_name,
+            &detector_name,
+            other_thresholds
+                .as_ref()
+                .map(|c| (c, held.as_ref().map_or(0.0, |h| h.alpha))),
+            &mut tick,
+        )?;
+        if other_thresholds.is_none() {
+            notes.push(format!(
+                "Fresh-demonstration coverage of the {} rule is omitted: its thresholds need the                  calibration records{}.",
+                other.as_str(),
+                if held.is_some() { " and the scales" } else { "" }
+            ));
+        }
+    }
+
+    let unknown = truths.iter().filter(|t| t.mode.is_none()).count();
+    if unknown > 0 {
+        notes.push(format!(
+            "{unknown} of {} rollouts have no rollout mode (a store without `meta/rollout_mode`):              their successes are counted as `unknown`, neither harmless nor perturbed, and their              failures under failure mode `unknown`.",
+            truths.len()
+        ));
     }
 
     let rollout_max_len = truths.iter().filter(|t| t.success).map(|t| t.length).max();
@@ -341,8 +618,7 @@ pub fn evaluate(
         Some(len) => (len, "successful rollouts".to_string()),
         None if demo_max_len > 0 => {
             notes.push(
-                "No rollout succeeded: detection delays are normalised by the longest \
-                 calibration demonstration instead."
+                "No rollout succeeded: detection delays are normalised by the longest                  calibration demonstration instead."
                     .to_string(),
             );
             (demo_max_len, "calibration demonstrations".to_string())
@@ -355,28 +631,6 @@ pub fn evaluate(
         }
     };
 
-    let traces = records
-        .iter()
-        .zip(&truths)
-        .map(|(steps, truth)| EpisodeTrace {
-            episode: truth.episode,
-            progress: steps.iter().map(|s| s.progress).collect(),
-            steps: steps
-                .iter()
-                .map(|s| {
-                    (0..r)
-                        .map(|k| TracePoint {
-                            observed: s.observed[k],
-                            score: s.score[k],
-                            threshold: bundle.thresholds[k],
-                            importance: s.importance[k],
-                            fired: s.fired[k],
-                        })
-                        .collect()
-                })
-                .collect(),
-        })
-        .collect();
     Ok(TaskEval {
         task: task.name.to_string(),
         relationships: task
@@ -385,62 +639,279 @@ pub fn evaluate(
             .map(|k| k.name.to_string())
             .collect(),
         rollouts: rollouts.display().to_string(),
+        calibration_rule: bundle_rule.as_str().to_string(),
         max_success_len,
         max_success_len_from,
         methods,
+        traces: traces(&records, &truths, &bundle.thresholds),
         episodes: truths,
-        traces,
         alpha_sweep,
         gate_recomputation_mismatches,
         gate_threshold_deviation,
         calibration_episodes,
+        fresh_demos: fresh.as_ref().map(|(p, _)| p.display().to_string()),
+        coverage,
         notes,
     })
 }
 
-fn calibration_hyper(t: &Thresholds, cal: &CalibrationData<'_>) -> Vec<(String, String)> {
-    let mut out = vec![
-        ("thresholds".to_string(), float_list(&t.thresholds)),
-        (
-            "alpha".to_string(),
-            format!("{} target, {} achieved", t.alpha, t.achieved_alpha),
-        ),
-        (
-            "calibration episodes".to_string(),
-            format!("{:?}", cal.episodes),
-        ),
-        (
-            "calibration scores".to_string(),
-            if cal.heldout.is_some() {
-                "held-out records of the training report".to_string()
-            } else {
-                "replayed through the bundle (split calibration)".to_string()
+/// Each ablation changes one thing of the detector's rule.
+fn ablations(detector: Rule) -> Vec<(&'static str, Rule)> {
+    let mut out = Vec::new();
+    if detector.mode == GateMode::Gate {
+        let (name, persistence_ticks) = if detector.persistence_ticks > 1 {
+            (NO_PERSISTENCE, 1)
+        } else {
+            (WITH_PERSISTENCE, STUDIED_PERSISTENCE)
+        };
+        out.push((
+            name,
+            Rule {
+                persistence_ticks,
+                ..detector
             },
+        ));
+    }
+    if detector.mode != GateMode::Weight {
+        out.push((
+            WEIGHT,
+            Rule {
+                mode: GateMode::Weight,
+                ..detector
+            },
+        ));
+    }
+    out.push((
+        THETA_IMP_ZERO,
+        Rule {
+            mode: GateMode::Gate,
+            theta_imp: 0.0,
+            ..detector
+        },
+    ));
+    out
+}
+
+/// Largest relative difference of `a` from `b`.
+fn relative_deviation(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(f32::MIN_POSITIVE))
+        .fold(0.0, f32::max)
+}
+
+/// The untrained-encoder variant's row: its own latched alarms on its replays (`records`) with
+/// its bundle thresholds, and how far its thresholds are from a recalibration on its held-out
+/// records.
+fn untrained_row(
+    task: &'static TaskTable,
+    variant: &Bundle,
+    cal: &CalibrationData<'_>,
+    detector_name: &str,
+    records: &[Vec<StepRecord>],
+    tick: &mut dyn FnMut(usize),
+) -> Result<MethodEval, String> {
+    let detector = Rule::detector(task);
+    let rule = task.detection.calibration;
+    let mut hyper = detector.describe();
+    hyper.extend([
+        (
+            "relationship encoder".to_string(),
+            "seeded initialisation (untrained)".to_string(),
         ),
-        ("labels".to_string(), "bundle estimator".to_string()),
-    ];
-    let flagged = |flags: &[bool]| -> Vec<usize> {
-        flags
-            .iter()
-            .enumerate()
-            .filter(|(_, f)| **f)
-            .map(|(k, _)| k)
-            .collect()
-    };
-    let clamped = flagged(&t.clamped);
-    if !clamped.is_empty() {
-        out.push((
-            "clamped (too few episodes for alpha)".to_string(),
-            format!("relationships {clamped:?}"),
+        ("calibration rule".to_string(), rule.as_str().to_string()),
+        ("thresholds".to_string(), float_list(&variant.thresholds)),
+        (
+            "alpha (variant bundle)".to_string(),
+            format!(
+                "{} target, {} achieved",
+                variant.calibration.alpha, variant.calibration.achieved_alpha
+            ),
+        ),
+    ]);
+    let replays = calibration_records(task, variant, cal, &mut |_, _| {
+        tick(usize::from(cal.heldout.is_none()));
+    })
+    .map_err(|e| format!("untrained encoder: {e}"))?;
+    let held = HeldOut::new(replays, cal);
+    if held.supports(rule) {
+        let c = held.calibrate(rule, detector, variant.calibration.alpha)?;
+        hyper.push((
+            "threshold deviation from its held-out records".to_string(),
+            format!(
+                "{:.3e} (relative)",
+                relative_deviation(&c.thresholds, &variant.thresholds)
+            ),
         ));
     }
-    let fallback = flagged(&t.ungated_fallback);
-    if !fallback.is_empty() {
-        out.push((
-            "ungated fallback (never gated in)".to_string(),
-            format!("relationships {fallback:?}"),
+    Ok(MethodEval {
+        name: variant_name(detector_name, "untrained encoder"),
+        hyperparameters: hyper,
+        verdicts: records.iter().map(|s| detector_verdict(s)).collect(),
+    })
+}
+
+/// The false alarms on the fresh demonstrations of the bundle's thresholds (its own rule) and,
+/// when given, of the other rule's recalibrated thresholds `(thresholds, target alpha)`.
+#[allow(clippy::too_many_arguments)]
+fn fresh_coverage(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    path: &Path,
+    store: &EpisodeStore,
+    other_name: &str,
+    detector_name: &str,
+    other: Option<(&Calibrated, f32)>,
+    tick: &mut dyn FnMut(usize),
+) -> Result<Vec<Coverage>, String> {
+    let at = path.display();
+    let detector = Rule::detector(task);
+    let mut own = Vec::with_capacity(store.len());
+    let mut others = Vec::with_capacity(store.len());
+    for e in 0..store.len() {
+        let labels = store.labels(e).map_err(|err| format!("{at}: {err}"))?;
+        if !labels.success {
+            return Err(format!(
+                "{at}: fresh demonstration {e} is not a successful execution (a fresh                  demonstration store holds successes only)"
+            ));
+        }
+        let episode = load_episode(task, store, e)?;
+        let steps = replay(task, bundle, &episode, None)
+            .map_err(|err| format!("{at} episode {e}: {err}"))?;
+        own.push(detector_verdict(&steps).predicted_failure);
+        if let Some((c, _)) = other {
+            others.push(latch(detector, &c.thresholds, &steps).predicted_failure);
+        }
+        tick(1);
+    }
+    let bundle_rule = task.detection.calibration;
+    let r = task.relationships.len();
+    let mut out = vec![coverage_row(
+        bundle_rule,
+        detector_name,
+        true,
+        &own,
+        bundle.calibration.alpha,
+        bundle.calibration.achieved_alpha,
+        r,
+    )];
+    if let Some((c, alpha)) = other {
+        out.push(coverage_row(
+            other_rule(bundle_rule),
+            other_name,
+            false,
+            &others,
+            alpha,
+            c.achieved_alpha,
+            r,
         ));
     }
+    Ok(out)
+}
+
+/// One [`Coverage`] from the alarm of each fresh demonstration.
+fn coverage_row(
+    rule: CalibrationRule,
+    method: &str,
+    deployed: bool,
+    alarms: &[bool],
+    target_alpha: f32,
+    achieved_alpha: f32,
+    relationships: usize,
+) -> Coverage {
+    let false_alarms = alarms.iter().filter(|a| **a).count();
+    let (claimed_bound, bound) = claimed_bound(rule, achieved_alpha, relationships);
+    let interval = clopper_pearson(false_alarms, alarms.len(), COVERAGE_CONFIDENCE)
+        .map_or([f64::NAN; 2], |(lo, hi)| [lo, hi]);
+    Coverage {
+        rule: rule.as_str().to_string(),
+        method: method.to_string(),
+        deployed,
+        false_alarms,
+        demos: alarms.len(),
+        rate: crate::metrics::ratio(false_alarms, alarms.len()),
+        interval,
+        target_alpha,
+        achieved_alpha,
+        claimed_bound,
+        bound,
+    }
+}
+
+/// The detector-level false-alarm rate a rule claims at `achieved_alpha`, and how.
+pub fn claimed_bound(
+    rule: CalibrationRule,
+    achieved_alpha: f32,
+    relationships: usize,
+) -> (f64, String) {
+    let alpha = f64::from(achieved_alpha);
+    match rule {
+        CalibrationRule::Detector => (alpha, "alpha (one detector-level threshold)".to_string()),
+        CalibrationRule::Relationship => (
+            (relationships as f64 * alpha).min(1.0),
+            format!(
+                "R x alpha = {relationships} x {achieved_alpha} (union bound over relationships)"
+            ),
+        ),
+    }
+}
+
+/// The replay records as plot traces, with the deployed thresholds.
+fn traces(
+    records: &[Vec<StepRecord>],
+    truths: &[EpisodeTruth],
+    thresholds: &[f32],
+) -> Vec<EpisodeTrace> {
+    records
+        .iter()
+        .zip(truths)
+        .map(|(steps, truth)| EpisodeTrace {
+            episode: truth.episode,
+            progress: steps.iter().map(|s| s.progress).collect(),
+            steps: steps
+                .iter()
+                .map(|s| {
+                    thresholds
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &threshold)| TracePoint {
+                            observed: s.observed[k],
+                            score: s.score[k],
+                            threshold,
+                            importance: s.importance[k],
+                            fired: s.fired[k],
+                        })
+                        .collect()
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+fn calibration_hyper(
+    c: &Calibrated,
+    rule: CalibrationRule,
+    alpha: f32,
+    cal: &Option<CalibrationData<'_>>,
+) -> Vec<(String, String)> {
+    let mut out = describe_calibration(c, rule, alpha);
+    if let Some(cal) = cal {
+        out.extend([
+            (
+                "calibration episodes".to_string(),
+                format!("{:?}", cal.episodes),
+            ),
+            (
+                "calibration scores".to_string(),
+                if cal.heldout.is_some() {
+                    "held-out records of the training report".to_string()
+                } else {
+                    "replayed through the bundle (split calibration)".to_string()
+                },
+            ),
+        ]);
+    }
+    out.push(("labels".to_string(), "bundle estimator".to_string()));
     out
 }
 
@@ -561,6 +1032,7 @@ pub(crate) mod synthetic {
             task: name.to_string(),
             relationships: vec!["a-b".to_string(), "a-c".to_string()],
             rollouts: String::new(),
+            calibration_rule: "relationship".to_string(),
             max_success_len,
             max_success_len_from: "successful rollouts".to_string(),
             methods: rows
@@ -580,6 +1052,9 @@ pub(crate) mod synthetic {
                     failure_step: step,
                     failure_relationship: rel.map(str::to_string),
                     length: 10,
+                    mode: None,
+                    perturbation: None,
+                    distractors: None,
                 })
                 .collect(),
             traces: Vec::new(),
@@ -587,6 +1062,8 @@ pub(crate) mod synthetic {
             gate_recomputation_mismatches: Vec::new(),
             gate_threshold_deviation: None,
             calibration_episodes: 0,
+            fresh_demos: None,
+            coverage: Vec::new(),
             notes: Vec::new(),
         }
     }
@@ -615,5 +1092,23 @@ pub(crate) mod synthetic {
                 &[("M1", vec![Some((14, 1)), None])],
             ),
         ]
+    }
+
+    /// [`two_tasks`] with rollout modes: task `a` = (early_release fails, harmless succeeds,
+    /// tipping fails), task `b` = (no mode: fails, fast_transport succeeds).
+    pub(crate) fn two_tasks_with_modes() -> Vec<TaskEval> {
+        let mut evals = two_tasks();
+        let modes = [
+            vec![Some("early_release"), Some("harmless"), Some("tipping")],
+            vec![None, Some("fast_transport")],
+        ];
+        for (eval, modes) in evals.iter_mut().zip(modes) {
+            for (truth, mode) in eval.episodes.iter_mut().zip(modes) {
+                truth.mode = mode.map(str::to_string);
+                truth.perturbation = mode.map(|_| 0.5);
+                truth.distractors = mode.map(|_| 2);
+            }
+        }
+        evals
     }
 }

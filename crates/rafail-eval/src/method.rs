@@ -1,16 +1,17 @@
 //! Methods (the rows of the paper's tables) and the offline decision rules behind RAFAIL's
 //! ablations: a [`Rule`] (gate mode, importance threshold, persistence) applied to recorded
 //! per-step scores and importances with the runtime's own `decision::decide`,
-//! `decision::Streak`, `decision::attribute` and `decision::Latch`, and split-conformal
-//! thresholds for a rule from calibration replays.
+//! `decision::Streak`, `decision::attribute` and `decision::Latch`, and the thresholds of a rule
+//! under a calibration rule ([`calibrate`]: `rafail_train::conformal::calibrate`, the code
+//! training runs, on the calibration episodes' held-out records).
 //!
 //! A [`MethodEval`] is only a name, its hyperparameters and one [`Verdict`] per execution, so
 //! methods computed elsewhere (baselines with their own scores) are added as more rows.
 
 use firmware_like_runtime::decision::{self, Latch, Streak};
 use firmware_like_runtime::report::RelationshipReport;
-use firmware_like_runtime::tables::{GateMode, TaskTable};
-use rafail_train::conformal::{episode_statistics, split_quantile};
+use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
+use rafail_train::conformal::{self, Calibrated};
 use rafail_train::replay::StepRecord;
 use serde::Serialize;
 
@@ -141,82 +142,92 @@ pub fn detector_verdict(steps: &[StepRecord]) -> Verdict {
     )
 }
 
-/// Per relationship, each calibration episode's statistic of a rule's gated score and of the raw
-/// score (`rafail_train::conformal::episode_statistics`: the maximum, with a persistence the
-/// maximum of the running minimum; as the pipeline calibrates).
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct Maxima {
-    /// `[relationship][episode]` maximum gated score.
-    pub gated: Vec<Vec<f32>>,
-    /// `[relationship][episode]` maximum raw score (the fallback when nothing passed the gate).
-    pub ungated: Vec<Vec<f32>>,
+/// The per-relationship scales `c_k` of the detector-level calibration rule.
+#[derive(Clone, Copy, Debug)]
+pub struct Scales<'a> {
+    /// Per calibration trace, the scales of the model that scored it.
+    pub folds: &'a [Vec<f32>],
+    /// The deployed model's scales (the thresholds are `theta * deployed[k]`).
+    pub deployed: &'a [f32],
 }
 
-/// The calibration maxima of `rule` over replayed calibration episodes `demos`.
-pub fn episode_maxima(rule: Rule, relationships: usize, demos: &[Vec<StepRecord>]) -> Maxima {
-    let mut gated = vec![Vec::with_capacity(demos.len()); relationships];
-    let mut ungated = vec![Vec::with_capacity(demos.len()); relationships];
-    for steps in demos {
-        for k in 0..relationships {
-            let (g, u) =
-                episode_statistics(rule.mode, rule.theta_imp, rule.persistence_ticks, steps, k);
-            gated[k].push(g);
-            ungated[k].push(u);
+/// Per-relationship thresholds of `rule` under `calibration` from the calibration episodes'
+/// held-out records `traces` at `alpha` (`rafail_train::conformal::calibrate`). The detector
+/// rule needs `scales`; the relationship rule ignores them.
+pub fn calibrate(
+    calibration: CalibrationRule,
+    rule: Rule,
+    traces: &[Vec<StepRecord>],
+    scales: Option<Scales<'_>>,
+    alpha: f32,
+) -> Result<Calibrated, String> {
+    let (folds, deployed) = match (calibration, scales) {
+        (_, Some(s)) => (s.folds, s.deployed),
+        (CalibrationRule::Relationship, None) => (&[][..], &[][..]),
+        (CalibrationRule::Detector, None) => {
+            return Err(
+                "detector-level calibration needs the scales c_k of the models that \
+                        scored the calibration episodes (the training report's `scales` and \
+                        `fold_scales`)"
+                    .to_string(),
+            );
         }
-    }
-    Maxima { gated, ungated }
-}
-
-/// Thresholds of a rule at one `alpha`.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct Thresholds {
-    /// Per relationship, positive.
-    pub thresholds: Vec<f32>,
-    /// Target miscoverage.
-    pub alpha: f32,
-    /// The miscoverage the thresholds guarantee (worst over relationships).
-    pub achieved_alpha: f32,
-    /// Per relationship: too few episodes for `alpha`, the largest maximum was used.
-    pub clamped: Vec<bool>,
-    /// Per relationship: no calibration step passed the gate, the raw maxima were used.
-    pub ungated_fallback: Vec<bool>,
-}
-
-/// Split-conformal thresholds from `maxima` at `alpha`, with the pipeline's semantics
-/// (`rafail_train::pipeline`): the finite-sample quantile of the gated maxima, clamped to the
-/// largest when `alpha < 1/(n+1)`; the raw maxima when the gated quantile is 0; never below
-/// `f32::MIN_POSITIVE` (the runtime refuses thresholds that are not positive).
-pub fn thresholds(maxima: &Maxima, alpha: f32) -> Result<Thresholds, String> {
-    let r = maxima.gated.len();
-    let mut out = Thresholds {
-        thresholds: Vec::with_capacity(r),
-        alpha,
-        achieved_alpha: alpha,
-        clamped: Vec::with_capacity(r),
-        ungated_fallback: Vec::with_capacity(r),
     };
-    for k in 0..r {
-        let bad = || {
-            format!(
-                "relationship {k}: no calibration quantile at alpha {alpha} (no episodes, \
-                 non-finite scores or alpha outside (0, 1))"
-            )
-        };
-        let q = split_quantile(&maxima.gated[k], alpha).ok_or_else(bad)?;
-        let (q, fallback) = if q.threshold > 0.0 {
-            (q, false)
-        } else {
-            (
-                split_quantile(&maxima.ungated[k], alpha).ok_or_else(bad)?,
-                true,
-            )
-        };
-        out.achieved_alpha = out.achieved_alpha.max(q.achieved_alpha);
-        out.thresholds.push(q.threshold.max(f32::MIN_POSITIVE));
-        out.clamped.push(q.clamped);
-        out.ungated_fallback.push(fallback);
+    conformal::calibrate(
+        calibration,
+        rule.mode,
+        rule.theta_imp,
+        rule.persistence_ticks,
+        traces,
+        folds,
+        deployed,
+        alpha,
+    )
+}
+
+/// `(name, value)` pairs for the report of thresholds calibrated under `rule` at `alpha`.
+pub fn describe_calibration(
+    c: &Calibrated,
+    rule: CalibrationRule,
+    alpha: f32,
+) -> Vec<(String, String)> {
+    let mut out = vec![
+        ("calibration rule".to_string(), rule.as_str().to_string()),
+        ("thresholds".to_string(), float_list(&c.thresholds)),
+        (
+            "alpha".to_string(),
+            format!("{alpha} target, {} achieved", c.achieved_alpha),
+        ),
+    ];
+    if let Some(theta) = c.detector_threshold {
+        out.push((
+            "theta (on max_k s_k / c_k)".to_string(),
+            format!("{theta:.4e}"),
+        ));
     }
-    Ok(out)
+    if c.clamped {
+        out.push((
+            "clamped (too few episodes for alpha)".to_string(),
+            format!(
+                "rank {} exceeds the episodes: the largest statistic",
+                c.rank
+            ),
+        ));
+    }
+    let fallback: Vec<usize> = c
+        .ungated_fallback
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| **f)
+        .map(|(k, _)| k)
+        .collect();
+    if !fallback.is_empty() {
+        out.push((
+            "ungated fallback (never gated in)".to_string(),
+            format!("relationships {fallback:?}"),
+        ));
+    }
+    out
 }
 
 /// A float list for the report, `[1.234e-3, ...]`.
@@ -316,12 +327,12 @@ mod tests {
         );
         assert_eq!(latch(rule(4), &th, &steps), Verdict::default());
         // The calibration statistic agrees: relationship 1's best 3-window minimum is 2.0.
-        let m = episode_maxima(rule(3), 2, &[steps]);
-        assert_eq!((m.gated[0][0], m.gated[1][0]), (0.5, 2.0));
+        let stat = |k| conformal::episode_statistics(GateMode::Gate, 0.5, 3, &steps, k).0;
+        assert_eq!((stat(0), stat(1)), (0.5, 2.0));
     }
 
     #[test]
-    fn thresholds_follow_the_pipeline_semantics() {
+    fn calibrate_is_trainings_rule_for_either_calibration() {
         // Relationship 0 gated maxima 0.1..0.4; relationship 1 never important.
         let demos: Vec<Vec<StepRecord>> = (1..=4)
             .map(|i| {
@@ -332,40 +343,35 @@ mod tests {
                 ]
             })
             .collect();
-        let m = episode_maxima(GATE, 2, &demos);
-        assert_eq!(m.gated[0], vec![0.1, 0.2, 0.3, 0.4]);
-        assert_eq!(m.gated[1], vec![0.0; 4]);
-        // The unobserved step's 100.0 is not a calibration score.
-        assert_eq!(m.ungated[1], vec![0.5, 1.0, 1.5, 2.0]);
-        // n = 4, alpha = 0.4: rank ceil(5 * 0.6) = 3.
-        let t = thresholds(&m, 0.4).unwrap();
-        assert_eq!(t.thresholds, vec![0.3, 1.5]);
-        assert_eq!(t.ungated_fallback, vec![false, true]);
-        assert_eq!(t.clamped, vec![false, false]);
-        assert_eq!(t.achieved_alpha, 0.4);
-        // alpha = 0.1 < 1/5: clamped to the largest, achieved 0.2.
-        let t = thresholds(&m, 0.1).unwrap();
-        assert_eq!(t.thresholds, vec![0.4, 2.0]);
-        assert_eq!(t.clamped, vec![true, true]);
-        assert_eq!(t.achieved_alpha, 0.2);
-        // All-zero scores still give a positive threshold.
-        let zero = Maxima {
-            gated: vec![vec![0.0; 3]],
-            ungated: vec![vec![0.0; 3]],
+        // n = 4, alpha = 0.4: rank ceil(5 * 0.6) = 3; relationship 1 falls back to its raw
+        // maxima (the unobserved step's 100.0 is not a calibration score).
+        let c = calibrate(CalibrationRule::Relationship, GATE, &demos, None, 0.4).unwrap();
+        assert_eq!(c.thresholds, vec![0.3, 1.5]);
+        assert_eq!(c.ungated_fallback, vec![false, true]);
+        let (folds, deployed) = (vec![vec![1.0, 1.0]; 4], [2.0, 4.0]);
+        let scales = Scales {
+            folds: &folds,
+            deployed: &deployed,
         };
-        assert_eq!(
-            thresholds(&zero, 0.25).unwrap().thresholds,
-            vec![f32::MIN_POSITIVE]
-        );
-        assert!(
-            thresholds(
-                &Maxima {
-                    gated: vec![vec![]],
-                    ungated: vec![vec![]]
-                },
-                0.1
-            )
-            .is_err()
-        );
+        let direct = conformal::calibrate(
+            CalibrationRule::Detector,
+            GATE.mode,
+            GATE.theta_imp,
+            GATE.persistence_ticks,
+            &demos,
+            &folds,
+            &deployed,
+            0.4,
+        )
+        .unwrap();
+        let c = calibrate(CalibrationRule::Detector, GATE, &demos, Some(scales), 0.4).unwrap();
+        assert_eq!(c, direct);
+        // theta = the 3rd of S = (0.1, 0.2, 0.3, 0.4), deployed as theta * c_k.
+        assert_eq!(c.detector_threshold, Some(0.3));
+        assert_eq!(c.thresholds, vec![0.6, 1.2]);
+        let described = describe_calibration(&c, CalibrationRule::Detector, 0.4);
+        assert!(described.contains(&("calibration rule".to_string(), "detector".to_string())));
+        let err = calibrate(CalibrationRule::Detector, GATE, &demos, None, 0.4).unwrap_err();
+        assert!(err.contains("scales"), "{err}");
     }
 }

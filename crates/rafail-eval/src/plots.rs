@@ -18,7 +18,7 @@ type PlotResult = Result<(), Box<dyn Error>>;
 /// A figure that can be drawn on any plotters backend.
 trait Figure {
     /// Pixel size of the figure.
-    const SIZE: (u32, u32);
+    fn size(&self) -> (u32, u32);
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
     where
         DB::ErrorType: 'static;
@@ -33,15 +33,16 @@ fn render<F: Figure>(stem: &Path, figure: &F) -> Result<[PathBuf; 2], Box<dyn Er
         let shown = path.display().to_string();
         move |e: Box<dyn Error>| -> Box<dyn Error> { format!("{shown}: {e}").into() }
     };
+    let size = figure.size();
     figure
-        .draw(&SVGBackend::new(&svg, F::SIZE).into_drawing_area())
+        .draw(&SVGBackend::new(&svg, size).into_drawing_area())
         .map_err(at(&svg))?;
-    let (width, height) = F::SIZE;
+    let (width, height) = size;
     let mut rgb = vec![0_u8; width as usize * height as usize * 3];
     figure
-        .draw(&BitMapBackend::with_buffer(&mut rgb, F::SIZE).into_drawing_area())
+        .draw(&BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area())
         .map_err(at(&png))?;
-    write_png(&png, F::SIZE, &rgb).map_err(at(&png))?;
+    write_png(&png, size, &rgb).map_err(at(&png))?;
     Ok([svg, png])
 }
 
@@ -84,8 +85,9 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[i] + frac * (next - sorted[i])
 }
 
-/// Box plot (quartiles, whiskers at the extremes) with every delay drawn as a point beside it;
-/// writes `<stem>.svg` and `<stem>.png`.
+/// Horizontal box plots, one row per method with its name on the y axis (quartiles, whiskers
+/// at the extremes) and every delay drawn as a point on its row; the figure grows with the
+/// number of methods so every name stays readable. Writes `<stem>.svg` and `<stem>.png`.
 pub fn delays(
     stem: &Path,
     task: &str,
@@ -99,55 +101,83 @@ struct Delays<'a> {
     methods: &'a [(String, Vec<f64>)],
 }
 
+/// Pixels per method row of the delay plot.
+const DELAY_ROW: u32 = 30;
+/// Font size of the delay plot's method names.
+const DELAY_LABEL_FONT: u32 = 14;
+
+impl Delays<'_> {
+    fn names(&self) -> Vec<String> {
+        self.methods
+            .iter()
+            .map(|(n, d)| format!("{n} (n={})", d.len()))
+            .collect()
+    }
+
+    /// Width of the name column: about 0.45 em per character of the longest name (Noto Sans
+    /// averages about 0.4 em at the SVG backend's scale).
+    fn label_width(&self) -> u32 {
+        let chars = self.names().iter().map(|n| n.chars().count()).max();
+        let chars = u32::try_from(chars.unwrap_or(0)).unwrap_or(u32::MAX / 16);
+        (chars * DELAY_LABEL_FONT * 9 / 20 + 16).clamp(80, 480)
+    }
+}
+
 impl Figure for Delays<'_> {
-    const SIZE: (u32, u32) = (820, 440);
+    fn size(&self) -> (u32, u32) {
+        let rows = u32::try_from(self.methods.len().max(1))
+            .unwrap_or(200)
+            .min(200);
+        (560 + self.label_width(), 120 + DELAY_ROW * rows)
+    }
+
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
     where
         DB::ErrorType: 'static,
     {
         let Delays { task, methods } = *self;
         root.fill(&WHITE)?;
-        let m = methods.len().max(1);
+        let names = self.names();
         let (lo, hi) = span(methods.iter().flat_map(|(_, d)| d.iter().copied()), &[0.0]);
-        let names: Vec<String> = methods
-            .iter()
-            .map(|(n, d)| format!("{n} (n={})", d.len()))
-            .collect();
-        // Integer x in tenths of a method slot: method i is centred at 10 i (plotters formats
-        // custom key points only on an integer axis).
-        let slots = i32::try_from(m).unwrap_or(i32::MAX / 10);
-        let centres: Vec<i32> = (0..slots).map(|i| 10 * i).collect();
+        // Integer y in tenths of a row: method i is centred at 10 (rows - 1 - i), so the first
+        // method is the top row (plotters formats custom key points only on an integer axis).
+        let rows = i32::try_from(methods.len().max(1)).unwrap_or(i32::MAX / 10);
+        let centre = |i: usize| 10 * (rows - 1 - i32::try_from(i).unwrap_or(0));
+        let centres: Vec<i32> = (0..methods.len()).map(centre).collect();
         let mut chart = ChartBuilder::on(root)
             .caption(
                 format!("{task}: detection delay of true positives"),
                 ("sans-serif", 18),
             )
             .margin(14)
-            .x_label_area_size(36)
-            .y_label_area_size(64)
-            .build_cartesian_2d((-5..10 * slots - 5).with_key_points(centres), lo..hi)?;
-        let label = |x: &i32| {
-            usize::try_from(*x / 10)
+            .x_label_area_size(44)
+            .y_label_area_size(self.label_width())
+            .build_cartesian_2d(lo..hi, (-5..10 * rows - 5).with_key_points(centres))?;
+        let label = |y: &i32| {
+            usize::try_from(rows - 1 - y / 10)
                 .ok()
-                .filter(|_| x % 10 == 0)
+                .filter(|_| y % 10 == 0)
                 .and_then(|i| names.get(i).cloned())
                 .unwrap_or_default()
         };
         chart
             .configure_mesh()
-            .disable_x_mesh()
-            .x_label_formatter(&label)
-            .y_desc("(alarm - failure step) / longest successful execution")
+            .disable_y_mesh()
+            .max_light_lines(1)
+            .y_label_formatter(&label)
+            .x_label_formatter(&|v: &f64| format!("{:.2}", if v.abs() < 1e-9 { 0.0 } else { *v }))
+            .y_label_style(("sans-serif", DELAY_LABEL_FONT))
+            .x_desc("(alarm - failure step) / longest successful execution")
             .draw()?;
         chart.draw_series(DashedLineSeries::new(
-            vec![(-5, 0.0), (10 * slots - 5, 0.0)],
+            vec![(0.0, -5), (0.0, 10 * rows - 5)],
             6,
             4,
             BLACK.mix(0.5).stroke_width(1),
         ))?;
         for (i, (_, values)) in methods.iter().enumerate() {
             let colour = PALETTE[i % PALETTE.len()];
-            let x = 10 * i32::try_from(i).unwrap_or(0);
+            let y = centre(i);
             let mut sorted: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
             if sorted.is_empty() {
                 continue;
@@ -160,25 +190,26 @@ impl Figure for Delays<'_> {
             );
             let (min, max) = (sorted[0], sorted[sorted.len() - 1]);
             chart.draw_series([
-                Rectangle::new([(x - 2, q1), (x + 2, q3)], colour.mix(0.15).filled()),
-                Rectangle::new([(x - 2, q1), (x + 2, q3)], colour.stroke_width(1)),
+                Rectangle::new([(q1, y - 3), (q3, y + 1)], colour.mix(0.15).filled()),
+                Rectangle::new([(q1, y - 3), (q3, y + 1)], colour.stroke_width(1)),
             ])?;
             chart.draw_series([
-                PathElement::new(vec![(x - 2, q2), (x + 2, q2)], colour.stroke_width(2)),
-                PathElement::new(vec![(x, q3), (x, max)], colour.stroke_width(1)),
-                PathElement::new(vec![(x, q1), (x, min)], colour.stroke_width(1)),
-                PathElement::new(vec![(x - 1, max), (x + 1, max)], colour.stroke_width(1)),
-                PathElement::new(vec![(x - 1, min), (x + 1, min)], colour.stroke_width(1)),
+                PathElement::new(vec![(q2, y - 3), (q2, y + 1)], colour.stroke_width(2)),
+                PathElement::new(vec![(q3, y - 1), (max, y - 1)], colour.stroke_width(1)),
+                PathElement::new(vec![(q1, y - 1), (min, y - 1)], colour.stroke_width(1)),
+                PathElement::new(vec![(max, y - 2), (max, y)], colour.stroke_width(1)),
+                PathElement::new(vec![(min, y - 2), (min, y)], colour.stroke_width(1)),
             ])?;
-            // Deterministic jitter so coincident delays stay visible.
+            // The delays as points just above the box, with a deterministic jitter so
+            // coincident delays stay visible.
             chart.draw_series(
                 values
                     .iter()
                     .enumerate()
                     .filter(|(_, v)| v.is_finite())
                     .map(|(j, &v)| {
-                        let jitter = [0, 1, -1, 2][j % 4];
-                        Circle::new((x + 3 + jitter, v), 3, colour.mix(0.7).filled())
+                        let jitter = [0, 1, 0, 1][j % 4];
+                        Circle::new((v, y + 2 + jitter), 3, colour.mix(0.7).filled())
                     }),
             )?;
         }
@@ -219,7 +250,9 @@ struct Trace<'a> {
 }
 
 impl Figure for Trace<'_> {
-    const SIZE: (u32, u32) = (820, 440);
+    fn size(&self) -> (u32, u32) {
+        (820, 440)
+    }
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
     where
         DB::ErrorType: 'static,
@@ -331,29 +364,35 @@ impl Figure for Trace<'_> {
 }
 
 /// TPR and FPR of the detector's rule against the calibration alpha, with the line `FPR =
-/// alpha` for reference: alpha bounds each relationship's false alarms, and an episode alarms
-/// when any relationship fires, so the episode FPR may exceed it (up to R alpha).
+/// alpha` for reference, labelled `bound` (what alpha bounds under the calibration rule: each
+/// relationship's false alarms, so the episode FPR may exceed it up to R alpha; or the
+/// detector's, on demonstrations).
 /// Writes `<stem>.svg` and `<stem>.png`.
 pub fn alpha_sweep(
     stem: &Path,
     task: &str,
     sweep: &[SweepPoint],
+    bound: &str,
 ) -> Result<[PathBuf; 2], Box<dyn Error>> {
-    render(stem, &Sweep { task, sweep })
+    render(stem, &Sweep { task, sweep, bound })
 }
 
 struct Sweep<'a> {
     task: &'a str,
     sweep: &'a [SweepPoint],
+    /// Legend of the `FPR = alpha` line: what alpha bounds.
+    bound: &'a str,
 }
 
 impl Figure for Sweep<'_> {
-    const SIZE: (u32, u32) = (720, 420);
+    fn size(&self) -> (u32, u32) {
+        (720, 420)
+    }
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> PlotResult
     where
         DB::ErrorType: 'static,
     {
-        let Sweep { task, sweep } = *self;
+        let Sweep { task, sweep, bound } = *self;
         root.fill(&WHITE)?;
         let top = sweep.iter().map(|p| f64::from(p.alpha)).fold(0.5, f64::max) + 0.05;
         let mut chart = ChartBuilder::on(root)
@@ -398,7 +437,7 @@ impl Figure for Sweep<'_> {
                 4,
                 BLACK.mix(0.5).stroke_width(1),
             ))?
-            .label("FPR = alpha (per-relationship bound)")
+            .label(bound)
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.mix(0.5)));
         chart
             .configure_series_labels()
@@ -408,5 +447,73 @@ impl Figure for Sweep<'_> {
             .draw()?;
         root.present()?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Pouring's 17+ rows with the longest names the report has: the figure grows a row per
+    /// method and a name column as wide as the longest name, so no two names share a line.
+    /// The PNG is left in the temp dir for looking at (`rafail-eval-delay-plot/`).
+    #[test]
+    fn delay_plot_gives_every_method_its_own_row() {
+        let names = [
+            "RAFAIL (gate)",
+            "RAFAIL (gate, relationship calibration)",
+            "RAFAIL (gate, untrained encoder)",
+            "RAFAIL (gate, persistence 3)",
+            "RAFAIL (weight)",
+            "RAFAIL (theta_imp = 0)",
+            "Scene (whole scene)",
+            "Scene (entities only)",
+            "RND (mean)",
+            "RND (max)",
+            "PCA-kmeans (mean)",
+            "PCA-kmeans (max)",
+            "logpZO (mean)",
+            "logpZO (max)",
+            "logpO (max)",
+            "logpZO (mean) + CP band",
+            "ACE",
+            "FIPER",
+        ];
+        let methods: Vec<(String, Vec<f64>)> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                let delays = (0..i % 7)
+                    .map(|j| -0.3 + 0.05 * i as f64 + 0.04 * j as f64)
+                    .collect();
+                (n.to_string(), delays)
+            })
+            .collect();
+        let dir = std::env::temp_dir().join("rafail-eval-delay-plot");
+        std::fs::create_dir_all(&dir).unwrap();
+        let [svg, png] = delays(&dir.join("delay_pouring"), "pouring", &methods).unwrap();
+        let figure = Delays {
+            task: "pouring",
+            methods: &methods,
+        };
+        let (width, height) = figure.size();
+        assert!(height >= DELAY_ROW * names.len() as u32, "{height}");
+        // The longest name (44 characters with its count) fits its column.
+        assert!(
+            figure.label_width() >= 44 * DELAY_LABEL_FONT * 2 / 5,
+            "{width}"
+        );
+        let bytes = std::fs::read(&png).unwrap();
+        assert_eq!(&bytes[12..16], b"IHDR");
+        assert_eq!(
+            u32::from_be_bytes(bytes[20..24].try_into().unwrap()),
+            height
+        );
+        // Every name is its own text element in the SVG, not one joined line.
+        let text = std::fs::read_to_string(&svg).unwrap();
+        for name in names {
+            assert!(text.contains(&format!("\n{name} (n=")), "{name}");
+        }
+        println!("{}", png.display());
     }
 }

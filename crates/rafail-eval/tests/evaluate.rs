@@ -1,22 +1,26 @@
-//! The harness on a tiny simulated store (3 demonstrations, 4 rollouts of pickplace) with a
-//! seeded random bundle calibrated on the demonstrations: the refusals, the offline gate
-//! recomputation against the detector's latch, and evaluate + write_report end to end.
+//! The harness on a tiny simulated store (3 demonstrations, 4 rollouts, 3 fresh demonstrations
+//! of pickplace) with a seeded random bundle calibrated on the demonstrations: the refusals, the
+//! offline gate recomputation against the detector's latch, evaluate + write_report end to end,
+//! the other calibration rule's row, the untrained-encoder row and the fresh-demonstration
+//! coverage.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use firmware_like_runtime::bundle::Bundle;
-use firmware_like_runtime::tables::{Detection, TaskTable};
+use firmware_like_runtime::tables::{CalibrationRule, Detection, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_eval::evaluate::{
-    CROSS_FIT, CalibrationData, GATE, THETA_IMP_ZERO, WEIGHT, WITH_PERSISTENCE,
-    calibration_records, evaluate, replay_calibration,
+    CROSS_FIT, CalibrationData, DETECTOR_CALIBRATION, Extras, GATE, RELATIONSHIP_CALIBRATION,
+    THETA_IMP_ZERO, UNTRAINED_ENCODER, WEIGHT, WITH_PERSISTENCE, calibration_records, evaluate,
+    evaluate_with, replay_calibration,
 };
-use rafail_eval::method::{Rule, detector_verdict, episode_maxima, latch, thresholds};
+use rafail_eval::method::{Rule, Scales, calibrate, detector_verdict, latch};
+use rafail_eval::metrics::clopper_pearson;
 use rafail_eval::report::{read_metrics_csv, split_csv};
 use rafail_eval::{recompute_from_episodes_csv, write_report};
 use rafail_train::data::{load_episode, store_hash};
-use rafail_train::replay::replay;
+use rafail_train::replay::{StepRecord, replay};
 
 const DEMO_EPISODES: [usize; 3] = [0, 1, 2];
 const ALPHA: f32 = 0.25;
@@ -37,6 +41,7 @@ fn stores() -> &'static PathBuf {
             rafail_sim::generate::Counts {
                 demos: 3,
                 rollouts: 4,
+                fresh_demos: 3,
             },
             5,
             &dir,
@@ -55,30 +60,119 @@ fn rollouts() -> PathBuf {
     stores().join("rollouts.zarr")
 }
 
+fn fresh_demos() -> PathBuf {
+    stores().join("fresh-demos.zarr")
+}
+
+/// Stand-in scales `c_k` of the detector-level rule (any positive values: they only share the
+/// alarms among the relationships).
+fn scales() -> &'static [f32] {
+    static SCALES: OnceLock<Vec<f32>> = OnceLock::new();
+    SCALES.get_or_init(|| {
+        (0..task().relationships.len())
+            .map(|k| 0.5 + 0.5 * k as f32)
+            .collect()
+    })
+}
+
+/// Split calibration data on the demonstrations, with the stand-in scales.
+fn split_calibration(demos: &Path) -> CalibrationData<'_> {
+    CalibrationData {
+        demos,
+        episodes: &DEMO_EPISODES,
+        alpha: ALPHA,
+        heldout: None,
+        scales: Some(scales()),
+        fold_scales: None,
+    }
+}
+
 fn hash_of(path: &Path) -> u64 {
     store_hash(&EpisodeStore::open_for_task(path, task()).unwrap()).unwrap()
 }
 
-/// A random bundle whose thresholds are calibrated (detector rule, alpha 0.25) on the
-/// demonstrations, as training would leave it.
-fn calibrated_bundle() -> Bundle {
-    let mut bundle = Bundle::random(task(), 3);
+/// The demonstrations replayed through the random bundle of seed 3 (once per test binary: a
+/// replay takes seconds). Scores, importances and progress do not depend on the thresholds, so
+/// they serve every calibration rule.
+fn demo_replays() -> &'static [Vec<StepRecord>] {
+    static REPLAYS: OnceLock<Vec<Vec<StepRecord>>> = OnceLock::new();
+    REPLAYS.get_or_init(|| {
+        let mut bundle = Bundle::random(task(), 3);
+        bundle.calibration.data_hash = hash_of(&demos());
+        let demos = demos();
+        replay_calibration(task(), &bundle, &split_calibration(&demos), &mut |_, _| {}).unwrap()
+    })
+}
+
+/// The stand-in scales of every calibration episode (split calibration: the deployed model's).
+fn fold_scales() -> &'static [Vec<f32>] {
+    static FOLDS: OnceLock<Vec<Vec<f32>>> = OnceLock::new();
+    FOLDS.get_or_init(|| vec![scales().to_vec(); DEMO_EPISODES.len()])
+}
+
+fn stand_in_scales() -> Option<Scales<'static>> {
+    Some(Scales {
+        folds: fold_scales(),
+        deployed: scales(),
+    })
+}
+
+/// The random bundle of seed 3 with its thresholds calibrated (detector rule, the task's
+/// calibration rule, alpha 0.25) on the demonstrations, as training would leave it.
+fn calibrated_bundle_for(task: &'static TaskTable) -> Bundle {
+    let mut bundle = Bundle::random(task, 3);
     bundle.calibration.data_hash = hash_of(&demos());
     bundle.calibration.alpha = ALPHA;
-    let demos = demos();
-    let cal = CalibrationData {
-        demos: &demos,
-        episodes: &DEMO_EPISODES,
-        alpha: ALPHA,
-        heldout: None,
-    };
-    let replays = replay_calibration(task(), &bundle, &cal, &mut |_, _| {}).unwrap();
-    let r = task().relationships.len();
-    let t = thresholds(&episode_maxima(Rule::detector(task()), r, &replays), ALPHA).unwrap();
-    bundle.thresholds = t.thresholds;
-    bundle.calibration.achieved_alpha = t.achieved_alpha;
+    let rule = task.detection.calibration;
+    let c = calibrate(
+        rule,
+        Rule::detector(task),
+        demo_replays(),
+        stand_in_scales(),
+        ALPHA,
+    )
+    .unwrap();
+    bundle.thresholds = c.thresholds;
+    bundle.calibration.achieved_alpha = c.achieved_alpha;
     bundle.calibration.episodes = DEMO_EPISODES.len() as u32;
     bundle
+}
+
+fn calibrated_bundle() -> Bundle {
+    calibrated_bundle_for(task())
+}
+
+/// The per-step records of an evaluation's rollouts, back from its traces (what the offline
+/// rules read), so that a test needs no second replay.
+fn records_of(eval: &rafail_eval::TaskEval) -> Vec<Vec<StepRecord>> {
+    eval.traces
+        .iter()
+        .map(|trace| {
+            trace
+                .steps
+                .iter()
+                .zip(&trace.progress)
+                .map(|(points, &progress)| StepRecord {
+                    progress,
+                    observed: points.iter().map(|p| p.observed).collect(),
+                    score: points.iter().map(|p| p.score).collect(),
+                    importance: points.iter().map(|p| p.importance).collect(),
+                    fired: points.iter().map(|p| p.fired).collect(),
+                    alarm: None,
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Calibration data carrying the demonstrations' replays as the held-out records (no second
+/// replay).
+fn with_records(demos: &Path) -> CalibrationData<'_> {
+    CalibrationData {
+        heldout: Some(demo_replays()),
+        fold_scales: Some(fold_scales()),
+        ..split_calibration(demos)
+    }
 }
 
 #[test]
@@ -92,12 +186,7 @@ fn refuses_data_the_bundle_was_calibrated_on() {
     // Calibration demonstrations that are not the bundle's store.
     bundle.calibration.data_hash = hash_of(&demos()) ^ 1;
     let demos = demos();
-    let cal = CalibrationData {
-        demos: &demos,
-        episodes: &DEMO_EPISODES,
-        alpha: ALPHA,
-        heldout: None,
-    };
+    let cal = split_calibration(&demos);
     let err = evaluate(task(), &bundle, &rollouts, Some(cal), &mut |_, _| {}).unwrap_err();
     assert!(
         err.contains("these are not the demonstrations the bundle was calibrated on"),
@@ -190,12 +279,7 @@ fn recomputation_case(task: &'static TaskTable) {
 fn evaluate_and_write_report_end_to_end() {
     let bundle = calibrated_bundle();
     let (demos, rollouts) = (demos(), rollouts());
-    let cal = CalibrationData {
-        demos: &demos,
-        episodes: &DEMO_EPISODES,
-        alpha: ALPHA,
-        heldout: None,
-    };
+    let cal = split_calibration(&demos);
     let mut progress = Vec::new();
     let eval = evaluate(task(), &bundle, &rollouts, Some(cal), &mut |done, total| {
         progress.push((done, total));
@@ -203,7 +287,18 @@ fn evaluate_and_write_report_end_to_end() {
     .unwrap();
     assert_eq!(progress.last(), Some(&(7, 7)));
     let names: Vec<&str> = eval.methods.iter().map(|m| m.name.as_str()).collect();
-    assert_eq!(names, [GATE, WITH_PERSISTENCE, WEIGHT, THETA_IMP_ZERO]);
+    // The shipped spec is relationship-calibrated: the other rule's row is the detector's.
+    assert_eq!(task().detection.calibration, CalibrationRule::Relationship);
+    assert_eq!(
+        names,
+        [
+            GATE,
+            DETECTOR_CALIBRATION,
+            WITH_PERSISTENCE,
+            WEIGHT,
+            THETA_IMP_ZERO
+        ]
+    );
     assert_eq!(eval.episodes.len(), 4);
     assert_eq!(eval.traces.len(), 4);
     assert!(eval.methods.iter().all(|m| m.verdicts.len() == 4));
@@ -221,6 +316,19 @@ fn evaluate_and_write_report_end_to_end() {
             truth.failure_step.map(|s| s as i64).unwrap_or(-1),
             labels.failure_step
         );
+        let variation = store.variation(e).unwrap();
+        assert!(
+            variation.mode.is_some(),
+            "the simulator records rollout modes"
+        );
+        assert_eq!(
+            (&truth.mode, truth.perturbation, truth.distractors),
+            (
+                &variation.mode,
+                variation.perturbation,
+                variation.distractors
+            )
+        );
     }
     println!(
         "rollouts: {} successful, {} failed; verdicts {:?}",
@@ -232,6 +340,7 @@ fn evaluate_and_write_report_end_to_end() {
             .collect::<Vec<_>>()
     );
 
+    assert!(eval.coverage.is_empty() && eval.fresh_demos.is_none());
     // Without calibration data only the detector's row, and the report says why.
     let plain = evaluate(task(), &bundle, &rollouts, None, &mut |_, _| {}).unwrap();
     assert_eq!(plain.methods.len(), 1);
@@ -246,6 +355,7 @@ fn evaluate_and_write_report_end_to_end() {
         "episodes.csv".to_string(),
         "steps.csv".to_string(),
         "metrics.csv".to_string(),
+        "subsets.csv".to_string(),
         "eval.json".to_string(),
         "report.md".to_string(),
         "delay_pickplace.svg".to_string(),
@@ -292,15 +402,15 @@ fn evaluate_and_write_report_end_to_end() {
     assert_eq!(
         episodes_csv.lines().next(),
         Some(
-            "episode,task,success,method,predicted_failure,first_alarm_step,failure_step,firing_relationship,annotated_relationship"
+            "episode,task,success,method,predicted_failure,first_alarm_step,failure_step,firing_relationship,annotated_relationship,mode,perturbation,distractors"
         )
     );
-    assert_eq!(episodes_csv.lines().count(), 1 + 4 * 4);
+    assert_eq!(episodes_csv.lines().count(), 1 + 5 * 4);
     check_steps_csv(&out.join("steps.csv"), &eval);
     let from_metrics = read_metrics_csv(&out.join("metrics.csv")).unwrap();
     let recomputed = recompute_from_episodes_csv(&out.join("episodes.csv")).unwrap();
-    // Four methods on pickplace, and their Overall rows.
-    assert_eq!(from_metrics.len(), 8);
+    // Five methods on pickplace, and their Overall rows.
+    assert_eq!(from_metrics.len(), 10);
     assert_eq!(recomputed.len(), from_metrics.len());
     for (a, b) in from_metrics.iter().zip(&recomputed) {
         assert_eq!((&a.0, &a.1), (&b.0, &b.1));
@@ -313,9 +423,17 @@ fn evaluate_and_write_report_end_to_end() {
     assert!(
         md.contains("| Method | pickplace Acc. | pickplace TPR | pickplace FPR | Overall Acc.")
     );
-    for name in [GATE, WITH_PERSISTENCE, WEIGHT, THETA_IMP_ZERO] {
+    for name in [
+        GATE,
+        DETECTOR_CALIBRATION,
+        WITH_PERSISTENCE,
+        WEIGHT,
+        THETA_IMP_ZERO,
+    ] {
         assert!(md.contains(&format!("| {name} |")), "{name} row missing");
     }
+    assert!(md.contains("## Subsets of the rollouts"));
+    assert!(md.contains("Not measured: no fresh demonstrations"));
     assert!(md.contains("![") && md.contains("delay_pickplace.svg"));
     assert!(md.contains("PNG"));
 }
@@ -368,12 +486,7 @@ fn check_steps_csv(path: &Path, eval: &rafail_eval::TaskEval) {
 fn a_cross_fitted_bundle_recalibrates_from_held_out_records_only() {
     let mut bundle = calibrated_bundle();
     let demos = demos();
-    let split = CalibrationData {
-        demos: &demos,
-        episodes: &DEMO_EPISODES,
-        alpha: ALPHA,
-        heldout: None,
-    };
+    let split = split_calibration(&demos);
     let replays = replay_calibration(task(), &bundle, &split, &mut |_, _| {}).unwrap();
     // Given records are used as they are (no replay): the same records, the same result.
     let given = CalibrationData {
@@ -405,4 +518,217 @@ fn a_cross_fitted_bundle_recalibrates_from_held_out_records_only() {
     };
     let err = calibration_records(task(), &bundle, &bad, &mut |_, _| {}).unwrap_err();
     assert!(err.contains("calibration episode 1"), "{err}");
+}
+
+/// The compiled pickplace table with another `detection.calibration`.
+fn with_calibration(rule: CalibrationRule) -> &'static TaskTable {
+    Box::leak(Box::new(TaskTable {
+        detection: Detection {
+            calibration: rule,
+            ..task().detection
+        },
+        ..*task()
+    }))
+}
+
+#[test]
+fn each_calibration_rule_has_its_row_calibrated_by_trainings_code() {
+    let (demos, rollouts) = (demos(), rollouts());
+    for (rule, other_row) in [
+        (CalibrationRule::Relationship, DETECTOR_CALIBRATION),
+        (CalibrationRule::Detector, RELATIONSHIP_CALIBRATION),
+    ] {
+        let task = with_calibration(rule);
+        let bundle = calibrated_bundle_for(task);
+        let cal = with_records(&demos);
+        let eval = evaluate(task, &bundle, &rollouts, Some(cal), &mut |_, _| {}).unwrap();
+        assert_eq!(eval.calibration_rule, rule.as_str());
+        assert_eq!(eval.methods[0].name, GATE);
+        assert_eq!(eval.methods[1].name, other_row);
+        // The bundle's own rule reproduces its thresholds exactly.
+        assert_eq!(eval.gate_threshold_deviation, Some(0.0), "{rule:?}");
+        let (replays, scales) = (demo_replays(), stand_in_scales());
+        let other = match rule {
+            CalibrationRule::Relationship => CalibrationRule::Detector,
+            CalibrationRule::Detector => CalibrationRule::Relationship,
+        };
+        let detector = Rule::detector(task);
+        let want = calibrate(other, detector, replays, scales, ALPHA).unwrap();
+        assert_ne!(
+            want.thresholds, bundle.thresholds,
+            "{rule:?}: the rules agree"
+        );
+        let verdicts: Vec<_> = records_of(&eval)
+            .iter()
+            .map(|s| latch(detector, &want.thresholds, s))
+            .collect();
+        assert_eq!(eval.methods[1].verdicts, verdicts);
+        let shown = rafail_eval::method::float_list(&want.thresholds);
+        assert!(
+            eval.methods[1]
+                .hyperparameters
+                .contains(&("thresholds".to_string(), shown)),
+            "{:?}",
+            eval.methods[1].hyperparameters
+        );
+        // The ablations calibrate under the bundle's rule.
+        let weight = eval.methods.iter().find(|m| m.name == WEIGHT).unwrap();
+        let weight_rule = Rule {
+            mode: firmware_like_runtime::tables::GateMode::Weight,
+            ..detector
+        };
+        let t = calibrate(rule, weight_rule, replays, scales, ALPHA).unwrap();
+        let shown = rafail_eval::method::float_list(&t.thresholds);
+        assert!(
+            weight
+                .hyperparameters
+                .contains(&("thresholds".to_string(), shown))
+        );
+        assert!(
+            weight
+                .hyperparameters
+                .contains(&("calibration rule".to_string(), rule.as_str().to_string()))
+        );
+
+        // Without the scales the detector-level thresholds cannot be computed: those rows are
+        // left out and the report says so.
+        let bare = CalibrationData {
+            scales: None,
+            fold_scales: None,
+            ..cal
+        };
+        let eval = evaluate(task, &bundle, &rollouts, Some(bare), &mut |_, _| {}).unwrap();
+        let names: Vec<&str> = eval.methods.iter().map(|m| m.name.as_str()).collect();
+        match rule {
+            CalibrationRule::Relationship => {
+                assert!(!names.contains(&DETECTOR_CALIBRATION) && names.contains(&WEIGHT));
+            }
+            CalibrationRule::Detector => {
+                assert_eq!(names, [GATE, RELATIONSHIP_CALIBRATION]);
+                assert!(eval.alpha_sweep.is_empty());
+            }
+        }
+        assert!(
+            eval.notes.iter().any(|n| n.contains("scales c_k")),
+            "{:?}",
+            eval.notes
+        );
+    }
+}
+
+#[test]
+fn fresh_demonstrations_and_the_untrained_encoder() {
+    let bundle = calibrated_bundle();
+    // The untrained variant stands in as the same networks with thresholds a quarter of the
+    // bundle's: its alarms come earlier, so its row differs from the detector's.
+    let mut variant = bundle.clone();
+    variant.thresholds.iter_mut().for_each(|t| *t *= 0.25);
+    let (demos, rollouts, fresh) = (demos(), rollouts(), fresh_demos());
+    let cal = with_records(&demos);
+    let extras = Extras {
+        fresh_demos: Some(&fresh),
+        untrained_encoder: Some((&variant, cal)),
+    };
+    let mut progress = Vec::new();
+    let eval = evaluate_with(
+        task(),
+        &bundle,
+        &rollouts,
+        Some(cal),
+        extras,
+        &mut |d, t| progress.push((d, t)),
+    )
+    .unwrap();
+    // Calibration records given: 4 rollouts through both bundles, 3 fresh demonstrations.
+    assert_eq!(progress.last(), Some(&(11, 11)));
+
+    // The untrained encoder's row is its own detector's latched alarm with its thresholds (the
+    // same scores as the bundle's here).
+    let row = eval
+        .methods
+        .iter()
+        .find(|m| m.name == UNTRAINED_ENCODER)
+        .unwrap();
+    let detector = Rule::detector(task());
+    let want: Vec<_> = records_of(&eval)
+        .iter()
+        .map(|s| latch(detector, &variant.thresholds, s))
+        .collect();
+    assert_eq!(row.verdicts, want);
+    assert_ne!(
+        row.verdicts, eval.methods[0].verdicts,
+        "a vacuous comparison"
+    );
+    // Its thresholds are not its held-out records' calibration, and the row says by how much.
+    let deviation = row
+        .hyperparameters
+        .iter()
+        .find(|(k, _)| k == "threshold deviation from its held-out records")
+        .map(|(_, v)| v.as_str());
+    assert_eq!(deviation, Some("3.000e0 (relative)"));
+
+    // Coverage: the bundle's rule with its thresholds, then the other rule's.
+    let fresh_store = EpisodeStore::open_for_task(&fresh, task()).unwrap();
+    assert_eq!(fresh_store.len(), 3);
+    assert_eq!(eval.coverage.len(), 2);
+    let (own, other) = (&eval.coverage[0], &eval.coverage[1]);
+    assert_eq!((own.rule.as_str(), own.deployed), ("relationship", true));
+    assert_eq!((other.rule.as_str(), other.deployed), ("detector", false));
+    assert_eq!(other.method, DETECTOR_CALIBRATION);
+    let other_thresholds = calibrate(
+        CalibrationRule::Detector,
+        detector,
+        demo_replays(),
+        stand_in_scales(),
+        ALPHA,
+    )
+    .unwrap()
+    .thresholds;
+    let (mut own_alarms, mut other_alarms) = (0, 0);
+    for e in 0..fresh_store.len() {
+        let episode = load_episode(task(), &fresh_store, e).unwrap();
+        let steps = replay(task(), &bundle, &episode, None).unwrap();
+        own_alarms += usize::from(detector_verdict(&steps).predicted_failure);
+        other_alarms +=
+            usize::from(latch(Rule::detector(task()), &other_thresholds, &steps).predicted_failure);
+    }
+    assert_eq!((own.false_alarms, own.demos), (own_alarms, 3));
+    assert_eq!((other.false_alarms, other.demos), (other_alarms, 3));
+    let (lo, hi) = clopper_pearson(own_alarms, 3, 0.95).unwrap();
+    assert_eq!(own.interval, [lo, hi]);
+    // Relationship rule: the union bound R x alpha; detector rule: alpha.
+    let r = task().relationships.len() as f64;
+    assert!((own.claimed_bound - (r * 0.25).min(1.0)).abs() < 1e-6);
+    assert!((other.claimed_bound - 0.25).abs() < 1e-6);
+
+    let out = stores().join("report-extras");
+    let _ = std::fs::remove_dir_all(&out);
+    let written = write_report(&out, std::slice::from_ref(&eval)).unwrap();
+    assert!(written.contains(&out.join("coverage.csv")));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains(&format!("| {UNTRAINED_ENCODER} |")));
+    assert!(md.contains(
+        "| pickplace | detector | RAFAIL (gate, detector calibration) (recalibrated) | "
+    ));
+
+    // A fresh-demonstration store the bundle trained on, or a variant trained on other
+    // demonstrations, is refused.
+    let own_demos = Extras {
+        fresh_demos: Some(&demos),
+        ..Extras::default()
+    };
+    let err = evaluate_with(task(), &bundle, &rollouts, None, own_demos, &mut |_, _| {})
+        .err()
+        .unwrap();
+    assert!(err.contains("calibrated on this very store"), "{err}");
+    let mut stranger = variant.clone();
+    stranger.calibration.data_hash ^= 1;
+    let other_data = Extras {
+        untrained_encoder: Some((&stranger, cal)),
+        ..Extras::default()
+    };
+    let err = evaluate_with(task(), &bundle, &rollouts, None, other_data, &mut |_, _| {})
+        .err()
+        .unwrap();
+    assert!(err.contains("trained on other demonstrations"), "{err}");
 }
