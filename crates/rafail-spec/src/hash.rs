@@ -130,6 +130,15 @@ kind = "movable_object"
     }
 
     #[test]
+    fn fields_added_later_keep_the_hash_of_specs_that_do_not_set_them() {
+        // The hash of SPEC before `detection.persistence_ticks` and `detection.calibration`
+        // existed (computed by that version): bundles trained then must keep loading.
+        let spec = parse_spec("a.toml", SPEC).unwrap();
+        assert_eq!(spec.spec_hash(), 0xe87a_6ac5_42b0_5504);
+        assert!(!canonical_text(&spec).contains("calibration"));
+    }
+
+    #[test]
     fn model_relevant_changes_do() {
         let base = parse_spec("a.toml", SPEC).unwrap().spec_hash();
         for changed in [

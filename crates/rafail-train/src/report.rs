@@ -207,16 +207,20 @@ pub fn guarantee(report: &TrainingReport) -> String {
     };
     let who = match report.calibration_method {
         CalibrationMethod::Split => {
-            "With `split` that holds for the deployed model itself: its encoder, scorers, \
-             estimator and scales were fitted on the training split only."
+            "With `split` that holds for the deployed model itself: its encoder, scorers and \
+             estimator (and the detector rule's scales) were fitted on the training split only."
                 .to_string()
         }
         CalibrationMethod::CrossFit => format!(
             "With cross-fitting that holds for each fold's model on its held-out fold (its RND \
-             scorers, estimator and scales were fitted on the other folds{}). The deployed model, \
+             scorers{} were fitted on the other folds{}). The deployed model, \
              retrained on every demonstration and given thresholds from the folds' statistics, \
              carries no finite-sample guarantee: `rafail eval` measures its false-alarm rate on \
              fresh demonstrations.",
+            match report.calibration_rule {
+                CalibrationRule::Relationship => " and estimator",
+                CalibrationRule::Detector => ", estimator and scales",
+            },
             if report.config.split.cross_fit_encoder {
                 ", and so was its encoder"
             } else {
