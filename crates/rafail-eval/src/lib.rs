@@ -3,12 +3,17 @@
 //! metrics per task and pooled, and the report.
 //!
 //! Modules:
-//! - [`mod@evaluate`]: replaying the rollouts through the runtime detector, the rows, the alpha
-//!   sweep, and the refusal of data the bundle was calibrated on;
+//! - [`mod@evaluate`]: replaying the rollouts through the runtime detector, the rows (the
+//!   detector, the other calibration rule, the untrained encoder, the ablations), the alpha
+//!   sweep, the false alarms on fresh demonstrations ([`Coverage`]), and the refusal of data the
+//!   bundle was calibrated on;
 //! - [`method`]: rows ([`MethodEval`], [`Verdict`]), offline decision rules with the runtime's
-//!   decide/attribute/latch, split-conformal thresholds for a rule;
-//! - [`metrics`]: TPR, FPR, balanced accuracy, delay, attribution (pure functions);
-//! - [`report`]: `episodes.csv`, `steps.csv`, `metrics.csv`, `eval.json`, `report.md`;
+//!   decide/attribute/latch, a rule's thresholds under a calibration rule (training's
+//!   `conformal::calibrate`);
+//! - [`metrics`]: TPR, FPR, balanced accuracy, delay, attribution, the rollout subsets
+//!   ([`metrics::Subsets`]) and the Clopper-Pearson interval (pure functions);
+//! - [`report`]: `episodes.csv`, `steps.csv`, `metrics.csv`, `subsets.csv`, `coverage.csv`,
+//!   `eval.json`, `report.md`;
 //! - [`plots`]: the plots, each as SVG and PNG;
 //! - [`replicates`]: the summary of the same evaluation over several seeds.
 
@@ -20,7 +25,8 @@ pub mod replicates;
 pub mod report;
 
 pub use evaluate::{
-    CalibrationData, EpisodeTrace, EpisodeTruth, SweepPoint, TaskEval, TracePoint, evaluate,
+    CalibrationData, Coverage, EpisodeTrace, EpisodeTruth, Extras, SweepPoint, TaskEval,
+    TracePoint, evaluate, evaluate_with,
 };
 pub use method::{MethodEval, Rule, Verdict};
 pub use metrics::Metrics;

@@ -369,8 +369,9 @@ pub fn coverage_groups(evals: &[TaskEval]) -> Vec<(String, Vec<Coverage>)> {
     if out.is_empty() || out.len() < evals.len() {
         return out;
     }
+    // The rules in the first task's order (the bundle's first).
     let mut pooled = Vec::new();
-    for rule in ["detector", "relationship"] {
+    for rule in evals[0].coverage.iter().map(|c| c.rule.as_str()) {
         let rows: Option<Vec<&Coverage>> = evals
             .iter()
             .map(|e| e.coverage.iter().find(|c| c.rule == rule))
@@ -610,7 +611,14 @@ fn markdown(evals: &[TaskEval], tables: &Tables<'_>, plot_files: &[(String, Stri
          is the detector's rule with the other persistence (1 when the spec sets more, else 3), \
          the other RAFAIL ablations and Scene keep the detector's persistence, and the \
          baselines use their published rules (first step over the threshold, or the CP \
-         band).\n"
+         band). The detector's thresholds follow its spec's `detection.calibration` rule \
+         (`relationship`: one threshold per relationship; `detector`: one detector-level \
+         threshold); the `RAFAIL (gate, <rule> calibration)` row is the detector's rule with \
+         thresholds recalibrated under the other rule from the same held-out records, and the \
+         ablations calibrate under the detector's rule. `RAFAIL (gate, untrained encoder)` is \
+         the same pipeline with the relationship encoder left at its seeded initialisation \
+         (RND, estimator and calibration trained as usual), replayed through its own bundle \
+         with its own thresholds.\n"
     );
 
     let _ = writeln!(
