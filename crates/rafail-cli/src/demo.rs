@@ -3,10 +3,17 @@
 //! exports the bundles to ONNX, evaluates on the rollouts and writes one report; prints the
 //! overall table and the report's path.
 //!
-//! Layout under `--out`: `<task>/demos.zarr`, `<task>/rollouts.zarr`, `<task>/model.rfb`,
+//! Layout under `--out`: `<task>/demos.zarr`, `<task>/rollouts.zarr`, `<task>/fresh-demos.zarr`
+//! (demonstrations never trained or calibrated on: the measured false-alarm rate),
+//! `<task>/model.rfb`, `<task>/model.untrained-encoder.rfb` (the random-encoder row's bundle),
 //! `<task>/training-report/`, `<task>/onnx/`, and `report/` (the evaluation). With `--seeds`,
 //! that layout once per seed under `seed-<N>/`, and the summary over the seeds in
 //! `replicates.csv` and `replicates.md` (see `rafail_eval::replicates`).
+//!
+//! Seeds: `--seeds frozen` is the evaluation set ([`FROZEN_SEEDS`], [`FROZEN_ROLLOUTS`] rollouts
+//! per task): for reporting only. Designs, defaults and hyperparameters are chosen on the
+//! development seeds (7, 8, 9), never on the frozen ones, so the frozen-seed numbers stay an
+//! estimate of what the shipped detector does on benchmarks nobody tuned it on.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -14,6 +21,7 @@ use std::time::Instant;
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use rafail::runtime::bundle::Bundle;
 use rafail::runtime::tables::TaskTable;
 use rafail_sim::generate::{Counts, generate};
 use rafail_sim::scenario::Scenario;
@@ -34,18 +42,28 @@ pub struct DemoArgs {
     /// Seed of the benchmark and of training.
     #[arg(long, default_value_t = 7)]
     seed: u64,
-    /// Replicates: the whole demo once per seed (comma-separated, e.g. `7,8,9`; each under
-    /// `seed-<N>/`, about a quarter hour each), then the overall balanced accuracy of every row
-    /// over the seeds (mean, std, range, seeds it was best on) in `replicates.csv` and
-    /// `replicates.md`.
-    #[arg(long, value_delimiter = ',', conflicts_with = "seed")]
-    seeds: Vec<u64>,
+    /// Replicates: the whole demo once per seed (comma-separated, e.g. `7,8,9`, the development
+    /// seeds; each under `seed-<N>/`, about a quarter hour each), then every row's overall
+    /// balanced accuracy over the seeds (per seed, mean with a 95% bootstrap interval over
+    /// seeds and rollouts, std, range, seeds it was best on, paired difference to the best
+    /// baseline with its interval) in `replicates.csv` and `replicates.md`. `frozen`: the
+    /// evaluation set, seeds 101-105 with 120 rollouts per task (unless `--rollouts`), for
+    /// reporting only: never choose a design, a default or a hyperparameter on them (develop
+    /// on 7-9).
+    #[arg(long, value_parser = parse_seeds, conflicts_with = "seed")]
+    seeds: Option<SeedSet>,
     /// Demonstrations per task (default 12, `--quick` 4).
     #[arg(long)]
     demos: Option<usize>,
-    /// Rollouts per task (default 60, `--quick` 6).
+    /// Rollouts per task (default 60, `--seeds frozen` 120, `--quick` 6).
     #[arg(long)]
     rollouts: Option<usize>,
+    /// Fresh demonstrations per task (`fresh-demos.zarr`, never trained or calibrated on), on
+    /// which the detector's false-alarm rate is measured with a 95% interval per calibration
+    /// rule (default 30: an interval about 25 points wide per task at a 10% rate; `--seeds
+    /// frozen` 100: about 13 points; `--quick` 2; 0: none).
+    #[arg(long)]
+    fresh_demos: Option<usize>,
     /// Only these tasks (repeatable; default: every compiled task).
     #[arg(long = "task")]
     tasks: Vec<String>,
@@ -55,6 +73,59 @@ pub struct DemoArgs {
     /// Leave out the Scene ablation and the OOD baselines (RND, PCA-kmeans, logpZO, logpO).
     #[arg(long)]
     no_baselines: bool,
+}
+
+/// The frozen evaluation seeds (`--seeds frozen`): for reporting only.
+pub const FROZEN_SEEDS: [u64; 5] = [101, 102, 103, 104, 105];
+/// Rollouts per task on the frozen seeds: a task's FPR then rests on 30-60 successful rollouts.
+pub const FROZEN_ROLLOUTS: usize = 120;
+/// Fresh demonstrations per task on the frozen seeds: a 95% Clopper-Pearson interval of a 10%
+/// false-alarm rate is [4.9%, 17.6%] per task (300 pooled over three tasks: [6.8%, 13.9%]).
+pub const FROZEN_FRESH_DEMOS: usize = 100;
+/// Fresh demonstrations per task of a single run: [2.1%, 26.5%] at 3 of 30, enough to see a
+/// rule far off its bound; about 20 s of simulation and replay for three tasks.
+pub const FRESH_DEMOS: usize = 30;
+
+/// What `--seeds` names.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SeedSet {
+    /// [`FROZEN_SEEDS`] with the frozen counts.
+    Frozen,
+    /// These seeds, each once, in order.
+    List(Vec<u64>),
+}
+
+impl SeedSet {
+    /// The seeds to run, each once.
+    fn seeds(&self) -> Vec<u64> {
+        let listed: &[u64] = match self {
+            SeedSet::Frozen => &FROZEN_SEEDS,
+            SeedSet::List(seeds) => seeds,
+        };
+        let mut seeds: Vec<u64> = Vec::with_capacity(listed.len());
+        for &seed in listed {
+            if !seeds.contains(&seed) {
+                seeds.push(seed);
+            }
+        }
+        seeds
+    }
+}
+
+/// `frozen`, or comma-separated seeds.
+fn parse_seeds(text: &str) -> Result<SeedSet, String> {
+    if text == "frozen" {
+        return Ok(SeedSet::Frozen);
+    }
+    let seeds = text
+        .split(',')
+        .map(|s| {
+            s.trim().parse::<u64>().map_err(|_| {
+                format!("`{s}` is not a seed (expected `frozen` or seeds like `7,8,9`)")
+            })
+        })
+        .collect::<Result<Vec<u64>, String>>()?;
+    Ok(SeedSet::List(seeds))
 }
 
 /// Runs `rafail demo`.
@@ -105,7 +176,9 @@ fn say(bar: &ProgressBar, line: String) {
 struct Trained {
     task: &'static TaskTable,
     dir: PathBuf,
-    bundle: rafail::runtime::bundle::Bundle,
+    bundle: Bundle,
+    /// The `RAFAIL (gate, untrained encoder)` row's bundle.
+    untrained_encoder: Option<Bundle>,
     report: rafail_train::TrainingReport,
     /// The Scene ablation and the baselines, fitted on the same demonstrations and folds.
     baselines: Option<rafail_baselines::Fitted>,
@@ -123,31 +196,38 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         std::fs::remove_dir_all(&args.out)
             .map_err(|e| format!("{}: cannot remove: {e}", args.out.display()))?;
     }
-    if args.seeds.is_empty() {
+    let Some(seed_set) = &args.seeds else {
         let evals = run_once(args, args.seed, &args.out)?;
         print_overall(&evals);
+        print_coverage(&evals);
         println!(
             "report: {} (total {:.0} s)",
             args.out.join("report").join("report.md").display(),
             started.elapsed().as_secs_f64()
         );
         return Ok(());
+    };
+    if args.quick && *seed_set == SeedSet::Frozen {
+        return Err(
+            "--quick with --seeds frozen: the frozen seeds report the shipped configuration; \
+             a quick run's numbers are not meaningful"
+                .into(),
+        );
     }
-    let mut seeds: Vec<u64> = Vec::with_capacity(args.seeds.len());
-    for &seed in &args.seeds {
-        if !seeds.contains(&seed) {
-            seeds.push(seed);
-        }
-    }
+    let seeds = seed_set.seeds();
     let mut runs = Vec::with_capacity(seeds.len());
     for (i, &seed) in seeds.iter().enumerate() {
         eprintln!("== seed {seed} ({}/{})", i + 1, seeds.len());
         let out = args.out.join(format!("seed-{seed}"));
-        let evals = run_once(args, seed, &out)?;
+        let mut evals = run_once(args, seed, &out)?;
         print_overall(&evals);
-        runs.push((seed, rafail_eval::metrics::overall(&evals)));
+        print_coverage(&evals);
+        // The summary needs the verdicts only; the per-step traces are in the seed's report.
+        evals.iter_mut().for_each(|e| e.traces = Vec::new());
+        runs.push((seed, evals));
     }
-    let rows = rafail_eval::replicates::summarise(&runs);
+    let bootstrap = rafail_eval::replicates::Bootstrap::default();
+    let rows = rafail_eval::replicates::summarise(&runs, &bootstrap);
     let write = |name: &str, text: String| {
         let path = args.out.join(name);
         std::fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))
@@ -158,7 +238,7 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     )?;
     write(
         "replicates.md",
-        rafail_eval::replicates::markdown(&seeds, &rows),
+        rafail_eval::replicates::markdown(&seeds, &rows, &bootstrap),
     )?;
     print_replicates(&seeds, &rows);
     println!(
@@ -175,7 +255,16 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
     let started = Instant::now();
     let counts = Counts {
         demos: args.demos.unwrap_or(if args.quick { 4 } else { 12 }),
-        rollouts: args.rollouts.unwrap_or(if args.quick { 6 } else { 60 }),
+        rollouts: args.rollouts.unwrap_or(match (&args.seeds, args.quick) {
+            (Some(SeedSet::Frozen), _) => FROZEN_ROLLOUTS,
+            (_, true) => 6,
+            (_, false) => 60,
+        }),
+        fresh_demos: args.fresh_demos.unwrap_or(match (&args.seeds, args.quick) {
+            (Some(SeedSet::Frozen), _) => FROZEN_FRESH_DEMOS,
+            (_, true) => 2,
+            (_, false) => FRESH_DEMOS,
+        }),
     };
     let config = if args.quick {
         quick_config(seed)
@@ -204,7 +293,10 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
 
     // 1. The benchmark.
     let scenario = Scenario::default();
-    let sim = bar(tasks.len() * (counts.demos + counts.rollouts), "simulate");
+    let sim = bar(
+        tasks.len() * (counts.demos + counts.rollouts + counts.fresh_demos),
+        "simulate",
+    );
     for &task in &tasks {
         let dir = out.join(task.name);
         generate(task, &scenario, counts, seed, &dir, &|| sim.inc(1))
@@ -212,10 +304,12 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
     }
     sim.finish_and_clear();
     eprintln!(
-        "simulated {} tasks ({} demonstrations, {} rollouts each) in {:.0} s",
+        "simulated {} tasks ({} demonstrations, {} rollouts, {} fresh demonstrations each) in \
+         {:.0} s",
         tasks.len(),
         counts.demos,
         counts.rollouts,
+        counts.fresh_demos,
         started.elapsed().as_secs_f64()
     );
 
@@ -282,6 +376,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
                         task,
                         dir,
                         bundle: trained.bundle,
+                        untrained_encoder: trained.untrained_encoder,
                         report: trained.report,
                         baselines,
                     })
@@ -310,6 +405,12 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
         t.bundle
             .write_file(&bundle_path)
             .map_err(|e| format!("{}: {e}", bundle_path.display()))?;
+        if let Some(variant) = &t.untrained_encoder {
+            let path = crate::train::untrained_encoder_path(&bundle_path);
+            variant
+                .write_file(&path)
+                .map_err(|e| format!("{}: {e}", path.display()))?;
+        }
         rafail_train::write_report(&t.dir.join("training-report"), &t.report)?;
         let exported = rafail_exporter::export(t.task, &t.bundle)
             .map_err(|e| format!("{}: export: {e}", t.task.name))?;
@@ -318,32 +419,42 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
             .map_err(|e| format!("{}: {e}", t.dir.join("onnx").display()))?;
     }
 
-    // 4. Evaluation on the rollouts (the ablations recalibrated on training's held-out records).
+    // 4. Evaluation on the rollouts (the ablations recalibrated on training's held-out records)
+    // and on the fresh demonstrations.
     let eval_started = Instant::now();
-    let total: usize = counts.rollouts * trained.len();
-    let progress = bar(total, "evaluate");
+    let progress = bar(0, "evaluate");
     let mut evals = Vec::with_capacity(trained.len());
-    for (i, t) in trained.iter().enumerate() {
+    let mut finished = 0u64;
+    for t in &trained {
         let demos = t.dir.join("demos.zarr");
+        let fresh = t.dir.join("fresh-demos.zarr");
+        let r = &t.report;
         let calibration = rafail_eval::CalibrationData {
             demos: &demos,
-            episodes: &t.report.calibration_episodes,
-            alpha: t.report.alpha,
-            heldout: Some(&t.report.calibration_traces),
+            episodes: &r.calibration_episodes,
+            alpha: r.alpha,
+            heldout: Some(&r.calibration_traces),
+            scales: Some(&r.scales),
+            fold_scales: Some(&r.fold_scales),
+        };
+        let extras = rafail_eval::evaluate::Extras {
+            fresh_demos: (counts.fresh_demos > 0).then_some(fresh.as_path()),
+            untrained_encoder: variant(t, &demos),
         };
         progress.set_message(t.task.name.to_string());
-        let eval = rafail_eval::evaluate(
+        let eval = rafail_eval::evaluate::evaluate_with(
             t.task,
             &t.bundle,
             &t.dir.join("rollouts.zarr"),
             Some(calibration),
-            // Rollouts only: the calibration records come from training.
+            extras,
             &mut |done, total| {
-                let rollouts_done = done.saturating_sub(total.saturating_sub(counts.rollouts));
-                progress.set_position((i * counts.rollouts + rollouts_done) as u64);
+                progress.set_length(finished + total as u64);
+                progress.set_position(finished + done as u64);
             },
         )
         .map_err(|e| format!("{}: evaluation: {e}", t.task.name))?;
+        finished = progress.length().unwrap_or(finished);
         let mut eval = eval;
         if let Some(fitted) = &t.baselines {
             let scored = rafail_baselines::score_store(
@@ -371,24 +482,86 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
     Ok(evals)
 }
 
-/// Prints the replicate summary: per row, the overall balanced accuracy per seed, mean and std.
+/// The untrained-encoder variant of `t` with its own calibration data (from the training
+/// report), when training made one.
+fn variant<'a>(
+    t: &'a Trained,
+    demos: &'a Path,
+) -> Option<(&'a Bundle, rafail_eval::CalibrationData<'a>)> {
+    let (bundle, v) = (
+        t.untrained_encoder.as_ref()?,
+        t.report.untrained_encoder.as_ref()?,
+    );
+    Some((
+        bundle,
+        rafail_eval::CalibrationData {
+            demos,
+            episodes: &t.report.calibration_episodes,
+            alpha: t.report.alpha,
+            heldout: Some(&v.calibration_traces),
+            scales: Some(&v.scales),
+            fold_scales: Some(&v.fold_scales),
+        },
+    ))
+}
+
+/// Prints the replicate summary: per row, the overall balanced accuracy per seed, the mean
+/// with its interval, std, and the paired difference to the best baseline with its interval.
 fn print_replicates(seeds: &[u64], rows: &[rafail_eval::replicates::ReplicateRow]) {
     let show = |v: f64| rafail_eval::metrics::show(v, 3);
+    let interval = |[lo, hi]: [f64; 2]| format!("[{}, {}]", show(lo), show(hi));
     let mut header = format!("{:<28}", "Overall Acc.");
     for seed in seeds {
-        header.push_str(&format!(" {:>7}", format!("seed {seed}")));
+        header.push_str(&format!(" {:>8}", format!("seed {seed}")));
     }
-    println!("{header} {:>6} {:>6} {:>7}", "mean", "std", "best on");
+    println!(
+        "{header} {:>6} {:>14} {:>6} {:>7} {:>7} {:>16}",
+        "mean", "95% CI", "std", "best on", "diff", "diff 95% CI"
+    );
     for row in rows {
         let mut line = format!("{:<28}", row.method);
         for a in &row.accuracy {
-            line.push_str(&format!(" {:>7}", a.map_or("n/a".to_string(), show)));
+            line.push_str(&format!(" {:>8}", a.map_or("n/a".to_string(), show)));
         }
+        let (diff, diff_ci) = row.difference.as_ref().map_or_else(
+            || ("n/a".to_string(), "n/a".to_string()),
+            |d| (show(d.mean), interval(d.interval)),
+        );
         println!(
-            "{line} {:>6} {:>6} {:>7}",
+            "{line} {:>6} {:>14} {:>6} {:>7} {diff:>7} {diff_ci:>16}",
             show(row.mean),
+            interval(row.interval),
             show(row.std),
             row.best_on
+        );
+    }
+    if let Some(d) = rows.iter().find_map(|r| r.difference.as_ref()) {
+        println!(
+            "diff: against {} (the best baseline by mean), paired",
+            d.reference
+        );
+    }
+}
+
+/// Prints the false-alarm rate on the fresh demonstrations per calibration rule, pooled over the
+/// tasks (the one task's when there is one), beside the bound the rule claims.
+fn print_coverage(evals: &[rafail_eval::TaskEval]) {
+    let Some((scope, rows)) = rafail_eval::report::coverage_groups(evals).pop() else {
+        return;
+    };
+    let show = |v: f64| rafail_eval::metrics::show(v, 3);
+    for c in rows {
+        println!(
+            "fresh demonstrations ({scope}), {} rule ({}): {}/{} false alarms, {} [{}, {}] \
+             (95% CI), claimed at most {}",
+            c.rule,
+            c.method,
+            c.false_alarms,
+            c.demos,
+            show(c.rate),
+            show(c.interval[0]),
+            show(c.interval[1]),
+            show(c.claimed_bound)
         );
     }
 }
@@ -404,5 +577,20 @@ fn print_overall(evals: &[rafail_eval::TaskEval]) {
             show(m.tpr),
             show(m.fpr)
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_are_a_list_or_the_frozen_set() {
+        assert_eq!(parse_seeds("frozen"), Ok(SeedSet::Frozen));
+        assert_eq!(SeedSet::Frozen.seeds(), [101, 102, 103, 104, 105]);
+        let listed = parse_seeds("7, 8,9,7").unwrap();
+        assert_eq!(listed.seeds(), [7, 8, 9], "repeated seeds run once");
+        let err = parse_seeds("7,frozen").unwrap_err();
+        assert!(err.contains("`frozen` is not a seed"), "{err}");
     }
 }

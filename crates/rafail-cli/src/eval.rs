@@ -4,7 +4,13 @@
 //!
 //! The ablation rows need the bundle's calibration demonstrations: the demo store and the
 //! calibration episode indices come from the training report (`report.json`, by default the
-//! one `rafail train` wrote beside the bundle), the store path overridable with `--demos`.
+//! one `rafail train` wrote beside the bundle), the store path overridable with `--demos`; the
+//! detector-level rule's row needs the report's scales too.
+//!
+//! Optional extras: `--fresh-demos` (demonstrations never trained or calibrated on: the measured
+//! false-alarm rate of each calibration rule) and the untrained-encoder variant
+//! (`--untrained-encoder`, by default `<model stem>.untrained-encoder.rfb` beside the model when
+//! it exists, calibrated from the report's `untrained_encoder`).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -12,6 +18,7 @@ use std::process::ExitCode;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use rafail::runtime::bundle::Bundle;
+use rafail_train::pipeline::VariantReport;
 use rafail_train::replay::StepRecord;
 
 use crate::fail;
@@ -36,6 +43,16 @@ pub struct EvalArgs {
     /// The demonstration store the bundle was trained on (default: the training report's).
     #[arg(long)]
     demos: Option<PathBuf>,
+    /// A store of fresh demonstrations of the task (`rafail sim --fresh-demos`), never trained
+    /// or calibrated on: `report.md` gives the detector's false-alarm rate on them with a 95%
+    /// interval, per calibration rule (the direct check of the conformal claim).
+    #[arg(long, value_name = "STORE")]
+    fresh_demos: Option<PathBuf>,
+    /// The untrained-encoder variant's bundle for the `RAFAIL (gate, untrained encoder)` row
+    /// (default: `<model stem>.untrained-encoder.rfb` beside the model, when it exists);
+    /// calibrated from the training report's `untrained_encoder`.
+    #[arg(long, value_name = "BUNDLE")]
+    untrained_encoder: Option<PathBuf>,
     /// Leave out the Scene ablation and the OOD baselines (fitted here on the training report's
     /// demonstrations and folds, about a minute per task).
     #[arg(long)]
@@ -64,6 +81,53 @@ struct TrainingReport {
     /// Training episodes and calibration folds (`training_episodes`, `folds`), for fitting the
     /// baselines the same way; `None` in reports written before cross-fitting.
     folds: Option<(Vec<usize>, Vec<Vec<usize>>)>,
+    /// The deployed scorers' scales and, per calibration episode, its fold's (`scales`,
+    /// `fold_scales`), for the detector-level rule; `None` in reports written before it.
+    scales: Option<(Vec<f32>, Vec<Vec<f32>>)>,
+    /// The untrained-encoder variant's calibration (`untrained_encoder`; `None` when training
+    /// made none).
+    untrained_encoder: Option<VariantReport>,
+}
+
+impl TrainingReport {
+    /// The calibration data of the deployed bundle.
+    fn calibration(&self) -> rafail_eval::CalibrationData<'_> {
+        rafail_eval::CalibrationData {
+            demos: &self.demos,
+            episodes: &self.episodes,
+            alpha: self.alpha,
+            heldout: self.heldout.as_deref(),
+            scales: self.scales.as_ref().map(|(s, _)| s.as_slice()),
+            fold_scales: self.scales.as_ref().map(|(_, f)| f.as_slice()),
+        }
+    }
+
+    /// The calibration data of the untrained-encoder variant.
+    fn variant_calibration(&self) -> Option<rafail_eval::CalibrationData<'_>> {
+        let v = self.untrained_encoder.as_ref()?;
+        Some(rafail_eval::CalibrationData {
+            demos: &self.demos,
+            episodes: &self.episodes,
+            alpha: self.alpha,
+            heldout: Some(&v.calibration_traces),
+            scales: Some(&v.scales),
+            fold_scales: Some(&v.fold_scales),
+        })
+    }
+}
+
+/// `json[key]` deserialised, `None` when absent or null (a macro: the target type is inferred at
+/// each use, without naming serde's trait here).
+macro_rules! optional {
+    ($json:expr, $key:literal, $path:expr) => {
+        match $json.get($key) {
+            None | Some(serde_json::Value::Null) => None,
+            Some(value) => Some(
+                serde_json::from_value(value.clone())
+                    .map_err(|e| format!("{}: `{}`: {e}", $path.display(), $key))?,
+            ),
+        }
+    };
 }
 
 fn training_report(path: &Path) -> Result<TrainingReport, String> {
@@ -83,36 +147,55 @@ fn training_report(path: &Path) -> Result<TrainingReport, String> {
         .collect::<Result<Vec<_>, _>>()?;
     let alpha = json["alpha"].as_f64().ok_or_else(|| bad("alpha"))? as f32;
     let data = json["data"].as_str().ok_or_else(|| bad("data"))?;
-    let heldout = match json.get("calibration_traces") {
-        None => None,
-        Some(traces) => Some(
-            serde_json::from_value(traces.clone())
-                .map_err(|e| format!("{}: `calibration_traces`: {e}", path.display()))?,
-        ),
-    };
-    let folds = match (json.get("training_episodes"), json.get("folds")) {
-        (Some(training), Some(folds)) => Some((
-            serde_json::from_value(training.clone())
-                .map_err(|e| format!("{}: `training_episodes`: {e}", path.display()))?,
-            serde_json::from_value(folds.clone())
-                .map_err(|e| format!("{}: `folds`: {e}", path.display()))?,
-        )),
-        _ => None,
-    };
+    let heldout = optional!(json, "calibration_traces", path);
+    let training: Option<Vec<usize>> = optional!(json, "training_episodes", path);
+    let folds = training.zip(optional!(json, "folds", path));
+    let scales: Option<Vec<f32>> = optional!(json, "scales", path);
+    let scales = scales.zip(optional!(json, "fold_scales", path));
     Ok(TrainingReport {
         episodes,
         alpha,
         demos: PathBuf::from(data),
         heldout,
         folds,
+        scales,
+        untrained_encoder: optional!(json, "untrained_encoder", path),
     })
 }
 
+fn read_bundle(path: &Path) -> Result<Bundle, String> {
+    Bundle::from_bytes(&std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// The untrained-encoder variant's bundle: `--untrained-encoder`, or the default path when a
+/// file is there. Named explicitly, it needs the report's calibration of the variant.
+fn untrained_encoder(
+    args: &EvalArgs,
+    report: Option<&TrainingReport>,
+) -> Result<Option<Bundle>, String> {
+    let default = crate::train::untrained_encoder_path(&args.model);
+    let (path, named) = match &args.untrained_encoder {
+        Some(path) => (path.clone(), true),
+        None if default.is_file() => (default, false),
+        None => return Ok(None),
+    };
+    if report.is_none_or(|r| r.untrained_encoder.is_none()) {
+        let why = format!(
+            "{}: the training report has no `untrained_encoder` calibration for it",
+            path.display()
+        );
+        if named {
+            return Err(why);
+        }
+        eprintln!("{why}; the untrained-encoder row is left out");
+        return Ok(None);
+    }
+    read_bundle(&path).map(Some)
+}
+
 fn eval(args: &EvalArgs) -> Result<(), String> {
-    let bundle = Bundle::from_bytes(
-        &std::fs::read(&args.model).map_err(|e| format!("{}: {e}", args.model.display()))?,
-    )
-    .map_err(|e| format!("{}: {e}", args.model.display()))?;
+    let bundle = read_bundle(&args.model)?;
     let task = rafail::task(&bundle.task).ok_or_else(|| {
         format!(
             "{}: the bundle is for task `{}`, which is not compiled into this build",
@@ -140,28 +223,32 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
         );
         None
     };
-    let store =
-        rafail_data::EpisodeStore::open_for_task(&args.data, task).map_err(|e| e.to_string())?;
-    let progress = ProgressBar::new(store.len() as u64);
+    let variant = untrained_encoder(args, calibration.as_ref())?;
+    let progress = ProgressBar::new(0);
     progress.set_style(
         ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} ({elapsed})")
             .expect("valid template")
             .progress_chars("=> "),
     );
     progress.set_prefix("evaluate");
-    let eval = rafail_eval::evaluate(
+    let extras = rafail_eval::evaluate::Extras {
+        fresh_demos: args.fresh_demos.as_deref(),
+        untrained_encoder: variant.as_ref().zip(
+            calibration
+                .as_ref()
+                .and_then(TrainingReport::variant_calibration),
+        ),
+    };
+    let eval = rafail_eval::evaluate::evaluate_with(
         task,
         &bundle,
         &args.data,
-        calibration
-            .as_ref()
-            .map(|report| rafail_eval::CalibrationData {
-                demos: &report.demos,
-                episodes: &report.episodes,
-                alpha: report.alpha,
-                heldout: report.heldout.as_deref(),
-            }),
-        &mut |_, _| progress.inc(1),
+        calibration.as_ref().map(TrainingReport::calibration),
+        extras,
+        &mut |done, total| {
+            progress.set_length(total as u64);
+            progress.set_position(done as u64);
+        },
     )?;
     progress.finish_and_clear();
     let mut eval = eval;

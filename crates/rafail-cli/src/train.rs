@@ -1,8 +1,10 @@
 //! `rafail train`: the offline pipeline from a demonstration store to a model bundle and a
-//! training report (see `rafail_train::pipeline`).
+//! training report (see `rafail_train::pipeline`), and beside the bundle the untrained-encoder
+//! variant's bundle ([`untrained_encoder_path`]) when the configuration trains it
+//! (`variants.untrained_encoder`, on by default).
 
 use std::io::BufReader;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Args;
@@ -46,6 +48,12 @@ pub struct TrainArgs {
     /// Replace an existing bundle.
     #[arg(long)]
     force: bool,
+}
+
+/// Where the untrained-encoder variant of the bundle at `model` is written (and where `rafail
+/// eval` looks for it): `<stem>.untrained-encoder.rfb` beside it.
+pub fn untrained_encoder_path(model: &Path) -> PathBuf {
+    model.with_extension("untrained-encoder.rfb")
 }
 
 /// Runs `rafail train`.
@@ -167,6 +175,20 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         .bundle
         .write_file(out)
         .map_err(|e| format!("{}: {e}", out.display()))?;
+    let variant = untrained_encoder_path(out);
+    match &trained.untrained_encoder {
+        Some(bundle) => bundle
+            .write_file(&variant)
+            .map_err(|e| format!("{}: {e}", variant.display()))?,
+        // A variant left by an earlier run would be evaluated against this run's report.
+        None if variant.exists() => std::fs::remove_file(&variant).map_err(|e| {
+            format!(
+                "{}: cannot remove the stale variant: {e}",
+                variant.display()
+            )
+        })?,
+        None => {}
+    }
     let report_dir = args.report.clone().unwrap_or_else(|| {
         out.parent()
             .map(|p| p.join("training-report"))
@@ -208,6 +230,9 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         let mean =
             q.progress_spearman.iter().sum::<f64>() / q.progress_spearman.len().max(1) as f64;
         println!("progress labeler Spearman vs ground truth: mean {mean:.3}");
+    }
+    if trained.untrained_encoder.is_some() {
+        println!("untrained-encoder variant: {}", variant.display());
     }
     println!("report: {}", report_dir.join("report.md").display());
     Ok(())

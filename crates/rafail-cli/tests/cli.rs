@@ -59,6 +59,14 @@ fn tasks_lists_the_three_compiled_tasks() {
         assert!(stdout.contains(relationship), "{relationship} missing");
     }
     assert!(stdout.contains("encoder k=16 widths 64/64/128 shared 256 latent 64"));
+    // Every task says which calibration rule its thresholds follow.
+    let rules = stdout
+        .lines()
+        .filter(|l| {
+            l.contains(", calibration relationship;") || l.contains(", calibration detector;")
+        })
+        .count();
+    assert_eq!(rules, 3, "{stdout}");
 }
 
 #[test]
@@ -523,7 +531,10 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next(),
-        Some("method,seed_1,seed_2,mean,std,min,max,best_on"),
+        Some(
+            "method,seed_1,seed_2,mean,ci_low,ci_high,std,min,max,best_on,reference,diff,\
+             diff_low,diff_high"
+        ),
         "the repeated seed runs once"
     );
     let rows: Vec<Vec<String>> = lines.map(rafail_eval::report::split_csv).collect();
@@ -553,7 +564,12 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
         if let (Ok(a), Ok(b)) = (row[1].parse::<f64>(), row[2].parse::<f64>()) {
             let mean: f64 = row[3].parse().unwrap();
             assert!((mean - (a + b) / 2.0).abs() < 1e-5, "{row:?}");
+            // The bootstrap interval over seeds and rollouts brackets the mean.
+            let (lo, hi): (f64, f64) = (row[4].parse().unwrap(), row[5].parse().unwrap());
+            assert!(lo <= mean && mean <= hi, "{row:?}");
         }
+        // Without baselines there is no reference row to differ from.
+        assert_eq!(row[10..], ["", "n/a", "n/a", "n/a"], "{row:?}");
     }
     assert!(tmp.join("reps/replicates.md").is_file());
 }
@@ -593,6 +609,8 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
     }
     for file in [
         "model.rfb",
+        "model.untrained-encoder.rfb",
+        "fresh-demos.zarr/zarr.json",
         "onnx/encoder.onnx",
         "onnx/manifest.json",
         "training-report/report.json",
@@ -627,6 +645,8 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
         "demo/pickplace/rollouts.zarr",
         "--out",
         "eval",
+        "--fresh-demos",
+        "demo/pickplace/fresh-demos.zarr",
         // The baselines' fit is the demo's (checked there); this run checks the RAFAIL rows.
         "--no-baselines",
     ]);
@@ -637,17 +657,38 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
     );
     // The ablations are recalibrated from the training report's held-out records: `rafail eval`
     // reading them from report.json gives the demo's RAFAIL rows for the task, digit for digit.
-    let rows = |path: &str| -> Vec<String> {
-        std::fs::read_to_string(tmp.join(path))
-            .unwrap_or_else(|e| panic!("{path}: {e}"))
+    let read = |path: &str| {
+        std::fs::read_to_string(tmp.join(path)).unwrap_or_else(|e| panic!("{path}: {e}"))
+    };
+    let rows = |path: &str| -> Vec<Vec<String>> {
+        read(path)
             .lines()
-            .filter(|line| line.starts_with("pickplace,RAFAIL"))
-            .map(str::to_string)
+            .map(rafail_eval::report::split_csv)
+            .filter(|r| r[0] == "pickplace" && r[1].starts_with("RAFAIL"))
             .collect()
     };
     let evaluated = rows("eval/metrics.csv");
     assert!(evaluated.len() >= 3, "{evaluated:?}");
+    // The untrained-encoder variant was found beside the model, as the demo passed it.
+    assert!(
+        evaluated
+            .iter()
+            .any(|r| r[1] == "RAFAIL (gate, untrained encoder)"),
+        "{evaluated:?}"
+    );
     assert_eq!(evaluated, rows("demo/report/metrics.csv"));
+    // The fresh demonstrations' false alarms, per calibration rule, as the demo measured them.
+    let coverage = read("demo/report/coverage.csv");
+    for rule in ["relationship", "detector"] {
+        assert!(
+            coverage
+                .lines()
+                .map(rafail_eval::report::split_csv)
+                .any(|r| r[0] == "pickplace" && r[1] == rule && r[5] == "2"),
+            "{coverage}"
+        );
+    }
+    assert_eq!(read("eval/coverage.csv"), coverage);
     let refused = run(&[
         "eval",
         "--model",

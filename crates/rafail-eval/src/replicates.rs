@@ -1,18 +1,64 @@
 //! Replicates: the same evaluation on several independently generated benchmarks (one per seed),
-//! summarised per method by its overall balanced accuracy over the seeds (mean, sample standard
-//! deviation, range) and how often it was the best row. A single benchmark of 60 rollouts per
-//! task moves a task's FPR by 3-5 points per false alarm, so a ranking is only worth what it
-//! keeps over replicates; `rafail demo --seeds` writes this summary.
+//! summarised per method by its overall balanced accuracy over the seeds: the per-seed values,
+//! their mean with a 95% hierarchical bootstrap interval, sample standard deviation, range, how
+//! often it was the best row, and the paired difference to the best baseline with its interval.
+//! `rafail demo --seeds` writes this summary (`replicates.csv`, `replicates.md`).
+//!
+//! The bootstrap resamples both sources of variation: the seeds (benchmark, training and
+//! calibration drawn anew) with replacement, then, within each drawn seed and task, that task's
+//! rollouts with replacement; each resample's statistic is the mean over its drawn seeds of the
+//! pooled ("Overall") balanced accuracy, as the point estimate is. Every row is scored on the
+//! same resampled rollouts, so a difference between two rows is paired: the variation the rows
+//! share (which rollouts happen to be hard) cancels. The generator is seeded: same evaluations,
+//! same intervals, byte for byte.
 
 use std::fmt::Write as _;
 
-use crate::metrics::{Metrics, best_balanced_accuracy, show};
+use crate::evaluate::TaskEval;
+use crate::metrics::{Confusion, best_balanced_accuracy, overall, show};
 
 /// `replicates.csv` header before the per-seed columns (`seed_<N>`, one per replicate) and
 /// after them [`REPLICATES_TAIL`].
 pub const REPLICATES_HEAD: &str = "method";
 /// `replicates.csv` header after the per-seed columns.
-pub const REPLICATES_TAIL: &str = "mean,std,min,max,best_on";
+pub const REPLICATES_TAIL: &str =
+    "mean,ci_low,ci_high,std,min,max,best_on,reference,diff,diff_low,diff_high";
+
+/// How the intervals are computed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Bootstrap {
+    /// Resamples.
+    pub resamples: usize,
+    /// Seed of the resampling generator (fixed: the output is deterministic).
+    pub seed: u64,
+    /// Coverage of the percentile intervals (0.95: the 2.5% and 97.5% percentiles).
+    pub level: f64,
+}
+
+impl Default for Bootstrap {
+    fn default() -> Self {
+        Bootstrap {
+            resamples: 2000,
+            seed: 0x5eed_b007,
+            level: 0.95,
+        }
+    }
+}
+
+/// A row's difference to the reference row (the best baseline by mean), paired per seed and
+/// per resampled rollout.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Difference {
+    /// The reference row's name.
+    pub reference: String,
+    /// This row's minus the reference's overall balanced accuracy per seed (`None` where either
+    /// has no number).
+    pub per_seed: Vec<Option<f64>>,
+    /// Mean of `per_seed` (NaN when none).
+    pub mean: f64,
+    /// Bootstrap percentile interval of the mean difference.
+    pub interval: [f64; 2],
+}
 
 /// One method over the replicates.
 #[derive(Clone, Debug, PartialEq)]
@@ -23,6 +69,8 @@ pub struct ReplicateRow {
     pub accuracy: Vec<Option<f64>>,
     /// Mean over the replicates that have the row (NaN when none).
     pub mean: f64,
+    /// Bootstrap percentile interval of the mean (over seeds and rollouts; NaN when undefined).
+    pub interval: [f64; 2],
     /// Sample standard deviation (n - 1; NaN with fewer than two).
     pub std: f64,
     /// Smallest and largest.
@@ -32,104 +80,338 @@ pub struct ReplicateRow {
     /// Replicates on which this row had the highest overall balanced accuracy (ties count for
     /// every tied row).
     pub best_on: usize,
+    /// The paired difference to the best baseline (`None` when no row is a baseline).
+    pub difference: Option<Difference>,
 }
 
-/// The summary of `runs`, each a seed and its overall rows (`metrics::overall`); methods in
-/// the order they first appear.
-pub fn summarise(runs: &[(u64, Vec<(String, Metrics)>)]) -> Vec<ReplicateRow> {
-    let mut methods: Vec<&str> = Vec::new();
-    for (_, rows) in runs {
-        for (name, _) in rows {
-            if !methods.contains(&name.as_str()) {
-                methods.push(name);
-            }
-        }
-    }
-    let best: Vec<f64> = runs
+/// A baseline is a row that is neither RAFAIL nor one of its ablations (the `RAFAIL (...)` rows
+/// and the Scene ablation, which is RAFAIL on a whole-scene latent): the comparisons the paper's
+/// Table I makes.
+pub fn is_baseline(method: &str) -> bool {
+    !method.starts_with("RAFAIL") && !method.starts_with("Scene")
+}
+
+/// The summary of `runs`, each a seed and its evaluations (one per task); methods in the order
+/// they first appear. The reference of the differences is the baseline ([`is_baseline`]) with
+/// the highest mean (the first on a tie).
+pub fn summarise(runs: &[(u64, Vec<TaskEval>)], bootstrap: &Bootstrap) -> Vec<ReplicateRow> {
+    let overall_rows: Vec<_> = runs.iter().map(|(_, evals)| overall(evals)).collect();
+    let methods = method_order(&overall_rows);
+    let best: Vec<f64> = overall_rows
         .iter()
-        .map(|(_, rows)| best_balanced_accuracy(rows))
+        .map(|rows| best_balanced_accuracy(rows))
         .collect();
-    methods
-        .into_iter()
+    let accuracy: Vec<Vec<Option<f64>>> = methods
+        .iter()
         .map(|method| {
-            let accuracy: Vec<Option<f64>> = runs
+            overall_rows
                 .iter()
-                .map(|(_, rows)| {
+                .map(|rows| {
                     rows.iter()
                         .find(|(name, _)| name == method)
                         .map(|(_, m)| m.balanced_accuracy)
                         .filter(|a| !a.is_nan())
                 })
-                .collect();
-            let present: Vec<f64> = accuracy.iter().flatten().copied().collect();
+                .collect()
+        })
+        .collect();
+    let means: Vec<f64> = accuracy.iter().map(|a| mean(a.iter().flatten())).collect();
+    let reference = methods
+        .iter()
+        .zip(&means)
+        .enumerate()
+        .filter(|(_, (name, m))| is_baseline(name) && !m.is_nan())
+        .fold(
+            None,
+            |best: Option<(usize, f64)>, (i, (_, &m))| match best {
+                Some((_, b)) if b >= m => best,
+                _ => Some((i, m)),
+            },
+        )
+        .map(|(i, _)| i);
+    let samples = resample(runs, &methods, reference, bootstrap);
+
+    methods
+        .iter()
+        .enumerate()
+        .map(|(i, method)| {
+            let present: Vec<f64> = accuracy[i].iter().flatten().copied().collect();
             let n = present.len() as f64;
-            let mean = if present.is_empty() {
-                f64::NAN
-            } else {
-                present.iter().sum::<f64>() / n
-            };
             let std = if present.len() < 2 {
                 f64::NAN
             } else {
-                (present.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+                (present.iter().map(|a| (a - means[i]).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
             };
-            let min = present.iter().copied().fold(f64::NAN, f64::min);
-            let max = present.iter().copied().fold(f64::NAN, f64::max);
-            let best_on = accuracy
+            let best_on = accuracy[i]
                 .iter()
                 .zip(&best)
                 .filter(|(a, b)| a.is_some_and(|a| a == **b))
                 .count();
+            let difference = reference.map(|r| {
+                let per_seed: Vec<Option<f64>> = accuracy[i]
+                    .iter()
+                    .zip(&accuracy[r])
+                    .map(|(a, b)| Some((*a)? - (*b)?))
+                    .collect();
+                Difference {
+                    reference: methods[r].clone(),
+                    mean: mean(per_seed.iter().flatten()),
+                    interval: percentile_interval(&samples.difference[i], bootstrap.level),
+                    per_seed,
+                }
+            });
             ReplicateRow {
-                method: method.to_string(),
-                accuracy,
-                mean,
+                method: method.clone(),
+                accuracy: accuracy[i].clone(),
+                mean: means[i],
+                interval: percentile_interval(&samples.mean[i], bootstrap.level),
                 std,
-                min,
-                max,
+                min: present.iter().copied().fold(f64::NAN, f64::min),
+                max: present.iter().copied().fold(f64::NAN, f64::max),
                 best_on,
+                difference,
             }
         })
         .collect()
 }
 
-/// `replicates.csv`: one row per method, balanced accuracies as fractions.
+/// Method names over the seeds' overall rows, in order of first appearance.
+fn method_order(overall_rows: &[Vec<(String, crate::Metrics)>]) -> Vec<String> {
+    let mut methods: Vec<String> = Vec::new();
+    for rows in overall_rows {
+        for (name, _) in rows {
+            if !methods.contains(name) {
+                methods.push(name.clone());
+            }
+        }
+    }
+    methods
+}
+
+fn mean<'a>(values: impl Iterator<Item = &'a f64>) -> f64 {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    if n == 0 { f64::NAN } else { sum / n as f64 }
+}
+
+/// The bootstrap statistics per method and resample: `mean[m][b]` and `difference[m][b]`
+/// (to the reference; empty without one).
+struct Samples {
+    mean: Vec<Vec<f64>>,
+    difference: Vec<Vec<f64>>,
+}
+
+/// Outcome class of one rollout under one method.
+#[derive(Clone, Copy)]
+enum Class {
+    Tp,
+    Fn,
+    Fp,
+    Tn,
+}
+
+impl Class {
+    fn add(self, c: &mut Confusion) {
+        match self {
+            Class::Tp => c.tp += 1,
+            Class::Fn => c.fn_ += 1,
+            Class::Fp => c.fp += 1,
+            Class::Tn => c.tn += 1,
+        }
+    }
+}
+
+/// Per seed, per task, per method (`methods` order): the class of every rollout, `None` where
+/// the task has no such row (the seed then has no Overall number for it, as in `overall`).
+type Classes = Vec<Vec<Vec<Option<Vec<Class>>>>>;
+
+fn classes(runs: &[(u64, Vec<TaskEval>)], methods: &[String]) -> Classes {
+    runs.iter()
+        .map(|(_, evals)| {
+            evals
+                .iter()
+                .map(|eval| {
+                    methods
+                        .iter()
+                        .map(|name| {
+                            let m = eval.methods.iter().find(|m| &m.name == name)?;
+                            Some(
+                                eval.episodes
+                                    .iter()
+                                    .zip(&m.verdicts)
+                                    .map(|(t, v)| match (t.success, v.predicted_failure) {
+                                        (false, true) => Class::Tp,
+                                        (false, false) => Class::Fn,
+                                        (true, true) => Class::Fp,
+                                        (true, false) => Class::Tn,
+                                    })
+                                    .collect(),
+                            )
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn resample(
+    runs: &[(u64, Vec<TaskEval>)],
+    methods: &[String],
+    reference: Option<usize>,
+    bootstrap: &Bootstrap,
+) -> Samples {
+    let classes = classes(runs, methods);
+    let m = methods.len();
+    let mut samples = Samples {
+        mean: vec![Vec::with_capacity(bootstrap.resamples); m],
+        difference: vec![Vec::with_capacity(bootstrap.resamples); m],
+    };
+    if runs.is_empty() {
+        return samples;
+    }
+    let mut rng = SplitMix64(bootstrap.seed);
+    let mut confusion = vec![Confusion::default(); m];
+    let mut sums = vec![(0.0f64, 0usize); m];
+    let mut diffs = vec![(0.0f64, 0usize); m];
+    for _ in 0..bootstrap.resamples {
+        sums.fill((0.0, 0));
+        diffs.fill((0.0, 0));
+        for _ in 0..runs.len() {
+            let seed = &classes[rng.below(runs.len())];
+            confusion.fill(Confusion::default());
+            let mut complete = vec![true; m];
+            for task in seed {
+                // One draw of the task's rollouts, shared by every row: the pairing.
+                let n = task.iter().flatten().map(Vec::len).max().unwrap_or(0);
+                let draws: Vec<usize> = (0..n).map(|_| rng.below(n)).collect();
+                for (k, row) in task.iter().enumerate() {
+                    match row {
+                        Some(row) => draws.iter().for_each(|&e| row[e].add(&mut confusion[k])),
+                        None => complete[k] = false,
+                    }
+                }
+            }
+            let accuracy: Vec<f64> = (0..m)
+                .map(|k| {
+                    if complete[k] {
+                        confusion[k].balanced_accuracy()
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect();
+            for k in 0..m {
+                if !accuracy[k].is_nan() {
+                    sums[k].0 += accuracy[k];
+                    sums[k].1 += 1;
+                }
+                if let Some(r) = reference {
+                    let d = accuracy[k] - accuracy[r];
+                    if !d.is_nan() {
+                        diffs[k].0 += d;
+                        diffs[k].1 += 1;
+                    }
+                }
+            }
+        }
+        let ratio = |(s, n): (f64, usize)| if n == 0 { f64::NAN } else { s / n as f64 };
+        for k in 0..m {
+            samples.mean[k].push(ratio(sums[k]));
+            if reference.is_some() {
+                samples.difference[k].push(ratio(diffs[k]));
+            }
+        }
+    }
+    samples
+}
+
+/// The `(1 - level) / 2` and `(1 + level) / 2` percentiles of the finite `values` (linear
+/// interpolation between order statistics); NaN when none is finite.
+pub fn percentile_interval(values: &[f64], level: f64) -> [f64; 2] {
+    let mut finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if finite.is_empty() {
+        return [f64::NAN; 2];
+    }
+    finite.sort_by(f64::total_cmp);
+    let at = |p: f64| {
+        let x = p * (finite.len() - 1) as f64;
+        let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
+        finite[lo] + (finite[hi] - finite[lo]) * (x - lo as f64)
+    };
+    [at((1.0 - level) / 2.0), at((1.0 + level) / 2.0)]
+}
+
+/// SplitMix64: a small, fixed, seedable generator (the intervals must not depend on a crate's
+/// generator choice across versions).
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `0..n` (multiply-shift; the bias is below 2^-32 for these sizes).
+    fn below(&mut self, n: usize) -> usize {
+        ((u128::from(self.next()) * n as u128) >> 64) as usize
+    }
+}
+
+/// `replicates.csv`: one row per method, balanced accuracies and differences as fractions.
 pub fn csv(seeds: &[u64], rows: &[ReplicateRow]) -> String {
     let mut out = String::from(REPLICATES_HEAD);
     for seed in seeds {
         let _ = write!(out, ",seed_{seed}");
     }
     let _ = writeln!(out, ",{REPLICATES_TAIL}");
+    let f = |v: f64| show(v, 6);
     for row in rows {
         out.push_str(&crate::report::field(&row.method));
         for a in &row.accuracy {
-            let _ = write!(
-                out,
-                ",{}",
-                a.map_or("n/a".to_string(), |a| format!("{a:.6}"))
-            );
+            let _ = write!(out, ",{}", a.map_or("n/a".to_string(), f));
         }
-        let _ = writeln!(
+        let _ = write!(
             out,
-            ",{},{},{},{},{}",
-            show(row.mean, 6),
-            show(row.std, 6),
-            show(row.min, 6),
-            show(row.max, 6),
+            ",{},{},{},{},{},{},{}",
+            f(row.mean),
+            f(row.interval[0]),
+            f(row.interval[1]),
+            f(row.std),
+            f(row.min),
+            f(row.max),
             row.best_on
         );
+        let _ = match &row.difference {
+            Some(d) => writeln!(
+                out,
+                ",{},{},{},{}",
+                crate::report::field(&d.reference),
+                f(d.mean),
+                f(d.interval[0]),
+                f(d.interval[1])
+            ),
+            None => writeln!(out, ",,n/a,n/a,n/a"),
+        };
     }
     out
 }
 
-/// `replicates.md`: the same in percent, the best mean in bold.
-pub fn markdown(seeds: &[u64], rows: &[ReplicateRow]) -> String {
+/// `replicates.md`: the same in percent (differences in points), the best mean in bold.
+pub fn markdown(seeds: &[u64], rows: &[ReplicateRow], bootstrap: &Bootstrap) -> String {
     let pct = |v: f64| show(100.0 * v, 1);
+    let interval = |[lo, hi]: [f64; 2]| format!("[{}, {}]", pct(lo), pct(hi));
     let best_mean = rows
         .iter()
         .map(|r| r.mean)
         .filter(|m| !m.is_nan())
         .fold(f64::NEG_INFINITY, f64::max);
+    let reference = rows
+        .iter()
+        .find_map(|r| r.difference.as_ref().map(|d| d.reference.clone()));
+    let level = show(100.0 * bootstrap.level, 0);
     let mut md = String::from("# Replicates: overall balanced accuracy (%) per seed\n\n");
     let _ = writeln!(
         md,
@@ -144,15 +426,36 @@ pub fn markdown(seeds: &[u64], rows: &[ReplicateRow]) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     );
+    let _ = writeln!(
+        md,
+        "The {level}% interval is a hierarchical percentile bootstrap ({} resamples, fixed \
+         generator seed {:#x}): the seeds are resampled with replacement, then each drawn \
+         seed's rollouts within every task; a resample's value is the mean over its seeds of \
+         the pooled balanced accuracy. {}\n",
+        bootstrap.resamples,
+        bootstrap.seed,
+        match &reference {
+            Some(r) => format!(
+                "diff = the row's minus the best baseline's (`{r}`, by mean) balanced accuracy \
+                 in points, paired: both rows scored on the same resampled rollouts of the \
+                 same seeds (the reference's own diff is 0 by construction)."
+            ),
+            None => "No row is a baseline: no differences.".to_string(),
+        }
+    );
     md.push_str("| Method |");
     for seed in seeds {
         let _ = write!(md, " seed {seed} |");
     }
-    md.push_str(" mean | std | min | max | best on |\n|---|");
+    let _ = writeln!(
+        md,
+        " mean | {level}% CI | std | min | max | best on | diff | diff {level}% CI |"
+    );
+    md.push_str("|---|");
     for _ in seeds {
         md.push_str("---:|");
     }
-    md.push_str("---:|---:|---:|---:|---:|\n");
+    md.push_str("---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for row in rows {
         let _ = write!(md, "| {} |", row.method);
         for a in &row.accuracy {
@@ -163,9 +466,14 @@ pub fn markdown(seeds: &[u64], rows: &[ReplicateRow]) -> String {
         } else {
             pct(row.mean)
         };
+        let (diff, diff_ci) = match &row.difference {
+            Some(d) => (pct(d.mean), interval(d.interval)),
+            None => ("n/a".to_string(), "n/a".to_string()),
+        };
         let _ = writeln!(
             md,
-            " {mean} | {} | {} | {} | {} |",
+            " {mean} | {} | {} | {} | {} | {} | {diff} | {diff_ci} |",
+            interval(row.interval),
             pct(row.std),
             pct(row.min),
             pct(row.max),
@@ -178,73 +486,211 @@ pub fn markdown(seeds: &[u64], rows: &[ReplicateRow]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::Confusion;
+    use crate::evaluate::synthetic;
 
-    fn row(name: &str, balanced_accuracy: f64) -> (String, Metrics) {
-        let metrics = Metrics {
-            confusion: Confusion::default(),
-            tpr: f64::NAN,
-            fpr: f64::NAN,
-            balanced_accuracy,
-            delays: Vec::new(),
-            mean_delay: f64::NAN,
-            attributed: 0,
-            attribution_agreed: 0,
-            attribution_agreement: f64::NAN,
-        };
-        (name.to_string(), metrics)
+    /// Alarm of a row on one rollout: `Some((step, relationship))` or none.
+    type Alarm = Option<(usize, usize)>;
+
+    /// A task of `n` rollouts (every third one fails) and rows that each get a rollout right
+    /// unless `wrong(row, episode)`.
+    fn task(name: &str, n: usize, rows: &[&str], wrong: &dyn Fn(usize, usize) -> bool) -> TaskEval {
+        let truths: Vec<(bool, Option<usize>, Option<&str>)> = (0..n)
+            .map(|e| {
+                let success = e % 3 != 0;
+                (
+                    success,
+                    (!success).then_some(4),
+                    (!success).then_some("a-b"),
+                )
+            })
+            .collect();
+        let rows: Vec<(&str, Vec<Alarm>)> = rows
+            .iter()
+            .enumerate()
+            .map(|(r, name)| {
+                let alarms = truths
+                    .iter()
+                    .enumerate()
+                    .map(|(e, (success, _, _))| (*success == wrong(r, e)).then_some((5, 0)))
+                    .collect();
+                (*name, alarms)
+            })
+            .collect();
+        synthetic::task(name, 10, &truths, &rows)
+    }
+
+    /// Row errors from a hash of (seed, row, episode): about `rate[row]` of the rollouts wrong.
+    fn errors(seed: u64, rate: [f64; 3]) -> impl Fn(usize, usize) -> bool {
+        move |r, e| {
+            let mut g = SplitMix64(seed * 1_000_003 + (r as u64) * 7919 + e as u64);
+            ((g.next() >> 11) as f64) < rate[r] * (1u64 << 53) as f64
+        }
+    }
+
+    const ROWS: [&str; 3] = ["RAFAIL (gate)", "logpZO (mean)", "RND (max)"];
+
+    fn runs(seeds: &[u64], n: usize) -> Vec<(u64, Vec<TaskEval>)> {
+        seeds
+            .iter()
+            .map(|&s| {
+                let wrong = errors(s, [0.2, 0.3, 0.4]);
+                (
+                    s,
+                    vec![
+                        task("a", n, &ROWS, &wrong),
+                        task("b", n, &ROWS, &|r, e| wrong(r, e + 10_000)),
+                    ],
+                )
+            })
+            .collect()
     }
 
     #[test]
-    fn summary_by_hand() {
-        let runs = vec![
-            (7, vec![row("A", 0.70), row("B", 0.60)]),
-            (8, vec![row("A", 0.60), row("B", 0.65), row("C", 0.9)]),
-            (9, vec![row("A", 0.80), row("B", f64::NAN)]),
-        ];
-        let rows = summarise(&runs);
-        let names: Vec<&str> = rows.iter().map(|r| r.method.as_str()).collect();
-        assert_eq!(names, ["A", "B", "C"]);
-        let a = &rows[0];
-        assert_eq!(a.accuracy, [Some(0.70), Some(0.60), Some(0.80)]);
-        assert!((a.mean - 0.70).abs() < 1e-12);
-        // Deviations -0.1, 0, +0.1 about 0.7: sqrt(0.02 / 2).
-        assert!((a.std - 0.1).abs() < 1e-12, "{}", a.std);
-        assert_eq!((a.min, a.max), (0.60, 0.80));
-        // Best on seed 7 (0.70 > 0.60) and seed 9 (B has no number there); C wins seed 8.
-        assert_eq!(a.best_on, 2);
-        let b = &rows[1];
-        assert_eq!(b.accuracy, [Some(0.60), Some(0.65), None]);
-        assert!((b.mean - 0.625).abs() < 1e-12);
-        assert_eq!(b.best_on, 0);
-        let c = &rows[2];
-        assert_eq!(c.accuracy, [None, Some(0.9), None]);
-        assert!(c.std.is_nan());
-        assert_eq!(c.best_on, 1);
+    fn intervals_contain_the_mean_shrink_with_more_rollouts_and_are_deterministic() {
+        let bootstrap = Bootstrap::default();
+        let few = summarise(&runs(&[7, 8, 9], 30), &bootstrap);
+        let many = summarise(&runs(&[7, 8, 9], 300), &bootstrap);
+        for rows in [&few, &many] {
+            for row in rows.iter() {
+                let [lo, hi] = row.interval;
+                assert!(lo < row.mean && row.mean < hi, "{row:?}");
+            }
+        }
+        for (f, m) in few.iter().zip(&many) {
+            let width = |r: &ReplicateRow| r.interval[1] - r.interval[0];
+            // Ten times the rollouts: the episode part of the width shrinks by about sqrt(10).
+            assert!(width(m) < 0.6 * width(f), "{} vs {}", width(m), width(f));
+        }
+        assert_eq!(few, summarise(&runs(&[7, 8, 9], 30), &bootstrap));
+        let other = Bootstrap {
+            seed: 1,
+            ..bootstrap
+        };
+        assert_ne!(few, summarise(&runs(&[7, 8, 9], 30), &other));
+    }
 
-        let seeds = [7, 8, 9];
-        let text = csv(&seeds, &rows);
+    #[test]
+    fn the_reference_is_the_best_baseline_and_its_paired_difference_is_exactly_zero() {
+        let rows = summarise(&runs(&[7, 8, 9], 60), &Bootstrap::default());
+        // logpZO (about 30% wrong) beats RND (40%); RAFAIL is no baseline.
+        for row in &rows {
+            let d = row.difference.as_ref().unwrap();
+            assert_eq!(d.reference, "logpZO (mean)");
+        }
+        let reference = &rows[1];
+        let d = reference.difference.as_ref().unwrap();
+        assert_eq!(d.mean, 0.0);
+        assert_eq!(d.interval, [0.0, 0.0]);
+        assert!(d.per_seed.iter().all(|v| *v == Some(0.0)));
+        // The gate (about 20% wrong) is ahead: per seed, in the mean, and the paired interval
+        // (narrower than the gap of the two unpaired intervals would suggest) excludes 0.
+        let gate = &rows[0];
+        let d = gate.difference.as_ref().unwrap();
+        assert!((d.mean - (gate.mean - reference.mean)).abs() < 1e-12);
+        assert!(d.interval[0] > 0.0 && d.interval[0] < d.mean && d.mean < d.interval[1]);
+        let unpaired =
+            (gate.interval[1] - gate.interval[0]) + (reference.interval[1] - reference.interval[0]);
+        assert!(d.interval[1] - d.interval[0] < unpaired);
+    }
+
+    #[test]
+    fn no_baseline_no_difference_and_a_missing_row_is_na() {
+        let mut runs = runs(&[7, 8], 12);
+        for (_, evals) in &mut runs {
+            for eval in evals.iter_mut() {
+                eval.methods.retain(|m| m.name.starts_with("RAFAIL"));
+            }
+        }
+        // A row on seed 8 only, and on one of its two tasks: no Overall number anywhere.
+        let partial = crate::MethodEval {
+            name: "Scene".to_string(),
+            ..runs[1].1[0].methods[0].clone()
+        };
+        runs[1].1[0].methods.push(partial);
+        let rows = summarise(&runs, &Bootstrap::default());
+        assert_eq!(rows.len(), 1, "{rows:?}");
+        assert!(rows[0].difference.is_none());
+        let text = csv(&[7, 8], &rows);
+        assert!(
+            text.lines().nth(1).unwrap().ends_with(",,n/a,n/a,n/a"),
+            "{text}"
+        );
+        assert!(markdown(&[7, 8], &rows, &Bootstrap::default()).contains("No row is a baseline"));
+    }
+
+    #[test]
+    fn per_seed_values_and_tables_by_hand() {
+        // Seed 7: A catches the failure and is silent on both successes (1.0), B alarms on
+        // everything (0.5). Seed 8: A misses the failure (0.5), B as before.
+        let truths = [
+            (false, Some(2), Some("a-b")),
+            (true, None, None),
+            (true, None, None),
+        ];
+        let seed = |a: Vec<Alarm>| {
+            vec![synthetic::task(
+                "a",
+                10,
+                &truths,
+                &[("RAFAIL (gate)", a), ("B", vec![Some((1, 0)); 3])],
+            )]
+        };
+        let runs = vec![
+            (7, seed(vec![Some((3, 0)), None, None])),
+            (8, seed(vec![None, None, None])),
+        ];
+        let rows = summarise(&runs, &Bootstrap::default());
+        let a = &rows[0];
+        assert_eq!(a.accuracy, [Some(1.0), Some(0.5)]);
+        assert_eq!((a.mean, a.min, a.max, a.best_on), (0.75, 0.5, 1.0, 2));
+        // Deviations +-0.25 about 0.75: sqrt(0.125 / 1).
+        assert!((a.std - 0.125f64.sqrt()).abs() < 1e-12);
+        let d = a.difference.as_ref().unwrap();
+        assert_eq!(d.reference, "B");
+        assert_eq!(d.per_seed, [Some(0.5), Some(0.0)]);
+        assert_eq!(d.mean, 0.25);
+        // B is 0.5 on every resample with a failure and a success drawn.
+        let b = &rows[1];
+        assert_eq!((b.mean, b.best_on), (0.5, 1));
+        assert_eq!(b.interval, [0.5, 0.5]);
+
+        let text = csv(&[7, 8], &rows);
         let mut lines = text.lines();
         assert_eq!(
             lines.next(),
-            Some("method,seed_7,seed_8,seed_9,mean,std,min,max,best_on")
+            Some(
+                "method,seed_7,seed_8,mean,ci_low,ci_high,std,min,max,best_on,reference,diff,\
+                 diff_low,diff_high"
+            )
         );
-        assert_eq!(
-            lines.next(),
-            Some("A,0.700000,0.600000,0.800000,0.700000,0.100000,0.600000,0.800000,2")
-        );
-        assert_eq!(
-            lines.nth(1),
-            Some("C,n/a,0.900000,n/a,0.900000,n/a,0.900000,0.900000,1")
-        );
-        let md = markdown(&seeds, &rows);
+        let gate = lines.next().unwrap();
         assert!(
-            md.contains("| A | 70.0 | 60.0 | 80.0 | 70.0 | 10.0 | 60.0 | 80.0 | 2 |"),
+            gate.starts_with("RAFAIL (gate),1.000000,0.500000,0.750000,"),
+            "{gate}"
+        );
+        assert!(gate.contains(",2,B,0.250000,"), "{gate}");
+        let md = markdown(&[7, 8], &rows, &Bootstrap::default());
+        assert!(
+            md.contains("| RAFAIL (gate) | 100.0 | 50.0 | **75.0** | ["),
             "{md}"
         );
         assert!(
-            md.contains("| C | n/a | 90.0 | n/a | **90.0** | n/a | 90.0 | 90.0 | 1 |"),
+            md.contains("| B | 50.0 | 50.0 | 50.0 | [50.0, 50.0] |"),
             "{md}"
         );
+        assert!(md.contains("| 0.0 | [0.0, 0.0] |"), "{md}");
+        assert!(md.contains("(`B`, by mean)"), "{md}");
+    }
+
+    #[test]
+    fn percentiles_interpolate_and_skip_nan() {
+        let v = [3.0, f64::NAN, 1.0, 2.0, 0.0, 4.0];
+        assert_eq!(percentile_interval(&v, 0.5), [1.0, 3.0]);
+        let [lo, hi] = percentile_interval(&v, 0.95);
+        assert!(
+            (lo - 0.1).abs() < 1e-12 && (hi - 3.9).abs() < 1e-12,
+            "{lo} {hi}"
+        );
+        assert!(percentile_interval(&[f64::NAN], 0.95)[0].is_nan());
     }
 }
