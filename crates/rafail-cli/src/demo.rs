@@ -249,11 +249,9 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     Ok(())
 }
 
-/// One demo run with `seed` into `out`: benchmark, training, export, evaluation and report;
-/// returns the evaluations.
-fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::TaskEval>, String> {
-    let started = Instant::now();
-    let counts = Counts {
+/// Episodes per task: the flags, else the frozen set's, the quick run's or the defaults.
+fn counts(args: &DemoArgs) -> Counts {
+    Counts {
         demos: args.demos.unwrap_or(if args.quick { 4 } else { 12 }),
         rollouts: args.rollouts.unwrap_or(match (&args.seeds, args.quick) {
             (Some(SeedSet::Frozen), _) => FROZEN_ROLLOUTS,
@@ -265,7 +263,14 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
             (_, true) => 2,
             (_, false) => FRESH_DEMOS,
         }),
-    };
+    }
+}
+
+/// One demo run with `seed` into `out`: benchmark, training, export, evaluation and report;
+/// returns the evaluations.
+fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::TaskEval>, String> {
+    let started = Instant::now();
+    let counts = counts(args);
     let config = if args.quick {
         quick_config(seed)
     } else {
@@ -583,6 +588,42 @@ fn print_overall(evals: &[rafail_eval::TaskEval]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        demo: DemoArgs,
+    }
+
+    fn parse(args: &[&str]) -> Result<DemoArgs, clap::Error> {
+        use clap::Parser;
+        Cli::try_parse_from(std::iter::once("demo").chain(args.iter().copied())).map(|c| c.demo)
+    }
+
+    #[test]
+    fn frozen_seeds_have_their_own_counts_unless_given() {
+        let frozen = parse(&["--seeds", "frozen"]).unwrap();
+        assert_eq!(frozen.seeds, Some(SeedSet::Frozen));
+        let c = counts(&frozen);
+        assert_eq!((c.demos, c.rollouts, c.fresh_demos), (12, 120, 100));
+        let given = parse(&[
+            "--seeds",
+            "frozen",
+            "--rollouts",
+            "30",
+            "--fresh-demos",
+            "0",
+        ])
+        .unwrap();
+        let c = counts(&given);
+        assert_eq!((c.rollouts, c.fresh_demos), (30, 0));
+        let c = counts(&parse(&["--seeds", "7,8,9"]).unwrap());
+        assert_eq!((c.demos, c.rollouts, c.fresh_demos), (12, 60, 30));
+        let c = counts(&parse(&["--quick"]).unwrap());
+        assert_eq!((c.demos, c.rollouts, c.fresh_demos), (4, 6, 2));
+        assert!(parse(&["--seeds", "seven"]).is_err());
+        assert!(parse(&["--seed", "3", "--seeds", "frozen"]).is_err());
+    }
 
     #[test]
     fn seeds_are_a_list_or_the_frozen_set() {
