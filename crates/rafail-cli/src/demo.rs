@@ -35,8 +35,9 @@ pub struct DemoArgs {
     /// Output directory (replaced with `--force`).
     #[arg(long, default_value = "rafail-demo")]
     out: PathBuf,
-    /// A small run for tests and a first look (4 demonstrations and 6 rollouts per task, short
-    /// training): minutes instead of a quarter hour, numbers not meaningful.
+    /// A small run for tests and a first look (4 demonstrations, 6 rollouts and 2 fresh
+    /// demonstrations per task, short training): minutes instead of a quarter hour, numbers not
+    /// meaningful.
     #[arg(long)]
     quick: bool,
     /// Seed of the benchmark and of training.
@@ -47,9 +48,9 @@ pub struct DemoArgs {
     /// balanced accuracy over the seeds (per seed, mean with a 95% bootstrap interval over
     /// seeds and rollouts, std, range, seeds it was best on, paired difference to the best
     /// baseline with its interval) in `replicates.csv` and `replicates.md`. `frozen`: the
-    /// evaluation set, seeds 101-105 with 120 rollouts per task (unless `--rollouts`), for
-    /// reporting only: never choose a design, a default or a hyperparameter on them (develop
-    /// on 7-9).
+    /// evaluation set, seeds 101-105 with 120 rollouts and 100 fresh demonstrations per task
+    /// (unless `--rollouts`, `--fresh-demos`), for reporting only: never choose a design, a
+    /// default or a hyperparameter on them (develop on 7-9).
     #[arg(long, value_parser = parse_seeds, conflicts_with = "seed")]
     seeds: Option<SeedSet>,
     /// Demonstrations per task (default 12, `--quick` 4).
