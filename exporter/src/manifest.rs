@@ -33,6 +33,11 @@ pub struct Manifest {
     /// manifests written before it existed, which were all 1.
     #[serde(default = "one_tick")]
     pub persistence_ticks: u16,
+    /// The spec's `detection.calibration` rule the thresholds were calibrated under
+    /// (`relationship` or `detector`). Absent in manifests written before it existed, which
+    /// were all `relationship`.
+    #[serde(default = "relationship_rule")]
+    pub calibration_rule: String,
     /// Conformal threshold per relationship, in spec order.
     pub thresholds: Vec<Threshold>,
     /// How the thresholds were calibrated.
@@ -145,6 +150,10 @@ pub(crate) fn method_name(code: u8) -> String {
         1 => "cross-fit".to_string(),
         other => format!("unknown-{other}"),
     }
+}
+
+fn relationship_rule() -> String {
+    "relationship".to_string()
 }
 
 fn one_tick() -> u16 {
