@@ -19,7 +19,7 @@
 //!   alarms when `y(t) > mu(t) + h s(t)`.
 
 use firmware_like_runtime::decision::Streak;
-use rafail_train::conformal::{Quantile, persistent_max, split_quantile};
+use rafail_train::conformal::{Quantile, persistent_max, quantile_rank, split_quantile};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -161,15 +161,35 @@ impl Band {
     }
 }
 
-/// The parts of `n` held-out traces: a seeded shuffle, then the first
-/// `clamp(round(first_part * n), 2, n - 1)` positions (sorted) and the rest (sorted).
-pub fn band_parts(n: usize, first_part: f32, seed: u64) -> Option<(Vec<usize>, Vec<usize>)> {
+/// The fewest band scores whose split-CP quantile reaches `alpha` (`ceil((m + 1)(1 - alpha))
+/// <= m`, i.e. `m >= 1 / alpha - 1`): 9 at alpha 0.1. `None` for an alpha outside (0, 1).
+pub fn rest_reaching(alpha: f32) -> Option<usize> {
+    if !(alpha > 0.0 && alpha < 1.0) {
+        return None;
+    }
+    (1..).find(|&m| quantile_rank(m, alpha) <= m)
+}
+
+/// The parts of `n` held-out traces: a seeded shuffle, then the first `k` positions (sorted) and
+/// the rest (sorted), with `k = clamp(round(first_part * n), 2, n - 1)`; with `reach_alpha`, `k`
+/// is lowered (not below 2) until the rest has [`rest_reaching`]`(alpha)` traces, so that the
+/// band's quantile reaches `alpha` when `n` allows it.
+pub fn band_parts(
+    n: usize,
+    first_part: f32,
+    alpha: f32,
+    reach_alpha: bool,
+    seed: u64,
+) -> Option<(Vec<usize>, Vec<usize>)> {
     if n < 3 {
         return None;
     }
     let mut order: Vec<usize> = (0..n).collect();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed ^ 0xba0d));
-    let k = ((first_part * n as f32).round() as usize).clamp(2, n - 1);
+    let mut k = ((first_part * n as f32).round() as usize).clamp(2, n - 1);
+    if reach_alpha && let Some(rest) = rest_reaching(alpha) {
+        k = k.min(n.saturating_sub(rest)).max(2);
+    }
     let (mut a, mut b) = (order[..k].to_vec(), order[k..].to_vec());
     a.sort_unstable();
     b.sort_unstable();
@@ -223,12 +243,36 @@ mod tests {
 
     #[test]
     fn band_parts_split_and_cover() {
-        let (a, b) = band_parts(12, 0.3, 7).unwrap();
+        // FAIL-Detect's 30/70 split of 12: 4 and 8.
+        let (a, b) = band_parts(12, 0.3, 0.1, false, 7).unwrap();
         assert_eq!((a.len(), b.len()), (4, 8));
         let mut all = [a.clone(), b].concat();
         all.sort_unstable();
         assert_eq!(all, (0..12).collect::<Vec<_>>());
-        assert_eq!(band_parts(4, 0.3, 7).unwrap().0.len(), 2);
-        assert!(band_parts(2, 0.3, 7).is_none());
+        assert_eq!(band_parts(4, 0.3, 0.1, false, 7).unwrap().0.len(), 2);
+        assert!(band_parts(2, 0.3, 0.1, false, 7).is_none());
+    }
+
+    #[test]
+    fn band_parts_leave_enough_traces_to_reach_alpha() {
+        assert_eq!(rest_reaching(0.1), Some(9));
+        assert_eq!(rest_reaching(0.25), Some(3));
+        assert_eq!(rest_reaching(0.2), Some(4));
+        assert_eq!(rest_reaching(0.0), None);
+        // 12 at alpha 0.1: 3 and 9; the band quantile is then not clamped and reaches 0.1
+        // (8 left by the 30% split reach only 1/9).
+        let (a, b) = band_parts(12, 0.3, 0.1, true, 7).unwrap();
+        assert_eq!((a.len(), b.len()), (3, 9));
+        let scores: Vec<f32> = (0..b.len()).map(|i| i as f32).collect();
+        let q = split_quantile(&scores, 0.1).unwrap();
+        assert!(!q.clamped && q.achieved_alpha == 0.1, "{q:?}");
+        let short = split_quantile(&scores[..8], 0.1).unwrap();
+        assert!(short.clamped && (short.achieved_alpha - 1.0 / 9.0).abs() < 1e-7);
+        // Too few to reach it: the first part keeps its 2 traces, the rest what is left.
+        let (a, b) = band_parts(6, 0.3, 0.1, true, 7).unwrap();
+        assert_eq!((a.len(), b.len()), (2, 4));
+        // A large n keeps FAIL-Detect's share.
+        let (a, b) = band_parts(40, 0.3, 0.1, true, 7).unwrap();
+        assert_eq!((a.len(), b.len()), (12, 28));
     }
 }

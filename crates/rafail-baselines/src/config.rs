@@ -3,6 +3,7 @@
 //! [`BaselineConfig::quick`] (for `rafail demo --quick` and tests). All of them are reported
 //! beside the rows (see [`crate::Fitted::hyperparameters`]).
 
+use rafail_train::TrainConfig;
 use rafail_train::fit::{EncoderConfig, RndConfig};
 use serde::{Deserialize, Serialize};
 
@@ -11,29 +12,24 @@ use serde::{Deserialize, Serialize};
 #[serde(default, deny_unknown_fields)]
 pub struct SceneConfig {
     /// Training of the scene encoder (same network as the task's relationship encoder). Each
-    /// anchor brings one positive and two negatives (4 clouds), see [`crate::scene`].
+    /// anchor brings one positive and two negatives (4 clouds), see [`crate::scene`]. Default:
+    /// the relationship encoder's (`rafail_train`'s `[encoder]` defaults: same steps, anchors per
+    /// step, optimiser, margin and augmentation); [`BaselineConfig::with_training_budget`] copies
+    /// a training configuration's.
     pub encoder: EncoderConfig,
     /// The FiLM-RND on the scene latent (the task's RND sizes), conditioned on progress.
+    /// Default: RAFAIL's (`[rnd]` defaults).
     pub rnd: RndConfig,
-    /// The value of both one-hot columns of every scene point (a scene cloud has no pair
-    /// members; `0.5, 0.5` says "neither a nor b").
+    /// The value of both one-hot columns of every scene point: one constant for all points (a
+    /// policy's encoder has no entity labels; `0.5, 0.5` says "neither a nor b").
     pub one_hot: f32,
 }
 
 impl Default for SceneConfig {
     fn default() -> Self {
         SceneConfig {
-            // RAFAIL trains 100 steps of 8 anchors (40 clouds a step); the Scene encoder gets
-            // 24 steps of 5 anchors (20 clouds a step) to fit the evaluation's time budget.
-            encoder: EncoderConfig {
-                steps: 24,
-                anchors: 5,
-                ..EncoderConfig::default()
-            },
-            rnd: RndConfig {
-                steps: 300,
-                ..RndConfig::default()
-            },
+            encoder: EncoderConfig::default(),
+            rnd: RndConfig::default(),
             one_hot: 0.5,
         }
     }
@@ -157,6 +153,10 @@ pub struct BandConfig {
     /// Floor of `s(t)`, relative to the mean of `s` over time (keeps steps where the few
     /// first-part traces agree from dividing by ~0).
     pub s_floor: f32,
+    /// Shrink the first part below `first_part` (to at least 2 traces) when the rest would be
+    /// too few for the band quantile to reach the task's alpha (it needs `ceil(1 / alpha) - 1`
+    /// traces: 9 at alpha 0.1; FAIL-Detect's 30% of 12 leaves 8, which reaches only 1/9).
+    pub reach_alpha: bool,
 }
 
 impl Default for BandConfig {
@@ -165,6 +165,7 @@ impl Default for BandConfig {
             rows: BandRows::FailDetect,
             first_part: 0.3,
             s_floor: 0.05,
+            reach_alpha: true,
         }
     }
 }
@@ -205,13 +206,14 @@ impl Default for BaselineConfig {
 }
 
 impl BaselineConfig {
-    /// A few seconds per task: every stage runs, briefly; numbers mean nothing.
+    /// A few seconds per task: every stage runs, briefly; numbers mean nothing. The Scene
+    /// encoder and RND get the budget of `rafail demo --quick`'s training configuration (8 steps
+    /// of 4 anchors, 100 RND steps).
     pub fn quick() -> BaselineConfig {
         let mut c = BaselineConfig::default();
-        c.scene.encoder.steps = 6;
-        c.scene.encoder.anchors = 3;
-        c.scene.rnd.steps = 60;
-        c.scene.rnd.batch = 64;
+        c.scene.encoder.steps = 8;
+        c.scene.encoder.anchors = 4;
+        c.scene.rnd.steps = 100;
         c.rnd.target_widths = vec![64];
         c.rnd.predictor_widths = vec![64, 64];
         c.rnd.output = 32;
@@ -224,6 +226,16 @@ impl BaselineConfig {
         c.flow.batch = 64;
         c.flow.probes = 2;
         c
+    }
+
+    /// This configuration with the Scene ablation trained with the budget of `training`: its
+    /// `[encoder]` section (steps, anchors per step, optimiser, margin, augmentation) and its
+    /// `[rnd]` section, so the Scene row and RAFAIL differ in their input only. Pass the
+    /// training report's `config` when there is one.
+    pub fn with_training_budget(mut self, training: &TrainConfig) -> BaselineConfig {
+        self.scene.encoder = training.encoder.clone();
+        self.scene.rnd = training.rnd.clone();
+        self
     }
 
     /// Refuses values no fit can use, saying which and why.

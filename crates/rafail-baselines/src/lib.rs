@@ -1,13 +1,15 @@
 //! The Scene ablation and the OOD baselines of RAFAIL's evaluation (paper section IV, Table I
 //! baselines and Table II "Scene"; METHOD.md 3), as extra rows of `rafail_eval`'s tables.
 //!
-//! - **Scene**: the task's encoder network trained on the whole scene cloud with the scene
-//!   triplet rule ([`scene`]), and one FiLM-RND (RAFAIL's code and sizes) on its latent,
+//! - **Scene**: the task's encoder network trained on the whole observation point cloud (every
+//!   point of the frame, entities, background and distractors, as a point-cloud policy's
+//!   encoder sees it; [`scene`]) with the scene triplet rule and the relationship encoder's
+//!   training budget, and one FiLM-RND (RAFAIL's code, sizes and budget) on its latent,
 //!   conditioned on the progress the deployed detector uses (the bundle's estimator,
 //!   [`progress`]; on the calibration demonstrations the progress of RAFAIL's held-out
 //!   records, [`Folds::held_out`]). No relationship importance.
 //! - **Baselines** on a global scene latent: the mean- and the max-pool over the points of the
-//!   Scene encoder's concatenated EdgeConv features of the whole scene cloud (the paper pools
+//!   Scene encoder's concatenated EdgeConv features of the same whole cloud (the paper pools
 //!   the policy's tokens; we pool the same encoder's per-point features), each pooling its own
 //!   row: FIPER-style RND, PCA-kmeans, logpZO and logpO ([`scorers`]).
 //! - **Thresholds** ([`calibrate`]): split CP on the held-out successful demonstrations'
@@ -16,7 +18,9 @@
 //!   fold is scored by scorers fitted on the other training demonstrations, and the deployed
 //!   scorers (the ones applied to the rollouts) are fitted on all of them. The Scene encoder is
 //!   trained once on all training demonstrations, as RAFAIL's encoder is under cross-fitting.
-//!   FAIL-Detect's time-varying CP band gives extra rows (`<row> + CP band`).
+//!   FAIL-Detect's time-varying CP band gives extra rows (`<row> + CP band`), its parts chosen
+//!   so that its quantile reaches the task's alpha when the held-out count allows
+//!   ([`BandConfig::reach_alpha`]); every row's hyperparameters name the achieved alpha.
 //!
 //! Entry points: [`fit`] on the demonstrations, then [`score_store`] (or [`score_episodes`])
 //! on the rollouts; both report their seconds per stage. Rollouts and demonstrations are the
@@ -43,7 +47,7 @@ use rafail_eval::{MethodEval, Verdict};
 use rafail_train::conformal::Quantile;
 use rafail_train::data::{EpisodeData, load_episode, store_hash};
 use rafail_train::encoder::floats;
-use rafail_train::fit::{FrameLabels, train_rnds};
+use rafail_train::fit::{EncoderConfig, FrameLabels, RndConfig, train_rnds};
 use rafail_train::replay::StepRecord;
 use rafail_train::rnd::Rnd;
 
@@ -52,7 +56,7 @@ pub use config::{
     BandConfig, BandRows, BaselineConfig, FlowConfig, GlobalRndConfig, PcaKmeansConfig, SceneConfig,
 };
 use progress::ProgressEstimator;
-use scene::{Latents, SceneClouds, embed, latent_widths, train_scene_encoder};
+use scene::{Latents, SCENE_POINTS, SceneClouds, embed, latent_widths, train_scene_encoder};
 use scorers::{FlowBank, PcaKmeans, RndBank};
 
 /// Which demonstrations train and which calibrate: the training report's
@@ -251,6 +255,37 @@ fn load(
         .map_err(|e| format!("{} episode {episode}: {e}", store.path().display()))?;
     data.images = None;
     Ok(data)
+}
+
+/// The row's alpha: the target and the achieved one, and why they differ.
+fn alpha_text(target: f32, q: &Quantile, n: usize) -> String {
+    if q.clamped {
+        format!(
+            "{:.4} achieved, NOT the target {target}: {n} calibration scores reach at best \
+             1/(n+1) (the largest score is the threshold)",
+            q.achieved_alpha
+        )
+    } else {
+        format!("{} achieved (target {target})", q.achieved_alpha)
+    }
+}
+
+/// Where the Scene encoder's steps and anchors come from, for the hyperparameters.
+fn budget_note(encoder: &EncoderConfig) -> String {
+    let d = EncoderConfig::default();
+    if (encoder.steps, encoder.anchors) == (d.steps, d.anchors) {
+        format!(
+            "the relationship encoder's budget: rafail_train's [encoder] defaults, {} steps x {} \
+             anchors",
+            d.steps, d.anchors
+        )
+    } else {
+        format!(
+            "not rafail_train's [encoder] defaults ({} x {}): the training configuration's when \
+             set by BaselineConfig::with_training_budget",
+            d.steps, d.anchors
+        )
+    }
 }
 
 /// Fits the Scene row and every baseline on the demonstrations of `demos` (the store `bundle`
@@ -562,15 +597,20 @@ pub fn fit(
         let threshold = calibrate::episode_threshold(&heldout, fitted.alpha, persistence_ticks)
             .map_err(|err| format!("{}: {err}", method.name()))?;
         let band = if method.banded(config.band.rows) {
-            let (first, rest) =
-                calibrate::band_parts(heldout.len(), config.band.first_part, config.seed)
-                    .ok_or_else(|| {
-                        format!(
-                            "the CP band needs at least 3 calibration demonstrations (got {}); \
-                             set band.rows = \"none\"",
-                            heldout.len()
-                        )
-                    })?;
+            let (first, rest) = calibrate::band_parts(
+                heldout.len(),
+                config.band.first_part,
+                fitted.alpha,
+                config.band.reach_alpha,
+                config.seed,
+            )
+            .ok_or_else(|| {
+                format!(
+                    "the CP band needs at least 3 calibration demonstrations (got {}); set \
+                     band.rows = \"none\"",
+                    heldout.len()
+                )
+            })?;
             Some(
                 Band::fit(&heldout, &first, &rest, fitted.alpha, config.band.s_floor)
                     .map_err(|err| format!("{}: {err}", method.name()))?,
@@ -654,13 +694,16 @@ impl Fitted {
         let mut out = Vec::new();
         let enc = &c.scene.encoder;
         let encoder = format!(
-            "the task's DGCNN on the whole scene cloud (entity points, background left out, \
-             sampled to the pair cloud size, centred, one-hot columns {}); scene triplets \
-             (positive: same progress bin, other demo; negatives: other bin same demo, other \
-             bin other demo; bins of the progress tolerance on the bundle estimator's \
-             progress; importance weights 1); {} steps x {} anchors, Adam {}, margin {}, yaw \
-             +-{} deg, jitter {} m; trained once on the {} training demonstrations (as \
-             RAFAIL's encoder under cross-fitting)",
+            "the task's DGCNN (same network as the relationship encoder) on the whole \
+             observation point cloud: every finite point of the frame (entities, background and \
+             distractors alike, no labels read), {SCENE_POINTS} points sampled uniformly without \
+             replacement (a DP3-style policy samples 512-1024), centred, both one-hot columns \
+             {} on every point (no label information); scene triplets (positive: same progress \
+             bin, other demo; negatives: other bin same demo, other bin other demo; bins of the \
+             progress tolerance on the bundle estimator's progress; importance weights 1); {} \
+             steps x {} anchors (4 clouds each), Adam {}, margin {}, yaw +-{} deg, jitter {} m \
+             ({}); trained once on the {} training demonstrations (as RAFAIL's encoder under \
+             cross-fitting)",
             c.scene.one_hot,
             enc.steps,
             enc.anchors,
@@ -668,12 +711,14 @@ impl Fitted {
             enc.margin,
             enc.yaw_deg,
             enc.jitter_m,
+            budget_note(enc),
             self.training_episodes.len()
         );
         let latent = |pool: Pool| {
             format!(
-                "{}-pool over points of the Scene encoder's concatenated EdgeConv features of \
-                 the whole scene cloud ({} dims), standardised per fit (std floor {})",
+                "{}-pool over the {SCENE_POINTS} points of the whole observation cloud of the \
+                 Scene encoder's concatenated EdgeConv features ({} dims), standardised per fit \
+                 (std floor {})",
                 pool.name(),
                 self.concat,
                 c.std_floor
@@ -687,11 +732,16 @@ impl Fitted {
                     format!(
                         "FiLM-RND on the {}-dim scene latent conditioned on the bundle \
                          estimator's progress (the task's RND sizes); {} steps, batch {}, Adam \
-                         {}; no relationship importance",
+                         {}{}; no relationship importance",
                         self.latent,
                         c.scene.rnd.steps,
                         c.scene.rnd.batch,
-                        c.scene.rnd.learning_rate
+                        c.scene.rnd.learning_rate,
+                        if c.scene.rnd == RndConfig::default() {
+                            " (RAFAIL's RND budget: rafail_train's [rnd] defaults)"
+                        } else {
+                            ""
+                        }
                     ),
                 ));
             }
@@ -748,11 +798,14 @@ impl Fitted {
             Method::LogpZO(pool) | Method::LogpO(pool) => {
                 out.push(kv("global latent", latent(pool)));
                 let score = if matches!(row.method, Method::LogpZO(_)) {
-                    "||x + v(x, 0)||^2".to_string()
+                    "FAIL-Detect's logpZO, ||x + v(x, 0)||^2".to_string()
                 } else {
                     format!(
-                        "0.5 ||x + v(x, 0)||^2 - tr(dv/dx at t = 0), trace by Hutchinson with \
-                         {} Rademacher probes",
+                        "FAIL-Detect's logpO, negated: -log N(z; 0, I) - tr(dv/dx at t = 0) = \
+                         0.5 ||z||^2 + 0.5 D ln(2 pi) - div v with z = x + v(x, 0), the \
+                         divergence by Hutchinson's estimator with {} seeded Rademacher probes \
+                         (exact reverse-mode products; FAIL-Detect: one Gaussian probe, finite \
+                         difference)",
                         c.flow.probes
                     )
                 };
@@ -769,12 +822,25 @@ impl Fitted {
         let q = &row.threshold;
         if band {
             let b = row.band.as_ref().expect("a band row has a band");
+            let share = if self.config.band.reach_alpha
+                && b.first.len()
+                    < (c.band.first_part * (b.first.len() + b.rest.len()) as f32).round() as usize
+            {
+                format!(
+                    " (fewer than FAIL-Detect's {}% so that the {} left reach alpha {})",
+                    (c.band.first_part * 100.0).round(),
+                    b.rest.len(),
+                    self.alpha
+                )
+            } else {
+                String::new()
+            };
             out.push(kv(
                 "threshold",
                 format!(
                     "FAIL-Detect time-varying CP band (fixed sign): mu(t) + h s(t), mu/s from \
-                     {} held-out demos, h = {:.4e} from the other {} (rank {}{}), s floor {} x \
-                     mean s",
+                     {} held-out demos{share}, h = {:.4e} from the other {} (rank {}{}), s floor \
+                     {} x mean s",
                     b.first.len(),
                     b.h.threshold,
                     b.rest.len(),
@@ -783,10 +849,7 @@ impl Fitted {
                     c.band.s_floor
                 ),
             ));
-            out.push(kv(
-                "alpha",
-                format!("{} target, {} achieved", self.alpha, b.h.achieved_alpha),
-            ));
+            out.push(kv("alpha", alpha_text(self.alpha, &b.h, b.rest.len())));
         } else {
             out.push(kv(
                 "threshold",
@@ -811,10 +874,7 @@ impl Fitted {
                     "1 (alarm on the first step over the threshold)".to_string()
                 },
             ));
-            out.push(kv(
-                "alpha",
-                format!("{} target, {} achieved", self.alpha, q.achieved_alpha),
-            ));
+            out.push(kv("alpha", alpha_text(self.alpha, q, row.heldout.len())));
         }
         out.push(kv(
             "calibration episodes",
@@ -916,17 +976,56 @@ impl Fitted {
 
     /// Lines for the report's notes.
     pub fn notes(&self) -> Vec<String> {
-        vec![format!(
-            "Scene and the baselines (RND, PCA-kmeans, logpZO, logpO) score the whole scene \
-             cloud: Scene with its own encoder's latent and progress, the baselines with the \
-             mean- or max-pool of that encoder's per-point features (the paper pools the \
-             policy's tokens; this benchmark's policy has none). Their thresholds are split CP \
-             on the same {} held-out demonstrations as RAFAIL's (cross-fitted in the same {} \
-             folds); `+ CP band` rows use FAIL-Detect's time-varying band. Rows without \
-             attribution leave the attribution column empty.",
+        let enc = &self.config.scene.encoder;
+        let mut notes = vec![format!(
+            "Scene and the baselines (RND, PCA-kmeans, logpZO, logpO) read the whole observation \
+             point cloud, as a point-cloud policy's encoder does: every point of the frame \
+             (entities, background, distractors; no labels), {SCENE_POINTS} sampled per frame. \
+             Scene scores its own encoder's latent with progress (trained {} steps x {} anchors, \
+             {}), the baselines the mean- or max-pool of that encoder's per-point features (the \
+             paper pools the policy's tokens; this benchmark's policy has none). Their \
+             thresholds are split CP on the same {} held-out demonstrations as RAFAIL's \
+             (cross-fitted in the same {} folds); `+ CP band` rows use FAIL-Detect's \
+             time-varying band. Rows without attribution leave the attribution column empty.",
+            enc.steps,
+            enc.anchors,
+            budget_note(enc),
             self.calibration_episodes.len(),
             self.folds.len()
-        )]
+        )];
+        notes.extend(self.alpha_notes());
+        notes
+    }
+
+    /// One note per kind of threshold that does not reach the task's alpha.
+    fn alpha_notes(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Some(row) = self.rows.iter().find(|r| r.threshold.clamped) {
+            out.push(format!(
+                "Scene and baseline split-CP thresholds: alpha {} is out of reach with {} \
+                 held-out demonstrations; achieved alpha {:.4} (the largest episode maximum).",
+                self.alpha,
+                row.heldout.len(),
+                row.threshold.achieved_alpha
+            ));
+        }
+        if let Some(band) = self
+            .rows
+            .iter()
+            .filter_map(|r| r.band.as_ref())
+            .find(|b| b.h.clamped)
+        {
+            out.push(format!(
+                "`+ CP band` rows: alpha {} is out of reach with {} band-quantile traces (of {} \
+                 held-out; {} estimate mu and s); achieved alpha {:.4}.",
+                self.alpha,
+                band.rest.len(),
+                band.first.len() + band.rest.len(),
+                band.first.len(),
+                band.h.achieved_alpha
+            ));
+        }
+        out
     }
 }
 

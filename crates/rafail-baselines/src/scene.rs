@@ -2,15 +2,16 @@
 //! paper's ablation, and the per-frame latents every row scores.
 //!
 //! # Scene cloud
-//! Every accepted point of a frame (entity label below the task's entity count, finite; the
-//! background and unknown labels are left out; at most `OBSERVATION_POINTS` points read, as the
-//! runtime reads them), sampled to the task's `POINTS_PER_PAIR` points exactly the way
-//! `firmware_like_runtime::pair` samples an entity: the first `P` entries of a partial
-//! Fisher-Yates shuffle driven by `SplitMix64(SAMPLE_SEED ^ SCENE_SALT)` restarted every frame,
-//! or, with fewer than `P` points, all points repeated cyclically. Features: xyz minus the
-//! centroid of the `P` sampled points (accumulated in `f64`), then both one-hot columns set to
-//! [`crate::SceneConfig::one_hot`]. A frame with fewer than `min_points_per_entity` accepted
-//! points is unobserved (scores 0, cannot alarm).
+//! The observation point cloud as a point-cloud policy's encoder receives it: every point of the
+//! frame as the store holds it (entities, background and distractors, label 255, alike; points
+//! with a non-finite coordinate dropped; labels are never read), sampled to [`SCENE_POINTS`]
+//! points: the first `SCENE_POINTS` entries of a partial Fisher-Yates shuffle driven by
+//! `SplitMix64(SAMPLE_SEED ^ SCENE_SALT)` restarted every frame (uniform sampling without
+//! replacement, the same draw for the same frame), or, with fewer points, all of them repeated
+//! cyclically. Features: xyz minus the centroid of the sampled points (accumulated in `f64`),
+//! then both one-hot columns set to the same constant [`crate::SceneConfig::one_hot`] for every
+//! point, so they carry no label information. A frame with fewer than `min_points_per_entity`
+//! finite points is unobserved (no score, cannot alarm).
 //!
 //! # Scene triplet rule
 //! An anchor (demo `d`, frame `t`, progress bin `b`) with one positive, the same bin in another
@@ -27,6 +28,7 @@
 use burn::tensor::Device;
 use firmware_like_runtime::SimdLevel;
 use firmware_like_runtime::bundle::Shapes;
+use firmware_like_runtime::encoder::Encoder;
 use firmware_like_runtime::layout::PAIR_FEATURES;
 use firmware_like_runtime::pair::SAMPLE_SEED;
 use firmware_like_runtime::prng::SplitMix64;
@@ -42,12 +44,18 @@ use rand_chacha::ChaCha8Rng;
 /// below 64, so this seed is distinct from theirs).
 pub const SCENE_SALT: u64 = 0x5ce0_0000;
 
+/// Points of a scene cloud. A DP3-style point-cloud policy samples 512 to 1024 points of the
+/// observation; 512 keeps the Scene encoder's kNN (quadratic in points: 4x a 256-point pair
+/// cloud's per cloud) inside the demo's time budget with the relationship encoder's steps and
+/// anchors.
+pub const SCENE_POINTS: usize = 512;
+
 /// The scene clouds of one episode.
 #[derive(Clone, Debug)]
 pub struct SceneClouds {
     /// Frames.
     pub frames: usize,
-    /// Points per cloud.
+    /// Points per cloud ([`SCENE_POINTS`]).
     pub points: usize,
     /// `[frame][point][PAIR_FEATURES]` (zeros where unobserved).
     pub clouds: Vec<f32>,
@@ -64,16 +72,16 @@ impl SceneClouds {
 
     /// Builds the scene clouds of `episode` (see the module docs).
     pub fn of(task: &TaskTable, episode: &EpisodeData, one_hot: f32) -> SceneClouds {
-        let p = task.budget.points_per_pair();
+        let p = SCENE_POINTS;
         let n = episode.points_per_frame();
+        let min_points = task.budget.min_points_per_entity;
         let mut clouds = vec![0.0_f32; episode.frames * p * PAIR_FEATURES];
         let mut observed = vec![false; episode.frames];
-        let mut accepted: Vec<usize> = Vec::with_capacity(n);
+        let mut accepted: Vec<usize> = Vec::with_capacity(n.max(p));
         for f in 0..episode.frames {
             let xyz = &episode.raw_points[f * n..(f + 1) * n];
-            let entity = &episode.raw_entities[f * n..(f + 1) * n];
             let out = &mut clouds[f * p * PAIR_FEATURES..(f + 1) * p * PAIR_FEATURES];
-            observed[f] = scene_cloud(task, xyz, entity, one_hot, &mut accepted, out);
+            observed[f] = scene_cloud(xyz, min_points, one_hot, &mut accepted, out);
         }
         SceneClouds {
             frames: episode.frames,
@@ -84,27 +92,21 @@ impl SceneClouds {
     }
 }
 
-/// Writes the scene cloud of one frame into `out` (`P * PAIR_FEATURES` values); `false` (and
-/// `out` untouched) when the frame has fewer than `min_points_per_entity` accepted points.
-/// `accepted` is scratch space.
+/// Writes the scene cloud of one frame, every finite point of `xyz` whatever its label, into
+/// `out` (`P * PAIR_FEATURES` values); `false` (and `out` untouched) when the frame has fewer
+/// than `min_points` (at least 1) finite points. `accepted` is scratch space.
 pub fn scene_cloud(
-    task: &TaskTable,
     xyz: &[[f32; 3]],
-    entity: &[u8],
+    min_points: usize,
     one_hot: f32,
     accepted: &mut Vec<usize>,
     out: &mut [f32],
 ) -> bool {
     let p = out.len() / PAIR_FEATURES;
-    let limit = xyz.len().min(task.budget.observation_points);
-    let entities = task.entities.len();
     accepted.clear();
-    accepted
-        .extend((0..limit).filter(|&i| {
-            usize::from(entity[i]) < entities && xyz[i].iter().all(|v| v.is_finite())
-        }));
+    accepted.extend((0..xyz.len()).filter(|&i| xyz[i].iter().all(|v| v.is_finite())));
     let n = accepted.len();
-    if n < task.budget.min_points_per_entity.max(1) {
+    if n < min_points.max(1) {
         return false;
     }
     if n >= p {
@@ -236,13 +238,19 @@ pub fn train_scene_encoder(
             demos.len()
         ));
     }
+    if let Some(d) = demos.iter().position(|d| d.points != SCENE_POINTS) {
+        return Err(format!(
+            "scene clouds of demonstration {d} have {} points, not {SCENE_POINTS}",
+            demos[d].points
+        ));
+    }
     let ad = device.clone().autodiff();
     let encoder = seeded_init(&ad, seed ^ 0x5ce4_e000, || PairEncoder::new(shapes, &ad));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005c_e4e0);
     let bins = Bins::new(demos, progress, tolerance);
     let training = TripletTraining {
         config,
-        points: shapes.points_per_pair as usize,
+        points: SCENE_POINTS,
         exhausted: "cannot find scene triplets: two demonstrations need frames in the same \
                     progress bin and frames in other bins (is the estimator's progress \
                     constant?)",
@@ -287,17 +295,28 @@ pub fn latent_widths(task: &TaskTable) -> (usize, usize) {
     (b.latent_dim, b.encoder_widths.iter().sum())
 }
 
-/// Computes the [`Latents`] of `clouds` with the runtime encoder and `weights` (bundle order).
+/// Computes the [`Latents`] of `clouds` with the runtime encoder and `weights` (bundle order),
+/// the task's network instantiated for [`SCENE_POINTS`] points.
 pub fn embed(
     task: &'static TaskTable,
     weights: &[f32],
     clouds: &SceneClouds,
 ) -> Result<Latents, String> {
+    if clouds.points != SCENE_POINTS {
+        return Err(format!(
+            "scene clouds of {} points; the scene encoder reads {SCENE_POINTS}",
+            clouds.points
+        ));
+    }
     let shapes = Shapes::of(task);
     let layout = shapes.encoder_layout().expect("valid task table");
     let (latent, concat) = latent_widths(task);
     rafail::with_task!(task.name, t => {
-        let mut encoder = t::Encoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("{e:?}"))?;
+        type SceneEncoder = Encoder<
+            SCENE_POINTS, { t::KNN_K }, { t::MAX_ENCODER_WIDTH }, { t::ENCODER_CONCAT_WIDTH },
+            { t::SHARED_WIDTH }, { t::LATENT_DIM }, { t::ENCODER_PARAMS },
+        >;
+        let mut encoder = SceneEncoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("{e:?}"))?;
         encoder.set_weights(weights).map_err(|e| format!("scene encoder weights: {e:?}"))?;
         encoder.set_simd_level(SimdLevel::detect());
         let frames = clouds.frames;
@@ -338,79 +357,114 @@ mod tests {
     use super::*;
 
     #[test]
-    fn scene_cloud_samples_entities_only_and_centres() {
-        let task = rafail::task("pickplace").unwrap();
-        let p = task.budget.points_per_pair();
-        let min = task.budget.min_points_per_entity;
-        // `min` entity points (fewer than P: padded by repetition) and background points far
-        // away, which must be left out.
-        let mut xyz = Vec::new();
-        let mut entity = Vec::new();
-        for i in 0..min {
-            xyz.push([i as f32, 1.0, 2.0]);
-            entity.push((i % 3) as u8);
-            xyz.push([100.0, 0.0, 0.0]);
-            entity.push(255);
-        }
+    fn scene_cloud_keeps_every_finite_point_whatever_its_label_and_centres() {
+        let p = 16;
+        let min = 4;
+        // Fewer points than P (padded by repetition): entity, background (255) and distractor
+        // points alike, and non-finite points, which are dropped.
+        let xyz = vec![
+            [1.0, 0.0, 0.0],
+            [100.0, 0.0, 0.0], // background
+            [f32::NAN, 0.0, 0.0],
+            [3.0, 0.0, 0.0],
+            [f32::INFINITY, 1.0, 1.0],
+            [-4.0, 0.0, 0.0], // distractor
+        ];
         let mut out = vec![0.0; p * PAIR_FEATURES];
         let mut scratch = Vec::new();
-        assert!(scene_cloud(
-            task,
-            &xyz,
-            &entity,
-            0.5,
-            &mut scratch,
-            &mut out
-        ));
+        assert!(scene_cloud(&xyz, min, 0.5, &mut scratch, &mut out));
         let rows: Vec<&[f32]> = out.chunks_exact(PAIR_FEATURES).collect();
         for axis in 0..3 {
             let mean: f32 = rows.iter().map(|r| r[axis]).sum::<f32>() / p as f32;
             assert!(mean.abs() < 1e-4, "axis {axis} centred: {mean}");
         }
-        assert!(
-            rows.iter().all(|r| r[0].abs() < 50.0),
-            "background left out"
+        let mut xs: Vec<i64> = rows.iter().map(|r| r[0].round() as i64).collect();
+        xs.sort_unstable();
+        xs.dedup();
+        assert_eq!(
+            xs.len(),
+            4,
+            "the four finite points, background included: {xs:?}"
+        );
+        let spread = xs.last().unwrap() - xs.first().unwrap();
+        assert_eq!(
+            spread, 104,
+            "the background point at x = 100 is in the cloud"
         );
         assert!(rows.iter().all(|r| r[1] == 0.0 && r[2] == 0.0));
-        assert!(rows.iter().all(|r| r[3] == 0.5 && r[4] == 0.5));
-        // One point fewer than the minimum: unobserved, `out` untouched.
+        assert!(
+            rows.iter().all(|r| r[3] == 0.5 && r[4] == 0.5),
+            "label-free columns"
+        );
+        // Fewer finite points than the minimum: unobserved, `out` untouched.
         let before = out.clone();
-        assert!(!scene_cloud(
-            task,
-            &xyz[..2 * min - 2],
-            &entity[..2 * min - 2],
-            0.5,
-            &mut scratch,
-            &mut out
-        ));
+        assert!(!scene_cloud(&xyz[..4], min, 0.5, &mut scratch, &mut out));
         assert_eq!(out, before);
         // Enough points: P distinct samples, the same on every call.
         let many: Vec<[f32; 3]> = (0..3 * p).map(|i| [i as f32, 0.0, 0.0]).collect();
-        let labels = vec![1_u8; many.len()];
-        assert!(scene_cloud(
-            task,
-            &many,
-            &labels,
-            0.5,
-            &mut scratch,
-            &mut out
-        ));
+        assert!(scene_cloud(&many, min, 0.5, &mut scratch, &mut out));
+        let again = out.clone();
+        assert!(scene_cloud(&many, min, 0.5, &mut scratch, &mut out));
+        assert_eq!(out, again, "deterministic");
         let mut xs: Vec<i64> = out
             .chunks_exact(PAIR_FEATURES)
             .map(|r| (r[0] * 4.0).round() as i64)
             .collect();
-        let again = out.clone();
-        assert!(scene_cloud(
-            task,
-            &many,
-            &labels,
-            0.5,
-            &mut scratch,
-            &mut out
-        ));
-        assert_eq!(out, again, "deterministic");
         xs.sort_unstable();
         xs.dedup();
         assert_eq!(xs.len(), p, "sampling without replacement");
+    }
+
+    #[test]
+    fn scene_clouds_of_a_simulated_frame_hold_background_points() {
+        let task = rafail::task("pickplace").unwrap();
+        // One frame: 40 points of entity 1 near the origin, 1000 background points at x >= 5.
+        let mut raw_points = Vec::new();
+        let mut raw_entities = Vec::new();
+        for i in 0..1040 {
+            let background = i >= 40;
+            raw_points.push([
+                if background {
+                    5.0 + i as f32 * 1e-3
+                } else {
+                    0.0
+                },
+                0.0,
+                0.0,
+            ]);
+            raw_entities.push(if background { 255 } else { 1 });
+        }
+        let episode = EpisodeData {
+            episode: 0,
+            frames: 1,
+            relationships: 0,
+            points: 0,
+            clouds: Vec::new(),
+            observed: Vec::new(),
+            features: Vec::new(),
+            raw_points,
+            raw_entities,
+            states: Vec::new(),
+            images: None,
+            true_progress: None,
+            true_importance: None,
+        };
+        let clouds = SceneClouds::of(task, &episode, 0.5);
+        assert_eq!(
+            (clouds.points, clouds.observed.clone()),
+            (SCENE_POINTS, vec![true])
+        );
+        // Uniform sampling: about 40/1040 of the points are the entity's (centred at the
+        // sample's centroid, so the entity's points are the ones far below it).
+        let entity = clouds
+            .cloud(0)
+            .chunks_exact(PAIR_FEATURES)
+            .filter(|r| r[0] < -2.0)
+            .count();
+        let expected = SCENE_POINTS as f32 * 40.0 / 1040.0;
+        assert!(
+            (entity as f32 - expected).abs() < 0.5 * expected,
+            "{entity} entity points of {SCENE_POINTS}, about {expected} expected"
+        );
     }
 }

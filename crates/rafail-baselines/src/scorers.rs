@@ -11,11 +11,17 @@
 //!   `v(x, t)` regresses the target velocity `eps - x0` (mean squared error). One Euler step of
 //!   the flow from `t = 0` to `t = 1` maps a latent `x` to `z = x + v(x, 0)`.
 //!   - logpZO: `||z||^2`, summed over dimensions.
-//!   - logpO: the negative log-density of that one-step change of variables,
-//!     `0.5 ||z||^2 - log|det(I + dv/dx)|`, with the log-determinant taken to first order,
-//!     `tr(dv/dx)` at `t = 0` (the instantaneous change-of-variables term), estimated by
-//!     Hutchinson's estimator with `M` fixed Rademacher probes `e_m`:
-//!     `tr(J) ~ (1/M) sum_m e_m^T J e_m`, each `J^T e_m` one reverse-mode pass.
+//!   - logpO (FAIL-Detect's `logpO_UQ`, negated as its evaluation negates it): the negative
+//!     log-density of that one-step change of variables, `-log N(z; 0, I) - log|det(I +
+//!     dv/dx)|` with the log-determinant taken to first order, the divergence `tr(dv/dx)` at
+//!     `t = 0`: `0.5 ||z||^2 + 0.5 D ln(2 pi) - tr(dv/dx)` (`D` the latent width). The trace is
+//!     Hutchinson's estimate with `M` seeded Rademacher probes `e_m`, `tr(J) ~ (1/M) sum_m e_m^T
+//!     J e_m`, each `J^T e_m` one exact reverse-mode pass (FAIL-Detect: one fixed Gaussian probe
+//!     and a finite difference `(v(x + sigma e) - v(x)) / sigma`; both estimators are unbiased,
+//!     Rademacher probes have the smaller variance and are exact on a diagonal Jacobian).
+//!     Near the training data a well-fitted field is `v(x, 0) ~ -x` (the target `eps - x0` at
+//!     `t = 0` has mean `-x0`), whose divergence is the constant `-D`: there logpO is about half
+//!     logpZO plus a constant, and only away from the data does the divergence move.
 //! - [`PcaKmeans`]: PCA (centred, `components` dimensions, linfa's truncated SVD) and KMeans
 //!   (linfa, k-means++, fixed seed) in the PCA space; score = Euclidean distance to the nearest
 //!   centroid.
@@ -359,8 +365,8 @@ impl FlowBank {
         out
     }
 
-    /// logpO scores of raw `rows` under fit `fit`: `0.5 ||z||^2 - tr(dv/dx)` with
-    /// `z = x + v(x, 0)` and the trace by Hutchinson's estimator (see the module docs). The
+    /// logpO scores of raw `rows` under fit `fit`: `0.5 ||z||^2 + 0.5 D ln(2 pi) - tr(dv/dx)`
+    /// with `z = x + v(x, 0)` and the trace by Hutchinson's estimator (see the module docs). The
     /// probes are drawn in row order from a generator seeded by the bank's seed: the same rows
     /// give the same scores.
     pub fn logpo(&self, fit: usize, rows: &[f32], device: &Device) -> Vec<f32> {
@@ -370,6 +376,8 @@ impl FlowBank {
         let net = &self.bank.nets[fit];
         let u = self.standardisers[fit].apply(rows);
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0x10e0_0003);
+        // -log N(z; 0, I) = 0.5 ||z||^2 + 0.5 D ln(2 pi).
+        let normaliser = 0.5 * w as f32 * (2.0 * std::f32::consts::PI).ln();
         let mut out = Vec::with_capacity(rows.len() / w);
         for chunk in u.chunks((CHUNK / m).max(1) * w) {
             let b = chunk.len() / w;
@@ -394,7 +402,7 @@ impl FlowBank {
             let quad = floats((jte * e).sum_dim(1));
             for i in 0..b {
                 let trace = quad[i * m..(i + 1) * m].iter().sum::<f32>() / m as f32;
-                out.push(0.5 * z2[i * m] - trace);
+                out.push(0.5 * z2[i * m] + normaliser - trace);
             }
         }
         out
@@ -481,4 +489,127 @@ fn to_array(rows: &[f32], width: usize) -> Array2<f64> {
         rows.iter().map(|&v| f64::from(v)).collect(),
     )
     .expect("whole rows")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::Linear;
+
+    /// A linear layer `[fan_in] -> [fan_out]` with weights `w[in][out]` and biases `b`.
+    fn layer(w: &[&[f32]], b: &[f32], device: &Device) -> Linear {
+        let (fan_in, fan_out) = (w.len(), b.len());
+        let flat: Vec<f32> = w.iter().flat_map(|row| row.iter().copied()).collect();
+        Linear {
+            weight: Param::from_tensor(Tensor::from_data(
+                TensorData::new(flat, [fan_in, fan_out]),
+                device,
+            )),
+            bias: Some(Param::from_tensor(Tensor::from_data(
+                TensorData::new(b.to_vec(), [fan_out]),
+                device,
+            ))),
+        }
+    }
+
+    /// A flow bank with one hand-set velocity network on unstandardised `width`-dim rows.
+    fn bank(layers: Vec<Linear>, width: usize, probes: usize) -> FlowBank {
+        FlowBank {
+            standardisers: vec![Standardiser {
+                mean: vec![0.0; width],
+                std: vec![1.0; width],
+            }],
+            bank: Bank {
+                nets: vec![Mlp { layers }],
+            },
+            width,
+            probes,
+            seed: 5,
+            curve: Vec::new(),
+        }
+    }
+
+    fn normaliser(width: usize) -> f32 {
+        0.5 * width as f32 * (2.0 * std::f32::consts::PI).ln()
+    }
+
+    #[test]
+    fn logpo_adds_the_divergence_of_a_linear_field() {
+        let device = Device::flex();
+        let ad = device.clone().autodiff();
+        // v(x, t) = A x + 0.7 t + b with A = diag(-2, -1, 0.5, -3): divergence -5.5 everywhere.
+        // A Rademacher probe gives e^T A e = tr A exactly for a diagonal A.
+        let a: [&[f32]; 5] = [
+            &[-2.0, 0.0, 0.0, 0.0],
+            &[0.0, -1.0, 0.0, 0.0],
+            &[0.0, 0.0, 0.5, 0.0],
+            &[0.0, 0.0, 0.0, -3.0],
+            &[0.7, 0.7, 0.7, 0.7],
+        ];
+        let b = [0.1, -0.2, 0.3, 0.0];
+        let flow = bank(vec![layer(&a, &b, &ad)], 4, 2);
+        let rows = [0.5, -1.0, 2.0, 0.25, -3.0, 0.0, 1.0, 1.5];
+        let zo = flow.logpzo(0, &rows, &device);
+        let o = flow.logpo(0, &rows, &device);
+        for (i, row) in rows.chunks(4).enumerate() {
+            let z: f32 = (0..4)
+                .map(|d| (row[d] + a[d][d] * row[d] + b[d]).powi(2))
+                .sum();
+            assert!(
+                (zo[i] - z).abs() < 1e-4 * z.max(1.0),
+                "logpZO {} vs {z}",
+                zo[i]
+            );
+            let expected = 0.5 * z + normaliser(4) + 5.5;
+            assert!(
+                (o[i] - expected).abs() < 1e-4,
+                "logpO {} vs {expected}",
+                o[i]
+            );
+        }
+
+        // A non-diagonal A (tr = -4): e^T A e = tr A + sum_{i<j} (A_ij + A_ji) e_i e_j, variance
+        // sum_{i<j} (A_ij + A_ji)^2 = 0.52; 400 probes: sd 0.036, tolerance 5 sd.
+        let a: [&[f32]; 5] = [
+            &[-1.0, 0.4, 0.0, -0.3],
+            &[0.2, -1.0, 0.5, 0.0],
+            &[0.0, -0.5, -1.0, 0.3],
+            &[0.3, 0.0, 0.1, -1.0],
+            &[0.0, 0.0, 0.0, 0.0],
+        ];
+        let flow = bank(vec![layer(&a, &[0.0; 4], &ad)], 4, 400);
+        let o = flow.logpo(0, &rows, &device);
+        let zo = flow.logpzo(0, &rows, &device);
+        for i in 0..2 {
+            let divergence = 0.5 * zo[i] + normaliser(4) - o[i];
+            assert!(
+                (divergence + 4.0).abs() < 0.18,
+                "divergence {divergence} vs -4"
+            );
+        }
+    }
+
+    #[test]
+    fn logpo_and_logpzo_disagree_where_the_divergence_varies() {
+        let device = Device::flex();
+        let ad = device.clone().autodiff();
+        // 1-D field v(x) = 2 relu(x) + relu(-x): v = 2x (divergence 2) for x > 0, v = -x
+        // (divergence -1, z = 0) for x < 0. Hidden [relu(x), relu(-x)], t ignored.
+        let hidden = layer(&[&[1.0, -1.0], &[0.0, 0.0]], &[0.0, 0.0], &ad);
+        let output = layer(&[&[2.0], &[1.0]], &[0.0], &ad);
+        let flow = bank(vec![hidden, output], 1, 1);
+        let rows = [0.5, -0.5];
+        let zo = flow.logpzo(0, &rows, &device);
+        let o = flow.logpo(0, &rows, &device);
+        // logpZO: z = 1.5 and 0, so x = 0.5 is the more anomalous.
+        assert!((zo[0] - 2.25).abs() < 1e-5 && zo[1].abs() < 1e-6, "{zo:?}");
+        // logpO: 0.5 * 2.25 - 2 vs 0 + 1 (plus the same constant): x = -0.5 is.
+        let c = normaliser(1);
+        assert!((o[0] - (1.125 - 2.0 + c)).abs() < 1e-5, "{o:?}");
+        assert!((o[1] - (1.0 + c)).abs() < 1e-5, "{o:?}");
+        assert!(
+            zo[0] > zo[1] && o[0] < o[1],
+            "the divergence term reorders the rows"
+        );
+    }
 }

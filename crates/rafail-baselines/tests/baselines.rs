@@ -188,6 +188,7 @@ fn fixture() -> &'static Fixture {
             rafail_sim::generate::Counts {
                 demos: 4,
                 rollouts: 3,
+                ..Default::default()
             },
             11,
             &dir,
@@ -242,7 +243,10 @@ fn folds() -> Vec<Vec<usize>> {
 fn quick_fit_and_score_give_well_formed_deterministic_rows() {
     let f = fixture();
     let folds = folds();
-    let config = BaselineConfig::quick();
+    // Three fits below: the Scene encoder (512-point clouds) gets a token budget here.
+    let mut config = BaselineConfig::quick();
+    config.scene.encoder.steps = 2;
+    config.scene.encoder.anchors = 2;
     let demos = f.dir.join("demos.zarr");
     let rollouts = f.dir.join("rollouts.zarr");
     let split = Folds {
@@ -387,6 +391,55 @@ fn quick_fit_and_score_give_well_formed_deterministic_rows() {
     let short = vec![vec![record(0.0); 3]; episodes.len()];
     let err = fit_with(&short).unwrap_err();
     assert!(err.contains("frames but its trace 3 steps"), "{err}");
+
+    // The whole observation cloud: moving only the background and distractor points (label
+    // 255) changes the latents; relabelling every point does not (no label reaches them).
+    let episode = load_episode(task(), &store_demos, 0).unwrap();
+    let background = episode.raw_entities.iter().filter(|&&l| l == 255).count();
+    assert!(
+        background > episode.raw_entities.len() / 4,
+        "the simulated frames hold background points ({background})"
+    );
+    let base = fitted.latents(task(), &episode).unwrap();
+    let mut moved = episode.clone();
+    for (p, &l) in moved.raw_points.iter_mut().zip(&episode.raw_entities) {
+        if l == 255 {
+            p[2] += 0.05;
+        }
+    }
+    assert_ne!(
+        fitted.latents(task(), &moved).unwrap(),
+        base,
+        "background ignored"
+    );
+    let mut relabelled = episode.clone();
+    relabelled
+        .raw_entities
+        .iter_mut()
+        .for_each(|l| *l = l.wrapping_add(7));
+    assert_eq!(
+        fitted.latents(task(), &relabelled).unwrap(),
+        base,
+        "labels leak"
+    );
+
+    // The band rows name their achieved alpha: 2 band-quantile traces reach only 1/3.
+    for m in scored
+        .methods
+        .iter()
+        .filter(|m| m.name.ends_with("+ CP band"))
+    {
+        let alpha = &m
+            .hyperparameters
+            .iter()
+            .find(|(k, _)| k == "alpha")
+            .unwrap()
+            .1;
+        assert!(
+            alpha.starts_with("0.3333 achieved, NOT the target 0.1"),
+            "{alpha}"
+        );
+    }
 
     // The demonstrations are not rollouts.
     let err = score_store(task(), &fitted, &demos, &mut |_, _, _| {}).unwrap_err();
