@@ -320,6 +320,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
     );
 
     // 2. Training, the tasks in parallel (burn's CPU backend uses one core per task).
+    // The Scene row trains with RAFAIL's encoder and RND budget: the rows differ in input only.
     let baseline_config = if args.quick {
         rafail_baselines::BaselineConfig::quick()
     } else {
@@ -327,7 +328,8 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
             seed,
             ..Default::default()
         }
-    };
+    }
+    .with_training_budget(&config);
     let train_started = Instant::now();
     let total_stages = tasks.len() * rafail_train::Stage::ALL.len();
     let progress = bar(total_stages, "train");

@@ -87,6 +87,8 @@ struct TrainingReport {
     /// The untrained-encoder variant's calibration (`untrained_encoder`; `None` when training
     /// made none).
     untrained_encoder: Option<VariantReport>,
+    /// The training configuration (`config`): the Scene row gets its encoder and RND budget.
+    config: Option<rafail_train::TrainConfig>,
 }
 
 impl TrainingReport {
@@ -160,6 +162,7 @@ fn training_report(path: &Path) -> Result<TrainingReport, String> {
         folds,
         scales,
         untrained_encoder: optional!(json, "untrained_encoder", path),
+        config: optional!(json, "config", path),
     })
 }
 
@@ -262,7 +265,10 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
                 "fitting the Scene ablation and the baselines on {}",
                 report.demos.display()
             );
-            let config = rafail_baselines::BaselineConfig::default();
+            let mut config = rafail_baselines::BaselineConfig::default();
+            if let Some(training) = &report.config {
+                config = config.with_training_budget(training);
+            }
             let fitted = rafail_baselines::fit(
                 task,
                 &bundle,
