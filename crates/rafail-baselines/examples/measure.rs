@@ -1,5 +1,6 @@
 //! Times `fit` + `score_store` of every baseline for one task, and compares logpO with logpZO:
-//! `cargo run --release -p rafail-baselines --example measure -- TASK DIR [--quick]`.
+//! `cargo run --release -p rafail-baselines --example measure -- TASK DIR [--quick]
+//! [--hyperparameters]` (every row's hyperparameters and the notes; otherwise only `alpha`).
 //!
 //! `DIR` holds `demos.zarr`, `rollouts.zarr` and `model.rfb`; missing ones are made: the stores
 //! by `rafail_sim` (12 demonstrations and 60 rollouts, seed 7, `rafail demo`'s defaults), the
@@ -23,7 +24,7 @@ use rafail_train::fit::{EstimatorConfig, FrameLabels, train_estimator};
 fn main() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 2 {
-        return Err("usage: measure TASK DIR [--quick]".into());
+        return Err("usage: measure TASK DIR [--quick] [--hyperparameters]".into());
     }
     let task = rafail::task(&args[0]).ok_or("unknown task")?;
     let dir = Path::new(&args[1]);
@@ -114,6 +115,17 @@ fn main() -> Result<(), String> {
             c.fpr(),
             balanced
         );
+    }
+    let show = args.iter().any(|a| a == "--hyperparameters");
+    for m in &scored.methods {
+        for (k, v) in &m.hyperparameters {
+            if show || k == "alpha" {
+                println!("{} | {k}: {v}", m.name);
+            }
+        }
+    }
+    if show {
+        fitted.notes().iter().for_each(|n| println!("note: {n}"));
     }
     for pool in [Pool::Mean, Pool::Max] {
         compare_flows(&fitted, &scored.methods, pool);

@@ -274,11 +274,7 @@ fn alpha_text(target: f32, q: &Quantile, n: usize) -> String {
 fn budget_note(encoder: &EncoderConfig) -> String {
     let d = EncoderConfig::default();
     if (encoder.steps, encoder.anchors) == (d.steps, d.anchors) {
-        format!(
-            "the relationship encoder's budget: rafail_train's [encoder] defaults, {} steps x {} \
-             anchors",
-            d.steps, d.anchors
-        )
+        "the relationship encoder's budget: rafail_train's [encoder] defaults".to_string()
     } else {
         format!(
             "not rafail_train's [encoder] defaults ({} x {}): the training configuration's when \
@@ -716,9 +712,9 @@ impl Fitted {
         );
         let latent = |pool: Pool| {
             format!(
-                "{}-pool over the {SCENE_POINTS} points of the whole observation cloud of the \
-                 Scene encoder's concatenated EdgeConv features ({} dims), standardised per fit \
-                 (std floor {})",
+                "{}-pool over the {SCENE_POINTS} points of the whole observation cloud of their \
+                 Scene-encoder features (concatenated EdgeConv outputs, {} dims), standardised \
+                 per fit (std floor {})",
                 pool.name(),
                 self.concat,
                 c.std_floor
@@ -770,8 +766,9 @@ impl Fitted {
                 out.push(kv(
                     "global latent",
                     format!(
-                        "{}-pool over points of the Scene encoder's concatenated EdgeConv \
-                         features of the whole scene cloud ({} dims), not standardised",
+                        "{}-pool over the {SCENE_POINTS} points of the whole observation \
+                         cloud of their Scene-encoder features (concatenated EdgeConv outputs, \
+                         {} dims), not standardised",
                         pool.name(),
                         self.concat
                     ),
