@@ -496,16 +496,7 @@ pub fn train_rnds(
     let mut scaffolds = Vec::with_capacity(r);
     let mut data = Vec::with_capacity(r);
     for k in 0..r {
-        let mut z = Vec::new();
-        let mut p = Vec::new();
-        for ((demo, lat), label) in demos.iter().zip(latents).zip(labels) {
-            for t in 0..demo.frames {
-                if demo.is_observed(t, k) {
-                    z.extend_from_slice(&lat[(t * r + k) * latent..][..latent]);
-                    p.push(label.progress[t]);
-                }
-            }
-        }
+        let (z, p) = observed_frames(demos, latents, labels, r, k, latent);
         let n = p.len();
         if n == 0 {
             return Err(format!(
@@ -569,6 +560,29 @@ pub fn train_rnds(
     Ok((rnds, curve))
 }
 
+/// Relationship `k`'s latents (rows of `latent`) and progress labels over the frames of `demos`
+/// where both its entities were observed: what its RND trains on and is scaled on.
+fn observed_frames(
+    demos: &[EpisodeData],
+    latents: &[Vec<f32>],
+    labels: &[FrameLabels],
+    r: usize,
+    k: usize,
+    latent: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let mut z = Vec::new();
+    let mut p = Vec::new();
+    for ((demo, lat), label) in demos.iter().zip(latents).zip(labels) {
+        for t in 0..demo.frames {
+            if demo.is_observed(t, k) {
+                z.extend_from_slice(&lat[(t * r + k) * latent..][..latent]);
+                p.push(label.progress[t]);
+            }
+        }
+    }
+    (z, p)
+}
+
 /// Per relationship, the scores of `rnds` on every observed frame of `demos` with their
 /// latents (`[frame][relationship][L]`, as for [`train_rnds`]) and progress labels: the frames
 /// the scorers were trained on when these are their training demonstrations. The detector
@@ -585,16 +599,7 @@ pub fn training_scores(
         .enumerate()
         .map(|(k, rnd)| {
             let latent = rnd.mean.len();
-            let mut z = Vec::new();
-            let mut p = Vec::new();
-            for ((demo, lat), label) in demos.iter().zip(latents).zip(labels) {
-                for t in 0..demo.frames {
-                    if demo.is_observed(t, k) {
-                        z.extend_from_slice(&lat[(t * r + k) * latent..][..latent]);
-                        p.push(label.progress[t]);
-                    }
-                }
-            }
+            let (z, p) = observed_frames(demos, latents, labels, r, k, latent);
             let n = p.len();
             if n == 0 {
                 return Vec::new();
