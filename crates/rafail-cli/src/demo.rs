@@ -428,55 +428,27 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
     }
 
     // 4. Evaluation on the rollouts (the ablations recalibrated on training's held-out records)
-    // and on the fresh demonstrations.
+    // and on the fresh demonstrations, the tasks in parallel (each replay is single-threaded).
     let eval_started = Instant::now();
     let progress = bar(0, "evaluate");
-    let mut evals = Vec::with_capacity(trained.len());
-    let mut finished = 0u64;
-    for t in &trained {
-        let demos = t.dir.join("demos.zarr");
-        let fresh = t.dir.join("fresh-demos.zarr");
-        let r = &t.report;
-        let calibration = rafail_eval::CalibrationData {
-            demos: &demos,
-            episodes: &r.calibration_episodes,
-            alpha: r.alpha,
-            heldout: Some(&r.calibration_traces),
-            scales: Some(&r.scales),
-            fold_scales: Some(&r.fold_scales),
-        };
-        let extras = rafail_eval::evaluate::Extras {
-            fresh_demos: (counts.fresh_demos > 0).then_some(fresh.as_path()),
-            untrained_encoder: variant(t, &demos),
-        };
-        progress.set_message(t.task.name.to_string());
-        let eval = rafail_eval::evaluate::evaluate_with(
-            t.task,
-            &t.bundle,
-            &t.dir.join("rollouts.zarr"),
-            Some(calibration),
-            extras,
-            &mut |done, total| {
-                progress.set_length(finished + total as u64);
-                progress.set_position(finished + done as u64);
-            },
-        )
-        .map_err(|e| format!("{}: evaluation: {e}", t.task.name))?;
-        finished = progress.length().unwrap_or(finished);
-        let mut eval = eval;
-        if let Some(fitted) = &t.baselines {
-            let scored = rafail_baselines::score_store(
-                t.task,
-                fitted,
-                &t.dir.join("rollouts.zarr"),
-                &mut |_, _, _| {},
-            )
-            .map_err(|e| format!("{}: baselines: {e}", t.task.name))?;
-            eval.methods.extend(scored.methods);
-            eval.notes.extend(fitted.notes());
-        }
-        evals.push(eval);
-    }
+    let fresh = counts.fresh_demos > 0;
+    let evals: Vec<Result<rafail_eval::TaskEval, String>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = trained
+            .iter()
+            .map(|t| {
+                let progress = &progress;
+                scope.spawn(move || evaluate_task(t, fresh, progress))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err("an evaluation thread panicked".into()))
+            })
+            .collect()
+    });
+    let evals: Vec<rafail_eval::TaskEval> = evals.into_iter().collect::<Result<_, _>>()?;
     progress.finish_and_clear();
     rafail_eval::write_report(&out.join("report"), &evals)?;
     say(
@@ -488,6 +460,59 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
         ),
     );
     Ok(evals)
+}
+
+/// One task's evaluation: RAFAIL's rows (with the fresh demonstrations when `fresh`), then the
+/// Scene ablation and the baselines scored on the same rollouts. Adds its replays to `progress`.
+fn evaluate_task(
+    t: &Trained,
+    fresh: bool,
+    progress: &ProgressBar,
+) -> Result<rafail_eval::TaskEval, String> {
+    let demos = t.dir.join("demos.zarr");
+    let fresh_demos = t.dir.join("fresh-demos.zarr");
+    let r = &t.report;
+    let calibration = rafail_eval::CalibrationData {
+        demos: &demos,
+        episodes: &r.calibration_episodes,
+        alpha: r.alpha,
+        heldout: Some(&r.calibration_traces),
+        scales: Some(&r.scales),
+        fold_scales: Some(&r.fold_scales),
+    };
+    let extras = rafail_eval::evaluate::Extras {
+        fresh_demos: fresh.then_some(fresh_demos.as_path()),
+        untrained_encoder: variant(t, &demos),
+    };
+    let (mut seen, mut sized) = (0, false);
+    let mut eval = rafail_eval::evaluate::evaluate_with(
+        t.task,
+        &t.bundle,
+        &t.dir.join("rollouts.zarr"),
+        Some(calibration),
+        extras,
+        &mut |done, total| {
+            if !sized {
+                progress.inc_length(total as u64);
+                sized = true;
+            }
+            progress.inc(done.saturating_sub(seen) as u64);
+            seen = seen.max(done);
+        },
+    )
+    .map_err(|e| format!("{}: evaluation: {e}", t.task.name))?;
+    if let Some(fitted) = &t.baselines {
+        let scored = rafail_baselines::score_store(
+            t.task,
+            fitted,
+            &t.dir.join("rollouts.zarr"),
+            &mut |_, _, _| {},
+        )
+        .map_err(|e| format!("{}: baselines: {e}", t.task.name))?;
+        eval.methods.extend(scored.methods);
+        eval.notes.extend(fitted.notes());
+    }
+    Ok(eval)
 }
 
 /// The untrained-encoder variant of `t` with its own calibration data (from the training
@@ -518,7 +543,7 @@ fn variant<'a>(
 fn print_replicates(seeds: &[u64], rows: &[rafail_eval::replicates::ReplicateRow]) {
     let show = |v: f64| rafail_eval::metrics::show(v, 3);
     let interval = |[lo, hi]: [f64; 2]| format!("[{}, {}]", show(lo), show(hi));
-    let mut header = format!("{:<28}", "Overall Acc.");
+    let mut header = format!("{:<38}", "Overall Acc.");
     for seed in seeds {
         header.push_str(&format!(" {:>8}", format!("seed {seed}")));
     }
@@ -527,7 +552,7 @@ fn print_replicates(seeds: &[u64], rows: &[rafail_eval::replicates::ReplicateRow
         "mean", "95% CI", "std", "best on", "diff", "diff 95% CI"
     );
     for row in rows {
-        let mut line = format!("{:<28}", row.method);
+        let mut line = format!("{:<38}", row.method);
         for a in &row.accuracy {
             line.push_str(&format!(" {:>8}", a.map_or("n/a".to_string(), show)));
         }
@@ -576,11 +601,11 @@ fn print_coverage(evals: &[rafail_eval::TaskEval]) {
 
 /// Prints the pooled (`Overall`) rows: method, balanced accuracy, TPR, FPR.
 fn print_overall(evals: &[rafail_eval::TaskEval]) {
-    println!("{:<28} {:>6} {:>6} {:>6}", "Overall", "Acc.", "TPR", "FPR");
+    println!("{:<38} {:>6} {:>6} {:>6}", "Overall", "Acc.", "TPR", "FPR");
     for (method, m) in rafail_eval::metrics::overall(evals) {
         let show = |v: f64| rafail_eval::metrics::show(v, 2);
         println!(
-            "{method:<28} {:>6} {:>6} {:>6}",
+            "{method:<38} {:>6} {:>6} {:>6}",
             show(m.balanced_accuracy),
             show(m.tpr),
             show(m.fpr)
