@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Every test of the workspace, as CI runs them. With cargo-nextest (on the CI machines) the test
+# binaries run side by side, so the long end-to-end tests of different crates (training, the demo,
+# the efficacy test) overlap on two cores instead of running one binary after another; nextest
+# does not run doctests, so they follow. Without nextest: plain `cargo test`, the same tests.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if command -v cargo-nextest >/dev/null 2>&1; then
+    cargo nextest run --workspace --locked --no-fail-fast "$@"
+    cargo test --workspace --doc --locked
+else
+    cargo test --workspace --locked "$@"
+fi
