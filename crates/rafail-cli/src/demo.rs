@@ -137,23 +137,6 @@ pub fn run(args: &DemoArgs) -> ExitCode {
     }
 }
 
-/// The quick training configuration: every stage runs, briefly.
-fn quick_config(seed: u64) -> TrainConfig {
-    let mut config = TrainConfig {
-        seed,
-        ..TrainConfig::default()
-    };
-    config.annotation.pairs = 150;
-    config.importance.steps = 30;
-    config.progress.steps = 30;
-    config.encoder.steps = 8;
-    config.encoder.anchors = 4;
-    config.rnd.steps = 100;
-    config.estimator.steps = 200;
-    config.split.folds = 2;
-    config
-}
-
 fn bar(len: usize, prefix: &str) -> ProgressBar {
     let bar = ProgressBar::new(len as u64);
     bar.set_style(
@@ -273,7 +256,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
     let started = Instant::now();
     let counts = counts(args);
     let config = if args.quick {
-        quick_config(seed)
+        TrainConfig::quick(seed)
     } else {
         TrainConfig {
             seed,

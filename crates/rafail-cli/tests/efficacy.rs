@@ -33,17 +33,10 @@ fn task() -> &'static TaskTable {
     rafail::task("pickplace").unwrap()
 }
 
-/// Every stage runs, briefly (about a minute on one free core).
+/// `rafail demo --quick`'s training without the untrained-encoder variant (about a minute on one
+/// free core).
 fn tiny_config() -> TrainConfig {
-    let mut config = TrainConfig::default();
-    config.annotation.pairs = 150;
-    config.importance.steps = 30;
-    config.progress.steps = 30;
-    config.encoder.steps = 8;
-    config.encoder.anchors = 4;
-    config.rnd.steps = 100;
-    config.estimator.steps = 200;
-    config.split.folds = 2;
+    let mut config = TrainConfig::quick(0);
     config.variants.untrained_encoder = false;
     config
 }

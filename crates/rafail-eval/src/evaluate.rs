@@ -342,6 +342,35 @@ impl HeldOut {
             .map(|(folds, deployed)| Scales { folds, deployed })
     }
 
+    /// A row: the decision `rule` with thresholds recalibrated under `calibration_rule` at the
+    /// held-out alpha, latched on every rollout's `records`; and those thresholds.
+    fn row(
+        &self,
+        name: &str,
+        calibration_rule: CalibrationRule,
+        rule: Rule,
+        records: &[Vec<StepRecord>],
+        calibration: &Option<CalibrationData<'_>>,
+    ) -> Result<(MethodEval, Calibrated), String> {
+        let c = self.calibrate(calibration_rule, rule, self.alpha)?;
+        let mut hyperparameters = rule.describe();
+        hyperparameters.extend(calibration_hyper(
+            &c,
+            calibration_rule,
+            self.alpha,
+            calibration,
+        ));
+        let row = MethodEval {
+            name: name.to_string(),
+            hyperparameters,
+            verdicts: records
+                .iter()
+                .map(|s| latch(rule, &c.thresholds, s))
+                .collect(),
+        };
+        Ok((row, c))
+    }
+
     /// Whether `rule` can be calibrated (the detector rule needs the scales).
     fn supports(&self, rule: CalibrationRule) -> bool {
         rule == CalibrationRule::Relationship || self.scales.is_some()
@@ -503,17 +532,8 @@ pub fn evaluate_with(
     let mut other_thresholds: Option<Calibrated> = None;
     if let Some(held) = &held {
         if held.supports(other) {
-            let c = held.calibrate(other, detector, held.alpha)?;
-            let mut hyper = detector.describe();
-            hyper.extend(calibration_hyper(&c, other, held.alpha, &calibration));
-            methods.push(MethodEval {
-                name: other_name.clone(),
-                hyperparameters: hyper,
-                verdicts: records
-                    .iter()
-                    .map(|s| latch(detector, &c.thresholds, s))
-                    .collect(),
-            });
+            let (row, c) = held.row(&other_name, other, detector, &records, &calibration)?;
+            methods.push(row);
             other_thresholds = Some(c);
         } else {
             notes.push(no_scales(&format!("The {other_name} row is")));
@@ -540,17 +560,8 @@ pub fn evaluate_with(
             calibration_episodes = held.records.len();
             demo_max_len = held.records.iter().map(Vec::len).max().unwrap_or(0);
             for (name, rule) in ablations(detector) {
-                let c = held.calibrate(bundle_rule, rule, held.alpha)?;
-                let mut hyper = rule.describe();
-                hyper.extend(calibration_hyper(&c, bundle_rule, held.alpha, &calibration));
-                methods.push(MethodEval {
-                    name: name.to_string(),
-                    hyperparameters: hyper,
-                    verdicts: records
-                        .iter()
-                        .map(|s| latch(rule, &c.thresholds, s))
-                        .collect(),
-                });
+                let (row, _) = held.row(name, bundle_rule, rule, &records, &calibration)?;
+                methods.push(row);
             }
             let recomputed = held.calibrate(bundle_rule, detector, bundle.calibration.alpha)?;
             gate_threshold_deviation = Some(relative_deviation(&recomputed.thresholds, &bundle.thresholds));

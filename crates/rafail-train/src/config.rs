@@ -159,6 +159,24 @@ impl AnnotationConfig {
 }
 
 impl TrainConfig {
+    /// A short training in which every stage runs, briefly (`rafail demo --quick` and the
+    /// tests that train end to end): numbers not meaningful.
+    pub fn quick(seed: u64) -> TrainConfig {
+        let mut config = TrainConfig {
+            seed,
+            ..TrainConfig::default()
+        };
+        config.annotation.pairs = 150;
+        config.importance.steps = 30;
+        config.progress.steps = 30;
+        config.encoder.steps = 8;
+        config.encoder.anchors = 4;
+        config.rnd.steps = 100;
+        config.estimator.steps = 200;
+        config.split.folds = 2;
+        config
+    }
+
     /// Parses a `train.toml`.
     pub fn from_toml(text: &str) -> Result<TrainConfig, String> {
         let config: TrainConfig = toml::from_str(text).map_err(|e| e.to_string())?;
