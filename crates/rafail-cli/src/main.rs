@@ -17,6 +17,7 @@ mod annotate;
 mod demo;
 mod eval;
 mod export;
+mod memory;
 mod node;
 mod run;
 mod sim;
@@ -141,6 +142,7 @@ pub(crate) fn fail(message: &str) -> ExitCode {
 }
 
 fn main() -> ExitCode {
+    memory::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Tasks { task } => tasks::list(task.as_deref()),
