@@ -5,6 +5,11 @@
 # does not run doctests, so they follow. Without nextest: plain `cargo test`, the same tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The tests that train allocate and free tensors of megabytes each step; glibc's defaults return
+# that memory to the kernel and fault it back in (a sixth of a training's time). The `rafail`
+# binary sets the same policy itself (crates/rafail-cli/src/memory.rs); the test binaries get it
+# here. Results do not change, only system time.
+export GLIBC_TUNABLES="${GLIBC_TUNABLES:-glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824}"
 if command -v cargo-nextest >/dev/null 2>&1; then
     cargo nextest run --workspace --locked --no-fail-fast "$@"
     cargo test --workspace --doc --locked

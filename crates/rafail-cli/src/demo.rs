@@ -222,7 +222,8 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     )?;
     write(
         "replicates.md",
-        rafail_eval::replicates::markdown(&seeds, &rows, &bootstrap),
+        rafail_eval::replicates::markdown(&seeds, &rows, &bootstrap)
+            + &rafail_eval::replicates::pooled_markdown(&runs),
     )?;
     print_replicates(&seeds, &rows);
     println!(

@@ -14,8 +14,12 @@
 
 use std::fmt::Write as _;
 
-use crate::evaluate::TaskEval;
-use crate::metrics::{Confusion, best_balanced_accuracy, overall, show};
+use crate::evaluate::{Coverage, TaskEval};
+use crate::metrics::{
+    Confusion, Count, Subsets, best_balanced_accuracy, clopper_pearson, overall, overall_subsets,
+    show,
+};
+use crate::report::{OVERALL, coverage_verdict, pool_coverage};
 
 /// `replicates.csv` header before the per-seed columns (`seed_<N>`, one per replicate) and
 /// after them [`REPLICATES_TAIL`].
@@ -483,6 +487,146 @@ pub fn markdown(seeds: &[u64], rows: &[ReplicateRow], bootstrap: &Bootstrap) -> 
     md
 }
 
+/// Per method (as [`overall_subsets`]: present on every task of every seed), its subsets pooled
+/// over all the seeds' rollouts.
+pub fn pooled_subsets(runs: &[(u64, Vec<TaskEval>)]) -> Vec<(String, Subsets)> {
+    let all: Vec<TaskEval> = runs.iter().flat_map(|(_, evals)| evals.clone()).collect();
+    overall_subsets(&all)
+}
+
+/// Fresh-demonstration false alarms per calibration rule pooled over the seeds: per task (its
+/// demonstrations of every seed), then Overall (all of them; the claimed bound weighted by
+/// demonstrations). Only rules measured on every seed of a task.
+pub fn pooled_coverage(runs: &[(u64, Vec<TaskEval>)]) -> Vec<(String, Vec<Coverage>)> {
+    let mut tasks: Vec<&str> = Vec::new();
+    for (_, evals) in runs {
+        for e in evals {
+            if !tasks.contains(&e.task.as_str()) {
+                tasks.push(&e.task);
+            }
+        }
+    }
+    let pool = |evals: &[&TaskEval]| -> Vec<Coverage> {
+        let Some(first) = evals.first() else {
+            return Vec::new();
+        };
+        first
+            .coverage
+            .iter()
+            .filter_map(|c| {
+                let rows: Option<Vec<&Coverage>> = evals
+                    .iter()
+                    .map(|e| e.coverage.iter().find(|d| d.rule == c.rule))
+                    .collect();
+                rows.map(|rows| pool_coverage(&c.rule, &rows))
+            })
+            .collect()
+    };
+    let mut out: Vec<(String, Vec<Coverage>)> = tasks
+        .iter()
+        .map(|task| {
+            let evals: Vec<&TaskEval> = runs
+                .iter()
+                .flat_map(|(_, evals)| evals.iter().filter(|e| e.task == *task))
+                .collect();
+            (task.to_string(), pool(&evals))
+        })
+        .filter(|(_, rows)| !rows.is_empty())
+        .collect();
+    let all: Vec<&TaskEval> = runs.iter().flat_map(|(_, evals)| evals.iter()).collect();
+    let overall = pool(&all);
+    if !overall.is_empty() {
+        out.push((OVERALL.to_string(), overall));
+    }
+    out
+}
+
+/// A rate with its 95% Clopper-Pearson interval, in percent: `12.5% [4.1, 28.0] (3/24)`.
+fn rate_with_interval(c: Count) -> String {
+    match clopper_pearson(c.alarms, c.episodes, 0.95) {
+        Some((lo, hi)) => format!(
+            "{}% [{}, {}] ({})",
+            show(100.0 * c.rate(), 1),
+            show(100.0 * lo, 1),
+            show(100.0 * hi, 1),
+            c.fraction()
+        ),
+        None => format!("n/a ({})", c.fraction()),
+    }
+}
+
+/// `replicates.md`'s second part: every row's alarms pooled over the seeds (TPR, FPR, FPR on
+/// harmless successes and on perturbed survivors, with exact intervals) and the
+/// fresh-demonstration false-alarm rate of each calibration rule.
+pub fn pooled_markdown(runs: &[(u64, Vec<TaskEval>)]) -> String {
+    let mut md = String::from("\n## Pooled over the seeds: alarms by kind of rollout\n\n");
+    md.push_str(
+        "Counts summed over every seed's rollouts of every task; intervals are 95% \
+         Clopper-Pearson (exact binomial) on the pooled counts, which treat the rollouts as \
+         independent (they ignore the seed-to-seed variation the bootstrap above includes). \
+         Harmless successes: only the scene varied (distractors, mild shifts); perturbed \
+         survivors: an induced error that the execution survived.\n\n",
+    );
+    md.push_str(
+        "| Method | TPR | FPR | FPR harmless successes | FPR perturbed survivors |\n\
+         |---|---:|---:|---:|---:|\n",
+    );
+    for (method, sub) in pooled_subsets(runs) {
+        let failures = sub
+            .by_mode
+            .iter()
+            .fold(Count::default(), |acc, (_, c)| Count {
+                alarms: acc.alarms + c.alarms,
+                episodes: acc.episodes + c.episodes,
+            });
+        let successes = [sub.harmless, sub.perturbed, sub.demo, sub.unknown]
+            .iter()
+            .fold(Count::default(), |acc, c| Count {
+                alarms: acc.alarms + c.alarms,
+                episodes: acc.episodes + c.episodes,
+            });
+        let _ = writeln!(
+            md,
+            "| {method} | {} | {} | {} | {} |",
+            rate_with_interval(failures),
+            rate_with_interval(successes),
+            rate_with_interval(sub.harmless),
+            rate_with_interval(sub.perturbed),
+        );
+    }
+    let coverage = pooled_coverage(runs);
+    md.push_str("\n## Pooled over the seeds: false alarms on fresh demonstrations\n\n");
+    if coverage.is_empty() {
+        md.push_str("Not measured: the runs had no fresh demonstrations.\n");
+        return md;
+    }
+    md.push_str(
+        "Fresh demonstrations are never trained or calibrated on; a false alarm is one the \
+         detector alarmed on. The detector rule claims at most its achieved alpha, the \
+         relationship rule only the union bound R x alpha. Interval: 95% Clopper-Pearson.\n\n\
+         | task | rule | thresholds | false alarms | 95% interval | claimed bound | what it shows |\n\
+         |---|---|---|---:|---|---:|---|\n",
+    );
+    for (task, rows) in &coverage {
+        for c in rows {
+            let _ = writeln!(
+                md,
+                "| {task} | {} | {} | {}/{} = {}% | [{}%, {}%] | {}% | {} |",
+                c.rule,
+                if c.deployed { "bundle" } else { "recalibrated" },
+                c.false_alarms,
+                c.demos,
+                show(100.0 * c.rate, 1),
+                show(100.0 * c.interval[0], 1),
+                show(100.0 * c.interval[1], 1),
+                show(100.0 * c.claimed_bound, 1),
+                coverage_verdict(c)
+            );
+        }
+    }
+    md
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -692,5 +836,71 @@ mod tests {
             "{lo} {hi}"
         );
         assert!(percentile_interval(&[f64::NAN], 0.95)[0].is_nan());
+    }
+    #[test]
+    fn pooled_tables_sum_every_seed_and_task_and_pool_coverage_per_task_then_overall() {
+        let mut runs = runs(&[7, 8], 30);
+        for (seed, evals) in &mut runs {
+            let seed = *seed as usize;
+            for eval in evals.iter_mut() {
+                for (e, truth) in eval.episodes.iter_mut().enumerate() {
+                    if truth.success {
+                        let mode = if e % 2 == 0 {
+                            "harmless"
+                        } else {
+                            "fast_transport"
+                        };
+                        truth.mode = Some(mode.to_string());
+                    }
+                }
+                let false_alarms = seed - 4; // 3 on seed 7, 4 on seed 8
+                eval.coverage = vec![Coverage {
+                    rule: "detector".to_string(),
+                    method: "RAFAIL (gate)".to_string(),
+                    deployed: true,
+                    false_alarms,
+                    demos: 30,
+                    rate: false_alarms as f64 / 30.0,
+                    interval: [0.0, 1.0],
+                    target_alpha: 0.1,
+                    achieved_alpha: 1.0 / 13.0,
+                    claimed_bound: 1.0 / 13.0,
+                    bound: "alpha".to_string(),
+                }];
+            }
+        }
+        let pooled = pooled_subsets(&runs);
+        assert_eq!(pooled.len(), ROWS.len());
+        let gate = &pooled[0].1;
+        // 20 successes per task (every third rollout fails), half of them harmless.
+        assert_eq!((gate.harmless.episodes, gate.perturbed.episodes), (40, 40));
+        let alarms: usize = runs
+            .iter()
+            .flat_map(|(_, evals)| evals)
+            .map(|e| crate::metrics::subsets(e, 0).harmless.alarms)
+            .sum();
+        assert_eq!(gate.harmless.alarms, alarms);
+
+        let coverage = pooled_coverage(&runs);
+        let tasks: Vec<&str> = coverage.iter().map(|(t, _)| t.as_str()).collect();
+        assert_eq!(tasks, ["a", "b", OVERALL]);
+        assert_eq!(
+            (coverage[0].1[0].false_alarms, coverage[0].1[0].demos),
+            (7, 60)
+        );
+        assert_eq!(
+            (coverage[2].1[0].false_alarms, coverage[2].1[0].demos),
+            (14, 120)
+        );
+        let md = pooled_markdown(&runs);
+        assert!(
+            md.contains("| a | detector | bundle | 7/60 = 11.7% |"),
+            "{md}"
+        );
+        assert!(md.contains(&format!("({alarms}/40)")), "{md}");
+        // A rule missing on one seed is not pooled: no coverage section rows.
+        runs[1].1.iter_mut().for_each(|e| e.coverage.clear());
+        assert!(pooled_coverage(&runs).is_empty());
+        assert!(pooled_markdown(&runs).contains("Not measured"));
     }
 }

@@ -386,7 +386,7 @@ pub fn coverage_groups(evals: &[TaskEval]) -> Vec<(String, Vec<Coverage>)> {
 
 /// The pooled coverage of one rule over tasks: counts summed, the claimed bound the
 /// demonstration-weighted mean of the tasks' bounds (the bound on the pooled rate's expectation).
-fn pool_coverage(rule: &str, rows: &[&Coverage]) -> Coverage {
+pub(crate) fn pool_coverage(rule: &str, rows: &[&Coverage]) -> Coverage {
     let false_alarms = rows.iter().map(|c| c.false_alarms).sum();
     let demos: usize = rows.iter().map(|c| c.demos).sum();
     let weighted = rows
@@ -811,7 +811,7 @@ fn markdown(evals: &[TaskEval], tables: &Tables<'_>, plot_files: &[(String, Stri
 }
 
 /// A subset rate for people: `12.5% (3/24)`, `n/a (0/0)`.
-fn rate_cell(c: Count) -> String {
+pub(crate) fn rate_cell(c: Count) -> String {
     let rate = pct(c.rate());
     let rate = if c.episodes == 0 {
         rate
@@ -962,7 +962,7 @@ fn tpr_tables(
 }
 
 /// What a fresh-demonstration false-alarm rate says about the bound its rule claims.
-fn coverage_verdict(c: &Coverage) -> String {
+pub(crate) fn coverage_verdict(c: &Coverage) -> String {
     let bound = pct(c.claimed_bound);
     if c.demos == 0 {
         "no fresh demonstrations".to_string()

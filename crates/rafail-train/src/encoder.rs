@@ -90,7 +90,7 @@ impl PairEncoder {
             LEAKY_SLOPE,
         )
         .reshape([batch, points, s]);
-        let pooled = Tensor::cat(vec![h.clone().max_dim(1), h.mean_dim(1)], 2);
+        let pooled = Tensor::cat(vec![max_over_points(h.clone()), h.mean_dim(1)], 2);
         let z = self.latent.forward(pooled.reshape([batch, 2 * s]));
         let norm = z.clone().square().sum_dim(1).sqrt().clamp_min(1e-12);
         z / norm
@@ -131,10 +131,16 @@ impl EdgeConv {
             .reshape([batch, 1, 1]);
         let rows = (neighbours + offsets).reshape([batch * points * k]);
         // The neighbour maximum first, BatchNorm (positive scale) after it: see the module docs.
+        // Channels first, so that the maximum runs over the last (contiguous) axis: burn's
+        // kernel for an inner axis (and its backward scatter) indexes every element through a
+        // division and was the largest cost of a training step. Same values, same gradients.
         let nearest = b
-            .select(0, rows)
-            .reshape([batch, points, k, c_out])
+            .swap_dims(0, 1) // [O, B P]
+            .select(1, rows) // [O, B P k]
+            .reshape([c_out, batch * points, k])
             .max_dim(2)
+            .reshape([c_out, batch * points])
+            .swap_dims(0, 1)
             .reshape([batch, points, c_out]);
         let mut u = a + nearest;
         if let Some(bias) = &self.linear.bias {
@@ -143,6 +149,12 @@ impl EdgeConv {
         let u = channel_norm(&self.norm, u.reshape([batch * points, c_out]), true);
         leaky_relu(u, LEAKY_SLOPE).reshape([batch, points, c_out])
     }
+}
+
+/// `[B, P, S] -> [B, 1, S]`: the maximum over the points, taken over the last axis (see
+/// `EdgeConv::forward` for why).
+fn max_over_points(h: Tensor<3>) -> Tensor<3> {
+    h.swap_dims(1, 2).max_dim(2).swap_dims(1, 2)
 }
 
 /// BatchNorm over rows `[M, C]` (channels last): batch statistics and a running-average update

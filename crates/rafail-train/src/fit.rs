@@ -626,6 +626,8 @@ pub fn embed_native(
     rafail::with_task!(task.name, t => {
         let mut encoder = t::Encoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("{e:?}"))?;
         encoder.set_weights(weights).map_err(|e| format!("{e:?}"))?;
+        // The CPU's widest kernels: every level gives bit-identical latents.
+        encoder.set_simd_level(firmware_like_runtime::SimdLevel::detect());
         let mut out = vec![0.0_f32; demo.frames * r * latent];
         for f in 0..demo.frames {
             for k in 0..r {
