@@ -17,6 +17,8 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
 
 use clap::Args;
@@ -74,6 +76,11 @@ pub struct DemoArgs {
     /// Leave out the Scene ablation and the OOD baselines (RND, PCA-kmeans, logpZO, logpO).
     #[arg(long)]
     no_baselines: bool,
+    /// With `--seeds`: how many seeds run at the same time (each trains its tasks in parallel;
+    /// about 1.5 GB of memory per seed). A single seed leaves cores idle while its slowest task
+    /// finishes; two fill them. Results do not depend on it.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=16))]
+    parallel_seeds: u16,
 }
 
 /// The frozen evaluation seeds (`--seeds frozen`): for reporting only.
@@ -200,15 +207,8 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     }
     let seeds = seed_set.seeds();
     let mut runs = Vec::with_capacity(seeds.len());
-    for (i, &seed) in seeds.iter().enumerate() {
-        eprintln!("== seed {seed} ({}/{})", i + 1, seeds.len());
-        let out = args.out.join(format!("seed-{seed}"));
-        let mut evals = run_once(args, seed, &out)?;
-        print_overall(&evals);
-        print_coverage(&evals);
-        // The summary needs the verdicts only; the per-step traces are in the seed's report.
-        evals.iter_mut().for_each(|e| e.traces = Vec::new());
-        runs.push((seed, evals));
+    for (&seed, evals) in seeds.iter().zip(run_seeds(args, &seeds)) {
+        runs.push((seed, evals?));
     }
     let bootstrap = rafail_eval::replicates::Bootstrap::default();
     let rows = rafail_eval::replicates::summarise(&runs, &bootstrap);
@@ -233,6 +233,48 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     );
     Ok(())
 }
+
+/// Every seed's run, `--parallel-seeds` at a time, in seed order. A seed's tables are printed
+/// as it finishes (whole, not interleaved with another's); the per-step traces are dropped, the
+/// summary needs the verdicts only (they are in each seed's report).
+fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<Result<Vec<rafail_eval::TaskEval>, String>> {
+    let next = AtomicUsize::new(0);
+    let slots: Vec<Mutex<Option<SeedResult>>> = seeds.iter().map(|_| Mutex::new(None)).collect();
+    let workers = usize::from(args.parallel_seeds).clamp(1, seeds.len().max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&seed) = seeds.get(i) else { break };
+                    eprintln!("== seed {seed} ({}/{})", i + 1, seeds.len());
+                    let out = args.out.join(format!("seed-{seed}"));
+                    let result = run_once(args, seed, &out).map(|mut evals| {
+                        let _whole = std::io::stdout().lock();
+                        println!("== seed {seed}");
+                        print_overall(&evals);
+                        print_coverage(&evals);
+                        evals.iter_mut().for_each(|e| e.traces = Vec::new());
+                        evals
+                    });
+                    *slots[i].lock().unwrap_or_else(PoisonError::into_inner) = Some(result);
+                }
+            });
+        }
+    });
+    slots
+        .into_iter()
+        .zip(seeds)
+        .map(|(slot, seed)| {
+            slot.into_inner()
+                .unwrap_or_else(PoisonError::into_inner)
+                .unwrap_or_else(|| Err(format!("seed {seed}: its run panicked")))
+        })
+        .collect()
+}
+
+/// One seed's evaluations, or why it failed.
+type SeedResult = Result<Vec<rafail_eval::TaskEval>, String>;
 
 /// Episodes per task: the flags, else the frozen set's, the quick run's or the defaults.
 fn counts(args: &DemoArgs) -> Counts {

@@ -25,8 +25,23 @@ use rafail_train::replay::{StepRecord, replay};
 const DEMO_EPISODES: [usize; 3] = [0, 1, 2];
 const ALPHA: f32 = 0.25;
 
-fn task() -> &'static TaskTable {
+/// The compiled pickplace task, as shipped (its spec calibrates the whole detector).
+fn shipped() -> &'static TaskTable {
     rafail::task("pickplace").expect("pickplace is compiled")
+}
+
+/// The fixture most tests share: the shipped task with the paper's per-relationship rule (same
+/// spec hash, so its bundles load); `each_calibration_rule_has_its_row_calibrated_by_trainings_code`
+/// runs both rules.
+fn task() -> &'static TaskTable {
+    static TASK: OnceLock<TaskTable> = OnceLock::new();
+    TASK.get_or_init(|| TaskTable {
+        detection: Detection {
+            calibration: CalibrationRule::Relationship,
+            ..shipped().detection
+        },
+        ..*shipped()
+    })
 }
 
 /// The simulated stores, generated once per test binary.
@@ -210,9 +225,9 @@ fn with_persistence(ticks: u16) -> &'static TaskTable {
     Box::leak(Box::new(TaskTable {
         detection: Detection {
             persistence_ticks: ticks,
-            ..task().detection
+            ..shipped().detection
         },
-        ..*task()
+        ..*shipped()
     }))
 }
 
@@ -287,7 +302,9 @@ fn evaluate_and_write_report_end_to_end() {
     .unwrap();
     assert_eq!(progress.last(), Some(&(7, 7)));
     let names: Vec<&str> = eval.methods.iter().map(|m| m.name.as_str()).collect();
-    // The shipped spec is relationship-calibrated: the other rule's row is the detector's.
+    // The fixture is relationship-calibrated (the shipped spec is not): the other rule's row is
+    // the detector's.
+    assert_eq!(shipped().detection.calibration, CalibrationRule::Detector);
     assert_eq!(task().detection.calibration, CalibrationRule::Relationship);
     assert_eq!(
         names,
