@@ -10,7 +10,13 @@ cd "$(dirname "$0")/.."
 # binary sets the same policy itself (crates/rafail-cli/src/memory.rs); the test binaries get it
 # here. Results do not change, only system time.
 export GLIBC_TUNABLES="${GLIBC_TUNABLES:-glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824}"
-if command -v cargo-nextest >/dev/null 2>&1; then
+# nextest >= 0.9.91 reads the test priorities in .config/nextest.toml (slowest tests first).
+nextest_ok() {
+    local version
+    version=$(cargo nextest --version 2>/dev/null | sed -n 's/^cargo-nextest \([0-9.]*\).*/\1/p' | head -1)
+    [ -n "$version" ] && [ "$(printf '%s\n0.9.91\n' "$version" | sort -V | head -1)" = "0.9.91" ]
+}
+if command -v cargo-nextest >/dev/null 2>&1 && nextest_ok; then
     cargo nextest run --workspace --locked --no-fail-fast "$@"
     cargo test --workspace --doc --locked
 else
