@@ -50,6 +50,7 @@ use rafail_train::encoder::floats;
 use rafail_train::fit::{EncoderConfig, FrameLabels, RndConfig, train_rnds};
 use rafail_train::replay::StepRecord;
 use rafail_train::rnd::Rnd;
+use rayon::prelude::*;
 
 pub use calibrate::Band;
 pub use config::{
@@ -1083,11 +1084,24 @@ pub fn score_store(
     let mut clock = Clock::new();
     let mut latents = Vec::with_capacity(store.len());
     let mut progress = Vec::with_capacity(store.len());
-    for e in 0..store.len() {
-        let episode = load(task, &store, e)?;
-        progress.push(fitted.progress(&episode));
-        latents.push(fitted.latents(task, &episode)?);
-        on_progress("embed rollouts", e + 1, store.len());
+    // The rollouts in parallel, a few per core at a time (progress as they finish), kept in
+    // store order: each embedding is independent.
+    let batch = 2 * rayon::current_num_threads().max(1);
+    for start in (0..store.len()).step_by(batch) {
+        let end = (start + batch).min(store.len());
+        let embedded: Vec<Result<(Vec<f32>, Latents), String>> = (start..end)
+            .into_par_iter()
+            .map(|e| {
+                let episode = load(task, &store, e)?;
+                Ok((fitted.progress(&episode), fitted.latents(task, &episode)?))
+            })
+            .collect();
+        for one in embedded {
+            let (p, l) = one?;
+            progress.push(p);
+            latents.push(l);
+        }
+        on_progress("embed rollouts", end, store.len());
     }
     clock.lap("load and embed rollouts");
     let methods = fitted.rows_for(&latents, &progress);

@@ -520,6 +520,8 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
             "4",
             "--seeds",
             "1,2,1",
+            "--parallel-seeds",
+            "2",
             "--out",
             "reps",
         ],
@@ -571,7 +573,22 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
         // Without baselines there is no reference row to differ from.
         assert_eq!(row[10..], ["", "n/a", "n/a", "n/a"], "{row:?}");
     }
-    assert!(tmp.join("reps/replicates.md").is_file());
+    // Two seeds ran at once: each seed's tables printed whole, the summary in seed order, and
+    // the pooled alarms and fresh-demonstration false alarms after the per-seed table.
+    for seed in [1, 2] {
+        assert_eq!(
+            stdout.matches(&format!("== seed {seed}\n")).count(),
+            1,
+            "{stdout}"
+        );
+    }
+    let md = std::fs::read_to_string(tmp.join("reps/replicates.md")).unwrap();
+    assert!(md.contains("| Method | seed 1 | seed 2 |"), "{md}");
+    assert!(
+        md.contains("## Pooled over the seeds: alarms by kind of rollout"),
+        "{md}"
+    );
+    assert!(md.contains("| pickplace | detector | bundle |"), "{md}");
 }
 
 #[test]

@@ -20,6 +20,7 @@ use rafail_data::EpisodeStore;
 use rafail_train::conformal::Calibrated;
 use rafail_train::data::{load_episode, store_hash};
 use rafail_train::replay::{StepRecord, replay};
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::method::{
@@ -393,6 +394,47 @@ fn no_scales(rows: &str) -> String {
     )
 }
 
+/// One rollout replayed: its ground truth, the detector's records and (with an untrained-encoder
+/// bundle) the variant's.
+type Replayed = (EpisodeTruth, Vec<StepRecord>, Option<Vec<StepRecord>>);
+
+/// Replays rollout `e` of `store` through `bundle` (and `variant`).
+fn replay_rollout(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    variant: Option<&Bundle>,
+    store: &EpisodeStore,
+    rollouts: &Path,
+    e: usize,
+) -> Result<Replayed, String> {
+    let at = rollouts.display();
+    let labels = store.labels(e).map_err(|err| format!("{at}: {err}"))?;
+    let variation = store.variation(e).map_err(|err| format!("{at}: {err}"))?;
+    let episode = load_episode(task, store, e)?;
+    let steps =
+        replay(task, bundle, &episode, None).map_err(|err| format!("{at} episode {e}: {err}"))?;
+    let truth = EpisodeTruth {
+        episode: e,
+        success: labels.success,
+        failure_step: usize::try_from(labels.failure_step).ok(),
+        failure_relationship: usize::try_from(labels.failure_relationship)
+            .ok()
+            .and_then(|k| task.relationships.get(k))
+            .map(|rel| rel.name.to_string()),
+        length: steps.len(),
+        mode: variation.mode,
+        perturbation: variation.perturbation,
+        distractors: variation.distractors,
+    };
+    let variant_steps = variant
+        .map(|v| {
+            replay(task, v, &episode, None)
+                .map_err(|err| format!("{at} episode {e} (untrained encoder): {err}"))
+        })
+        .transpose()?;
+    Ok((truth, steps, variant_steps))
+}
+
 /// Evaluates `bundle` on the rollouts in `rollouts` (see the module docs), with the rows and
 /// checks of `extras`. `on_episode(done, total)` reports progress over every replay: the
 /// calibration demonstrations (when replayed), the rollouts, the untrained encoder's rollouts
@@ -454,34 +496,25 @@ pub fn evaluate_with(
     let mut truths = Vec::with_capacity(store.len());
     let mut records: Vec<Vec<StepRecord>> = Vec::with_capacity(store.len());
     let mut variant_records: Vec<Vec<StepRecord>> = Vec::new();
-    for e in 0..store.len() {
-        let at = rollouts.display();
-        let labels = store.labels(e).map_err(|err| format!("{at}: {err}"))?;
-        let variation = store.variation(e).map_err(|err| format!("{at}: {err}"))?;
-        let episode = load_episode(task, &store, e)?;
-        let steps = replay(task, bundle, &episode, None)
-            .map_err(|err| format!("{at} episode {e}: {err}"))?;
-        truths.push(EpisodeTruth {
-            episode: e,
-            success: labels.success,
-            failure_step: usize::try_from(labels.failure_step).ok(),
-            failure_relationship: usize::try_from(labels.failure_relationship)
-                .ok()
-                .and_then(|k| task.relationships.get(k))
-                .map(|rel| rel.name.to_string()),
-            length: steps.len(),
-            mode: variation.mode,
-            perturbation: variation.perturbation,
-            distractors: variation.distractors,
-        });
-        records.push(steps);
-        tick(1);
-        if let Some((variant, _)) = extras.untrained_encoder {
-            variant_records.push(
-                replay(task, variant, &episode, None)
-                    .map_err(|err| format!("{at} episode {e} (untrained encoder): {err}"))?,
-            );
+    // The rollouts in parallel (each replay is independent and single-threaded), a few per core
+    // at a time so that progress is reported as they finish; results kept in store order.
+    let variant = extras.untrained_encoder.map(|(v, _)| v);
+    let batch = 2 * rayon::current_num_threads().max(1);
+    for start in (0..store.len()).step_by(batch) {
+        let end = (start + batch).min(store.len());
+        let replayed: Vec<Result<Replayed, String>> = (start..end)
+            .into_par_iter()
+            .map(|e| replay_rollout(task, bundle, variant, &store, rollouts, e))
+            .collect();
+        for one in replayed {
+            let (truth, steps, variant_steps) = one?;
+            truths.push(truth);
+            records.push(steps);
             tick(1);
+            if let Some(v) = variant_steps {
+                variant_records.push(v);
+                tick(1);
+            }
         }
     }
 

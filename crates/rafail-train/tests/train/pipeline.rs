@@ -53,7 +53,18 @@ fn fold_of(report: &TrainingReport) -> Vec<usize> {
 
 #[test]
 fn small_store_trains_calibrates_and_replays() {
-    let task = rafail::task("pickplace").unwrap();
+    // The shipped spec calibrates the whole detector. The first training takes the paper's
+    // per-relationship rule (a table like the compiled one but for `detection.calibration`;
+    // same hash, so its bundles load), the second the shipped rule.
+    let shipped = rafail::task("pickplace").unwrap();
+    assert_eq!(shipped.detection.calibration, CalibrationRule::Detector);
+    let task: &'static TaskTable = Box::leak(Box::new(TaskTable {
+        detection: Detection {
+            calibration: CalibrationRule::Relationship,
+            ..shipped.detection
+        },
+        ..*shipped
+    }));
     let dir = std::env::temp_dir().join(format!("rafail-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     rafail_sim::generate::generate(
@@ -149,8 +160,7 @@ fn small_store_trains_calibrates_and_replays() {
                 .all(|t| t.iter().all(|s| s.score.len() == r))
         );
     }
-    // Relationship rule (the shipped specs'): the report's traces reproduce the thresholds
-    // through `calibrate`.
+    // Relationship rule: the report's traces reproduce the thresholds through `calibrate`.
     assert_eq!(report.calibration_rule, CalibrationRule::Relationship);
     assert_eq!(report.detector_threshold, None);
     assert_eq!(
@@ -252,19 +262,12 @@ fn small_store_trains_calibrates_and_replays() {
         serde_json::from_value(json["untrained_encoder"].clone()).unwrap();
     assert_eq!(variant_json.thresholds, variant.thresholds);
     // Cross-fitting the encoder too changes the held-out records and so the thresholds, and
-    // nothing the deployed detector runs. This run also takes the detector rule (a table like
-    // the compiled one but for `detection.calibration`; same hash, so its bundles load) and
+    // nothing the deployed detector runs. This run also takes the shipped detector rule and
     // leaves the variant out.
     let mut with_encoders = config.clone();
     with_encoders.split.cross_fit_encoder = true;
     with_encoders.variants.untrained_encoder = false;
-    let detector_task: &'static TaskTable = Box::leak(Box::new(TaskTable {
-        detection: Detection {
-            calibration: CalibrationRule::Detector,
-            ..task.detection
-        },
-        ..*task
-    }));
+    let detector_task = shipped;
     let refit = train(
         detector_task,
         &data,
