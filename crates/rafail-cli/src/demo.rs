@@ -17,7 +17,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
 
@@ -234,17 +234,19 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
     Ok(())
 }
 
-/// Every seed's run, `--parallel-seeds` at a time, in seed order. A seed's tables are printed
-/// as it finishes (whole, not interleaved with another's); the per-step traces are dropped, the
-/// summary needs the verdicts only (they are in each seed's report).
-fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<Result<Vec<rafail_eval::TaskEval>, String>> {
+/// Every seed's run, `--parallel-seeds` at a time, in seed order; after a failure no further
+/// seed starts. A seed's tables are printed as it finishes (whole, not interleaved with
+/// another's); the per-step traces are dropped, the summary needs the verdicts only (they are in
+/// each seed's report).
+fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<SeedResult> {
     let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
     let slots: Vec<Mutex<Option<SeedResult>>> = seeds.iter().map(|_| Mutex::new(None)).collect();
     let workers = usize::from(args.parallel_seeds).clamp(1, seeds.len().max(1));
     std::thread::scope(|scope| {
         for _ in 0..workers {
             scope.spawn(|| {
-                loop {
+                while !failed.load(Ordering::Relaxed) {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(&seed) = seeds.get(i) else { break };
                     eprintln!("== seed {seed} ({}/{})", i + 1, seeds.len());
@@ -257,6 +259,7 @@ fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<Result<Vec<rafail_eval::Task
                         evals.iter_mut().for_each(|e| e.traces = Vec::new());
                         evals
                     });
+                    failed.fetch_or(result.is_err(), Ordering::Relaxed);
                     *slots[i].lock().unwrap_or_else(PoisonError::into_inner) = Some(result);
                 }
             });
@@ -268,7 +271,7 @@ fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<Result<Vec<rafail_eval::Task
         .map(|(slot, seed)| {
             slot.into_inner()
                 .unwrap_or_else(PoisonError::into_inner)
-                .unwrap_or_else(|| Err(format!("seed {seed}: its run panicked")))
+                .unwrap_or_else(|| Err(format!("seed {seed}: not run (an earlier seed failed)")))
         })
         .collect()
 }
