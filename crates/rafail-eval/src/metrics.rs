@@ -285,7 +285,7 @@ impl Count {
         self.alarms += usize::from(alarm);
     }
 
-    fn merge(&mut self, other: Count) {
+    pub(crate) fn merge(&mut self, other: Count) {
         self.episodes += other.episodes;
         self.alarms += other.alarms;
     }

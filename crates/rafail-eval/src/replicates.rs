@@ -572,19 +572,12 @@ pub fn pooled_markdown(runs: &[(u64, Vec<TaskEval>)]) -> String {
          |---|---:|---:|---:|---:|\n",
     );
     for (method, sub) in pooled_subsets(runs) {
-        let failures = sub
-            .by_mode
-            .iter()
-            .fold(Count::default(), |acc, (_, c)| Count {
-                alarms: acc.alarms + c.alarms,
-                episodes: acc.episodes + c.episodes,
-            });
-        let successes = [sub.harmless, sub.perturbed, sub.demo, sub.unknown]
-            .iter()
-            .fold(Count::default(), |acc, c| Count {
-                alarms: acc.alarms + c.alarms,
-                episodes: acc.episodes + c.episodes,
-            });
+        let mut failures = Count::default();
+        sub.by_mode.iter().for_each(|(_, c)| failures.merge(*c));
+        let mut successes = Count::default();
+        [sub.harmless, sub.perturbed, sub.demo, sub.unknown]
+            .into_iter()
+            .for_each(|c| successes.merge(c));
         let _ = writeln!(
             md,
             "| {method} | {} | {} | {} | {} |",
