@@ -78,12 +78,14 @@ mod pickplace_episodes {
         obs
     }
 
-    /// The compiled table with another `detection.persistence_ticks` (same hash, so the
-    /// compiled task's bundles load).
-    fn with_persistence(ticks: u16) -> &'static TaskTable {
+    /// The compiled table deciding on each tick's own score with a persistence of `ticks`
+    /// (same hash, so the compiled task's bundles load). The averaged statistic of the shipped
+    /// spec has its tick-by-tick checks in rafail-eval's recomputation test and in conformal's.
+    fn per_tick_with_persistence(ticks: u16) -> &'static TaskTable {
         Box::leak(Box::new(TaskTable {
             detection: Detection {
                 persistence_ticks: ticks,
+                evidence_ticks: 1,
                 ..t::TASK.detection
             },
             ..t::TASK
@@ -92,9 +94,9 @@ mod pickplace_episodes {
 
     #[test]
     fn the_alarm_latches_names_the_highest_ratio_and_survives_stale_ticks() {
-        // The shipped spec's rule, and the same with a persistence of 3 ticks.
-        latch_case(&t::TASK);
-        latch_case(with_persistence(3));
+        // The paper's instantaneous rule, and the same with a persistence of 3 ticks.
+        latch_case(per_tick_with_persistence(1));
+        latch_case(per_tick_with_persistence(3));
     }
 
     fn latch_case(task: &'static TaskTable) {

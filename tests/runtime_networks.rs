@@ -12,6 +12,7 @@ use rafail::runtime::layout::PAIR_FEATURES;
 use rafail::runtime::networks::{InferenceError, Network, Networks};
 use rafail::runtime::report::{Source, TickStatus};
 use rafail::runtime::synthetic::{self, SceneSpec};
+use rafail::runtime::tables::{Detection, TaskTable};
 
 /// Returns `scores[k]` for relationship `k`; fails the call `fail_at` (0-based) if set.
 #[derive(Default)]
@@ -102,11 +103,24 @@ fn observation(seq: u64, policy_estimates: bool) -> Box<t::Observation> {
     obs
 }
 
+/// The compiled pickplace table deciding on each tick's own score (same hash, so its bundles
+/// load): these tests script scores against thresholds tick by tick.
+fn per_tick() -> &'static TaskTable {
+    static TASK: std::sync::OnceLock<TaskTable> = std::sync::OnceLock::new();
+    TASK.get_or_init(|| TaskTable {
+        detection: Detection {
+            evidence_ticks: 1,
+            ..t::TASK.detection
+        },
+        ..t::TASK
+    })
+}
+
 /// Evaluates the `persistence_ticks - 1` ticks (seq 1, 2, ...) after which the relationships
 /// that `net` scores over their thresholds fire; checks that none fires before. Returns the
 /// seq of the tick on which they fire.
 fn hold_until_the_persistence(detector: &mut t::Detector, net: &mut Scripted) -> u64 {
-    let before = u64::from(t::TASK.detection.persistence_ticks) - 1;
+    let before = u64::from(per_tick().detection.persistence_ticks) - 1;
     for seq in 1..=before {
         let report = detector.evaluate_with(Some(&observation(seq, true)), slot(seq - 1), net);
         assert!(report.relationships.iter().all(|r| !r.fired), "seq {seq}");
@@ -118,8 +132,8 @@ fn hold_until_the_persistence(detector: &mut t::Detector, net: &mut Scripted) ->
 
 #[test]
 fn external_networks_compute_what_the_engine_decides_on() {
-    let mut detector = t::Detector::boxed(&t::TASK).unwrap();
-    let mut bundle = Bundle::random(&t::TASK, 2);
+    let mut detector = t::Detector::boxed(per_tick()).unwrap();
+    let mut bundle = Bundle::random(per_tick(), 2);
     bundle.thresholds = vec![1.0; t::RELATIONSHIPS];
     detector.load_bundle(&bundle).unwrap();
 
@@ -159,8 +173,8 @@ fn external_networks_compute_what_the_engine_decides_on() {
 
 #[test]
 fn a_failed_call_ends_the_tick_without_a_decision_and_the_next_tick_recovers() {
-    let mut detector = t::Detector::boxed(&t::TASK).unwrap();
-    let mut bundle = Bundle::random(&t::TASK, 2);
+    let mut detector = t::Detector::boxed(per_tick()).unwrap();
+    let mut bundle = Bundle::random(per_tick(), 2);
     bundle.thresholds = vec![1.0; t::RELATIONSHIPS];
     detector.load_bundle(&bundle).unwrap();
 

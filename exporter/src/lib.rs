@@ -605,6 +605,7 @@ pub fn export(task: &'static TaskTable, bundle: &Bundle) -> Result<Exported, Exp
         gate_mode: task.detection.gate_mode.as_str().to_string(),
         theta_imp: bundle.theta_imp,
         persistence_ticks: task.detection.persistence_ticks,
+        evidence_ticks: task.detection.evidence_ticks,
         calibration_rule: task.detection.calibration.as_str().to_string(),
         thresholds: task
             .relationships

@@ -33,6 +33,11 @@ pub struct Manifest {
     /// manifests written before it existed, which were all 1.
     #[serde(default = "one_tick")]
     pub persistence_ticks: u16,
+    /// Time constant, in ticks, of the moving average of the gated statistic the thresholds
+    /// compare (the spec's `detection.evidence_ticks`; 1: none). Absent in manifests written
+    /// before it existed, which were all 1.
+    #[serde(default = "one_tick")]
+    pub evidence_ticks: u16,
     /// The spec's `detection.calibration` rule the thresholds were calibrated under
     /// (`relationship` or `detector`). Absent in manifests written before it existed, which
     /// were all `relationship`.

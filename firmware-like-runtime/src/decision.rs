@@ -1,6 +1,7 @@
 //! The alarm decision (METHOD.md 1.4-1.5): per relationship a gate, weight or no-gate rule
-//! against its conformal threshold, the persistence that rule must show before the
-//! relationship fires, the attribution of the tick's firing, and the episode latch.
+//! against its conformal threshold, optionally on the moving average of its gated statistic
+//! ([`Evidence`]), the persistence that rule must show before the relationship fires, the
+//! attribution of the tick's firing, and the episode latch.
 
 use crate::report::{Alarm, RelationshipReport};
 use crate::tables::GateMode;
@@ -34,12 +35,84 @@ pub fn decide(
     }
 }
 
+/// The statistic relationship `k`'s rule compares with its threshold at one tick: the raw score
+/// where the importance passes `theta_imp` and 0 under a closed gate (`Gate`), the product
+/// `importance * score` (`Weight`), the raw score (`None`). [`decide`] fires exactly when it
+/// exceeds the (positive) threshold; calibration takes its episode maximum.
+pub fn gated_statistic(mode: GateMode, theta_imp: f32, importance: f32, score: f32) -> f32 {
+    match mode {
+        GateMode::Gate if importance > theta_imp => score,
+        GateMode::Gate => 0.0,
+        GateMode::Weight => importance * score,
+        GateMode::None => score,
+    }
+}
+
+/// The moving average of one relationship's [`gated_statistic`] over evaluated ticks
+/// (`detection.evidence_ticks`, its time constant in ticks): with `n > 1` ticks the rule
+/// compares `e(t) = e(t-1) + (g(t) - e(t-1)) / n` with the threshold instead of `g(t)`.
+///
+/// Why: a successful episode's per-tick scores are noisy and the conformal threshold is the
+/// largest of a few episode maxima, so one noisy tick sets it; a failure changes the scene for
+/// many ticks (a dropped object stays dropped). Averaging lowers the noise that sets the
+/// threshold more than the sustained evidence of a failure, at a delay of about `n` ticks.
+/// An unobserved relationship contributes 0 (its evidence decays); a NaN statistic (failed
+/// score) decides nothing and leaves the average. Calibration runs the same recursion
+/// (`rafail_train::conformal::episode_statistics`), so the conformal bound holds for it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Evidence {
+    average: f32,
+}
+
+impl Evidence {
+    /// Adds one evaluated tick's statistic; returns the statistic the rule compares (the
+    /// statistic itself for `evidence_ticks <= 1`, NaN for a NaN statistic).
+    pub fn update(&mut self, statistic: f32, evidence_ticks: u16) -> f32 {
+        if statistic.is_nan() {
+            return f32::NAN;
+        }
+        self.average = if evidence_ticks <= 1 {
+            statistic
+        } else {
+            self.average + (statistic - self.average) / f32::from(evidence_ticks)
+        };
+        self.average
+    }
+
+    /// The current average.
+    pub fn value(&self) -> f32 {
+        self.average
+    }
+}
+
+/// [`decide`] on the moving average of the gated statistic ([`Evidence`]): `(fired, ratio)`
+/// with ratio `average / threshold`. With `evidence_ticks <= 1` exactly [`decide`] (the
+/// average would be the tick's own statistic; `evidence` is left alone).
+pub fn decide_on_evidence(
+    mode: GateMode,
+    theta_imp: f32,
+    importance: f32,
+    score: f32,
+    threshold: f32,
+    evidence: &mut Evidence,
+    evidence_ticks: u16,
+) -> (bool, f32) {
+    if evidence_ticks <= 1 {
+        return decide(mode, theta_imp, importance, score, threshold);
+    }
+    let average = evidence.update(
+        gated_statistic(mode, theta_imp, importance, score),
+        evidence_ticks,
+    );
+    (average > threshold, average / threshold)
+}
+
 /// Consecutive evaluated ticks on which one relationship's rule ([`decide`]) held.
 ///
 /// A relationship fires once its rule held on `persistence_ticks` consecutive evaluated ticks
 /// (`detection.persistence_ticks`; 1 is the paper's instantaneous rule). A tick on which the
-/// rule did not hold (under the threshold, under the gate, entity unobserved) resets the
-/// streak; stale ticks and failed inference decide nothing and leave it. The calibration
+/// rule did not hold (under the threshold, under a closed gate without averaging, entity
+/// unobserved) resets the streak; stale ticks and failed inference decide nothing and leave it. The calibration
 /// applies the same rule to the demonstrations (`rafail_train::conformal::persistent_max`), so
 /// the conformal false-alarm bound holds for it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -129,6 +202,33 @@ mod tests {
         // None: importance ignored.
         assert!(decide(GateMode::None, 0.5, 0.0, 1.5, 1.0).0);
         assert!(!decide(GateMode::None, 0.5, 1.0, f32::NAN, 1.0).0);
+    }
+
+    #[test]
+    fn evidence_averages_with_its_time_constant_and_one_tick_is_the_instant_rule() {
+        let mut e = Evidence::default();
+        assert_eq!(e.update(4.0, 4), 1.0);
+        assert_eq!(e.update(0.0, 4), 0.75);
+        // NaN decides nothing and keeps the average.
+        assert!(e.update(f32::NAN, 4).is_nan());
+        assert_eq!(e.value(), 0.75);
+        assert_eq!(e.update(2.0, 1), 2.0);
+        // One tick: exactly `decide`, ratio included, for every mode.
+        for mode in [GateMode::Gate, GateMode::Weight, GateMode::None] {
+            for (imp, score) in [(0.2, 3.0), (0.7, 3.0), (0.9, 0.5)] {
+                let mut e = Evidence::default();
+                assert_eq!(
+                    decide_on_evidence(mode, 0.5, imp, score, 1.0, &mut e, 1),
+                    decide(mode, 0.5, imp, score, 1.0)
+                );
+            }
+        }
+        // Two ticks over a closed gate: the average decays.
+        let mut e = Evidence::default();
+        let d =
+            |e: &mut Evidence, imp| decide_on_evidence(GateMode::Gate, 0.5, imp, 4.0, 1.5, e, 2);
+        assert_eq!(d(&mut e, 0.9), (true, 2.0 / 1.5));
+        assert_eq!(d(&mut e, 0.1), (false, 1.0 / 1.5));
     }
 
     #[test]

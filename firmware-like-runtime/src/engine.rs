@@ -32,7 +32,9 @@
 //! 3. Importance and progress: the policy's (finite values clamped into `[0, 1]`), with the
 //!    auxiliary estimator ([`crate::estimator`]) filling in what is missing or non-finite.
 //! 4. Per relationship with both entities observed: pair cloud, DGCNN latent
-//!    ([`crate::encoder`]), FiLM-RND score ([`crate::rnd`]), decision ([`crate::decision`]).
+//!    ([`crate::encoder`]), FiLM-RND score ([`crate::rnd`]), decision ([`crate::decision`]);
+//!    with `detection.evidence_ticks > 1` on the moving average of the gated score
+//!    ([`decision::Evidence`], which decays while the relationship is unobserved).
 //! 5. The persistence: a relationship fires once its rule held on `persistence_ticks`
 //!    consecutive evaluated ticks ([`decision::Streak`]).
 //! 6. The firing relationship (highest ratio) and the episode latch.
@@ -43,7 +45,7 @@
 use core::mem::MaybeUninit;
 
 use crate::bundle::{self, BundleError, Name, Reader, Section, Shape};
-use crate::decision::{self, Latch, Streak};
+use crate::decision::{self, Evidence, Latch, Streak};
 use crate::encoder::Encoder;
 use crate::estimator::{self, AuxScratch};
 use crate::kernels::SimdLevel;
@@ -110,6 +112,7 @@ struct State<const R: usize> {
     loaded: bool,
     last_seq: Option<u64>,
     streaks: [Streak; R],
+    evidence: [Evidence; R],
     latch: Latch,
     report: TickReport<R>,
     episode: EpisodeStats,
@@ -223,6 +226,7 @@ impl<
                 loaded: false,
                 last_seq: None,
                 streaks: [Streak::default(); R],
+                evidence: [Evidence::default(); R],
                 latch: Latch::default(),
                 report: TickReport::default(),
                 episode: EpisodeStats::default(),
@@ -428,6 +432,7 @@ impl<
     pub fn reset(&mut self) {
         self.state.latch.reset();
         self.state.streaks = [Streak::default(); R];
+        self.state.evidence = [Evidence::default(); R];
         self.state.last_seq = None;
         self.state.report = TickReport::default();
         self.state.episode = EpisodeStats::default();
@@ -619,6 +624,10 @@ impl<
 
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
         let persistence = task.detection.persistence_ticks;
+        let evidence_ticks = task.detection.evidence_ticks;
+        // A failed external call decides nothing: the relationships before it get their streak
+        // and average back.
+        let undecided = (self.state.streaks, self.state.evidence);
         for (k, rel) in task.relationships.iter().enumerate() {
             let (a, b) = (usize::from(rel.a), usize::from(rel.b));
             let out: &mut RelationshipReport = &mut report.relationships[k];
@@ -626,6 +635,7 @@ impl<
             if !(self.scene.observed(a) && self.scene.observed(b)) {
                 input.unobserved_relationships += 1;
                 self.state.streaks[k].update(false, persistence);
+                self.state.evidence[k].update(0.0, evidence_ticks);
                 continue;
             }
             out.observed = true;
@@ -649,12 +659,22 @@ impl<
                         .and_then(|()| networks.score(k, latent, progress));
                     match score {
                         Ok(score) => out.score = score,
-                        Err(_) => return self.inference_failed(input),
+                        Err(_) => {
+                            (self.state.streaks, self.state.evidence) = undecided;
+                            return self.inference_failed(input);
+                        }
                     }
                 }
             }
-            let (rule_held, ratio) =
-                decision::decide(mode, theta_imp, out.importance, out.score, out.threshold);
+            let (rule_held, ratio) = decision::decide_on_evidence(
+                mode,
+                theta_imp,
+                out.importance,
+                out.score,
+                out.threshold,
+                &mut self.state.evidence[k],
+                evidence_ticks,
+            );
             out.fired = self.state.streaks[k].update(rule_held, persistence);
             out.ratio = ratio;
         }

@@ -24,6 +24,9 @@ pub const MAX_WIDTH: usize = 512;
 pub const MAX_LATENT: usize = 256;
 /// Most consecutive firing ticks a spec may require before a relationship fires (10 s at 10 Hz).
 pub const MAX_PERSISTENCE_TICKS: u16 = 100;
+/// Largest `detection.evidence_ticks` (the time constant of the averaged statistic; 10 s at
+/// 10 Hz).
+pub const MAX_EVIDENCE_TICKS: u16 = 100;
 /// Highest control rate in Hz.
 pub const MAX_RATE_HZ: f32 = 1000.0;
 /// Longest entity or task name in bytes (names become identifiers and file names).

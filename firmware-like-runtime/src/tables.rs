@@ -184,6 +184,10 @@ pub struct Detection {
     /// A relationship's alarm condition must hold on this many consecutive evaluated ticks
     /// before it fires (1: the paper's instantaneous rule). Calibration uses the same rule.
     pub persistence_ticks: u16,
+    /// Time constant, in evaluated ticks, of the moving average of a relationship's gated
+    /// statistic compared with its threshold (`decision::Evidence`; 1: the tick's own
+    /// statistic, the paper's rule). Calibration uses the same average.
+    pub evidence_ticks: u16,
     /// What the conformal thresholds bound (spec `detection.calibration`).
     pub calibration: CalibrationRule,
 }
@@ -241,7 +245,8 @@ pub enum TableDefect {
     BudgetOutOfRange,
     /// The deadline is zero or longer than the period.
     Deadline,
-    /// theta_imp, alpha, the persistence ticks or the progress tolerance is outside its range.
+    /// theta_imp, alpha, the persistence or evidence ticks or the progress tolerance is outside
+    /// its range.
     DetectionSetting,
 }
 
@@ -258,7 +263,7 @@ impl TableDefect {
             TableDefect::BudgetOutOfRange => "budget size zero or over its limit",
             TableDefect::Deadline => "deadline zero or longer than the period",
             TableDefect::DetectionSetting => {
-                "theta_imp, alpha, persistence ticks or progress tolerance out of range"
+                "theta_imp, alpha, persistence or evidence ticks or progress tolerance out of range"
             }
         }
     }
@@ -373,6 +378,8 @@ impl TaskTable {
             || !open_unit(self.detection.alpha)
             || self.detection.persistence_ticks == 0
             || self.detection.persistence_ticks > limits::MAX_PERSISTENCE_TICKS
+            || self.detection.evidence_ticks == 0
+            || self.detection.evidence_ticks > limits::MAX_EVIDENCE_TICKS
             || !progress_tolerance_ok(training.progress_tolerance)
         {
             return Err(TableDefect::DetectionSetting);
@@ -471,6 +478,7 @@ mod tests {
             alpha: 0.1,
             gate_mode: GateMode::Gate,
             persistence_ticks: 1,
+            evidence_ticks: 1,
             calibration: CalibrationRule::Relationship,
         },
         training: Training {
@@ -531,6 +539,11 @@ mod tests {
         for ticks in [0, limits::MAX_PERSISTENCE_TICKS + 1] {
             let mut table = TABLE;
             table.detection.persistence_ticks = ticks;
+            assert_eq!(table.validate(), Err(TableDefect::DetectionSetting));
+        }
+        for ticks in [0, limits::MAX_EVIDENCE_TICKS + 1] {
+            let mut table = TABLE;
+            table.detection.evidence_ticks = ticks;
             assert_eq!(table.validate(), Err(TableDefect::DetectionSetting));
         }
         let mut table = TABLE;

@@ -9,7 +9,9 @@
 //!   `detection.persistence_ticks`, like RAFAIL's detector) an episode's statistic is its
 //!   maximum over time of the minimum of `m` consecutive scored steps, and a step alarms when it
 //!   and the `m - 1` steps before it are all over the threshold; `m = 1` is the plain maximum
-//!   and the first step over the threshold. A step without a score breaks the run.
+//!   and the first step over the threshold. A step without a score breaks the run. The Scene
+//!   ablation's trace is first averaged over the task's `detection.evidence_ticks`
+//!   ([`average`], the runtime's `decision::Evidence`).
 //! - [`Band`]: FAIL-Detect's time-varying CP band (METHOD.md 3) with the sign fixed in
 //!   FAIL-Detect PR #8: the held-out traces are split into a first part `A` and the rest `B`;
 //!   `mu(t)` and `s(t)` are the mean and the (population) standard deviation at step `t` over
@@ -18,7 +20,7 @@
 //!   `max_t (y(t) - mu(t)) / s(t)`; `h` is the split-CP quantile of those at `alpha`; a step
 //!   alarms when `y(t) > mu(t) + h s(t)`.
 
-use firmware_like_runtime::decision::Streak;
+use firmware_like_runtime::decision::{Evidence, Streak};
 use rafail_train::conformal::{Quantile, persistent_max, quantile_rank, split_quantile};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -39,6 +41,19 @@ pub fn episode_threshold(heldout: &[Vec<f32>], alpha: f32, ticks: u16) -> Result
             maxima.len()
         )
     })
+}
+
+/// Replaces `trace` by the runtime's moving average of it with time constant `ticks`
+/// (`decision::Evidence`; unchanged for `ticks <= 1`). A `NaN` step stays `NaN` and leaves the
+/// average as it was.
+pub fn average(trace: &mut [f32], ticks: u16) {
+    if ticks <= 1 {
+        return;
+    }
+    let mut evidence = Evidence::default();
+    for value in trace {
+        *value = evidence.update(*value, ticks);
+    }
 }
 
 /// The first step whose score and the `ticks - 1` scores before it exceed `threshold` (the
@@ -239,6 +254,17 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_average_is_the_runtime_recursion_and_skips_nan_steps() {
+        let mut trace = [4.0, f32::NAN, 0.0, 2.0];
+        average(&mut trace, 1);
+        assert!(trace[1].is_nan() && trace[3] == 2.0);
+        average(&mut trace, 4);
+        assert_eq!(trace[0], 1.0);
+        assert!(trace[1].is_nan());
+        assert_eq!(&trace[2..], &[0.75, 1.0625]);
     }
 
     #[test]

@@ -13,9 +13,9 @@ use serde::{Deserialize, Serialize};
 pub struct SceneConfig {
     /// Training of the scene encoder (same network as the task's relationship encoder). Each
     /// anchor brings one positive and two negatives (4 clouds), see [`crate::scene`]. Default:
-    /// the relationship encoder's (`rafail_train`'s `[encoder]` defaults: same steps, anchors per
-    /// step, optimiser, margin and augmentation); [`BaselineConfig::with_training_budget`] copies
-    /// a training configuration's.
+    /// `rafail_train`'s `[encoder]` defaults (optimiser, margin, augmentation) with
+    /// [`SCENE_ENCODER_STEPS`] steps of 8 anchors; [`BaselineConfig::with_training_budget`]
+    /// copies a training configuration's.
     pub encoder: EncoderConfig,
     /// The FiLM-RND on the scene latent (the task's RND sizes), conditioned on progress.
     /// Default: RAFAIL's (`[rnd]` defaults).
@@ -25,10 +25,20 @@ pub struct SceneConfig {
     pub one_hot: f32,
 }
 
+/// Triplet steps of the scene encoder when RAFAIL's relationship encoder is deployed untrained
+/// (`encoder.steps = 0`, the default): the budget the relationship encoder was trained with
+/// before that default (8 anchors per step). The OOD baselines score the scene encoder's
+/// features, so they keep a learned representation whatever RAFAIL deploys.
+pub const SCENE_ENCODER_STEPS: usize = 100;
+
 impl Default for SceneConfig {
     fn default() -> Self {
         SceneConfig {
-            encoder: EncoderConfig::default(),
+            encoder: EncoderConfig {
+                steps: SCENE_ENCODER_STEPS,
+                anchors: 8,
+                ..EncoderConfig::default()
+            },
             rnd: RndConfig::default(),
             one_hot: 0.5,
         }
@@ -230,10 +240,21 @@ impl BaselineConfig {
 
     /// This configuration with the Scene ablation trained with the budget of `training`: its
     /// `[encoder]` section (steps, anchors per step, optimiser, margin, augmentation) and its
-    /// `[rnd]` section, so the Scene row and RAFAIL differ in their input only. Pass the
-    /// training report's `config` when there is one.
+    /// `[rnd]` section, so the Scene row and RAFAIL differ in their input only; except that an
+    /// untrained relationship encoder (`encoder.steps = 0`) leaves the scene encoder its own
+    /// trained budget ([`SCENE_ENCODER_STEPS`]): the OOD baselines score its features too, and
+    /// a random scene representation would weaken them. Pass the training report's `config`
+    /// when there is one.
     pub fn with_training_budget(mut self, training: &TrainConfig) -> BaselineConfig {
-        self.scene.encoder = training.encoder.clone();
+        if training.encoder.steps > 0 {
+            self.scene.encoder = training.encoder.clone();
+        } else {
+            self.scene.encoder = EncoderConfig {
+                steps: self.scene.encoder.steps,
+                anchors: self.scene.encoder.anchors,
+                ..training.encoder.clone()
+            };
+        }
         self.scene.rnd = training.rnd.clone();
         self
     }
@@ -241,7 +262,6 @@ impl BaselineConfig {
     /// Refuses values no fit can use, saying which and why.
     pub fn validate(&self) -> Result<(), String> {
         let positive = [
-            ("scene.encoder.steps", self.scene.encoder.steps),
             ("scene.encoder.anchors", self.scene.encoder.anchors),
             ("scene.rnd.steps", self.scene.rnd.steps),
             ("scene.rnd.batch", self.scene.rnd.batch),

@@ -199,6 +199,9 @@ pub struct Fitted {
     pub rows: Vec<RowCalibration>,
     /// Seconds per stage.
     pub seconds: Vec<(String, f64)>,
+    /// The task's `detection.evidence_ticks`: the Scene ablation's trace is the moving average
+    /// of its scores, like RAFAIL's detector's statistic.
+    scene_evidence_ticks: u16,
     estimator: ProgressEstimator,
     /// Scene FiLM-RND, one per fit (folds then deployed).
     scene_rnds: Vec<Rnd>,
@@ -273,12 +276,16 @@ fn alpha_text(target: f32, q: &Quantile, n: usize) -> String {
 
 /// Where the Scene encoder's steps and anchors come from, for the hyperparameters.
 fn budget_note(encoder: &EncoderConfig) -> String {
-    let d = EncoderConfig::default();
+    let d = SceneConfig::default().encoder;
     if (encoder.steps, encoder.anchors) == (d.steps, d.anchors) {
-        "the relationship encoder's budget: rafail_train's [encoder] defaults".to_string()
+        format!(
+            "the scene encoder's default budget (config::SCENE_ENCODER_STEPS = {} steps of {} \
+             anchors)",
+            d.steps, d.anchors
+        )
     } else {
         format!(
-            "not rafail_train's [encoder] defaults ({} x {}): the training configuration's when \
+            "not the scene encoder's default budget ({} x {}): the training configuration's when \
              set by BaselineConfig::with_training_budget",
             d.steps, d.anchors
         )
@@ -562,6 +569,7 @@ pub fn fit(
         encoder_curve,
         rows: Vec::new(),
         seconds: Vec::new(),
+        scene_evidence_ticks: task.detection.evidence_ticks,
         estimator,
         scene_rnds,
         rnd,
@@ -636,7 +644,8 @@ impl Fitted {
         self.fits - 1
     }
 
-    /// The per-step score trace of `method` under fit `fit` (`NaN` where unobserved).
+    /// The per-step score trace of `method` under fit `fit` (`NaN` where unobserved); for the
+    /// Scene ablation averaged over the task's `detection.evidence_ticks`.
     fn trace(&self, method: Method, fit: usize, latents: &Latents, progress: &[f32]) -> Vec<f32> {
         let frames: Vec<usize> = (0..latents.frames)
             .filter(|&f| latents.observed[f])
@@ -681,6 +690,9 @@ impl Fitted {
         for (&f, s) in frames.iter().zip(scores) {
             out[f] = s;
         }
+        if method == Method::Scene {
+            calibrate::average(&mut out, self.scene_evidence_ticks);
+        }
         out
     }
 
@@ -690,26 +702,34 @@ impl Fitted {
         let kv = |k: &str, v: String| (k.to_string(), v);
         let mut out = Vec::new();
         let enc = &c.scene.encoder;
+        let training = if enc.steps == 0 {
+            "untrained: the seeded initialisation (encoder.steps = 0, as RAFAIL's relationship \
+             encoder)"
+                .to_string()
+        } else {
+            format!(
+                "scene triplets (positive: same progress bin, other demo; negatives: other bin \
+                 same demo, other bin other demo; bins of the progress tolerance on the bundle \
+                 estimator's progress; importance weights 1); {} steps x {} anchors (4 clouds \
+                 each), Adam {}, margin {}, yaw +-{} deg, jitter {} m ({}); trained once on the \
+                 {} training demonstrations (as RAFAIL's encoder under cross-fitting)",
+                enc.steps,
+                enc.anchors,
+                enc.learning_rate,
+                enc.margin,
+                enc.yaw_deg,
+                enc.jitter_m,
+                budget_note(enc),
+                self.training_episodes.len()
+            )
+        };
         let encoder = format!(
             "the task's DGCNN (same network as the relationship encoder) on the whole \
              observation point cloud: every finite point of the frame (entities, background and \
              distractors alike, no labels read), {SCENE_POINTS} points sampled uniformly without \
              replacement (a DP3-style policy samples 512-1024), centred, both one-hot columns \
-             {} on every point (no label information); scene triplets (positive: same progress \
-             bin, other demo; negatives: other bin same demo, other bin other demo; bins of the \
-             progress tolerance on the bundle estimator's progress; importance weights 1); {} \
-             steps x {} anchors (4 clouds each), Adam {}, margin {}, yaw +-{} deg, jitter {} m \
-             ({}); trained once on the {} training demonstrations (as RAFAIL's encoder under \
-             cross-fitting)",
+             {} on every point (no label information); {training}",
             c.scene.one_hot,
-            enc.steps,
-            enc.anchors,
-            enc.learning_rate,
-            enc.margin,
-            enc.yaw_deg,
-            enc.jitter_m,
-            budget_note(enc),
-            self.training_episodes.len()
         );
         let latent = |pool: Pool| {
             format!(

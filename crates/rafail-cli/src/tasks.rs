@@ -109,10 +109,11 @@ pub fn describe(out: &mut String, task: &TaskTable) {
     );
     let _ = writeln!(
         out,
-        "  detection: {} (theta_imp {}), fires after {} consecutive tick(s), alpha {}, \
-         calibration {}; triplet progress tolerance {}",
+        "  detection: {} (theta_imp {}) averaged over {} tick(s), fires after {} consecutive \
+         tick(s), alpha {}, calibration {}; triplet progress tolerance {}",
         d.gate_mode.as_str(),
         d.theta_imp,
+        d.evidence_ticks,
         d.persistence_ticks,
         d.alpha,
         d.calibration.as_str(),

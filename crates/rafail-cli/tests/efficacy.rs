@@ -20,7 +20,7 @@ use firmware_like_runtime::tables::TaskTable;
 use rafail_data::EpisodeStore;
 use rafail_sim::generate::{Counts, generate};
 use rafail_sim::scenario::Scenario;
-use rafail_train::conformal::episode_statistics;
+use rafail_train::conformal::{Temporal, episode_statistics};
 use rafail_train::replay::{StepRecord, replay};
 use rafail_train::{Preferences, TrainConfig, train};
 
@@ -71,7 +71,7 @@ fn replay_first(bundle: &Bundle, store: &EpisodeStore) -> Vec<StepRecord> {
 fn statistics(steps: &[StepRecord]) -> Vec<f32> {
     let d = &task().detection;
     (0..task().relationships.len())
-        .map(|k| episode_statistics(d.gate_mode, d.theta_imp, d.persistence_ticks, steps, k).0)
+        .map(|k| episode_statistics(d.gate_mode, d.theta_imp, Temporal::of(d), steps, k).0)
         .collect()
 }
 

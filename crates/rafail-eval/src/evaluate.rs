@@ -50,6 +50,14 @@ pub const NO_PERSISTENCE: &str = "RAFAIL (gate, persistence 1)";
 pub const WITH_PERSISTENCE: &str = "RAFAIL (gate, persistence 3)";
 /// The persistence of the [`WITH_PERSISTENCE`] row (0.3 s at 10 Hz).
 pub const STUDIED_PERSISTENCE: u16 = 3;
+/// Ablation of the averaging when the spec sets one (`evidence_ticks > 1`, the shipped specs):
+/// the detector's rule on each tick's own gated score, the paper's statistic.
+pub const NO_EVIDENCE: &str = "RAFAIL (gate, per-tick score)";
+/// Ablation of the averaging when the spec sets none: the detector's rule on the moving
+/// average of the gated score over [`STUDIED_EVIDENCE`] ticks.
+pub const WITH_EVIDENCE: &str = "RAFAIL (gate, averaged over 5 ticks)";
+/// The time constant of the [`WITH_EVIDENCE`] row (0.5 s at 10 Hz).
+pub const STUDIED_EVIDENCE: u16 = 5;
 /// Confidence of the fresh-demonstration false-alarm intervals.
 pub const COVERAGE_CONFIDENCE: f64 = 0.95;
 
@@ -703,15 +711,27 @@ pub fn evaluate_with(
 fn ablations(detector: Rule) -> Vec<(&'static str, Rule)> {
     let mut out = Vec::new();
     if detector.mode == GateMode::Gate {
-        let (name, persistence_ticks) = if detector.persistence_ticks > 1 {
-            (NO_PERSISTENCE, 1)
-        } else {
-            (WITH_PERSISTENCE, STUDIED_PERSISTENCE)
-        };
+        let (name, persistence_ticks) = other_ticks(
+            detector.persistence_ticks,
+            (NO_PERSISTENCE, WITH_PERSISTENCE),
+            STUDIED_PERSISTENCE,
+        );
         out.push((
             name,
             Rule {
                 persistence_ticks,
+                ..detector
+            },
+        ));
+        let (name, evidence_ticks) = other_ticks(
+            detector.evidence_ticks,
+            (NO_EVIDENCE, WITH_EVIDENCE),
+            STUDIED_EVIDENCE,
+        );
+        out.push((
+            name,
+            Rule {
+                evidence_ticks,
                 ..detector
             },
         ));
@@ -734,6 +754,20 @@ fn ablations(detector: Rule) -> Vec<(&'static str, Rule)> {
         },
     ));
     out
+}
+
+/// The ablation of a tick setting: `(without, 1)` when the detector sets more than one tick,
+/// else `(with, studied)`; `names` is `(without, with)`.
+fn other_ticks(
+    ticks: u16,
+    names: (&'static str, &'static str),
+    studied: u16,
+) -> (&'static str, u16) {
+    if ticks > 1 {
+        (names.0, 1)
+    } else {
+        (names.1, studied)
+    }
 }
 
 /// Largest relative difference of `a` from `b`.

@@ -1,5 +1,6 @@
 //! Methods (the rows of the paper's tables) and the offline decision rules behind RAFAIL's
-//! ablations: a [`Rule`] (gate mode, importance threshold, persistence) applied to recorded
+//! ablations: a [`Rule`] (gate mode, importance threshold, averaging, persistence) applied to
+//! recorded
 //! per-step scores and importances with the runtime's own `decision::decide`,
 //! `decision::Streak`, `decision::attribute` and `decision::Latch`, and the thresholds of a rule
 //! under a calibration rule ([`calibrate`]: `rafail_train::conformal::calibrate`, the code
@@ -8,10 +9,10 @@
 //! A [`MethodEval`] is only a name, its hyperparameters and one [`Verdict`] per execution, so
 //! methods computed elsewhere (baselines with their own scores) are added as more rows.
 
-use firmware_like_runtime::decision::{self, Latch, Streak};
+use firmware_like_runtime::decision::{self, Evidence, Latch, Streak};
 use firmware_like_runtime::report::RelationshipReport;
 use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
-use rafail_train::conformal::{self, Calibrated};
+use rafail_train::conformal::{self, Calibrated, Temporal};
 use rafail_train::replay::StepRecord;
 use serde::Serialize;
 
@@ -53,7 +54,8 @@ pub struct MethodEval {
 }
 
 /// A per-relationship decision rule (METHOD.md 1.4): `mode` with importance threshold
-/// `theta_imp` (unused by `Weight` and `None`), held on `persistence_ticks` consecutive steps.
+/// `theta_imp` (unused by `Weight` and `None`) on the moving average over `evidence_ticks` of the
+/// gated statistic, held on `persistence_ticks` consecutive steps.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Rule {
     /// Gate, weight or no gate.
@@ -62,6 +64,8 @@ pub struct Rule {
     pub theta_imp: f32,
     /// Consecutive steps the rule must hold before the relationship fires (1: instantaneous).
     pub persistence_ticks: u16,
+    /// Time constant of the moving average of the gated statistic (1: each step on its own).
+    pub evidence_ticks: u16,
 }
 
 impl Rule {
@@ -71,12 +75,36 @@ impl Rule {
             mode: task.detection.gate_mode,
             theta_imp: task.detection.theta_imp,
             persistence_ticks: task.detection.persistence_ticks,
+            evidence_ticks: task.detection.evidence_ticks,
         }
     }
 
-    /// `(fired, ratio)` of one relationship at one step, as the runtime decides it.
-    pub fn decide(&self, importance: f32, score: f32, threshold: f32) -> (bool, f32) {
-        decision::decide(self.mode, self.theta_imp, importance, score, threshold)
+    /// The temporal part of the rule, as calibration takes it.
+    pub fn temporal(&self) -> Temporal {
+        Temporal {
+            persistence_ticks: self.persistence_ticks,
+            evidence_ticks: self.evidence_ticks,
+        }
+    }
+
+    /// `(fired, ratio)` of one relationship at one step with its running `evidence`, as the
+    /// runtime decides it.
+    pub fn decide(
+        &self,
+        importance: f32,
+        score: f32,
+        threshold: f32,
+        evidence: &mut Evidence,
+    ) -> (bool, f32) {
+        decision::decide_on_evidence(
+            self.mode,
+            self.theta_imp,
+            importance,
+            score,
+            threshold,
+            evidence,
+            self.evidence_ticks,
+        )
     }
 
     /// `(name, value)` pairs for the report.
@@ -86,6 +114,10 @@ impl Rule {
             out.push(("theta_imp".to_string(), format!("{}", self.theta_imp)));
         }
         out.push((
+            "evidence_ticks".to_string(),
+            self.evidence_ticks.to_string(),
+        ));
+        out.push((
             "persistence_ticks".to_string(),
             self.persistence_ticks.to_string(),
         ));
@@ -94,13 +126,15 @@ impl Rule {
 }
 
 /// The episode verdict of `rule` with `thresholds` on recorded `steps`, with the detector's
-/// semantics: an unobserved relationship cannot fire and restarts its streak, a relationship
+/// semantics: an unobserved relationship cannot fire, restarts its streak and decays its
+/// average, a relationship
 /// fires once the rule held on `persistence_ticks` consecutive steps, a step's alarm goes to
 /// the fired relationship with the highest ratio (lowest index on a tie) and the first alarm
 /// latches.
 pub fn latch(rule: Rule, thresholds: &[f32], steps: &[StepRecord]) -> Verdict {
     let mut relationships = vec![RelationshipReport::default(); thresholds.len()];
     let mut streaks = vec![Streak::default(); thresholds.len()];
+    let mut evidence = vec![Evidence::default(); thresholds.len()];
     let mut latch = Latch::default();
     for (t, step) in steps.iter().enumerate() {
         for (k, rel) in relationships.iter_mut().enumerate() {
@@ -113,7 +147,10 @@ pub fn latch(rule: Rule, thresholds: &[f32], steps: &[StepRecord]) -> Verdict {
             };
             let mut held = false;
             if rel.observed {
-                (held, rel.ratio) = rule.decide(rel.importance, rel.score, rel.threshold);
+                (held, rel.ratio) =
+                    rule.decide(rel.importance, rel.score, rel.threshold, &mut evidence[k]);
+            } else {
+                evidence[k].update(0.0, rule.evidence_ticks);
             }
             rel.fired = streaks[k].update(held, rule.persistence_ticks);
         }
@@ -177,7 +214,7 @@ pub fn calibrate(
         calibration,
         rule.mode,
         rule.theta_imp,
-        rule.persistence_ticks,
+        rule.temporal(),
         traces,
         folds,
         deployed,
@@ -255,6 +292,7 @@ mod tests {
         mode: GateMode::Gate,
         theta_imp: 0.5,
         persistence_ticks: 1,
+        evidence_ticks: 1,
     };
 
     #[test]
@@ -327,7 +365,8 @@ mod tests {
         );
         assert_eq!(latch(rule(4), &th, &steps), Verdict::default());
         // The calibration statistic agrees: relationship 1's best 3-window minimum is 2.0.
-        let stat = |k| conformal::episode_statistics(GateMode::Gate, 0.5, 3, &steps, k).0;
+        let stat =
+            |k| conformal::episode_statistics(GateMode::Gate, 0.5, rule(3).temporal(), &steps, k).0;
         assert_eq!((stat(0), stat(1)), (0.5, 2.0));
     }
 
@@ -357,7 +396,7 @@ mod tests {
             CalibrationRule::Detector,
             GATE.mode,
             GATE.theta_imp,
-            GATE.persistence_ticks,
+            GATE.temporal(),
             &demos,
             &folds,
             &deployed,

@@ -609,7 +609,12 @@ fn markdown(evals: &[TaskEval], tables: &Tables<'_>, plot_files: &[(String, Stri
          instantaneous rule; thresholds calibrated on each demonstration's maximum over time of \
          the running minimum of that many gated scores); the `RAFAIL (gate, persistence N)` row \
          is the detector's rule with the other persistence (1 when the spec sets more, else 3), \
-         the other RAFAIL ablations and Scene keep the detector's persistence, and the \
+         the other RAFAIL ablations and Scene keep the detector's persistence. It also includes \
+         the spec's `detection.evidence_ticks` (the moving average of the gated score over that \
+         many ticks is what meets the threshold, 1 being each tick's own score, and \
+         calibration averages the demonstrations' records the same way); the \
+         `RAFAIL (gate, per-tick score)` row is the detector's rule without it \
+         (`RAFAIL (gate, averaged over 5 ticks)` with it when the spec sets none), and the \
          baselines use their published rules (first step over the threshold, or the CP \
          band). The detector's thresholds follow its spec's `detection.calibration` rule \
          (`relationship`: one threshold per relationship; `detector`: one detector-level \

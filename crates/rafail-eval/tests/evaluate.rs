@@ -8,12 +8,13 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use firmware_like_runtime::bundle::Bundle;
+use firmware_like_runtime::decision::Evidence;
 use firmware_like_runtime::tables::{CalibrationRule, Detection, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_eval::evaluate::{
-    CROSS_FIT, CalibrationData, DETECTOR_CALIBRATION, Extras, GATE, RELATIONSHIP_CALIBRATION,
-    THETA_IMP_ZERO, UNTRAINED_ENCODER, WEIGHT, WITH_PERSISTENCE, calibration_records, evaluate,
-    evaluate_with, replay_calibration,
+    CROSS_FIT, CalibrationData, DETECTOR_CALIBRATION, Extras, GATE, NO_EVIDENCE,
+    RELATIONSHIP_CALIBRATION, THETA_IMP_ZERO, UNTRAINED_ENCODER, WEIGHT, WITH_PERSISTENCE,
+    calibration_records, evaluate, evaluate_with, replay_calibration,
 };
 use rafail_eval::method::{Rule, Scales, calibrate, detector_verdict, latch};
 use rafail_eval::metrics::clopper_pearson;
@@ -219,12 +220,13 @@ fn refuses_data_the_bundle_was_calibrated_on() {
     assert!(err.contains("missing.zarr"), "{err}");
 }
 
-/// The compiled pickplace table with another `detection.persistence_ticks` (same hash, so its
-/// bundles load).
-fn with_persistence(ticks: u16) -> &'static TaskTable {
+/// The compiled pickplace table with another `detection.persistence_ticks` and
+/// `detection.evidence_ticks` (same hash, so its bundles load).
+fn with_temporal(persistence_ticks: u16, evidence_ticks: u16) -> &'static TaskTable {
     Box::leak(Box::new(TaskTable {
         detection: Detection {
-            persistence_ticks: ticks,
+            persistence_ticks,
+            evidence_ticks,
             ..shipped().detection
         },
         ..*shipped()
@@ -233,10 +235,14 @@ fn with_persistence(ticks: u16) -> &'static TaskTable {
 
 #[test]
 fn offline_gate_recomputation_equals_the_detector_latch() {
-    // The shipped spec's instantaneous rule, and the same with a persistence of 3 ticks.
+    // The fixture's rule (the shipped 5-tick average), the paper's per-tick score, a
+    // persistence of 3 ticks, and a persistence with an average.
     assert_eq!(task().detection.persistence_ticks, 1);
+    assert_eq!(task().detection.evidence_ticks, 5);
     recomputation_case(task());
-    recomputation_case(with_persistence(3));
+    recomputation_case(with_temporal(1, 1));
+    recomputation_case(with_temporal(3, 1));
+    recomputation_case(with_temporal(2, 3));
 }
 
 fn recomputation_case(task: &'static TaskTable) {
@@ -270,12 +276,17 @@ fn recomputation_case(task: &'static TaskTable) {
         // Step by step, the rule held on `persistence_ticks` consecutive steps exactly when the
         // detector's relationship fired.
         let mut run = vec![0_u16; r];
+        let mut evidence = vec![Evidence::default(); r];
         for s in &steps {
             for (k, run) in run.iter_mut().enumerate() {
-                let held = s.observed[k]
-                    && rule
-                        .decide(s.importance[k], s.score[k], bundle.thresholds[k])
-                        .0;
+                let held = if s.observed[k] {
+                    let e = &mut evidence[k];
+                    rule.decide(s.importance[k], s.score[k], bundle.thresholds[k], e)
+                        .0
+                } else {
+                    evidence[k].update(0.0, rule.evidence_ticks);
+                    false
+                };
                 *run = if held { *run + 1 } else { 0 };
                 assert_eq!(*run >= rule.persistence_ticks, s.fired[k]);
             }
@@ -312,6 +323,7 @@ fn evaluate_and_write_report_end_to_end() {
             GATE,
             DETECTOR_CALIBRATION,
             WITH_PERSISTENCE,
+            NO_EVIDENCE,
             WEIGHT,
             THETA_IMP_ZERO
         ]
@@ -422,12 +434,12 @@ fn evaluate_and_write_report_end_to_end() {
             "episode,task,success,method,predicted_failure,first_alarm_step,failure_step,firing_relationship,annotated_relationship,mode,perturbation,distractors"
         )
     );
-    assert_eq!(episodes_csv.lines().count(), 1 + 5 * 4);
+    assert_eq!(episodes_csv.lines().count(), 1 + 6 * 4);
     check_steps_csv(&out.join("steps.csv"), &eval);
     let from_metrics = read_metrics_csv(&out.join("metrics.csv")).unwrap();
     let recomputed = recompute_from_episodes_csv(&out.join("episodes.csv")).unwrap();
-    // Five methods on pickplace, and their Overall rows.
-    assert_eq!(from_metrics.len(), 10);
+    // Six methods on pickplace, and their Overall rows.
+    assert_eq!(from_metrics.len(), 12);
     assert_eq!(recomputed.len(), from_metrics.len());
     for (a, b) in from_metrics.iter().zip(&recomputed) {
         assert_eq!((&a.0, &a.1), (&b.0, &b.1));
@@ -444,6 +456,7 @@ fn evaluate_and_write_report_end_to_end() {
         GATE,
         DETECTOR_CALIBRATION,
         WITH_PERSISTENCE,
+        NO_EVIDENCE,
         WEIGHT,
         THETA_IMP_ZERO,
     ] {

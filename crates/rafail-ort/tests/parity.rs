@@ -15,6 +15,7 @@ use std::io::Write;
 
 use firmware_like_runtime::SimdLevel;
 use firmware_like_runtime::bundle::{Bundle, Shapes};
+use firmware_like_runtime::tables::{Detection, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_ort::{OrtNetworks, OrtOptions, library_available, library_path};
 use rafail_train::data::{EpisodeData, load_episode};
@@ -110,6 +111,15 @@ fn onnxruntime_equals_the_native_runtime() {
         return;
     }
     for task in rafail::TASKS.iter().copied() {
+        // Each tick's own score: the thresholds below sit in a gap between per-tick scores, a
+        // margin a moving average would not keep (same spec hash, so the bundles load).
+        let task: &'static TaskTable = Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                evidence_ticks: 1,
+                ..task.detection
+            },
+            ..*task
+        }));
         let episode = recorded_episode(task);
         let mut bundle = Bundle::random(task, 17);
         let mut networks = OrtNetworks::from_bundle(task, &bundle, &OrtOptions::default())

@@ -282,6 +282,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
             alpha: {alpha:?}_f32,
             gate_mode: GateMode::{gate},
             persistence_ticks: {persistence},
+            evidence_ticks: {evidence},
             calibration: CalibrationRule::{calibration},
         }},
         training: Training {{
@@ -302,6 +303,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
         alpha = spec.detection.alpha as f32,
         gate = gate_variant(spec.detection.gate_mode),
         persistence = spec.detection.persistence_ticks,
+        evidence = spec.detection.evidence_ticks,
         calibration = calibration_variant(spec.detection.calibration),
         tolerance = spec.training.progress_tolerance as f32,
     );

@@ -70,6 +70,9 @@ pub fn canonical_text(spec: &TaskSpec) -> String {
             &spec.detection.persistence_ticks,
         );
     }
+    if spec.detection.evidence_ticks != crate::model::defaults::EVIDENCE_TICKS {
+        line("detection.evidence_ticks", &spec.detection.evidence_ticks);
+    }
     // Added later in the same way. Compared with the rule every spec had before the field
     // existed (not with the current default), so a hash always says which rule calibrated.
     if spec.detection.calibration != CalibrationRule::Relationship {
@@ -123,7 +126,7 @@ kind = "movable_object"
     fn formatting_defaults_and_description_do_not_change_the_hash() {
         let base = parse_spec("a.toml", SPEC).unwrap().spec_hash();
         let explicit = format!(
-            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\npersistence_ticks = 1\ncalibration = \"relationship\"\n",
+            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\npersistence_ticks = 1\nevidence_ticks = 1\ncalibration = \"relationship\"\n",
             SPEC.replace("Move the cup.", "Move the red cup.")
         );
         assert_eq!(parse_spec("b.toml", &explicit).unwrap().spec_hash(), base);
@@ -146,6 +149,7 @@ kind = "movable_object"
             format!("{SPEC}[budget]\nknn_k = 8\n"),
             format!("{SPEC}[detection]\nalpha = 0.2\n"),
             format!("{SPEC}[detection]\npersistence_ticks = 3\n"),
+            format!("{SPEC}[detection]\nevidence_ticks = 5\n"),
             format!("{SPEC}[detection]\ncalibration = \"detector\"\n"),
             format!("{SPEC}[training]\nprogress_tolerance = 0.2\n"),
             SPEC.replace("name = \"demo\"", "name = \"demo2\""),

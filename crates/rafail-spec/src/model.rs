@@ -40,6 +40,8 @@ pub mod defaults {
     pub const GATE_MODE: &str = "gate";
     /// `detection.persistence_ticks`: the paper's instantaneous rule.
     pub const PERSISTENCE_TICKS: u16 = 1;
+    /// `detection.evidence_ticks`: no averaging, each tick's statistic on its own (the paper's).
+    pub const EVIDENCE_TICKS: u16 = 1;
     /// `detection.calibration`: the paper's per-relationship rule.
     pub const CALIBRATION: super::CalibrationRule = super::CalibrationRule::Relationship;
     /// `training.progress_tolerance`: progress bins of width 0.1.
@@ -120,6 +122,9 @@ pub struct DetectionSpec {
     pub gate_mode: GateMode,
     /// Consecutive evaluated ticks a relationship's rule must hold before it fires.
     pub persistence_ticks: u16,
+    /// Time constant, in evaluated ticks, of the moving average of a relationship's gated
+    /// statistic that its threshold is compared with (1: the tick's own statistic).
+    pub evidence_ticks: u16,
     /// What the conformal thresholds bound: each relationship, or the whole detector.
     pub calibration: CalibrationRule,
 }

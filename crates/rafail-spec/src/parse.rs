@@ -80,6 +80,7 @@ struct RawDetection {
     alpha: Option<Spanned<f64>>,
     gate_mode: Option<Spanned<String>>,
     persistence_ticks: Option<Spanned<i64>>,
+    evidence_ticks: Option<Spanned<i64>>,
     calibration: Option<Spanned<String>>,
 }
 
@@ -699,6 +700,7 @@ impl Checker<'_> {
             alpha: None,
             gate_mode: None,
             persistence_ticks: None,
+            evidence_ticks: None,
             calibration: None,
         });
         let theta_imp = self.unit_interval(
@@ -728,29 +730,22 @@ impl Checker<'_> {
                 GateMode::Gate
             }),
         };
-        let persistence_ticks = match &raw.persistence_ticks {
-            None => defaults::PERSISTENCE_TICKS,
-            Some(value) => {
-                let (n, max) = (*value.get_ref(), limits::MAX_PERSISTENCE_TICKS);
-                match u16::try_from(n) {
-                    Ok(ticks) if (1..=max).contains(&ticks) => ticks,
-                    _ => {
-                        self.error(
-                            &value.span(),
-                            "detection.persistence_ticks",
-                            format!(
-                                "is {n}; it must be a whole number of ticks from 1 to {max} \
-                                 (firmware_like_runtime::limits::MAX_PERSISTENCE_TICKS)"
-                            ),
-                            "1 fires on the first tick over the threshold (the paper's rule); \
-                             3 at 10 Hz needs 0.3 s of evidence"
-                                .into(),
-                        );
-                        defaults::PERSISTENCE_TICKS
-                    }
-                }
-            }
-        };
+        let persistence_ticks = self.ticks(
+            &raw.persistence_ticks,
+            "detection.persistence_ticks",
+            (defaults::PERSISTENCE_TICKS, limits::MAX_PERSISTENCE_TICKS),
+            "MAX_PERSISTENCE_TICKS",
+            "1 fires on the first tick over the threshold (the paper's rule); \
+             3 at 10 Hz needs 0.3 s of evidence",
+        );
+        let evidence_ticks = self.ticks(
+            &raw.evidence_ticks,
+            "detection.evidence_ticks",
+            (defaults::EVIDENCE_TICKS, limits::MAX_EVIDENCE_TICKS),
+            "MAX_EVIDENCE_TICKS",
+            "1 compares each tick's gated score with the threshold (the paper's rule); \
+             5 at 10 Hz averages it over about half a second",
+        );
         let calibration = match &raw.calibration {
             None => defaults::CALIBRATION,
             Some(rule) => CalibrationRule::from_name(rule.get_ref()).unwrap_or_else(|| {
@@ -772,7 +767,38 @@ impl Checker<'_> {
             alpha,
             gate_mode,
             persistence_ticks,
+            evidence_ticks,
             calibration,
+        }
+    }
+
+    /// A whole number of ticks from 1 to `max` (`(default, max)`), else an error at its span.
+    fn ticks(
+        &mut self,
+        raw: &Option<Spanned<i64>>,
+        key: &str,
+        (default, max): (u16, u16),
+        limit: &str,
+        help: &str,
+    ) -> u16 {
+        let Some(value) = raw else {
+            return default;
+        };
+        let n = *value.get_ref();
+        match u16::try_from(n) {
+            Ok(ticks) if (1..=max).contains(&ticks) => ticks,
+            _ => {
+                self.error(
+                    &value.span(),
+                    key,
+                    format!(
+                        "is {n}; it must be a whole number of ticks from 1 to {max} \
+                         (firmware_like_runtime::limits::{limit})"
+                    ),
+                    help.into(),
+                );
+                default
+            }
         }
     }
 

@@ -61,7 +61,8 @@ pub struct VariantsConfig {
     /// `RAFAIL (gate, untrained encoder)`: the relationship encoder left at its seeded
     /// initialisation, RND scorers (deployed and per fold) trained on its latents, calibrated
     /// as usual with the same fold estimators as the deployed model. Costs `folds + 1` RND
-    /// trainings and the calibration replays.
+    /// trainings and the calibration replays. Only with a trained encoder (`encoder.steps >
+    /// 0`): the default deploys the untrained one, so the variant would repeat it.
     pub untrained_encoder: bool,
 }
 
@@ -229,6 +230,13 @@ impl TrainConfig {
         if !(q > 0.0 && q <= 1.0) {
             return Err(format!(
                 "calibration.scale_quantile must lie in (0, 1] (got {q}); 0.95 is the default"
+            ));
+        }
+        let jitter = self.rnd.progress_jitter;
+        if !(0.0..=0.5).contains(&jitter) {
+            return Err(format!(
+                "rnd.progress_jitter must lie in [0, 0.5] (got {jitter}): a half-width in progress \
+                 units"
             ));
         }
         if !(self.encoder.jitter_m >= 0.0 && self.encoder.yaw_deg >= 0.0) {

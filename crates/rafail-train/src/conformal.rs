@@ -2,8 +2,9 @@
 //! ([`calibrate`]):
 //!
 //! - `relationship` (the paper's): per relationship, the finite-sample quantile of the
-//!   calibration episodes' maximum gated score; with a persistence of `m` ticks
-//!   (`detection.persistence_ticks`), of their maximum over time of the running minimum of `m`
+//!   calibration episodes' maximum gated score (with `detection.evidence_ticks > 1`, of its
+//!   moving average); with a persistence of `m` ticks (`detection.persistence_ticks`), of
+//!   their maximum over time of the running minimum of `m`
 //!   consecutive gated scores. A relationship fires on an episode exactly when that statistic
 //!   exceeds its threshold, so alpha bounds each relationship; the detector only by `R * alpha`.
 //! - `detector`: one quantile `theta` of the episode statistic `S = max_k stat_k / c_k` (the same
@@ -12,7 +13,8 @@
 //!   episode exactly when `S > theta` (up to one float rounding at a tie), so alpha bounds the
 //!   whole detector, and the runtime needs no other rule.
 
-use firmware_like_runtime::tables::{CalibrationRule, GateMode};
+use firmware_like_runtime::decision::{Evidence, gated_statistic};
+use firmware_like_runtime::tables::{CalibrationRule, Detection, GateMode};
 use serde::Serialize;
 
 use crate::replay::StepRecord;
@@ -72,18 +74,6 @@ pub struct Quantile {
     pub achieved_alpha: f32,
 }
 
-/// The score an episode step contributes to calibration under `gate` (METHOD.md 1.4): the raw
-/// score where the importance passes `theta_imp` (gate; `theta_imp = 0` is no gate), the product
-/// `importance * score` (weight).
-pub fn gated_score(mode: GateMode, theta_imp: f32, importance: f32, score: f32) -> f32 {
-    match mode {
-        GateMode::Gate if importance > theta_imp => score,
-        GateMode::Gate => 0.0,
-        GateMode::Weight => importance * score,
-        GateMode::None => score,
-    }
-}
-
 /// The maximum over time of the minimum of `ticks` consecutive `values`, skipping runs that
 /// contain a NaN (a NaN score never fires); 0 when no run is left. `ticks = 1` is the maximum
 /// over the non-NaN values. Negative values stay negative (the baselines' scores can be).
@@ -96,29 +86,67 @@ pub fn persistent_max(values: &[f32], ticks: usize) -> f32 {
     if best.is_finite() { best } else { 0.0 }
 }
 
+/// How a relationship's per-tick statistics become the one its threshold is compared with
+/// (`detection.persistence_ticks` and `detection.evidence_ticks`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Temporal {
+    /// Consecutive ticks the rule must hold (1: instantaneous).
+    pub persistence_ticks: u16,
+    /// Time constant of the moving average of the gated statistic (1: none).
+    pub evidence_ticks: u16,
+}
+
+impl Temporal {
+    /// The paper's rule: every tick on its own.
+    pub const INSTANT: Temporal = Temporal {
+        persistence_ticks: 1,
+        evidence_ticks: 1,
+    };
+
+    /// The spec's (`detection.persistence_ticks`, `detection.evidence_ticks`).
+    pub fn of(detection: &Detection) -> Temporal {
+        Temporal {
+            persistence_ticks: detection.persistence_ticks,
+            evidence_ticks: detection.evidence_ticks,
+        }
+    }
+}
+
 /// One calibration episode's statistics for relationship `k`, `(gated, ungated)`: the
-/// [`persistent_max`] over the episode's steps of the [`gated_score`] and of the raw score,
-/// where a step with the relationship unobserved contributes 0 (the detector's streak restarts
-/// there). The ungated one is the fallback when nothing passed the gate.
+/// [`persistent_max`] over the episode's steps of the moving average ([`Evidence`], the
+/// runtime's recursion) of the [`gated_statistic`] and of the raw score, where a step with the
+/// relationship unobserved is 0 (it cannot fire there: the detector's streak restarts) and adds
+/// 0 to the average (which decays). The ungated one is the fallback when nothing passed the gate.
 pub fn episode_statistics(
     mode: GateMode,
     theta_imp: f32,
-    persistence_ticks: u16,
+    temporal: Temporal,
     steps: &[StepRecord],
     k: usize,
 ) -> (f32, f32) {
-    let m = usize::from(persistence_ticks);
-    let value = |s: &StepRecord, gated: bool| match (s.observed[k], gated) {
-        (false, _) => 0.0,
-        (true, true) => gated_score(mode, theta_imp, s.importance[k], s.score[k]),
-        (true, false) => s.score[k],
+    let m = usize::from(temporal.persistence_ticks);
+    let value = |s: &StepRecord, gated: bool| match gated {
+        true => gated_statistic(mode, theta_imp, s.importance[k], s.score[k]),
+        false => s.score[k],
+    };
+    // An unobserved step adds 0 to the average and cannot hold the rule (the runtime's).
+    let averaged = |gated: bool, values: &mut Vec<f32>| {
+        let mut evidence = Evidence::default();
+        values.clear();
+        values.extend(steps.iter().map(|s| {
+            if s.observed[k] {
+                evidence.update(value(s, gated), temporal.evidence_ticks)
+            } else {
+                evidence.update(0.0, temporal.evidence_ticks);
+                0.0
+            }
+        }));
     };
     // One buffer for both (calibration calls this per episode and relationship).
-    let mut values: Vec<f32> = steps.iter().map(|s| value(s, true)).collect();
+    let mut values = Vec::with_capacity(steps.len());
+    averaged(true, &mut values);
     let gated = persistent_max(&values, m);
-    for (v, s) in values.iter_mut().zip(steps) {
-        *v = value(s, false);
-    }
+    averaged(false, &mut values);
     (gated, persistent_max(&values, m))
 }
 
@@ -142,14 +170,14 @@ pub struct RelationshipQuantile {
 pub fn relationship_quantile(
     mode: GateMode,
     theta_imp: f32,
-    persistence_ticks: u16,
+    temporal: Temporal,
     traces: &[Vec<StepRecord>],
     k: usize,
     alpha: f32,
 ) -> Result<RelationshipQuantile, String> {
     let (gated, ungated): (Vec<f32>, Vec<f32>) = traces
         .iter()
-        .map(|steps| episode_statistics(mode, theta_imp, persistence_ticks, steps, k))
+        .map(|steps| episode_statistics(mode, theta_imp, temporal, steps, k))
         .unzip();
     let quantile = |stats: &[f32]| {
         split_quantile(stats, alpha).ok_or_else(|| {
@@ -183,7 +211,7 @@ pub fn relationship_quantile(
 pub fn detector_statistics(
     mode: GateMode,
     theta_imp: f32,
-    persistence_ticks: u16,
+    temporal: Temporal,
     steps: &[StepRecord],
     scales: &[f32],
 ) -> (f32, f32) {
@@ -191,7 +219,7 @@ pub fn detector_statistics(
         .iter()
         .enumerate()
         .map(|(k, &c)| {
-            let (g, u) = episode_statistics(mode, theta_imp, persistence_ticks, steps, k);
+            let (g, u) = episode_statistics(mode, theta_imp, temporal, steps, k);
             (g / c, u / c)
         })
         .fold((0.0, 0.0), |(g, u), (gk, uk)| (g.max(gk), u.max(uk)))
@@ -234,7 +262,7 @@ pub struct Calibrated {
     pub episode_statistics: Vec<f32>,
 }
 
-/// Per-relationship thresholds for a decision rule (`mode`, `theta_imp`, `persistence_ticks`)
+/// Per-relationship thresholds for a decision rule (`mode`, `theta_imp`, its `temporal` statistic)
 /// under a calibration `rule`, from the held-out records `traces` of the calibration episodes.
 /// `fold_scales[i]` = the scales `c_k` of the model that scored `traces[i]` and
 /// `deployed_scales` = those of the deployed model (both used by the detector rule only: the
@@ -248,7 +276,7 @@ pub fn calibrate(
     rule: CalibrationRule,
     mode: GateMode,
     theta_imp: f32,
-    persistence_ticks: u16,
+    temporal: Temporal,
     traces: &[Vec<StepRecord>],
     fold_scales: &[Vec<f32>],
     deployed_scales: &[f32],
@@ -258,9 +286,7 @@ pub fn calibrate(
     match rule {
         CalibrationRule::Relationship => {
             let per_k = (0..r)
-                .map(|k| {
-                    relationship_quantile(mode, theta_imp, persistence_ticks, traces, k, alpha)
-                })
+                .map(|k| relationship_quantile(mode, theta_imp, temporal, traces, k, alpha))
                 .collect::<Result<Vec<_>, _>>()?;
             Ok(Calibrated {
                 thresholds: per_k
@@ -283,7 +309,7 @@ pub fn calibrate(
                 .iter()
                 .zip(fold_scales)
                 .map(|(steps, scales)| {
-                    detector_statistics(mode, theta_imp, persistence_ticks, steps, scales)
+                    detector_statistics(mode, theta_imp, temporal, steps, scales)
                 })
                 .unzip();
             let quantile = |stats: &[f32]| {
@@ -384,7 +410,7 @@ fn check_scales(
 
 #[cfg(test)]
 mod tests {
-    use firmware_like_runtime::decision::{Streak, attribute, decide};
+    use firmware_like_runtime::decision::{Streak, attribute, decide_on_evidence};
     use firmware_like_runtime::report::RelationshipReport;
 
     use super::*;
@@ -444,26 +470,36 @@ mod tests {
     /// as (step, relationship).
     fn runtime_alarm(
         mode: GateMode,
-        persistence: u16,
+        temporal: Temporal,
         steps: &[StepRecord],
         thresholds: &[f32],
     ) -> Option<(usize, usize)> {
         // Arrays, not vectors: the coverage test runs this 40,000 times.
         const MAX: usize = 8;
         let r = thresholds.len();
+        let (persistence, ticks) = (temporal.persistence_ticks, temporal.evidence_ticks);
         let mut streaks = [Streak::default(); MAX];
+        let mut evidence = [Evidence::default(); MAX];
         let mut tick = [RelationshipReport::default(); MAX];
         for (t, s) in steps.iter().enumerate() {
             for k in 0..r {
                 let rel = &mut tick[k];
                 *rel = RelationshipReport::default();
                 if s.observed[k] {
-                    let (held, ratio) =
-                        decide(mode, 0.5, s.importance[k], s.score[k], thresholds[k]);
+                    let (held, ratio) = decide_on_evidence(
+                        mode,
+                        0.5,
+                        s.importance[k],
+                        s.score[k],
+                        thresholds[k],
+                        &mut evidence[k],
+                        ticks,
+                    );
                     rel.observed = true;
                     rel.fired = streaks[k].update(held, persistence);
                     rel.ratio = ratio;
                 } else {
+                    evidence[k].update(0.0, ticks);
                     streaks[k].update(false, persistence);
                 }
             }
@@ -504,7 +540,7 @@ mod tests {
                     rule,
                     GateMode::Gate,
                     0.5,
-                    1,
+                    Temporal::INSTANT,
                     calibration,
                     fold,
                     deployed,
@@ -514,7 +550,10 @@ mod tests {
                 .thresholds
             };
             let alarm = |thresholds: &[f32]| {
-                usize::from(runtime_alarm(GateMode::Gate, 1, &test[0], thresholds).is_some())
+                usize::from(
+                    runtime_alarm(GateMode::Gate, Temporal::INSTANT, &test[0], thresholds)
+                        .is_some(),
+                )
             };
             alarms[0] += alarm(&rule(CalibrationRule::Detector, &fold_scales, &c));
             alarms[1] += alarm(&rule(CalibrationRule::Relationship, &[], &[]));
@@ -525,7 +564,9 @@ mod tests {
                     .map(|k| {
                         calibration
                             .iter()
-                            .map(|t| episode_statistics(GateMode::Gate, 0.5, 1, t, k).0)
+                            .map(|t| {
+                                episode_statistics(GateMode::Gate, 0.5, Temporal::INSTANT, t, k).0
+                            })
                             .fold(f32::MIN_POSITIVE, f32::max)
                     })
                     .collect();
@@ -586,8 +627,14 @@ mod tests {
         let (r, n) = (scales.len(), 9);
         let c: Vec<f32> = scales.iter().map(|&s| 1.3 * s).collect();
         let mut checked = [0usize; 2];
+        let temporals = [
+            Temporal::INSTANT,
+            temporal(3, 1),
+            temporal(1, 4),
+            temporal(2, 3),
+        ];
         for mode in [GateMode::Gate, GateMode::Weight] {
-            for persistence in [1_u16, 3] {
+            for temporal in temporals {
                 let mut traces: Vec<Vec<StepRecord>> = (0..n).map(|_| blank(r, 12)).collect();
                 for trace in &mut traces {
                     simulate(&mut rng, &scales, trace);
@@ -596,7 +643,7 @@ mod tests {
                     CalibrationRule::Detector,
                     mode,
                     0.5,
-                    persistence,
+                    temporal,
                     &traces,
                     &vec![c.clone(); n],
                     &c,
@@ -610,31 +657,42 @@ mod tests {
                 let mut test = blank(r, 12);
                 for _ in 0..300 {
                     simulate(&mut rng, &scales, &mut test);
-                    let runtime = runtime_alarm(mode, persistence, &test, &cal.thresholds);
-                    let normalised = |s: &StepRecord, k: usize| {
-                        if s.observed[k] {
-                            gated_score(mode, 0.5, s.importance[k], s.score[k]) / c[k]
-                        } else {
-                            0.0
-                        }
-                    };
-                    let m = usize::from(persistence);
-                    // First step that ends a run of `m` normalised scores over theta.
+                    let runtime = runtime_alarm(mode, temporal, &test, &cal.thresholds);
+                    // Per relationship, the averaged gated statistic over c_k, step by step (0
+                    // where unobserved: no firing there, the average decays).
+                    let normalised: Vec<Vec<f32>> = (0..r)
+                        .map(|k| {
+                            let mut e = Evidence::default();
+                            test.iter()
+                                .map(|s| {
+                                    if s.observed[k] {
+                                        let g =
+                                            gated_statistic(mode, 0.5, s.importance[k], s.score[k]);
+                                        e.update(g, temporal.evidence_ticks) / c[k]
+                                    } else {
+                                        e.update(0.0, temporal.evidence_ticks);
+                                        0.0
+                                    }
+                                })
+                                .collect()
+                        })
+                        .collect();
+                    let m = usize::from(temporal.persistence_ticks);
+                    // First step that ends a run of `m` normalised statistics over theta.
                     let first = (0..test.len()).find_map(|t| {
                         let over = |k: usize| {
-                            t + 1 >= m
-                                && test[t + 1 - m..=t].iter().all(|s| normalised(s, k) > theta)
+                            t + 1 >= m && normalised[k][t + 1 - m..=t].iter().all(|&v| v > theta)
                         };
                         let fired: Vec<usize> = (0..r).filter(|&k| over(k)).collect();
                         let best = fired.into_iter().max_by(|&a, &b| {
-                            normalised(&test[t], a)
-                                .total_cmp(&normalised(&test[t], b))
+                            normalised[a][t]
+                                .total_cmp(&normalised[b][t])
                                 .then(b.cmp(&a))
                         })?;
                         Some((t, best))
                     });
-                    assert_eq!(runtime, first, "{mode:?} persistence {persistence}");
-                    let (stat, _) = detector_statistics(mode, 0.5, persistence, &test, &c);
+                    assert_eq!(runtime, first, "{mode:?} {temporal:?}");
+                    let (stat, _) = detector_statistics(mode, 0.5, temporal, &test, &c);
                     assert_eq!(runtime.is_some(), stat > theta);
                     checked[usize::from(runtime.is_some())] += 1;
                 }
@@ -658,7 +716,7 @@ mod tests {
             CalibrationRule::Detector,
             GateMode::Gate,
             0.5,
-            1,
+            Temporal::INSTANT,
             &traces,
             &c,
             &[2.0, 8.0],
@@ -668,7 +726,7 @@ mod tests {
         assert_eq!(cal.ungated_fallback, vec![true, true]);
         let ungated: Vec<f32> = traces
             .iter()
-            .map(|t| detector_statistics(GateMode::Gate, 0.5, 1, t, &c[0]).1)
+            .map(|t| detector_statistics(GateMode::Gate, 0.5, Temporal::INSTANT, t, &c[0]).1)
             .collect();
         let theta = ungated.iter().copied().fold(0.0, f32::max); // rank 6 > 5: the largest
         assert_eq!(cal.detector_threshold, Some(theta));
@@ -680,7 +738,7 @@ mod tests {
                 CalibrationRule::Detector,
                 GateMode::Gate,
                 0.5,
-                1,
+                Temporal::INSTANT,
                 &traces,
                 fold,
                 deployed,
@@ -696,7 +754,7 @@ mod tests {
             CalibrationRule::Relationship,
             GateMode::Gate,
             0.5,
-            1,
+            Temporal::INSTANT,
             &traces,
             &[],
             &[],
@@ -751,8 +809,15 @@ mod tests {
         }
     }
 
+    fn temporal(persistence_ticks: u16, evidence_ticks: u16) -> Temporal {
+        Temporal {
+            persistence_ticks,
+            evidence_ticks,
+        }
+    }
+
     #[test]
-    fn unobserved_steps_break_the_persistence() {
+    fn unobserved_steps_break_the_persistence_and_decay_the_average() {
         let step = |observed: bool, score: f32, importance: f32| StepRecord {
             progress: 0.0,
             observed: vec![observed],
@@ -769,17 +834,28 @@ mod tests {
             step(true, 5.0, 0.9),
         ];
         assert_eq!(
-            episode_statistics(GateMode::Gate, 0.5, 1, &steps, 0),
+            episode_statistics(GateMode::Gate, 0.5, Temporal::INSTANT, &steps, 0),
             (5.0, 5.0)
         );
         // Pairs: (2, -), (-, 3), (3, gate closed), (gate closed, 5).
         assert_eq!(
-            episode_statistics(GateMode::Gate, 0.5, 2, &steps, 0),
+            episode_statistics(GateMode::Gate, 0.5, temporal(2, 1), &steps, 0),
             (0.0, 4.0)
         );
         assert_eq!(
-            episode_statistics(GateMode::Weight, 0.5, 2, &steps, 0),
+            episode_statistics(GateMode::Weight, 0.5, temporal(2, 1), &steps, 0),
             (0.8, 4.0)
+        );
+        // Averages with time constant 2, gated: 1, (0.5, unobserved: 0), 1.75, 0.875, 2.9375;
+        // ungated: 1, (0.5: 0), 1.75, 2.875, 3.9375.
+        assert_eq!(
+            episode_statistics(GateMode::Gate, 0.5, temporal(1, 2), &steps, 0),
+            (2.9375, 3.9375)
+        );
+        // With a persistence of 2 the unobserved step breaks the windows of the average too.
+        assert_eq!(
+            episode_statistics(GateMode::Gate, 0.5, temporal(2, 2), &steps, 0),
+            (0.875, 2.875)
         );
     }
 

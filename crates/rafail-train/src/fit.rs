@@ -30,7 +30,12 @@ pub struct FrameLabels {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EncoderConfig {
-    /// Optimisation steps.
+    /// Optimisation steps of the triplet loss. 0 (the default) deploys the encoder at its seeded
+    /// initialisation: a fixed random DGCNN, the deeper analogue of RND's own random target.
+    /// On the development seeds the triplet-trained encoder (100 steps, the previous default)
+    /// detected worse at the same false-alarm rate (docs/results.md): the objective rewards
+    /// telling progress bins and relationships apart, not keeping the geometry a failure
+    /// changes, and 12 demonstrations are few to learn a representation from.
     pub steps: usize,
     /// Anchors per step (each brings one positive and three negatives: 5 clouds).
     pub anchors: usize,
@@ -48,7 +53,7 @@ pub struct EncoderConfig {
 impl Default for EncoderConfig {
     fn default() -> Self {
         EncoderConfig {
-            steps: 100,
+            steps: 0,
             anchors: 8,
             learning_rate: 1e-3,
             margin: 0.2,
@@ -70,6 +75,12 @@ pub struct RndConfig {
     pub learning_rate: f64,
     /// Floor of the latent standard deviations used for normalisation.
     pub std_floor: f32,
+    /// Half-width of a uniform perturbation added to each training frame's progress label (then
+    /// clamped to `[0, 1]`), in progress units; 0 trains on the labels as they are. The
+    /// detector conditions on the estimator's progress, not the labeler's: trained on exact
+    /// labels, the FiLM predictor can resolve progress more finely than the estimator delivers
+    /// it, and every estimation error then raises the score of a successful episode.
+    pub progress_jitter: f32,
 }
 
 impl Default for RndConfig {
@@ -79,6 +90,7 @@ impl Default for RndConfig {
             batch: 256,
             learning_rate: 1e-3,
             std_floor: 1e-3,
+            progress_jitter: 0.0,
         }
     }
 }
@@ -242,8 +254,6 @@ impl BinIndex {
     }
 }
 
-/// Rotates a cloud about the vertical axis through its centroid (the clouds are centred) and
-/// jitters every point.
 /// Rows `batch` of the row-major `src` (`width` values per row) as a `[batch, width]` tensor.
 fn batch_rows(src: &[f32], width: usize, batch: &[usize], device: &Device) -> Tensor<2> {
     let rows: Vec<f32> = batch
@@ -535,7 +545,18 @@ pub fn train_rnds(
                 .collect();
             let u = batch_rows(u_all, latent, &batch, &ad);
             let t = batch_rows(t_all, output, &batch, &ad);
-            let prog = batch_rows(p, 1, &batch, &ad);
+            let prog = if config.progress_jitter > 0.0 {
+                let jittered: Vec<f32> = batch
+                    .iter()
+                    .map(|&i| {
+                        let offset = config.progress_jitter * (2.0 * rng.random::<f32>() - 1.0);
+                        (p[i] + offset).clamp(0.0, 1.0)
+                    })
+                    .collect();
+                Tensor::<2>::from_data(TensorData::new(jittered, [batch.len(), 1]), &ad)
+            } else {
+                batch_rows(p, 1, &batch, &ad)
+            };
             let l = crate::rnd::rnd_score(t, net.forward(u, prog)).mean();
             loss = Some(match loss {
                 None => l,

@@ -18,7 +18,8 @@
 //! from the frames of the demonstrations it was trained on, never from the episodes it scores;
 //! the report keeps the scales beside the traces so either rule can be recomputed.
 //! `variants.untrained_encoder` repeats RND training and calibration with the encoder at its
-//! seeded initialisation (the same fold estimators), for `RAFAIL (gate, untrained encoder)`.
+//! seeded initialisation (the same fold estimators), for `RAFAIL (gate, untrained encoder)`;
+//! skipped when the deployed encoder is untrained itself (`encoder.steps = 0`, the default).
 
 use std::path::Path;
 use std::time::Instant;
@@ -36,7 +37,7 @@ use serde::{Deserialize, Serialize, Serializer};
 
 use crate::config::{CalibrationMethod, SplitConfig, TrainConfig};
 use crate::conformal::{
-    Calibrated, calibrate, episode_statistics, relationship_quantile, training_scale,
+    Calibrated, Temporal, calibrate, episode_statistics, relationship_quantile, training_scale,
 };
 use crate::data::{EpisodeData, load_episode, store_hash};
 use crate::encoder::PairEncoder;
@@ -639,7 +640,7 @@ pub fn train(
     );
     lap(Stage::Calibrate, &mut seconds);
 
-    let untrained = if config.variants.untrained_encoder {
+    let untrained = if config.variants.untrained_encoder && config.encoder.steps > 0 {
         on_event(Stage::UntrainedEncoder, None);
         let variant = untrained_variant(&setup, &networks, &fold_estimators, &mut |step| {
             on_event(Stage::UntrainedEncoder, Some(step));
@@ -771,7 +772,7 @@ impl CalibrationSetup<'_> {
             d.calibration,
             d.gate_mode,
             d.theta_imp,
-            d.persistence_ticks,
+            Temporal::of(d),
             records,
             fold_scales,
             scales,
@@ -816,7 +817,7 @@ fn relationship_report(
             let q = relationship_quantile(
                 d.gate_mode,
                 d.theta_imp,
-                d.persistence_ticks,
+                Temporal::of(d),
                 records,
                 k,
                 d.alpha,
@@ -841,7 +842,7 @@ fn relationship_report(
                                 let (g, u) = episode_statistics(
                                     d.gate_mode,
                                     d.theta_imp,
-                                    d.persistence_ticks,
+                                    Temporal::of(d),
                                     steps,
                                     k,
                                 );

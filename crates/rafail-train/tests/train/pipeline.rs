@@ -32,7 +32,7 @@ fn recalibrate(task: &TaskTable, report: &TrainingReport, rule: CalibrationRule)
         rule,
         d.gate_mode,
         d.theta_imp,
-        d.persistence_ticks,
+        rafail_train::conformal::Temporal::of(d),
         &report.calibration_traces,
         &report.fold_scales,
         &report.scales,
@@ -131,24 +131,31 @@ fn small_store_trains_calibrates_and_replays() {
         let max = c.episode_maxima.iter().cloned().fold(0.0, f32::max);
         assert_eq!(t, max.max(f32::MIN_POSITIVE), "{}", c.name);
         // The statistics are the held-out traces' (the report carries what calibrated): the
-        // best window of `persistence_ticks` consecutive observed steps, by its smallest gated
-        // score.
+        // best window of `persistence_ticks` consecutive observed steps, by its smallest
+        // moving average (over `evidence_ticks`) of the gated score.
         if !c.ungated_fallback {
             let d = &task.detection;
             let m = usize::from(d.persistence_ticks);
             for (trace, &stat) in report.calibration_traces.iter().zip(&c.episode_maxima) {
-                let gated = |s: &rafail_train::replay::StepRecord| {
-                    rafail_train::conformal::gated_score(
-                        d.gate_mode,
-                        d.theta_imp,
-                        s.importance[k],
-                        s.score[k],
-                    )
-                };
-                let from_trace = trace
+                let mut evidence = firmware_like_runtime::decision::Evidence::default();
+                let averaged: Vec<Option<f32>> = trace
+                    .iter()
+                    .map(|s| {
+                        let g = firmware_like_runtime::decision::gated_statistic(
+                            d.gate_mode,
+                            d.theta_imp,
+                            s.importance[k],
+                            s.score[k],
+                        );
+                        let e =
+                            evidence.update(if s.observed[k] { g } else { 0.0 }, d.evidence_ticks);
+                        s.observed[k].then_some(e)
+                    })
+                    .collect();
+                let from_trace = averaged
                     .windows(m)
-                    .filter(|w| w.iter().all(|s| s.observed[k]))
-                    .map(|w| w.iter().map(gated).fold(f32::INFINITY, f32::min))
+                    .filter(|w| w.iter().all(Option::is_some))
+                    .map(|w| w.iter().flatten().fold(f32::INFINITY, |a, &b| a.min(b)))
                     .fold(0.0, f32::max);
                 assert_eq!(from_trace, stat, "{}", c.name);
             }
