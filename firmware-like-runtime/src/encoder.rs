@@ -215,6 +215,14 @@ impl<
         Ok(unsafe { slot.assume_init() })
     }
 
+    /// Takes `other`'s layout, instruction-set level and weights (a worker's copy of the
+    /// detector's encoder); the buffers are scratch and need no copy.
+    pub(crate) fn copy_model_from(&mut self, other: &Self) {
+        self.layout = other.layout;
+        self.level = other.level;
+        self.weights.copy_from_slice(&other.weights);
+    }
+
     /// The network layout.
     pub fn layout(&self) -> &EncoderLayout {
         &self.layout

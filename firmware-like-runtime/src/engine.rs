@@ -43,6 +43,7 @@
 //! give the same reports. [`Detector::reset`] starts a new episode.
 
 use core::mem::MaybeUninit;
+use core::sync::atomic::{AtomicU32, Ordering};
 
 use crate::bundle::{self, BundleError, Name, Reader, Section, Shape};
 use crate::decision::{self, Evidence, Latch, Streak};
@@ -61,6 +62,19 @@ use crate::report::{InputReport, RelationshipReport, Source, TickReport, TickSta
 use crate::rnd::{self, RndScratch};
 use crate::schedule::{Engine, Slot};
 use crate::tables::{GateMode, TaskTable};
+#[cfg(feature = "std")]
+use crate::workers::{Workers, WorkersError};
+
+/// One tick's relationship work for a lane: `job(encoder, scratch, i)` scores the `i`-th
+/// observed relationship.
+pub(crate) type Job<'a, Enc> = dyn Fn(&mut Enc, &mut RndScratch, usize) + Sync + 'a;
+
+/// Runs a tick's relationship jobs on several lanes (the `std` worker pool); lane 0 is the
+/// calling thread with the detector's own encoder.
+pub(crate) trait Fanout<Enc> {
+    /// Runs `job` for every item `0..count`; returns when all are done.
+    fn run(&mut self, main: &mut Enc, scratch: &mut RndScratch, count: usize, job: &Job<'_, Enc>);
+}
 
 /// Episode counters since the last [`Detector::reset`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -110,6 +124,8 @@ struct State<const R: usize> {
     gate_mode: GateMode,
     theta_imp: f32,
     loaded: bool,
+    /// Bumped by every bundle load and level change (worker encoders copy the model when it moved).
+    model_version: u64,
     last_seq: Option<u64>,
     streaks: [Streak; R],
     evidence: [Evidence; R],
@@ -224,6 +240,7 @@ impl<
                 gate_mode: task.detection.gate_mode,
                 theta_imp: task.detection.theta_imp,
                 loaded: false,
+                model_version: 0,
                 last_seq: None,
                 streaks: [Streak::default(); R],
                 evidence: [Evidence::default(); R],
@@ -265,6 +282,7 @@ impl<
 
     /// Forces an instruction set; `false` (no change) when this CPU lacks it.
     pub fn set_simd_level(&mut self, level: SimdLevel) -> bool {
+        self.state.model_version += 1;
         self.encoder.set_simd_level(level)
     }
 
@@ -273,6 +291,7 @@ impl<
     /// [`TickStatus::NoModel`]) until a bundle loads.
     pub fn load(&mut self, bytes: &[u8]) -> Result<(), BundleError> {
         self.state.loaded = false;
+        self.state.model_version += 1;
         self.load_payload(bundle::payload(bytes)?)?;
         self.state.loaded = true;
         Ok(())
@@ -462,7 +481,7 @@ impl<
         observation: Option<&Observation<N, R>>,
         slot: Slot,
     ) -> &TickReport<R> {
-        self.tick(observation, slot, None::<&mut NativeOnly>)
+        self.tick(observation, slot, None::<&mut NativeOnly>, None)
     }
 
     /// [`Detector::evaluate`] with the tick's network calls (encoder, RND scores, estimator)
@@ -475,7 +494,46 @@ impl<
         slot: Slot,
         networks: &mut X,
     ) -> &TickReport<R> {
-        self.tick(observation, slot, Some(networks))
+        self.tick(observation, slot, Some(networks), None)
+    }
+
+    /// Starts a pool of `threads` threads (this one included) that [`Detector::evaluate_parallel`]
+    /// shares each tick's relationships with: `threads - 1` workers, each with its own copy of
+    /// the encoder (`size_of` the encoder each). With `pin`, this thread is pinned to `pin[0]`
+    /// and worker `w` to `pin[w]`. The only allocations and thread creations are here.
+    #[cfg(feature = "std")]
+    pub fn start_workers(
+        &self,
+        threads: usize,
+        pin: Option<&[usize]>,
+    ) -> Result<Workers<Encoder<P, K, WMAX, CAT, S, L, ENC>>, WorkersError> {
+        if let Some(&core) = pin.and_then(|cores| cores.first())
+            && !crate::workers::pin_current_thread(core)
+        {
+            return Err(WorkersError::Pin(core));
+        }
+        let (layout, knn_k) = (*self.encoder.layout(), self.state.task.budget.knn_k);
+        Workers::start(threads, pin, self.state.model_version, || {
+            let mut encoder = Encoder::boxed(layout, knn_k).ok()?;
+            encoder.copy_model_from(&self.encoder);
+            Some(encoder)
+        })
+    }
+
+    /// [`Detector::evaluate`] with the observed relationships' encoder and RND work shared
+    /// among `workers` (from [`Detector::start_workers`]); reports bit-identical to
+    /// [`Detector::evaluate`]. No allocation, no thread creation. After a bundle load or a level
+    /// change the workers' encoders are brought up to date first (a copy of the weights).
+    #[cfg(feature = "std")]
+    pub fn evaluate_parallel(
+        &mut self,
+        observation: Option<&Observation<N, R>>,
+        slot: Slot,
+        workers: &mut Workers<Encoder<P, K, WMAX, CAT, S, L, ENC>>,
+    ) -> &TickReport<R> {
+        let main = &self.encoder;
+        workers.sync(self.state.model_version, |encoder| encoder.copy_model_from(main));
+        self.tick(observation, slot, None::<&mut NativeOnly>, Some(workers))
     }
 
     fn tick<X: Networks + ?Sized>(
@@ -483,6 +541,7 @@ impl<
         observation: Option<&Observation<N, R>>,
         slot: Slot,
         mut external: Option<&mut X>,
+        fanout: Option<&mut dyn Fanout<Encoder<P, K, WMAX, CAT, S, L, ENC>>>,
     ) -> &TickReport<R> {
         let alarm = self.state.latch.alarm();
         let report = &mut self.state.report;
@@ -622,50 +681,40 @@ impl<
         let progress = progress.unwrap_or(0.0);
         report.progress = progress;
 
+        // Scores of the observed relationships first (on worker threads when given), then the
+        // decisions in spec order: a failed external call leaves every streak and average as
+        // it was.
+        let mut observed = [false; R];
+        for (k, rel) in task.relationships.iter().enumerate() {
+            observed[k] = self.scene.observed(usize::from(rel.a))
+                && self.scene.observed(usize::from(rel.b));
+        }
+        let mut scores = [0.0_f32; R];
+        let scored = match external {
+            None => {
+                self.native_scores(&observed, progress, fanout, &mut scores);
+                true
+            }
+            Some(networks) => self.external_scores(&observed, progress, networks, &mut scores),
+        };
+        if !scored {
+            return self.inference_failed(input);
+        }
+        let report = &mut self.state.report;
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
         let persistence = task.detection.persistence_ticks;
         let evidence_ticks = task.detection.evidence_ticks;
-        // A failed external call decides nothing: the relationships before it get their streak
-        // and average back.
-        let undecided = (self.state.streaks, self.state.evidence);
-        for (k, rel) in task.relationships.iter().enumerate() {
-            let (a, b) = (usize::from(rel.a), usize::from(rel.b));
+        for k in 0..R {
             let out: &mut RelationshipReport = &mut report.relationships[k];
             out.importance = importance[k];
-            if !(self.scene.observed(a) && self.scene.observed(b)) {
+            if !observed[k] {
                 input.unobserved_relationships += 1;
                 self.state.streaks[k].update(false, persistence);
                 self.state.evidence[k].update(0.0, evidence_ticks);
                 continue;
             }
             out.observed = true;
-            self.scene.pair_cloud(a, b, self.encoder.cloud_mut());
-            match external.as_deref_mut() {
-                None => {
-                    let z = self.encoder.forward();
-                    out.score = rnd::score(
-                        &self.state.rnd_layout,
-                        &self.rnd[k],
-                        z,
-                        progress,
-                        &mut self.rnd_scratch,
-                    );
-                }
-                Some(networks) => {
-                    let mut z = [0.0_f32; L];
-                    let latent = &mut z[..self.state.rnd_layout.latent];
-                    let score = networks
-                        .encode(self.encoder.cloud(), latent)
-                        .and_then(|()| networks.score(k, latent, progress));
-                    match score {
-                        Ok(score) => out.score = score,
-                        Err(_) => {
-                            (self.state.streaks, self.state.evidence) = undecided;
-                            return self.inference_failed(input);
-                        }
-                    }
-                }
-            }
+            out.score = scores[k];
             let (rule_held, ratio) = decision::decide_on_evidence(
                 mode,
                 theta_imp,
@@ -688,6 +737,71 @@ impl<
             &report.relationships,
         );
         &self.state.report
+    }
+
+    /// The native scores of the observed relationships into `scores`, on `fanout`'s lanes when
+    /// given (the `i`-th observed relationship on lane `i % lanes`), else on this thread.
+    fn native_scores(
+        &mut self,
+        observed: &[bool; R],
+        progress: f32,
+        fanout: Option<&mut dyn Fanout<Encoder<P, K, WMAX, CAT, S, L, ENC>>>,
+        scores: &mut [f32; R],
+    ) {
+        let mut items = [0_usize; R];
+        let mut count = 0;
+        for k in (0..R).filter(|&k| observed[k]) {
+            items[count] = k;
+            count += 1;
+        }
+        let results: [AtomicU32; R] = core::array::from_fn(|_| AtomicU32::new(0));
+        let (scene, rnd, layout) = (&self.scene, &self.rnd, &self.state.rnd_layout);
+        let relationships = self.state.task.relationships;
+        let job = |encoder: &mut Encoder<P, K, WMAX, CAT, S, L, ENC>,
+                   scratch: &mut RndScratch,
+                   i: usize| {
+            let k = items[i];
+            let rel = &relationships[k];
+            scene.pair_cloud(usize::from(rel.a), usize::from(rel.b), encoder.cloud_mut());
+            let z = encoder.forward();
+            let score = rnd::score(layout, &rnd[k], z, progress, scratch);
+            results[k].store(score.to_bits(), Ordering::Relaxed);
+        };
+        match fanout {
+            Some(lanes) => lanes.run(&mut self.encoder, &mut self.rnd_scratch, count, &job),
+            None => (0..count).for_each(|i| job(&mut self.encoder, &mut self.rnd_scratch, i)),
+        }
+        for k in items[..count].iter().copied() {
+            scores[k] = f32::from_bits(results[k].load(Ordering::Relaxed));
+        }
+    }
+
+    /// The scores of the observed relationships from an external backend, in spec order;
+    /// `false` at the first failed call.
+    fn external_scores<X: Networks + ?Sized>(
+        &mut self,
+        observed: &[bool; R],
+        progress: f32,
+        networks: &mut X,
+        scores: &mut [f32; R],
+    ) -> bool {
+        for (k, rel) in self.state.task.relationships.iter().enumerate() {
+            if !observed[k] {
+                continue;
+            }
+            let (a, b) = (usize::from(rel.a), usize::from(rel.b));
+            self.scene.pair_cloud(a, b, self.encoder.cloud_mut());
+            let mut z = [0.0_f32; L];
+            let latent = &mut z[..self.state.rnd_layout.latent];
+            let score = networks
+                .encode(self.encoder.cloud(), latent)
+                .and_then(|()| networks.score(k, latent, progress));
+            match score {
+                Ok(score) => scores[k] = score,
+                Err(_) => return false,
+            }
+        }
+        true
     }
 
     /// Ends the current tick after a failed external network call: no decision, the latch kept.

@@ -22,11 +22,13 @@
 //! - [`engine`]: the detector that ties them together.
 //! - [`layout`]: parameter counts and orders; [`bundle`]: the versioned model-bundle file and
 //!   its loader.
-//! - [`clock`], [`schedule`]: clocks, the fixed-rate loop, deadline accounting, overrun policy.
+//! - [`clock`], [`schedule`]: clocks, the fixed-rate loop, deadline accounting, overrun policy;
+//!   [`cost`]: the operations and weight bytes of a tick, from the budget alone.
 //! - [`hash`]: FNV-1a 64 (spec hashes, store fingerprints, cache keys).
 //! - [`prng`]: the small deterministic generator behind sampling and random test bundles;
 //!   [`synthetic`]: synthetic observations for tests, benches and smoke runs.
-//! - `reference` (`std`): naive implementations the fast paths are tested against.
+//! - `reference` (`std`): naive implementations the fast paths are tested against;
+//!   `workers` (`std`): a fixed pool of threads sharing each tick's relationships.
 //!
 //! Feature `std` adds the owned `bundle::Bundle` (writer, reader, seeded random bundles),
 //! boxed constructors, the monotonic `clock::StdClock` and `reference`. Without it the crate
@@ -39,6 +41,7 @@ extern crate std;
 
 pub mod bundle;
 pub mod clock;
+pub mod cost;
 pub mod decision;
 pub mod encoder;
 pub mod engine;
@@ -60,6 +63,8 @@ pub mod schedule;
 pub(crate) mod serde_array;
 pub mod synthetic;
 pub mod tables;
+#[cfg(feature = "std")]
+pub mod workers;
 
 pub use bundle::BundleError;
 pub use clock::{Clock, MockClock};

@@ -2,10 +2,13 @@
 //! need one (`#[path]`-included: `tests/runtime_alloc.rs`, `crates/rafail-node/tests/node.rs`).
 //!
 //! Only threads that switched counting on are counted (the test harness and other threads may
-//! allocate freely); every call is forwarded to the system allocator unchanged.
+//! allocate freely), or, with [`counted_on_every_thread`], every thread of the process (for
+//! code that runs on worker threads; use it in a test binary with a single test); every call is
+//! forwarded to the system allocator unchanged.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 struct Counting;
 
@@ -14,7 +17,14 @@ thread_local! {
     static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
 }
 
+/// Counting on every thread ([`counted_on_every_thread`]).
+static EVERY_THREAD: AtomicBool = AtomicBool::new(false);
+static EVERY_THREAD_ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
 fn note() {
+    if EVERY_THREAD.load(Ordering::SeqCst) {
+        EVERY_THREAD_ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+    }
     // `try_with`: the thread-locals may already be gone while a thread shuts down.
     let _ = COUNTING.try_with(|counting| {
         if counting.get() {
@@ -67,4 +77,15 @@ pub fn counted<R>(f: impl FnOnce() -> R) -> (R, u64) {
     start_counting();
     let out = f();
     (out, stop_counting())
+}
+
+/// Runs `f` with the allocations of every thread of the process counted; returns its result
+/// and the count.
+#[allow(dead_code)] // not every including test binary needs it
+pub fn counted_on_every_thread<R>(f: impl FnOnce() -> R) -> (R, u64) {
+    EVERY_THREAD_ALLOCATIONS.store(0, Ordering::SeqCst);
+    EVERY_THREAD.store(true, Ordering::SeqCst);
+    let out = f();
+    EVERY_THREAD.store(false, Ordering::SeqCst);
+    (out, EVERY_THREAD_ALLOCATIONS.load(Ordering::SeqCst))
 }

@@ -6,7 +6,8 @@
 //! `train` (the offline pipeline to a model bundle), `run` (replay a store through the
 //! detector, natively or in onnxruntime), `export` (a bundle to ONNX models), `eval` (a bundle on rollouts: the paper's
 //! tables), `demo` (all of it on the built-in benchmark), `model random`, `node` (the detector
-//! as a zenoh node beside the policy) and `replay` (a stored episode published to a node).
+//! as a zenoh node beside the policy), `replay` (a stored episode published to a node) and
+//! `bench` (a timing certificate of one task's detector on this machine).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -14,6 +15,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod annotate;
+mod bench;
 mod demo;
 mod eval;
 mod export;
@@ -76,6 +78,10 @@ enum Command {
     /// Publish a stored episode as live observations at the task's rate to a running node and
     /// print the node's verdict (as `rafail run` words it).
     Replay(node::ReplayArgs),
+    /// A timing certificate: run one task's detector on worst-case observations and report
+    /// p50, p99, p99.9 and the maximum tick time against its deadline, with the margin and a
+    /// verdict (also as JSON). Exit status 1 when the worst tick missed the deadline.
+    Bench(bench::BenchArgs),
     /// Model bundles.
     Model {
         #[command(subcommand)]
@@ -158,6 +164,7 @@ fn main() -> ExitCode {
         Command::Demo(args) => demo::run(&args),
         Command::Node(args) => node::run_node(&args),
         Command::Replay(args) => node::run_replay(&args),
+        Command::Bench(args) => bench::run(&args),
         Command::Model {
             command: ModelCommand::Random { task, seed, out },
         } => run::random_model(&task, seed, &out),

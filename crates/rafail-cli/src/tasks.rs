@@ -26,7 +26,8 @@ pub fn list(only: Option<&str>) -> ExitCode {
         if i > 0 {
             out.push('\n');
         }
-        describe(&mut out, task);
+        let detector_bytes = rafail::with_task!(task.name, t => Some(core::mem::size_of::<t::Detector>()), _ => None);
+        describe(&mut out, task, detector_bytes);
     }
     print!("{out}");
     ExitCode::SUCCESS
@@ -44,8 +45,23 @@ fn ms(ns: u64) -> String {
     format!("{}", ns as f64 / 1e6)
 }
 
-/// One task as readable text.
-pub fn describe(out: &mut String, task: &TaskTable) {
+/// `bytes` in KiB or MiB.
+fn bytes(n: u64) -> String {
+    if n >= 1 << 20 {
+        format!("{:.2} MiB", n as f64 / f64::from(1 << 20))
+    } else {
+        format!("{:.1} KiB", n as f64 / 1024.0)
+    }
+}
+
+/// Operations in MFLOP.
+fn mflop(n: u64) -> String {
+    format!("{:.3} MFLOP", n as f64 / 1e6)
+}
+
+/// One task as readable text; `detector_bytes` is the size of its compiled detector (all its
+/// weights and buffers) where known.
+pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize>) {
     let b = &task.budget;
     let d = &task.detection;
     let _ = writeln!(out, "{}  (spec hash {:016x})", task.name, task.spec_hash);
@@ -119,6 +135,33 @@ pub fn describe(out: &mut String, task: &TaskTable) {
         d.calibration.as_str(),
         task.training.progress_tolerance
     );
+    let cost = rafail::runtime::cost::TickCost::of(task);
+    let _ = writeln!(
+        out,
+        "  work per tick (worst case: every relationship observed, estimator run): encoder {} per \
+         pair, RND {} per relationship, estimator {}; {} in all",
+        mflop(cost.encoder_per_pair),
+        mflop(cost.rnd_per_relationship),
+        mflop(cost.estimator),
+        mflop(cost.worst_tick())
+    );
+    let _ = writeln!(
+        out,
+        "  bound: {:.1} GFLOP/s sustained on the detector's thread meets the {} ms deadline \
+         (arithmetic only; `rafail bench` measures a machine)",
+        cost.required_per_second(b.deadline_ns) / 1e9,
+        ms(b.deadline_ns)
+    );
+    let weights = rafail::runtime::cost::weight_bytes(task);
+    let _ = match detector_bytes {
+        Some(size) => writeln!(
+            out,
+            "  static memory: detector {} (weights {}, the rest buffers and state), no heap",
+            bytes(size as u64),
+            bytes(weights)
+        ),
+        None => writeln!(out, "  static memory: weights {}", bytes(weights)),
+    };
 }
 
 /// Validates spec files like the build does. Exit status 1 when any has an error.
