@@ -56,7 +56,8 @@ pub fn weight_bytes(task: &TaskTable) -> u64 {
     let b = &task.budget;
     let encoder = crate::layout::encoder_params(b.encoder_widths, b.shared_width, b.latent_dim);
     let rnd = crate::layout::rnd_params(b.latent_dim, b.rnd_widths, b.rnd_output_dim, b.film_width);
-    let aux = crate::layout::aux_params(task.entities.len(), task.relationships.len(), b.aux_widths);
+    let aux =
+        crate::layout::aux_params(task.entities.len(), task.relationships.len(), b.aux_widths);
     let params = encoder + task.relationships.len() * rnd + aux;
     (params * core::mem::size_of::<f32>()) as u64
 }
@@ -139,7 +140,10 @@ mod tests {
         // 256 points, 5 -> 64 -> 64 -> 128, k 16, shared 256, latent 64, term by term.
         let n = 256_u64;
         let layer = |c_in: u64, c_out: u64| {
-            2 * n * c_in + n * n * (2 * c_in + 2) + 2 * n * c_out * (2 * c_in + 1) + n * 16 * c_out
+            2 * n * c_in
+                + n * n * (2 * c_in + 2)
+                + 2 * n * c_out * (2 * c_in + 1)
+                + n * 16 * c_out
                 + 2 * n * c_out
         };
         let edge = layer(5, 64) + layer(64, 64) + layer(64, 128);

@@ -532,7 +532,9 @@ impl<
         workers: &mut Workers<Encoder<P, K, WMAX, CAT, S, L, ENC>>,
     ) -> &TickReport<R> {
         let main = &self.encoder;
-        workers.sync(self.state.model_version, |encoder| encoder.copy_model_from(main));
+        workers.sync(self.state.model_version, |encoder| {
+            encoder.copy_model_from(main)
+        });
         self.tick(observation, slot, None::<&mut NativeOnly>, Some(workers))
     }
 
@@ -686,8 +688,8 @@ impl<
         // it was.
         let mut observed = [false; R];
         for (k, rel) in task.relationships.iter().enumerate() {
-            observed[k] = self.scene.observed(usize::from(rel.a))
-                && self.scene.observed(usize::from(rel.b));
+            observed[k] =
+                self.scene.observed(usize::from(rel.a)) && self.scene.observed(usize::from(rel.b));
         }
         let mut scores = [0.0_f32; R];
         let scored = match external {

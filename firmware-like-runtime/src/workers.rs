@@ -140,9 +140,15 @@ impl<Enc: Send + 'static> Workers<Enc> {
         if let Some(cores) = pin
             && cores.len() < threads
         {
-            return Err(WorkersError::PinCount { threads, cores: cores.len() });
+            return Err(WorkersError::PinCount {
+                threads,
+                cores: cores.len(),
+            });
         }
-        let mut workers = Workers { lanes: Vec::with_capacity(threads - 1), version };
+        let mut workers = Workers {
+            lanes: Vec::with_capacity(threads - 1),
+            version,
+        };
         for lane in 1..threads {
             let shared = Arc::new(Shared {
                 slot: Mutex::new(Slot {
@@ -170,7 +176,10 @@ impl<Enc: Send + 'static> Workers<Enc> {
                     }
                 })
                 .map_err(|_| WorkersError::Spawn)?;
-            workers.lanes.push(Lane { shared, thread: Some(handle) });
+            workers.lanes.push(Lane {
+                shared,
+                thread: Some(handle),
+            });
             if ready.recv() != Ok(true) {
                 return Err(WorkersError::Pin(core.unwrap_or(0)));
             }
@@ -205,7 +214,12 @@ impl<Enc: Send + 'static> Fanout<Enc> for Workers<Enc> {
         let erased: *const Job<'static, Enc> = unsafe { core::mem::transmute(job) };
         for (index, lane) in self.lanes.iter().enumerate() {
             let mut slot = lane.shared.lock();
-            slot.posted = Some(Posted { job: erased, count, lane: index + 1, lanes });
+            slot.posted = Some(Posted {
+                job: erased,
+                count,
+                lane: index + 1,
+                lanes,
+            });
             slot.generation += 1;
             lane.shared.wake.notify_one();
         }
@@ -216,7 +230,11 @@ impl<Enc: Send + 'static> Fanout<Enc> for Workers<Enc> {
         for lane in &self.lanes {
             let mut slot = lane.shared.lock();
             while slot.finished != slot.generation {
-                slot = lane.shared.done.wait(slot).unwrap_or_else(PoisonError::into_inner);
+                slot = lane
+                    .shared
+                    .done
+                    .wait(slot)
+                    .unwrap_or_else(PoisonError::into_inner);
             }
             panicked |= core::mem::take(&mut slot.panicked);
         }
@@ -229,12 +247,21 @@ fn serve<Enc>(shared: &Shared<Enc>) {
     let mut slot = shared.lock();
     loop {
         while slot.posted.is_none() && !slot.quit {
-            slot = shared.wake.wait(slot).unwrap_or_else(PoisonError::into_inner);
+            slot = shared
+                .wake
+                .wait(slot)
+                .unwrap_or_else(PoisonError::into_inner);
         }
         if slot.quit {
             return;
         }
-        if let Some(Posted { job, count, lane, lanes }) = slot.posted.take() {
+        if let Some(Posted {
+            job,
+            count,
+            lane,
+            lanes,
+        }) = slot.posted.take()
+        {
             let state = &mut *slot;
             let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 // SAFETY: the poster is blocked in `Workers::run` until `finished` catches up

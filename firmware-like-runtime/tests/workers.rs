@@ -40,7 +40,11 @@ type Det = Detector<E, R, N, P, K, WMAX, CAT, S, L, ENC, RND, AUX>;
 type Obs = Observation<N, R>;
 
 const fn entity(name: &'static str) -> EntityInfo {
-    EntityInfo { name, prompt: name, kind: EntityKind::MovableObject }
+    EntityInfo {
+        name,
+        prompt: name,
+        kind: EntityKind::MovableObject,
+    }
 }
 
 const fn pair(name: &'static str, a: u8, b: u8) -> RelationshipInfo {
@@ -84,7 +88,9 @@ static TASK: TaskTable = TaskTable {
         evidence_ticks: 3,
         calibration: CalibrationRule::Detector,
     },
-    training: Training { progress_tolerance: 0.1 },
+    training: Training {
+        progress_tolerance: 0.1,
+    },
 };
 
 /// The observation of tick `i`: full scenes, scenes with one entity missing (three
@@ -101,7 +107,12 @@ fn observe(obs: &mut Obs, i: u64) {
     synthetic::fill(obs, &TASK, &spec, 11, i + 1, i * 100);
     if i % 4 == 1 {
         // Drop entity `c`: relationships a-c, b-c and c-d are unobserved.
-        let kept = obs.points.iter().copied().filter(|p| p.entity != 2).collect::<Vec<_>>();
+        let kept = obs
+            .points
+            .iter()
+            .copied()
+            .filter(|p| p.entity != 2)
+            .collect::<Vec<_>>();
         obs.clear(i + 1, i * 100);
         for p in kept {
             let _ = obs.push_point(p.xyz, p.entity);
@@ -111,7 +122,10 @@ fn observe(obs: &mut Obs, i: u64) {
 
 fn encoded(det: &Det) -> Vec<u8> {
     let mut buf = [0_u8; 4096];
-    det.report().encode(&mut buf).expect("a report fits").to_vec()
+    det.report()
+        .encode(&mut buf)
+        .expect("a report fits")
+        .to_vec()
 }
 
 #[test]
@@ -138,7 +152,10 @@ fn reports_match_one_thread_without_allocating() {
                 det.set_simd_level(SimdLevel::detect()); // and the level
             }
             observe(&mut obs, i);
-            let slot = Slot { tick: i, release_ns: i * 100 };
+            let slot = Slot {
+                tick: i,
+                release_ns: i * 100,
+            };
             let ((), n) = counting_alloc::counted_on_every_thread(|| match workers.as_mut() {
                 Some(workers) => {
                     det.evaluate_parallel(Some(&obs), slot, workers);
@@ -162,21 +179,36 @@ fn reports_match_one_thread_without_allocating() {
         for (i, (a, b)) in one.iter().zip(&parallel).enumerate() {
             assert_eq!(a, b, "tick {i}: {threads} threads differ from one");
         }
-        assert_eq!(allocations, 0, "{threads} threads: allocations during ticks");
+        assert_eq!(
+            allocations, 0,
+            "{threads} threads: allocations during ticks"
+        );
     }
 }
 
 fn pools_refuse_bad_sizes_and_pins() {
     use firmware_like_runtime::workers::{MAX_THREADS, WorkersError};
     let det = Det::boxed(&TASK).unwrap();
-    assert_eq!(det.start_workers(0, None).unwrap_err(), WorkersError::Threads(0));
+    assert_eq!(
+        det.start_workers(0, None).unwrap_err(),
+        WorkersError::Threads(0)
+    );
     let too_many = MAX_THREADS + 1;
-    assert_eq!(det.start_workers(too_many, None).unwrap_err(), WorkersError::Threads(too_many));
+    assert_eq!(
+        det.start_workers(too_many, None).unwrap_err(),
+        WorkersError::Threads(too_many)
+    );
     assert_eq!(
         det.start_workers(3, Some(&[0, 0])).unwrap_err(),
-        WorkersError::PinCount { threads: 3, cores: 2 }
+        WorkersError::PinCount {
+            threads: 3,
+            cores: 2
+        }
     );
     // The calling thread's core first: refused before anything is pinned or started.
-    assert_eq!(det.start_workers(2, Some(&[1 << 20, 0])).unwrap_err(), WorkersError::Pin(1 << 20));
+    assert_eq!(
+        det.start_workers(2, Some(&[1 << 20, 0])).unwrap_err(),
+        WorkersError::Pin(1 << 20)
+    );
     assert_eq!(det.start_workers(2, None).unwrap().threads(), 2);
 }

@@ -74,7 +74,8 @@ impl Quantiles {
     /// Nearest-rank quantiles of `times` (sorted here; not empty).
     fn of(times: &mut [u64]) -> Quantiles {
         times.sort_unstable();
-        let rank = |q: f64| times[((q * times.len() as f64).ceil() as usize).clamp(1, times.len()) - 1];
+        let rank =
+            |q: f64| times[((q * times.len() as f64).ceil() as usize).clamp(1, times.len()) - 1];
         Quantiles {
             p50: rank(0.5),
             p99: rank(0.99),
@@ -92,7 +93,10 @@ pub fn run(args: &BenchArgs) -> ExitCode {
         return fail(&format!("--ticks {}: must be 1 to {MAX_TICKS}", args.ticks));
     }
     if args.warmup > MAX_TICKS {
-        return fail(&format!("--warmup {}: must be at most {MAX_TICKS}", args.warmup));
+        return fail(&format!(
+            "--warmup {}: must be at most {MAX_TICKS}",
+            args.warmup
+        ));
     }
     let level = match chosen_level(args.level.as_deref()) {
         Ok(level) => level,
@@ -270,8 +274,7 @@ fn chosen_level(asked: Option<&str>) -> Result<SimdLevel, String> {
 }
 
 fn read_bundle(path: &Path) -> Result<Bundle, String> {
-    let bytes =
-        std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
     Bundle::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 

@@ -94,7 +94,10 @@ fn tasks_shows_the_work_and_memory_of_a_tick() {
         .lines()
         .find(|l| l.trim_start().starts_with("work per tick"))
         .unwrap_or_else(|| panic!("no work line in:\n{stdout}"));
-    assert!(work.contains("MFLOP per pair") && work.contains("in all"), "{work}");
+    assert!(
+        work.contains("MFLOP per pair") && work.contains("in all"),
+        "{work}"
+    );
     assert!(stdout.contains("GFLOP/s sustained"), "{stdout}");
     assert!(stdout.contains("static memory: detector "), "{stdout}");
 }
@@ -104,8 +107,17 @@ fn bench_writes_a_timing_certificate() {
     let dir = scratch("bench-certificate");
     let output = rafail(
         &[
-            "bench", "--task", "pickplace", "--level", "portable", "--ticks", "12", "--warmup",
-            "2", "--out", "cert.json",
+            "bench",
+            "--task",
+            "pickplace",
+            "--level",
+            "portable",
+            "--ticks",
+            "12",
+            "--warmup",
+            "2",
+            "--out",
+            "cert.json",
         ],
         &dir,
     );
@@ -120,7 +132,11 @@ fn bench_writes_a_timing_certificate() {
     assert_eq!(cert["task"], "pickplace");
     assert_eq!(cert["level"], "portable");
     assert_eq!(cert["ticks"], 12);
-    let ms = |key: &str| cert[key].as_f64().unwrap_or_else(|| panic!("{key} in {cert}"));
+    let ms = |key: &str| {
+        cert[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} in {cert}"))
+    };
     assert!(ms("p50_ms") > 0.0);
     assert!(ms("p50_ms") <= ms("p99_ms") && ms("p99_ms") <= ms("p999_ms"));
     assert!(ms("p999_ms") <= ms("max_ms"));
@@ -130,11 +146,24 @@ fn bench_writes_a_timing_certificate() {
     assert_eq!(meets, ms("max_ms") <= ms("deadline_ms"), "{cert}");
     assert_eq!(meets, output.status.success(), "{cert}");
     assert_eq!(meets, cert["ticks_over_deadline"] == 0, "{cert}");
-    assert!(cert["flop_per_tick"].as_u64().unwrap() > 100_000_000, "{cert}");
+    assert!(
+        cert["flop_per_tick"].as_u64().unwrap() > 100_000_000,
+        "{cert}"
+    );
 
     // On two threads (the relationships shared with a worker started before the first tick).
     let output = rafail(
-        &["bench", "--task", "pouring", "--threads", "2", "--ticks", "3", "--warmup", "1"],
+        &[
+            "bench",
+            "--task",
+            "pouring",
+            "--threads",
+            "2",
+            "--ticks",
+            "3",
+            "--warmup",
+            "1",
+        ],
         &dir,
     );
     let cert: serde_json::Value = serde_json::from_str(
@@ -142,16 +171,29 @@ fn bench_writes_a_timing_certificate() {
     )
     .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&output.stderr)));
     assert_eq!(cert["threads"], 2);
-    assert_eq!(cert["verdict"] == "meets", output.status.success(), "{cert}");
+    assert_eq!(
+        cert["verdict"] == "meets",
+        output.status.success(),
+        "{cert}"
+    );
 }
 
 #[test]
 fn bench_refuses_bad_options_with_a_reason() {
     let dir = scratch("bench-refusals");
     for (args, expected) in [
-        (vec!["--task", "pickplace", "--ticks", "0"], "--ticks 0: must be 1 to 10000000"),
-        (vec!["--task", "stacking"], "task `stacking` is not compiled into this build"),
-        (vec!["--task", "pickplace", "--threads", "0"], "--threads 0: 0 threads: must be 1 to 64"),
+        (
+            vec!["--task", "pickplace", "--ticks", "0"],
+            "--ticks 0: must be 1 to 10000000",
+        ),
+        (
+            vec!["--task", "stacking"],
+            "task `stacking` is not compiled into this build",
+        ),
+        (
+            vec!["--task", "pickplace", "--threads", "0"],
+            "--threads 0: 0 threads: must be 1 to 64",
+        ),
         (
             vec!["--task", "pickplace", "--model", "missing.rafail"],
             "missing.rafail: cannot read",
