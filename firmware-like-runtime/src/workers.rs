@@ -223,9 +223,13 @@ impl<Enc: Send + 'static> Fanout<Enc> for Workers<Enc> {
             slot.generation += 1;
             lane.shared.wake.notify_one();
         }
-        for i in (0..count).step_by(lanes) {
-            job(main, scratch, i);
-        }
+        // The workers must be done with `job` before this frame can unwind: a panic of this
+        // lane's share is resumed only after them.
+        let own = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            for i in (0..count).step_by(lanes) {
+                job(main, scratch, i);
+            }
+        }));
         let mut panicked = false;
         for lane in &self.lanes {
             let mut slot = lane.shared.lock();
@@ -237,6 +241,9 @@ impl<Enc: Send + 'static> Fanout<Enc> for Workers<Enc> {
                     .unwrap_or_else(PoisonError::into_inner);
             }
             panicked |= core::mem::take(&mut slot.panicked);
+        }
+        if let Err(payload) = own {
+            std::panic::resume_unwind(payload);
         }
         assert!(!panicked, "a rafail worker thread panicked during a tick");
     }
@@ -313,5 +320,74 @@ pub fn pin_current_thread(core: usize) -> bool {
     {
         let _ = core;
         false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::sync::atomic::{AtomicU32, Ordering};
+
+    fn pool(threads: usize) -> Workers<u64> {
+        Workers::start(threads, None, 0, || Some(Box::new(0))).unwrap()
+    }
+
+    #[test]
+    fn every_item_runs_once_on_its_lane() {
+        for threads in 1..=4 {
+            let mut workers = pool(threads);
+            let done: [AtomicU32; 11] = core::array::from_fn(|_| AtomicU32::new(0));
+            let (mut main, mut scratch) = (0_u64, RndScratch::new());
+            for _ in 0..3 {
+                workers.run(&mut main, &mut scratch, done.len(), &|lane_items, _, i| {
+                    *lane_items += 1;
+                    done[i].fetch_add(1, Ordering::Relaxed);
+                });
+            }
+            assert!(
+                done.iter().all(|n| n.load(Ordering::Relaxed) == 3),
+                "{threads}"
+            );
+            // Lane 0 (this thread) took items 0, threads, 2 threads, ...
+            assert_eq!(main, 3 * done.len().div_ceil(threads) as u64, "{threads}");
+        }
+    }
+
+    #[test]
+    fn a_panicking_worker_fails_the_tick_and_the_pool_goes_on() {
+        let mut workers = pool(3);
+        let (mut main, mut scratch) = (0_u64, RndScratch::new());
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            workers.run(&mut main, &mut scratch, 6, &|_, _, i| {
+                assert_ne!(i, 4, "item 4")
+            });
+        }));
+        assert!(outcome.is_err());
+        let sum = AtomicU32::new(0);
+        workers.run(&mut main, &mut scratch, 6, &|_, _, i| {
+            sum.fetch_add(i as u32, Ordering::Relaxed);
+        });
+        assert_eq!(sum.load(Ordering::Relaxed), 15);
+    }
+
+    #[test]
+    fn sync_copies_only_a_new_version() {
+        let mut workers = pool(3);
+        let copies = AtomicU32::new(0);
+        let copy = |value: &mut u64| {
+            *value = 7;
+            copies.fetch_add(1, Ordering::Relaxed);
+        };
+        workers.sync(0, copy);
+        assert_eq!(copies.load(Ordering::Relaxed), 0);
+        workers.sync(1, copy);
+        workers.sync(1, copy);
+        assert_eq!(copies.load(Ordering::Relaxed), 2); // once per worker
+        let seen = AtomicU32::new(0);
+        let (mut main, mut scratch) = (0_u64, RndScratch::new());
+        workers.run(&mut main, &mut scratch, 3, &|value, _, _| {
+            seen.fetch_add(*value as u32, Ordering::Relaxed);
+        });
+        assert_eq!(seen.load(Ordering::Relaxed), 14); // the two workers' copies; lane 0 holds 0
     }
 }
