@@ -533,7 +533,7 @@ impl<
     ) -> &TickReport<R> {
         let main = &self.encoder;
         workers.sync(self.state.model_version, |encoder| {
-            encoder.copy_model_from(main)
+            encoder.copy_model_from(main);
         });
         self.tick(observation, slot, None::<&mut NativeOnly>, Some(workers))
     }

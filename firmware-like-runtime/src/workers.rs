@@ -359,7 +359,7 @@ mod tests {
         let (mut main, mut scratch) = (0_u64, RndScratch::new());
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             workers.run(&mut main, &mut scratch, 6, &|_, _, i| {
-                assert_ne!(i, 4, "item 4")
+                assert_ne!(i, 4, "item 4");
             });
         }));
         assert!(outcome.is_err());
