@@ -13,7 +13,7 @@ use crate::fail;
 use rafail::runtime::SimdLevel;
 use rafail::runtime::bundle::Bundle;
 use rafail::runtime::cost::TickCost;
-use rafail::runtime::observation::{EePose, Observation};
+use rafail::runtime::observation::Observation;
 use rafail::runtime::report::TickStatus;
 use rafail::runtime::schedule::Slot;
 use rafail::runtime::synthetic::{self, SceneSpec};
@@ -221,25 +221,10 @@ fn recorded<const N: usize, const R: usize>(
     let store = EpisodeStore::open_for_task(path, task).map_err(|e| e.to_string())?;
     let mut frames = Vec::with_capacity(OBSERVATIONS);
     for episode in 0..store.len() {
-        let range = store.episode_range(episode);
-        let (points, entities) = store.points(range.clone()).map_err(|e| e.to_string())?;
-        let states = store.states(range.clone()).map_err(|e| e.to_string())?;
-        let n = points.len() / range.len().max(1);
-        let wanted = OBSERVATIONS - frames.len();
-        for (step, s) in states.iter().enumerate().take(wanted) {
+        let data = rafail_train::data::load_episode(task, &store, episode)?;
+        for step in 0..data.frames.min(OBSERVATIONS - frames.len()) {
             let mut obs = Box::new(Observation::<N, R>::default());
-            obs.clear(0, 0);
-            let span = step * n..(step + 1) * n;
-            for (xyz, &entity) in points[span.clone()].iter().zip(&entities[span]) {
-                if obs.push_point(*xyz, entity).is_err() {
-                    break;
-                }
-            }
-            obs.ee_pose = EePose {
-                position: [s[0], s[1], s[2]],
-                orientation: [s[3], s[4], s[5], s[6]],
-            };
-            obs.gripper = s[7];
+            rafail_train::replay::fill_observation(&mut obs, &data, step, 0, None);
             frames.push(obs);
         }
         if frames.len() == OBSERVATIONS {

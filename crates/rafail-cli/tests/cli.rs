@@ -480,6 +480,41 @@ fn run_replays_a_store_through_a_bundle_and_refuses_bad_bundles() {
         "{table}"
     );
 
+    // The timing certificate on the store's recorded frames, with the trained bundle.
+    let output = rafail(
+        &[
+            "bench",
+            "--task",
+            "pickplace",
+            "--model",
+            "pp.rafail",
+            "--data",
+            "store/demos.zarr",
+            "--ticks",
+            "3",
+            "--warmup",
+            "0",
+            "--out",
+            "recorded.json",
+        ],
+        &tmp,
+    );
+    let cert: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.join("recorded.json")).unwrap())
+            .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&output.stderr)));
+    let source = cert["observations"].as_str().unwrap();
+    assert!(source.contains("frames of store/demos.zarr"), "{source}");
+    let wrong = rafail(
+        &["bench", "--task", "pickplace", "--model", "po.rafail"],
+        &tmp,
+    );
+    assert_eq!(wrong.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&wrong.stderr);
+    assert!(
+        stderr.contains("the bundle is for task `pouring`, not `pickplace`"),
+        "{stderr}"
+    );
+
     // A bundle of another task, a damaged bundle, a missing episode.
     let wrong = rafail(
         &["run", "--model", "po.rafail", "--data", "store/demos.zarr"],
