@@ -217,6 +217,7 @@ impl<
 
     /// Takes `other`'s layout, instruction-set level and weights (a worker's copy of the
     /// detector's encoder); the buffers are scratch and need no copy.
+    #[cfg(feature = "std")]
     pub(crate) fn copy_model_from(&mut self, other: &Self) {
         self.layout = other.layout;
         self.level = other.level;
