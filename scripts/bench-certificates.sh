@@ -44,14 +44,8 @@ for c in certs:
 cpu, ticks = certs[0]["cpu"], certs[0]["ticks"]
 cores = os.cpu_count()
 stamp = datetime.date.today().isoformat()
-start, end = "<!-- bench-certificates:start -->", "<!-- bench-certificates:end -->"
-readme = open("README.md").read()
-if start not in readme or end not in readme:
-    sys.exit("bench-certificates: README.md has no bench-certificates markers")
-head, rest = readme.split(start, 1)
-_, tail = rest.split(end, 1)
-body = (f"{start}\n`bash scripts/bench-certificates.sh`, {stamp}, {ticks} timed ticks per case. "
-        f"Measured on: {cpu}, {cores} cores, threads unpinned.\n\n" + "\n".join(rows) + f"\n{end}")
-open("README.md", "w").write(head + body + tail)
-print("README.md: timing certificates updated")
+body = (f"`bash scripts/bench-certificates.sh`, {stamp}, {ticks} timed ticks per case. "
+        f"Measured on: {cpu}, {cores} cores, threads unpinned.\n\n" + "\n".join(rows))
+open(os.path.join(sys.argv[1], "table.md"), "w").write(body + "\n")
 PY
+python3 scripts/readme-block.py bench-certificates "$OUT/table.md"

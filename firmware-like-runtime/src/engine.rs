@@ -39,8 +39,9 @@
 //!    consecutive evaluated ticks ([`decision::Streak`]).
 //! 6. The firing relationship (highest ratio) and the episode latch.
 //!
-//! One thread, relationships in spec order, a fixed operation order: the same observations
-//! give the same reports. [`Detector::reset`] starts a new episode.
+//! Relationships in spec order, a fixed operation order: the same observations give the same
+//! reports, also when `Detector::evaluate_parallel` (`std`) shares the scoring among worker
+//! threads (the decisions stay on the calling thread, in spec order). [`Detector::reset`] starts a new episode.
 
 use core::mem::MaybeUninit;
 use core::sync::atomic::{AtomicU32, Ordering};
