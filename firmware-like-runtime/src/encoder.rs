@@ -66,9 +66,15 @@ use crate::kernels::{Fma256, Fma512};
 use crate::layout::{self, CapacityError, EncoderLayout, PAIR_FEATURES};
 use crate::plan::{Plan, ValueDefect};
 
-/// Rows per tile of the kNN key computation: 16 rows of 256..1024 keys stay in L1/L2 until
-/// their neighbours are selected.
-const TILE: usize = 16;
+/// Rows per tile of the kNN key computation: 24 rows of 256..1024 keys stay in L1/L2 until
+/// their neighbours are selected. A multiple of every level's register-tile rows (4, 6, 8), so
+/// no row of a tile takes the one-row remainder path.
+const TILE: usize = 24;
+const _: () = assert!(
+    TILE.is_multiple_of(kernels::PORTABLE_TILE.0)
+        && TILE.is_multiple_of(kernels::AVX2_TILE.0)
+        && TILE.is_multiple_of(kernels::AVX512_TILE.0)
+);
 
 /// Channels per chunk of the fused gather-max: two 512-bit registers.
 const GATHER: usize = 32;
@@ -300,25 +306,29 @@ impl<
                 // SAFETY: as above, for AVX2.
                 unsafe { self.forward_avx2() }
             }
-            _ => self.forward_tiles::<4, 8, _>(MulAdd),
+            _ => self
+                .forward_tiles::<{ kernels::PORTABLE_TILE.0 }, { kernels::PORTABLE_TILE.1 }, _>(
+                    MulAdd,
+                ),
         }
         &self.latent[..self.layout.latent.fan_out]
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    // Every feature the AVX2 kernels use: a wrapper without one cannot inline them.
+    #[target_feature(enable = "avx2,fma,popcnt")]
     fn forward_avx2(&mut self) {
         // SAFETY: only called when AVX2 and FMA are supported (see `forward`).
         let kernel = unsafe { Fma256::new_unchecked() };
-        self.forward_tiles::<6, 16, _>(kernel);
+        self.forward_tiles::<{ kernels::AVX2_TILE.0 }, { kernels::AVX2_TILE.1 }, _>(kernel);
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,popcnt")]
     fn forward_avx512(&mut self) {
         // SAFETY: only called when AVX-512F is supported (see `forward`).
         let kernel = unsafe { Fma512::new_unchecked() };
-        self.forward_tiles::<8, 32, _>(kernel);
+        self.forward_tiles::<{ kernels::AVX512_TILE.0 }, { kernels::AVX512_TILE.1 }, _>(kernel);
     }
 
     /// The forward pass with register tiles of `RB` rows by `CB` columns. `inline(always)` so

@@ -104,11 +104,17 @@ mod x86 {
         __cpuid_count(7, 0).ebx
     }
 
+    /// AVX2 with FMA and POPCNT (every AVX2 CPU has POPCNT; the mask counts of the neighbour
+    /// selection need it to be one instruction).
     pub(super) fn has_avx2() -> bool {
         let ecx = __cpuid(1).ecx;
-        let (avx, fma) = (ecx & (1 << 28) != 0, ecx & (1 << 12) != 0);
+        let (avx, fma, popcnt) = (
+            ecx & (1 << 28) != 0,
+            ecx & (1 << 12) != 0,
+            ecx & (1 << 23) != 0,
+        );
         // XMM and YMM state saved by the OS.
-        avx && fma && xcr0() & 0b110 == 0b110 && leaf7_ebx() & (1 << 5) != 0
+        avx && fma && popcnt && xcr0() & 0b110 == 0b110 && leaf7_ebx() & (1 << 5) != 0
     }
 
     pub(super) fn has_avx512f() -> bool {
@@ -143,6 +149,16 @@ impl<'a> Mat<'a> {
         }
     }
 }
+
+/// Register tiles (rows, columns) of the matrix products at each level: the encoder and the
+/// bench yardstick ([`crate::yardstick`]) use the same. Rows divide the kNN key tile (24).
+/// Portable: 6 x 8 in 12 four-lane accumulators of the 16 SSE2 registers (4 x 8 is as fast,
+/// narrower or taller tiles measured slower).
+pub(crate) const PORTABLE_TILE: (usize, usize) = (6, 8);
+/// AVX2: 6 x 16, twelve 256-bit accumulators, two weight vectors and a broadcast.
+pub(crate) const AVX2_TILE: (usize, usize) = (6, 16);
+/// AVX-512: 8 x 32, sixteen 512-bit accumulators.
+pub(crate) const AVX512_TILE: (usize, usize) = (8, 32);
 
 /// Columns per weight panel. Matrices that [`gemm`] multiplies by are stored panel-major:
 /// columns in panels of `PANEL`, each panel a contiguous `rows x width` block (`width = PANEL`
@@ -242,37 +258,127 @@ fn compact_le_scalar(
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct MulAdd;
 
-impl<const RB: usize, const CB: usize> TileKernel<RB, CB> for MulAdd {
+/// Four lanes as one value: written as whole-value updates, LLVM keeps each in one vector
+/// register (SSE2, NEON). Over plain `[[f32; CB]; RB]` accumulators its SLP vectoriser groups
+/// lanes across rows and spills the tile to the stack (measured: 25% slower at 4 x 8).
+#[derive(Clone, Copy)]
+#[repr(C, align(16))]
+struct Lanes4([f32; 4]);
+
+impl Lanes4 {
     #[inline(always)]
-    fn tile(
-        self,
-        xp: &[[f32; RB]],
-        panel: &[f32],
-        stride: usize,
-        bias: Option<&[f32]>,
-    ) -> [[f32; CB]; RB] {
-        let mut acc = [[0.0_f32; CB]; RB];
-        if let Some(bias) = bias {
-            let bias: &[f32; CB] = bias[..CB].try_into().expect("CB columns");
-            acc.fill(*bias);
-        }
-        for (c, xs) in xp.iter().enumerate() {
-            let wrow: &[f32; CB] = panel[c * stride..][..CB].try_into().expect("CB columns");
-            for r in 0..RB {
-                let xv = xs[r];
-                let acc = &mut acc[r];
-                for l in 0..CB {
-                    acc[l] += xv * wrow[l];
-                }
-            }
-        }
-        acc
+    fn load(v: &[f32]) -> Lanes4 {
+        Lanes4(v[..4].try_into().expect("4 lanes"))
     }
 
+    /// `self + x * w`, lane by lane (two roundings).
     #[inline(always)]
-    fn step(self, acc: f32, x: f32, w: f32) -> f32 {
-        acc + x * w
+    fn mul_add(self, x: f32, w: Lanes4) -> Lanes4 {
+        let (a, w) = (self.0, w.0);
+        Lanes4([
+            a[0] + x * w[0],
+            a[1] + x * w[1],
+            a[2] + x * w[2],
+            a[3] + x * w[3],
+        ])
     }
+}
+
+/// The portable tile of `RB` rows by `CB = 4 NV` columns in [`Lanes4`] accumulators. Not
+/// inlined: inside the whole forward pass LLVM splits the lanes and spills the tile (measured
+/// 5.1 ms against 2.9 ms per 256-point encoder); on its own it keeps all of it in registers.
+#[inline(never)]
+fn tile_lanes4<const RB: usize, const NV: usize, const CB: usize>(
+    xp: &[[f32; RB]],
+    panel: &[f32],
+    stride: usize,
+    bias: Option<&[f32]>,
+) -> [[f32; CB]; RB] {
+    const { assert!(CB == 4 * NV) };
+    let init: [Lanes4; NV] = match bias {
+        Some(bias) => core::array::from_fn(|q| Lanes4::load(&bias[4 * q..])),
+        None => [Lanes4([0.0; 4]); NV],
+    };
+    let mut acc = [init; RB];
+    // One bounds check for the whole panel instead of one per channel.
+    let cin = xp.len();
+    assert!(
+        cin == 0 || (cin - 1) * stride + CB <= panel.len(),
+        "panel bounds"
+    );
+    for (c, xs) in xp.iter().enumerate() {
+        let row = &panel[c * stride..c * stride + CB];
+        let w: [Lanes4; NV] = core::array::from_fn(|q| Lanes4::load(&row[4 * q..]));
+        for r in 0..RB {
+            let xv = xs[r];
+            for q in 0..NV {
+                acc[r][q] = acc[r][q].mul_add(xv, w[q]);
+            }
+        }
+    }
+    let mut out = [[0.0_f32; CB]; RB];
+    for (out, acc) in out.iter_mut().zip(&acc) {
+        for (q, v) in acc.iter().enumerate() {
+            out[4 * q..4 * q + 4].copy_from_slice(&v.0);
+        }
+    }
+    out
+}
+
+/// Column by column: tiles narrower than one [`Lanes4`].
+#[inline(always)]
+fn tile_scalar<const RB: usize, const CB: usize>(
+    xp: &[[f32; RB]],
+    panel: &[f32],
+    stride: usize,
+    bias: Option<&[f32]>,
+) -> [[f32; CB]; RB] {
+    let mut acc = [[0.0_f32; CB]; RB];
+    if let Some(bias) = bias {
+        let bias: &[f32; CB] = bias[..CB].try_into().expect("CB columns");
+        acc.fill(*bias);
+    }
+    for (c, xs) in xp.iter().enumerate() {
+        let wrow = &panel[c * stride..c * stride + CB];
+        for r in 0..RB {
+            for l in 0..CB {
+                acc[r][l] += xs[r] * wrow[l];
+            }
+        }
+    }
+    acc
+}
+
+/// The portable tiles: `CB` a multiple of 4 in [`Lanes4`], narrower ones column by column.
+macro_rules! mul_add_tiles {
+    ($($cb:literal => $tile:ident $(, $nv:literal)?;)*) => {$(
+        impl<const RB: usize> TileKernel<RB, $cb> for MulAdd {
+            #[inline(always)]
+            fn tile(
+                self,
+                xp: &[[f32; RB]],
+                panel: &[f32],
+                stride: usize,
+                bias: Option<&[f32]>,
+            ) -> [[f32; $cb]; RB] {
+                $tile::<RB, $($nv,)? $cb>(xp, panel, stride, bias)
+            }
+
+            #[inline(always)]
+            fn step(self, acc: f32, x: f32, w: f32) -> f32 {
+                acc + x * w
+            }
+        }
+    )*};
+}
+
+mul_add_tiles! {
+    1 => tile_scalar;
+    2 => tile_scalar;
+    4 => tile_lanes4, 1;
+    8 => tile_lanes4, 2;
+    16 => tile_lanes4, 4;
+    32 => tile_lanes4, 8;
 }
 
 impl Compare for MulAdd {
@@ -301,10 +407,13 @@ mod fused {
     use super::{Compare, TileKernel};
     use core::arch::x86_64::{
         __m256, __m512, _CMP_EQ_OQ, _CMP_LE_OQ, _CMP_LT_OQ, _mm_cvtss_f32, _mm_fmadd_ss,
-        _mm_set_ss, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm256_setzero_ps,
-        _mm256_storeu_ps, _mm512_add_epi32, _mm512_cmp_ps_mask, _mm512_fmadd_ps, _mm512_loadu_ps,
-        _mm512_maskz_compress_epi32, _mm512_maskz_compress_ps, _mm512_set_epi32, _mm512_set1_epi32,
-        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps, _mm512_storeu_si512,
+        _mm_loadl_epi64, _mm_set_ss, _mm256_add_epi32, _mm256_cmp_ps, _mm256_cvtepu8_epi32,
+        _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_movemask_ps, _mm256_permutevar8x32_epi32,
+        _mm256_permutevar8x32_ps, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setr_epi32,
+        _mm256_setzero_ps, _mm256_storeu_ps, _mm256_storeu_si256, _mm512_add_epi32,
+        _mm512_cmp_ps_mask, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_maskz_compress_epi32,
+        _mm512_maskz_compress_ps, _mm512_set_epi32, _mm512_set1_epi32, _mm512_set1_ps,
+        _mm512_setzero_ps, _mm512_storeu_ps, _mm512_storeu_si512,
     };
 
     /// AVX2 + FMA tiles of 16 columns (two 256-bit vectors per row).
@@ -410,7 +519,96 @@ mod fused {
             keys: &mut [f32],
             index: &mut [u32],
         ) -> usize {
-            super::compact_le_scalar(block, base, t, keys, index)
+            // SAFETY: an `Fma256` exists only when AVX2 is supported.
+            unsafe { compact_le256(block, base, t, keys, index) }
+        }
+
+        #[inline(always)]
+        fn ranks(self, v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
+            // SAFETY: as above.
+            unsafe { ranks256(v, n, rank) }
+        }
+    }
+
+    /// For every 8-bit mask, the positions of its set bits in ascending order (then zeros):
+    /// the lane permutation that packs the kept lanes of an 8-lane compare to the front.
+    static PACK8: [[u8; 8]; 256] = {
+        let mut table = [[0_u8; 8]; 256];
+        let mut mask = 0;
+        while mask < 256 {
+            let (mut lane, mut kept) = (0, 0);
+            while lane < 8 {
+                if mask & (1 << lane) != 0 {
+                    table[mask][kept] = lane as u8;
+                    kept += 1;
+                }
+                lane += 1;
+            }
+            mask += 1;
+        }
+        table
+    };
+
+    /// The AVX2 compaction: per 8 lanes a compare mask, a permutation from [`PACK8`], one
+    /// whole-register store of keys and of indices at the running count.
+    #[target_feature(enable = "avx2,popcnt")]
+    #[inline]
+    fn compact_le256(
+        block: &[f32; 16],
+        base: u32,
+        t: f32,
+        keys: &mut [f32],
+        index: &mut [u32],
+    ) -> usize {
+        let (keys, index) = (&mut keys[..16], &mut index[..16]);
+        let threshold = _mm256_set1_ps(t);
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let mut count = 0;
+        for half in 0..2 {
+            // SAFETY: `block` holds 16 values; `keys` and `index` hold 16 and `count <= 8`
+            // here, so the 8-lane stores at `count` stay inside; unaligned loads and stores.
+            unsafe {
+                let v = _mm256_loadu_ps(block.as_ptr().add(8 * half));
+                let mask = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(v, threshold)) as usize;
+                let order = _mm_loadl_epi64(PACK8[mask & 0xff].as_ptr().cast());
+                let perm = _mm256_cvtepu8_epi32(order);
+                let idx =
+                    _mm256_add_epi32(_mm256_set1_epi32((base + 8 * half as u32) as i32), lanes);
+                _mm256_storeu_ps(
+                    keys.as_mut_ptr().add(count),
+                    _mm256_permutevar8x32_ps(v, perm),
+                );
+                _mm256_storeu_si256(
+                    index.as_mut_ptr().add(count).cast(),
+                    _mm256_permutevar8x32_epi32(idx, perm),
+                );
+                count += mask.count_ones() as usize;
+            }
+        }
+        count
+    }
+
+    /// Ranks by mask population counts, 8 values per compare (see [`ranks512`]).
+    #[target_feature(enable = "avx2,popcnt")]
+    #[inline]
+    fn ranks256(v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
+        const BLOCKS: usize = RANK_LIMIT / 8;
+        // SAFETY: `v` holds RANK_LIMIT = 8 * BLOCKS values; unaligned loads.
+        let lanes: [__m256; BLOCKS] =
+            core::array::from_fn(|b| unsafe { _mm256_loadu_ps(v.as_ptr().add(8 * b)) });
+        let used = n.div_ceil(8);
+        for (c, (r, &vc)) in rank.iter_mut().zip(v).enumerate().take(n) {
+            let x = _mm256_set1_ps(vc);
+            let mut count = 0;
+            for (b, &lane) in lanes.iter().enumerate().take(used) {
+                let lt = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(lane, x)) as u32;
+                let eq = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(lane, x)) as u32;
+                // Positions 8 b + l before c.
+                let shift = c.saturating_sub(8 * b).min(8);
+                let before = (1_u32 << shift) - 1;
+                count += lt.count_ones() + (eq & before).count_ones();
+            }
+            *r = count;
         }
     }
 
@@ -437,7 +635,7 @@ mod fused {
 
     /// Ranks by mask population counts: per value, one compare per 16 values for `<` and one
     /// for `==`, the latter restricted to the positions before it.
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,popcnt")]
     #[inline]
     fn ranks512(v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
         const BLOCKS: usize = RANK_LIMIT / 16;
@@ -461,7 +659,7 @@ mod fused {
     }
 
     /// `vcompressps`: the kept lanes packed to the front of a register, stored whole.
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,popcnt")]
     #[inline]
     fn compact_le512(
         block: &[f32; 16],

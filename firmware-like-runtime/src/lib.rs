@@ -23,7 +23,9 @@
 //! - [`layout`]: parameter counts and orders; [`bundle`]: the versioned model-bundle file and
 //!   its loader.
 //! - [`clock`], [`schedule`]: clocks, the fixed-rate loop, deadline accounting, overrun policy;
-//!   [`cost`]: the operations and weight bytes of a tick, from the budget alone.
+//!   [`cost`]: the operations and weight bytes of a tick, from the budget alone;
+//!   [`yardstick`]: a plain matrix product on the encoder's tiles, the benches' throughput
+//!   yardstick.
 //! - [`hash`]: FNV-1a 64 (spec hashes, store fingerprints, cache keys).
 //! - [`prng`]: the small deterministic generator behind sampling and random test bundles;
 //!   [`synthetic`]: synthetic observations for tests, benches and smoke runs.
@@ -65,6 +67,7 @@ pub mod synthetic;
 pub mod tables;
 #[cfg(feature = "std")]
 pub mod workers;
+pub mod yardstick;
 
 pub use bundle::BundleError;
 pub use clock::{Clock, MockClock};
