@@ -5,7 +5,14 @@
 //!   random weights (timing does not depend on their values);
 //! - `encoder/<n>pts/<level>`: the DGCNN encoder alone at widths 64/64/128, k = 16, shared
 //!   256, latent 64, for 256 and 512 points, at every instruction-set level this CPU has, and
-//!   `encoder/<n>pts/naive`: the naive reference (edge features, full sorts) beside it.
+//!   `encoder/<n>pts/naive`: the naive reference (edge features, full sorts) beside it;
+//! - `yardstick/sgemm256/<level>`: one core's throughput on a plain 256 x 256 x 256
+//!   single-precision matrix product (the shared layer's shape) with the encoder's own tiles
+//!   at each level, and `yardstick/sgemm256/matrixmultiply`: an independent tuned sgemm
+//!   (the `matrixmultiply` crate, best level this CPU has). Each encoder time is then printed
+//!   as a share of its floor: the encoder's operations (`cost::encoder_flop`) at the best
+//!   throughput measured for its level in the same run, and the portable level's time as a
+//!   multiple of the best level's.
 //!
 //! Besides criterion's estimates, each benchmark prints the median, p99 and worst of a fixed
 //! number of timed runs, and the tick benchmarks the deadline and misses, so the worst case is
@@ -20,12 +27,14 @@ use std::time::{Duration, Instant};
 use common::{ms, timed};
 use criterion::{Criterion, criterion_group, criterion_main};
 use rafail::runtime::bundle::Bundle;
+use rafail::runtime::cost;
 use rafail::runtime::encoder::Encoder;
 use rafail::runtime::layout::{self, EncoderLayout, PAIR_FEATURES};
 use rafail::runtime::prng::SplitMix64;
 use rafail::runtime::reference::NaiveEncoder;
 use rafail::runtime::schedule::DeadlineStats;
 use rafail::runtime::synthetic::{self, SceneSpec};
+use rafail::runtime::yardstick;
 use rafail::runtime::{SimdLevel, Slot};
 
 fn ticks(c: &mut Criterion) {
@@ -91,7 +100,114 @@ fn ticks(c: &mut Criterion) {
 const WIDTHS: [usize; 3] = [64, 64, 128];
 const ENC: usize = layout::encoder_params(&WIDTHS, 256, 64);
 
-fn encoder_at<const P: usize>(c: &mut Criterion) {
+/// Side of the yardstick's square matrix product.
+const SGEMM_N: usize = 256;
+
+/// Measured matrix-product throughputs (operations per second, 2 per multiply-add).
+struct Yardstick {
+    /// The encoder's own tiles, per level this CPU has.
+    own: Vec<(SimdLevel, f64)>,
+    /// `matrixmultiply::sgemm` (its best level on this CPU).
+    independent: f64,
+}
+
+impl Yardstick {
+    /// The throughput an encoder at `level` is measured against: its own tiles at that level,
+    /// or the independent sgemm where that is faster and runs at the same level (the best).
+    fn floor_rate(&self, level: SimdLevel) -> f64 {
+        let own = self
+            .own
+            .iter()
+            .find(|(l, _)| *l == level)
+            .map_or(0.0, |&(_, r)| r);
+        if level == SimdLevel::detect() {
+            own.max(self.independent)
+        } else {
+            own
+        }
+    }
+}
+
+fn yardstick(c: &mut Criterion) -> Yardstick {
+    let n = SGEMM_N;
+    let mut rng = SplitMix64::new(11);
+    let a: Vec<f32> = (0..n * n).map(|_| rng.next_signed()).collect();
+    let b: Vec<f32> = (0..n * n).map(|_| rng.next_signed()).collect();
+    let mut panels = vec![0.0; yardstick::panel_len(n, n)];
+    yardstick::to_panels(&b, n, n, &mut panels);
+    let mut pack = vec![0.0; (n + yardstick::TAIL_ROWS) * n];
+    let mut out = vec![0.0; n * n];
+    let flop = 2.0 * (n * n * n) as f64;
+    let rate = |median: Duration| flop / median.as_secs_f64();
+
+    let mut group = c.benchmark_group(format!("yardstick/sgemm{n}"));
+    let mut own = Vec::new();
+    for level in SimdLevel::ALL.into_iter().filter(|l| l.is_supported()) {
+        let mut run = || {
+            yardstick::matmul(level, &a, &panels, (n, n, n), &mut pack, &mut out);
+            black_box(out[0]);
+        };
+        group.bench_function(level.as_str(), |bench| bench.iter(&mut run));
+        let (median, _, _) = timed(200, &mut run);
+        println!(
+            "yardstick/sgemm{n}/{}: median {:.3} ms, {:.1} GFLOP/s",
+            level.as_str(),
+            ms(median),
+            rate(median) / 1e9
+        );
+        own.push((level, rate(median)));
+    }
+    let mut independent = || {
+        // SAFETY: `a`, `b` and `out` each hold n x n values, row-major with row stride n and
+        // column stride 1, as the pointers and strides passed say; `out` does not alias them.
+        unsafe {
+            matrixmultiply::sgemm(
+                n,
+                n,
+                n,
+                1.0,
+                a.as_ptr(),
+                n as isize,
+                1,
+                b.as_ptr(),
+                n as isize,
+                1,
+                0.0,
+                out.as_mut_ptr(),
+                n as isize,
+                1,
+            );
+        }
+        black_box(out[0]);
+    };
+    group.bench_function("matrixmultiply", |bench| bench.iter(&mut independent));
+    group.finish();
+    let (median, _, _) = timed(200, &mut independent);
+    println!(
+        "yardstick/sgemm{n}/matrixmultiply: median {:.3} ms, {:.1} GFLOP/s",
+        ms(median),
+        rate(median) / 1e9
+    );
+    Yardstick {
+        own,
+        independent: rate(median),
+    }
+}
+
+/// The bench encoder's operations at `points` points (the encoder fields of a budget are the
+/// bench's; the rest do not enter the count).
+fn encoder_flop(points: usize) -> u64 {
+    cost::encoder_flop(&rafail::runtime::tables::Budget {
+        points_per_entity: points / 2,
+        knn_k: 16,
+        encoder_widths: &WIDTHS,
+        shared_width: 256,
+        latent_dim: 64,
+        ..rafail::TASKS[0].budget
+    })
+}
+
+fn encoder_at<const P: usize>(c: &mut Criterion, yardstick: &Yardstick) {
     let layout = EncoderLayout::new(&WIDTHS, 256, 64).unwrap();
     let mut enc = Encoder::<P, 16, 128, 256, 256, 64, ENC>::boxed(layout, 16).unwrap();
     let mut rng = SplitMix64::new(5);
@@ -113,6 +229,7 @@ fn encoder_at<const P: usize>(c: &mut Criterion) {
         k: 16,
         weights,
     };
+    let flop = encoder_flop(P) as f64;
 
     let mut group = c.benchmark_group(format!("encoder/{P}pts"));
     let mut medians = Vec::new();
@@ -125,12 +242,27 @@ fn encoder_at<const P: usize>(c: &mut Criterion) {
             black_box(enc.forward()[0]);
         });
         medians.push((level, median));
+        let floor = flop / yardstick.floor_rate(level);
         println!(
-            "encoder/{P}pts/{}: median {:.3} ms, p99 {:.3} ms, worst {:.3} ms over 200 runs",
+            "encoder/{P}pts/{}: median {:.3} ms, p99 {:.3} ms, worst {:.3} ms over 200 runs; floor {:.3} ms ({:.1} MFLOP at {:.1} GFLOP/s): {:.0}% of the floor throughput",
             level.as_str(),
             ms(median),
             ms(p99),
-            ms(worst)
+            ms(worst),
+            floor * 1e3,
+            flop / 1e6,
+            yardstick.floor_rate(level) / 1e9,
+            100.0 * floor / median.as_secs_f64()
+        );
+    }
+    if let (Some((_, portable)), Some((best, fastest))) = (
+        medians.iter().find(|(l, _)| *l == SimdLevel::Portable),
+        medians.last(),
+    ) {
+        println!(
+            "encoder/{P}pts: portable {:.2}x the {} time",
+            portable.as_secs_f64() / fastest.as_secs_f64(),
+            best.as_str()
         );
     }
     group.sample_size(10);
@@ -150,8 +282,9 @@ fn encoder_at<const P: usize>(c: &mut Criterion) {
 }
 
 fn encoders(c: &mut Criterion) {
-    encoder_at::<256>(c);
-    encoder_at::<512>(c);
+    let yardstick = yardstick(c);
+    encoder_at::<256>(c, &yardstick);
+    encoder_at::<512>(c, &yardstick);
 }
 
 criterion_group! {

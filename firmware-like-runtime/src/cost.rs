@@ -78,8 +78,9 @@ fn mlp(input: usize, hidden: &[usize], output: usize) -> u64 {
     total + dense(1, fan_in, output)
 }
 
-/// The encoder on one pair cloud of `2 points_per_entity` points.
-fn encoder_flop(b: &Budget) -> u64 {
+/// The encoder on one pair cloud of `2 points_per_entity` points (also the benches' floor:
+/// these operations at the measured matrix-product throughput).
+pub fn encoder_flop(b: &Budget) -> u64 {
     let n = b.points_per_pair();
     let mut total = 0_u64;
     let mut c_in = PAIR_FEATURES;

@@ -106,6 +106,8 @@ pub struct Encoder<
     feat: [[f32; CAT]; P],
     pack: [[f32; CAT]; P],
     pack0: [[f32; PAIR_FEATURES]; P],
+    /// The zero-padded last row block of a product (see [`kernels::gemm`]).
+    tail: [[f32; CAT]; kernels::MAX_TILE_ROWS],
     ab: [[[f32; WMAX]; 2]; P],
     xt0: [[f32; P]; PAIR_FEATURES],
     xt: [[f32; P]; WMAX],
@@ -336,7 +338,7 @@ impl<
     #[inline(always)]
     fn forward_tiles<const RB: usize, const CB: usize, T>(&mut self, kernel: T)
     where
-        T: TileKernel<RB, CB> + TileKernel<1, CB> + Compare,
+        T: TileKernel<RB, CB> + Compare,
     {
         let layout = self.layout;
         for (l, layer) in layout.edge_layers().iter().enumerate() {
@@ -369,7 +371,7 @@ impl<
         l: usize,
         layer: &layout::EdgeLayer,
     ) where
-        T: TileKernel<RB, CB> + TileKernel<1, CB> + Compare,
+        T: TileKernel<RB, CB> + Compare,
     {
         let (c_in, c_out) = (layer.c_in, layer.c_out);
         let x = if l == 0 {
@@ -393,6 +395,7 @@ impl<
         } else {
             (self.xt.as_flattened_mut(), self.pack.as_flattened_mut())
         };
+        let tail = self.tail.as_flattened_mut();
 
         // Squared norms and the transposed features X^T, panel-major (one pass over X).
         let mut start = 0;
@@ -422,12 +425,19 @@ impl<
         let mut t0 = 0;
         while t0 < P {
             let rows = TILE.min(P - t0);
-            kernels::gemm::<RB, CB, T>(kernel, x.rows(t0, rows), xt, None, pack, |r, o0, dots| {
-                let out = &mut keys[r * P + o0..][..dots.len()];
-                for ((key, &dot), &norm) in out.iter_mut().zip(dots).zip(&norms[o0..]) {
-                    *key = norm - 2.0 * dot;
-                }
-            });
+            kernels::gemm::<RB, CB, T>(
+                kernel,
+                x.rows(t0, rows),
+                xt,
+                None,
+                (&mut *pack, &mut *tail),
+                |r, o0, dots| {
+                    let out = &mut keys[r * P + o0..][..dots.len()];
+                    for ((key, &dot), &norm) in out.iter_mut().zip(dots).zip(&norms[o0..]) {
+                        *key = norm - 2.0 * dot;
+                    }
+                },
+            );
             for r in 0..rows {
                 kernels::select_smallest::<K>(
                     kernel,
@@ -448,7 +458,7 @@ impl<
             cols: 2 * c_out,
         };
         let ab = self.ab.as_flattened_mut().as_flattened_mut();
-        kernels::gemm::<RB, CB, T>(kernel, x, w, None, pack, |r, o0, v| {
+        kernels::gemm::<RB, CB, T>(kernel, x, w, None, (pack, tail), |r, o0, v| {
             ab[r * 2 * WMAX + o0..][..v.len()].copy_from_slice(v);
         });
 
@@ -500,7 +510,7 @@ impl<
     #[inline(always)]
     fn shared_and_pool<const RB: usize, const CB: usize, T>(&mut self, kernel: T)
     where
-        T: TileKernel<RB, CB> + TileKernel<1, CB> + Compare,
+        T: TileKernel<RB, CB> + Compare,
     {
         let shared = self.layout.shared;
         let width = shared.fan_out;
@@ -526,7 +536,7 @@ impl<
             x,
             w,
             Some(bias),
-            self.pack.as_flattened_mut(),
+            (self.pack.as_flattened_mut(), self.tail.as_flattened_mut()),
             |_, o0, v| {
                 let n = v.len();
                 for ((m, s), &v) in max[o0..o0 + n].iter_mut().zip(&mut sum[o0..o0 + n]).zip(v) {

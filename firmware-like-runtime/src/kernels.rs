@@ -159,6 +159,13 @@ pub(crate) const PORTABLE_TILE: (usize, usize) = (6, 8);
 pub(crate) const AVX2_TILE: (usize, usize) = (6, 16);
 /// AVX-512: 8 x 32, sixteen 512-bit accumulators.
 pub(crate) const AVX512_TILE: (usize, usize) = (8, 32);
+/// The tallest tile: the rows of [`gemm`]'s zero-padded tail block.
+pub(crate) const MAX_TILE_ROWS: usize = 8;
+const _: () = assert!(
+    PORTABLE_TILE.0 <= MAX_TILE_ROWS
+        && AVX2_TILE.0 <= MAX_TILE_ROWS
+        && AVX512_TILE.0 <= MAX_TILE_ROWS
+);
 
 /// Columns per weight panel. Matrices that [`gemm`] multiplies by are stored panel-major:
 /// columns in panels of `PANEL`, each panel a contiguous `rows x width` block (`width = PANEL`
@@ -221,15 +228,24 @@ pub(crate) trait Compare: Copy {
 
     /// The rank of each of the first `n` values in `(value, position)` order into `rank[..n]`:
     /// `#{d : v_d < v_c} + #{d < c : v_d == v_c}`. `v` holds [`RANK_LIMIT`] values, +inf past
-    /// `n`.
+    /// `n`; entries of `rank` past `n` are scratch.
+    ///
+    /// Counted value by value into blocks of 8 lanes (fixed-size inner loops the compiler
+    /// vectorises): each `v_d` adds one to every lane `c` it ranks before.
     #[inline(always)]
     fn ranks(self, v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
-        for (c, (r, &vc)) in rank.iter_mut().zip(v).enumerate().take(n) {
-            let mut count = 0_u32;
-            for (d, &vd) in v[..n].iter().enumerate() {
-                count += u32::from((vd < vc) | ((vd == vc) & (d < c)));
+        let used = n.div_ceil(8);
+        let (values, _) = v.as_chunks::<8>();
+        let (counts, _) = rank.as_chunks_mut::<8>();
+        let counts = &mut counts[..used];
+        counts.fill([0; 8]);
+        for (d, &vd) in v.iter().enumerate().take(n) {
+            for (b, (count, vs)) in counts.iter_mut().zip(values).enumerate() {
+                for l in 0..8 {
+                    let before = (vd < vs[l]) | ((vd == vs[l]) & (d < 8 * b + l));
+                    count[l] += u32::from(before);
+                }
             }
-            *r = count;
         }
     }
 }
@@ -406,14 +422,15 @@ mod fused {
     use super::RANK_LIMIT;
     use super::{Compare, TileKernel};
     use core::arch::x86_64::{
-        __m256, __m512, _CMP_EQ_OQ, _CMP_LE_OQ, _CMP_LT_OQ, _mm_cvtss_f32, _mm_fmadd_ss,
-        _mm_loadl_epi64, _mm_set_ss, _mm256_add_epi32, _mm256_cmp_ps, _mm256_cvtepu8_epi32,
-        _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_movemask_ps, _mm256_permutevar8x32_epi32,
-        _mm256_permutevar8x32_ps, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setr_epi32,
-        _mm256_setzero_ps, _mm256_storeu_ps, _mm256_storeu_si256, _mm512_add_epi32,
-        _mm512_cmp_ps_mask, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_maskz_compress_epi32,
-        _mm512_maskz_compress_ps, _mm512_set_epi32, _mm512_set1_epi32, _mm512_set1_ps,
-        _mm512_setzero_ps, _mm512_storeu_ps, _mm512_storeu_si512,
+        __m256, __m256i, __m512, _CMP_EQ_OQ, _CMP_LE_OQ, _CMP_LT_OQ, _mm_cvtss_f32, _mm_fmadd_ss,
+        _mm_loadl_epi64, _mm_set_ss, _mm256_add_epi32, _mm256_and_si256, _mm256_castps_si256,
+        _mm256_cmp_ps, _mm256_cmpgt_epi32, _mm256_cvtepu8_epi32, _mm256_fmadd_ps, _mm256_loadu_ps,
+        _mm256_movemask_ps, _mm256_or_si256, _mm256_permutevar8x32_epi32, _mm256_permutevar8x32_ps,
+        _mm256_set1_epi32, _mm256_set1_ps, _mm256_setr_epi32, _mm256_setzero_ps,
+        _mm256_setzero_si256, _mm256_storeu_ps, _mm256_storeu_si256, _mm256_sub_epi32,
+        _mm512_add_epi32, _mm512_cmp_ps_mask, _mm512_fmadd_ps, _mm512_loadu_ps,
+        _mm512_maskz_compress_epi32, _mm512_maskz_compress_ps, _mm512_set_epi32, _mm512_set1_epi32,
+        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps, _mm512_storeu_si512,
     };
 
     /// AVX2 + FMA tiles of 16 columns (two 256-bit vectors per row).
@@ -588,27 +605,40 @@ mod fused {
         count
     }
 
-    /// Ranks by mask population counts, 8 values per compare (see [`ranks512`]).
-    #[target_feature(enable = "avx2,popcnt")]
+    /// Ranks with the counts in vector lanes: for each value `v_d` in turn, every candidate
+    /// lane `c` adds one where `v_d < v_c`, or `v_d == v_c` and `d < c`. No mask leaves the
+    /// vector unit (a population count per compare was twice as slow).
+    #[target_feature(enable = "avx2")]
     #[inline]
     fn ranks256(v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {
         const BLOCKS: usize = RANK_LIMIT / 8;
+        let used = n.div_ceil(8);
         // SAFETY: `v` holds RANK_LIMIT = 8 * BLOCKS values; unaligned loads.
         let lanes: [__m256; BLOCKS] =
             core::array::from_fn(|b| unsafe { _mm256_loadu_ps(v.as_ptr().add(8 * b)) });
-        let used = n.div_ceil(8);
-        for (c, (r, &vc)) in rank.iter_mut().zip(v).enumerate().take(n) {
-            let x = _mm256_set1_ps(vc);
-            let mut count = 0;
-            for (b, &lane) in lanes.iter().enumerate().take(used) {
-                let lt = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(lane, x)) as u32;
-                let eq = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(lane, x)) as u32;
-                // Positions 8 b + l before c.
-                let shift = c.saturating_sub(8 * b).min(8);
-                let before = (1_u32 << shift) - 1;
-                count += lt.count_ones() + (eq & before).count_ones();
+        let position: [__m256i; BLOCKS] = core::array::from_fn(|b| {
+            let base = (8 * b) as i32;
+            _mm256_add_epi32(
+                _mm256_set1_epi32(base),
+                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+            )
+        });
+        let mut counts = [_mm256_setzero_si256(); BLOCKS];
+        for (d, &vd) in v.iter().enumerate().take(n) {
+            let x = _mm256_set1_ps(vd);
+            let dv = _mm256_set1_epi32(d as i32);
+            for b in 0..used {
+                let lt = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(x, lanes[b]));
+                let eq = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_EQ_OQ>(x, lanes[b]));
+                let after = _mm256_cmpgt_epi32(position[b], dv);
+                // Compare masks are -1 where true: subtracting adds one.
+                let hit = _mm256_or_si256(lt, _mm256_and_si256(eq, after));
+                counts[b] = _mm256_sub_epi32(counts[b], hit);
             }
-            *r = count;
+        }
+        for (b, count) in counts.iter().enumerate().take(used) {
+            // SAFETY: `rank` holds RANK_LIMIT = 8 * BLOCKS values; unaligned store.
+            unsafe { _mm256_storeu_si256(rank.as_mut_ptr().add(8 * b).cast(), *count) };
         }
     }
 
@@ -789,26 +819,30 @@ mod fused {
 /// ascending order.
 ///
 /// Blocks of `RB` rows of `x` are first packed channel-major into `pack` (at least
-/// `x.rows * x.cols` values), so a tile reads its `RB` inputs of a channel from one place. Loop
-/// order: `CB` columns of a panel outermost, so they (`c_in x CB`) stay in L1 while all row
-/// blocks stream past; inside, tiles of `RB` rows by `CB` columns accumulate in registers.
-/// Remaining rows and columns take the same operation order one at a time, so the tiling never
-/// changes a value. `CB` divides [`PANEL`].
+/// `x.rows * x.cols` values), so a tile reads its `RB` inputs of a channel from one place; the
+/// rows after the last full block go zero-padded to a full block into `tail` (at least
+/// `RB * x.cols` values), whose padding rows are computed and dropped: a one-row tile would
+/// leave the FMA units waiting on two accumulators (measured 10% of a 256 x 256 product at 6
+/// rows per tile). Loop order: `CB` columns of a panel outermost, so they (`c_in x CB`) stay in
+/// L1 while all row blocks stream past; inside, tiles of `RB` rows by `CB` columns accumulate
+/// in registers. Columns after the last full `CB` take the same operation order one at a
+/// time, so the tiling never changes a value. `CB` divides [`PANEL`].
 #[inline(always)]
 pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
     kernel: T,
     x: Mat<'_>,
     w: Panels<'_>,
     bias: Option<&[f32]>,
-    pack: &mut [f32],
+    (pack, tail): (&mut [f32], &mut [f32]),
     mut epilogue: impl FnMut(usize, usize, &[f32]),
 ) where
-    T: TileKernel<RB, CB> + TileKernel<1, CB>,
+    T: TileKernel<RB, CB>,
 {
     const { assert!(PANEL.is_multiple_of(CB)) };
     let cin = x.cols;
     assert_eq!(w.rows, cin, "inner dimensions");
     let blocks = x.rows / RB;
+    let rest = x.rows - blocks * RB;
     let packed = &mut pack[..blocks * RB * cin];
     for b in 0..blocks {
         let block = &mut packed[b * RB * cin..][..RB * cin];
@@ -818,7 +852,17 @@ pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
             }
         }
     }
+    let tail = &mut tail[..if rest > 0 { RB * cin } else { 0 }];
+    if rest > 0 {
+        tail.fill(0.0);
+        for r in 0..rest {
+            for (c, &v) in x.row(blocks * RB + r).iter().enumerate() {
+                tail[c * RB + r] = v;
+            }
+        }
+    }
     let (packed, _) = packed.as_chunks::<RB>();
+    let (tail, _) = tail.as_chunks::<RB>();
     let mut start = 0;
     while start < w.cols {
         let width = PANEL.min(w.cols - start);
@@ -830,15 +874,16 @@ pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
             let bias = bias.map(|bias| &bias[o0..o0 + CB]);
             for b in 0..blocks {
                 let xp = &packed[b * cin..][..cin];
-                let acc = TileKernel::<RB, CB>::tile(kernel, xp, cols, width, bias);
+                let acc = kernel.tile(xp, cols, width, bias);
                 for (r, acc) in acc.iter().enumerate() {
                     epilogue(b * RB + r, o0, acc);
                 }
             }
-            for r in blocks * RB..x.rows {
-                let (xp, _) = x.row(r).as_chunks::<1>();
-                let acc = TileKernel::<1, CB>::tile(kernel, xp, cols, width, bias);
-                epilogue(r, o0, &acc[0]);
+            if rest > 0 {
+                let acc = kernel.tile(tail, cols, width, bias);
+                for (r, acc) in acc.iter().enumerate().take(rest) {
+                    epilogue(blocks * RB + r, o0, acc);
+                }
             }
             sub += CB;
         }
@@ -852,7 +897,7 @@ pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
                     let mut acc = bias.map_or(0.0, |bias| bias[start + sub + t]);
                     for (c, &xv) in xr.iter().enumerate() {
                         let wv = panel[c * width + sub + t];
-                        acc = TileKernel::<1, CB>::step(kernel, acc, xv, wv);
+                        acc = kernel.step(acc, xv, wv);
                     }
                     *out = acc;
                 }
@@ -1181,9 +1226,14 @@ mod tests {
             out
         };
         let mut pack = std::vec![0.0; rows * cin];
-        let a = run(&mut |e| gemm::<4, 16, _>(MulAdd, xm, wm, Some(&bias), &mut pack, e));
-        let b = run(&mut |e| gemm::<1, 1, _>(MulAdd, xm, wm, Some(&bias), &mut pack, e));
-        let c = run(&mut |e| gemm::<3, 16, _>(MulAdd, xm, wm, Some(&bias), &mut pack, e));
+        // NaN scratch: the zero padding of the tail block must not depend on what was there.
+        let mut tail = std::vec![f32::NAN; 8 * cin];
+        let a =
+            run(&mut |e| gemm::<4, 16, _>(MulAdd, xm, wm, Some(&bias), (&mut pack, &mut tail), e));
+        let b =
+            run(&mut |e| gemm::<1, 1, _>(MulAdd, xm, wm, Some(&bias), (&mut pack, &mut tail), e));
+        let c =
+            run(&mut |e| gemm::<3, 16, _>(MulAdd, xm, wm, Some(&bias), (&mut pack, &mut tail), e));
         assert_eq!(a, b);
         assert_eq!(a, c);
         #[cfg(target_arch = "x86_64")]
@@ -1194,14 +1244,14 @@ mod tests {
                 // SAFETY: support checked just above.
                 let k = unsafe { Fma256::new_unchecked() };
                 fused.push(run(&mut |e| {
-                    gemm::<6, 16, _>(k, xm, wm, Some(&bias), &mut pack, e);
+                    gemm::<6, 16, _>(k, xm, wm, Some(&bias), (&mut pack, &mut tail), e);
                 }));
             }
             if SimdLevel::Avx512.is_supported() {
                 // SAFETY: support checked just above.
                 let k = unsafe { Fma512::new_unchecked() };
                 fused.push(run(&mut |e| {
-                    gemm::<8, 32, _>(k, xm, wm, Some(&bias), &mut pack, e);
+                    gemm::<8, 32, _>(k, xm, wm, Some(&bias), (&mut pack, &mut tail), e);
                 }));
             }
             for f in &fused {
