@@ -194,16 +194,15 @@ fn yardstick(c: &mut Criterion) -> Yardstick {
     }
 }
 
-/// The bench encoder's operations at `points` points (the encoder fields of a budget are the
-/// bench's; the rest do not enter the count).
+/// The bench encoder's operations at `points` points.
 fn encoder_flop(points: usize) -> u64 {
-    cost::encoder_flop(&rafail::runtime::tables::Budget {
+    cost::encoder_flop(&cost::CostShape {
         points_per_entity: points / 2,
         knn_k: 16,
         encoder_widths: &WIDTHS,
         shared_width: 256,
         latent_dim: 64,
-        ..rafail::TASKS[0].budget
+        ..cost::CostShape::of_task(rafail::TASKS[0])
     })
 }
 

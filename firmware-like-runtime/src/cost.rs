@@ -14,6 +14,54 @@
 use crate::layout::{PAIR_FEATURES, aux_inputs, sum};
 use crate::tables::{Budget, TaskTable};
 
+/// The sizes a tick's cost depends on: a compiled task's ([`CostShape::of_task`]), or a spec's
+/// before it is compiled (the build's budget check).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CostShape<'a> {
+    /// Points sampled per entity (a pair cloud holds twice as many).
+    pub points_per_entity: usize,
+    /// Neighbours in the kNN graph.
+    pub knn_k: usize,
+    /// EdgeConv output widths.
+    pub encoder_widths: &'a [usize],
+    /// Shared layer width.
+    pub shared_width: usize,
+    /// Latent size.
+    pub latent_dim: usize,
+    /// RND hidden widths.
+    pub rnd_widths: &'a [usize],
+    /// RND output size.
+    pub rnd_output_dim: usize,
+    /// FiLM hidden width.
+    pub film_width: usize,
+    /// Estimator hidden widths.
+    pub aux_widths: &'a [usize],
+    /// Entities of the task.
+    pub entities: usize,
+    /// Relationships of the task.
+    pub relationships: usize,
+}
+
+impl CostShape<'static> {
+    /// The shape of a compiled task.
+    pub fn of_task(task: &TaskTable) -> CostShape<'static> {
+        let b: &Budget = &task.budget;
+        CostShape {
+            points_per_entity: b.points_per_entity,
+            knn_k: b.knn_k,
+            encoder_widths: b.encoder_widths,
+            shared_width: b.shared_width,
+            latent_dim: b.latent_dim,
+            rnd_widths: b.rnd_widths,
+            rnd_output_dim: b.rnd_output_dim,
+            film_width: b.film_width,
+            aux_widths: b.aux_widths,
+            entities: task.entities.len(),
+            relationships: task.relationships.len(),
+        }
+    }
+}
+
 /// Floating-point operations of one tick's parts (see the module docs for what counts).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TickCost {
@@ -30,12 +78,16 @@ pub struct TickCost {
 impl TickCost {
     /// The cost of `task`'s ticks.
     pub fn of(task: &TaskTable) -> TickCost {
-        let b = &task.budget;
+        TickCost::of_shape(&CostShape::of_task(task))
+    }
+
+    /// The cost of ticks of a task of this shape.
+    pub fn of_shape(shape: &CostShape<'_>) -> TickCost {
         TickCost {
-            encoder_per_pair: encoder_flop(b),
-            rnd_per_relationship: rnd_flop(b),
-            estimator: estimator_flop(b, task.entities.len(), task.relationships.len()),
-            relationships: task.relationships.len() as u64,
+            encoder_per_pair: encoder_flop(shape),
+            rnd_per_relationship: rnd_flop(shape),
+            estimator: estimator_flop(shape),
+            relationships: shape.relationships as u64,
         }
     }
 
@@ -80,8 +132,8 @@ fn mlp(input: usize, hidden: &[usize], output: usize) -> u64 {
 
 /// The encoder on one pair cloud of `2 points_per_entity` points (also the benches' floor:
 /// these operations at the measured matrix-product throughput).
-pub fn encoder_flop(b: &Budget) -> u64 {
-    let n = b.points_per_pair();
+pub fn encoder_flop(b: &CostShape<'_>) -> u64 {
+    let n = 2 * b.points_per_entity;
     let mut total = 0_u64;
     let mut c_in = PAIR_FEATURES;
     for &c_out in b.encoder_widths {
@@ -99,7 +151,7 @@ pub fn encoder_flop(b: &Budget) -> u64 {
 }
 
 /// One relationship's RND score at one progress value.
-fn rnd_flop(b: &Budget) -> u64 {
+fn rnd_flop(b: &CostShape<'_>) -> u64 {
     let hidden = sum(b.rnd_widths) as u64;
     let normalise = 2 * b.latent_dim as u64;
     let film = mlp(1, &[b.film_width], 2 * hidden as usize);
@@ -110,20 +162,18 @@ fn rnd_flop(b: &Budget) -> u64 {
 }
 
 /// The estimator: normalised entity and state features through its MLP.
-fn estimator_flop(b: &Budget, entities: usize, relationships: usize) -> u64 {
-    let inputs = aux_inputs(entities);
-    2 * inputs as u64 + mlp(inputs, b.aux_widths, relationships + 1) + relationships as u64 + 1
+fn estimator_flop(b: &CostShape<'_>) -> u64 {
+    let inputs = aux_inputs(b.entities);
+    2 * inputs as u64 + mlp(inputs, b.aux_widths, b.relationships + 1) + b.relationships as u64 + 1
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn budget(points_per_entity: usize, widths: &'static [usize]) -> Budget {
-        Budget {
+    fn budget(points_per_entity: usize, widths: &'static [usize]) -> CostShape<'static> {
+        CostShape {
             points_per_entity,
-            min_points_per_entity: 4,
-            observation_points: 4 * points_per_entity,
             knn_k: 16,
             encoder_widths: widths,
             shared_width: 256,
@@ -132,7 +182,8 @@ mod tests {
             rnd_output_dim: 64,
             film_width: 32,
             aux_widths: &[64],
-            deadline_ns: 10_000_000,
+            entities: 3,
+            relationships: 3,
         }
     }
 

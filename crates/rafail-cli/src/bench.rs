@@ -2,7 +2,9 @@
 //! compiled detector on worst-case observations (synthetic, or recorded frames of a store) at a
 //! chosen instruction-set level on one or more threads, and reports p50, p99, p99.9 and the
 //! maximum tick time against the task's deadline, with the margin and a verdict, as text and as
-//! JSON.
+//! JSON. `--calibrate` times every compiled task instead and writes a machine file: the
+//! detector's worst-case throughput on this machine, which `RAFAIL_MACHINE=FILE cargo build`
+//! checks every task's budget against (`rafail_spec::machine`).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -28,8 +30,12 @@ const OBSERVATIONS: usize = 64;
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
     /// Task (compiled into this build).
-    #[arg(long)]
-    pub task: String,
+    #[arg(long, required_unless_present = "calibrate")]
+    pub task: Option<String>,
+    /// Time every compiled task and write a machine file (to `--out`, default
+    /// `rafail-machine.toml`) for the build's budget check instead of one task's certificate.
+    #[arg(long, conflicts_with_all = ["task", "model", "data"])]
+    pub calibrate: bool,
     /// Instruction-set level of the encoder's kernels (default: the best this CPU has).
     #[arg(long, value_parser = ["portable", "avx2", "avx512"])]
     pub level: Option<String>,
@@ -55,7 +61,8 @@ pub struct BenchArgs {
     /// observations (importance and progress withheld, so the estimator runs every tick).
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Where the JSON certificate goes (default `rafail-bench-<task>.json`).
+    /// Where the JSON certificate goes (default `rafail-bench-<task>.json`), or with
+    /// `--calibrate` the machine file (default `rafail-machine.toml`).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -86,8 +93,8 @@ impl Quantiles {
     }
 }
 
-/// Runs `rafail bench`. Exit status 0 when the worst tick met the deadline, 1 when it did not
-/// (or on an error).
+/// Runs `rafail bench`. Exit status 0 when the worst tick met the deadline (with
+/// `--calibrate`: when the machine file was written), 1 when it did not (or on an error).
 pub fn run(args: &BenchArgs) -> ExitCode {
     if !(1..=MAX_TICKS).contains(&args.ticks) {
         return fail(&format!("--ticks {}: must be 1 to {MAX_TICKS}", args.ticks));
@@ -102,33 +109,143 @@ pub fn run(args: &BenchArgs) -> ExitCode {
         Ok(level) => level,
         Err(message) => return fail(&message),
     };
-    let task_name = args.task.as_str();
+    if args.calibrate {
+        return calibrate(args, level);
+    }
+    let Some(task_name) = args.task.as_deref() else {
+        return fail("--task is required (or --calibrate)");
+    };
+    let certificate = match certify(args, task_name, level) {
+        Ok(certificate) => certificate,
+        Err(message) => return fail(&message),
+    };
+    print!("{}", certificate.text());
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("rafail-bench-{task_name}.json")));
+    let json = match serde_json::to_string_pretty(&certificate.json()) {
+        Ok(json) => json,
+        Err(e) => return fail(&format!("cannot encode the certificate: {e}")),
+    };
+    if let Err(e) = std::fs::write(&out, json + "\n") {
+        return fail(&format!("{}: cannot write: {e}", out.display()));
+    }
+    println!("wrote {}", out.display());
+    if certificate.meets() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    }
+}
+
+/// Times every compiled task and writes the machine file.
+fn calibrate(args: &BenchArgs, level: SimdLevel) -> ExitCode {
+    let mut certificates = Vec::new();
+    for task in rafail::TASKS {
+        match certify(args, task.name, level) {
+            Ok(certificate) => {
+                println!(
+                    "calibrate: {}: p99.9 {:.3} ms, {:.1} GFLOP/s at p99.9",
+                    task.name,
+                    ms(certificate.quantiles.p999 as f64),
+                    certificate.p999_throughput() / 1e9
+                );
+                certificates.push(certificate);
+            }
+            Err(message) => return fail(&format!("{}: {message}", task.name)),
+        }
+    }
+    let Some(text) = machine_file(&certificates) else {
+        return fail("no task is compiled into this build");
+    };
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("rafail-machine.toml"));
+    if let Err(e) = std::fs::write(&out, text) {
+        return fail(&format!("{}: cannot write: {e}", out.display()));
+    }
+    println!(
+        "wrote {} (check budgets with RAFAIL_MACHINE={} cargo build)",
+        out.display(),
+        out.display()
+    );
+    ExitCode::SUCCESS
+}
+
+/// The machine file of a calibration run: the worst-case throughput is the lowest over the
+/// tasks of the operations of a worst tick over its p99.9 time. `None` without certificates.
+fn machine_file(certificates: &[Certificate]) -> Option<String> {
+    let first = certificates.first()?;
+    let worst = certificates
+        .iter()
+        .map(Certificate::p999_throughput)
+        .fold(f64::INFINITY, f64::min);
+    // TOML basic strings: keep printable ASCII without quotes and backslashes.
+    let cpu: String = first
+        .cpu
+        .chars()
+        .filter(|c| c.is_ascii_graphic() && *c != '"' && *c != '\\' || *c == ' ')
+        .take(200)
+        .collect();
+    let mut text = format!(
+        "# rafail machine file: the detector's measured worst-case throughput on one machine.\n\
+         # Written by `rafail bench --calibrate` ({} timed ticks per task after {} warm-up).\n\
+         # RAFAIL_MACHINE=<this file> cargo build checks every task's predicted worst tick\n\
+         # against its deadline less budget.deadline_margin.\n\
+         [machine]\n\
+         cpu = \"{cpu}\"\n\
+         level = \"{}\"\n\
+         threads = {}\n\
+         # Operations per second (as `rafail tasks` counts them) at the p99.9 tick time, the\n\
+         # lowest over the tasks below.\n\
+         worst_case_flops = {:e}\n",
+        first.ticks,
+        first.warmup,
+        first.level.as_str(),
+        first.threads,
+        worst.floor()
+    );
+    for c in certificates {
+        text.push_str(&format!(
+            "\n[[calibrated]]\ntask = \"{}\"\np999_ms = {:.4}\nflops = {:e}\n",
+            c.task.name,
+            ms(c.quantiles.p999 as f64),
+            c.p999_throughput().floor()
+        ));
+    }
+    Some(text)
+}
+
+/// Times `task_name`'s detector as `args` say.
+fn certify(args: &BenchArgs, task_name: &str, level: SimdLevel) -> Result<Certificate, String> {
     rafail::with_task!(task_name, t => {
         let mut detector = match t::Detector::boxed(&t::TASK) {
             Ok(detector) => detector,
-            Err(e) => return fail(&e.to_string()),
+            Err(e) => return Err(e.to_string()),
         };
         let bundle = match &args.model {
             Some(path) => match read_bundle(path) {
                 Ok(bundle) => bundle,
-                Err(message) => return fail(&message),
+                Err(message) => return Err(message),
             },
             None => Bundle::random(&t::TASK, 1),
         };
         if bundle.task != t::TASK.name {
-            return fail(&format!("the bundle is for task `{}`, not `{task_name}`", bundle.task));
+            return Err(format!("the bundle is for task `{}`, not `{task_name}`", bundle.task));
         }
         if let Err(e) = detector.load_bundle(&bundle) {
-            return fail(&e.to_string());
+            return Err(e.to_string());
         }
         if !detector.set_simd_level(level) {
-            return fail(&format!("level {} is not supported here", level.as_str()));
+            return Err(format!("level {} is not supported here", level.as_str()));
         }
         let mut workers = match (args.threads, &args.pin) {
             (1, None) => None,
             (threads, pin) => match detector.start_workers(threads, pin.as_deref()) {
                 Ok(workers) => Some(workers),
-                Err(e) => return fail(&format!("--threads {threads}: {e}")),
+                Err(e) => return Err(format!("--threads {threads}: {e}")),
             },
         };
         let mut observations: Vec<Box<t::Observation>> = match &args.data {
@@ -144,7 +261,7 @@ pub fn run(args: &BenchArgs) -> ExitCode {
             }
             Some(path) => match recorded(path, &t::TASK) {
                 Ok(frames) => frames,
-                Err(message) => return fail(&message),
+                Err(message) => return Err(message),
             },
         };
 
@@ -167,16 +284,11 @@ pub fn run(args: &BenchArgs) -> ExitCode {
             }
         };
         for _ in 0..args.warmup {
-            if let Err(message) = tick(&mut detector) {
-                return fail(&message);
-            }
+            tick(&mut detector)?;
         }
         let mut times = Vec::with_capacity(args.ticks);
         for _ in 0..args.ticks {
-            match tick(&mut detector) {
-                Ok(ns) => times.push(ns),
-                Err(message) => return fail(&message),
-            }
+            times.push(tick(&mut detector)?);
         }
         let over = times.iter().filter(|&&ns| ns > t::DEADLINE_NS).count();
         let quantiles = Quantiles::of(&mut times);
@@ -196,18 +308,8 @@ pub fn run(args: &BenchArgs) -> ExitCode {
             over,
             cost: TickCost::of(&t::TASK),
         };
-        print!("{}", certificate.text());
-        let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("rafail-bench-{task_name}.json")));
-        let json = match serde_json::to_string_pretty(&certificate.json()) {
-            Ok(json) => json,
-            Err(e) => return fail(&format!("cannot encode the certificate: {e}")),
-        };
-        if let Err(e) = std::fs::write(&out, json + "\n") {
-            return fail(&format!("{}: cannot write: {e}", out.display()));
-        }
-        println!("wrote {}", out.display());
-        if certificate.meets() { ExitCode::SUCCESS } else { ExitCode::FAILURE }
-    }, _ => fail(&format!(
+        Ok(certificate)
+    }, _ => Err(format!(
         "task `{task_name}` is not compiled into this build (compiled: {})",
         rafail::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
     )))
@@ -308,6 +410,11 @@ impl Certificate {
     /// Deadline minus the worst tick (negative when it missed).
     fn margin_ns(&self) -> f64 {
         self.deadline_ns() as f64 - self.quantiles.max as f64
+    }
+
+    /// Sustained operations per second at the p99.9 tick (what a machine file records).
+    fn p999_throughput(&self) -> f64 {
+        self.cost.worst_tick() as f64 * 1e9 / self.quantiles.p999.max(1) as f64
     }
 
     /// Sustained operations per second at the median tick.

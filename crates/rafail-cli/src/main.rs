@@ -138,6 +138,11 @@ enum SpecCommand {
         /// Spec files (`task-specs/*.toml`). Task names must be unique across them.
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        /// Also check each task's predicted worst tick against its deadline on the machine
+        /// this file describes (from `rafail bench --calibrate`), as `RAFAIL_MACHINE` makes the
+        /// build do.
+        #[arg(long)]
+        machine: Option<PathBuf>,
     },
 }
 
@@ -153,8 +158,8 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Tasks { task } => tasks::list(task.as_deref()),
         Command::Spec {
-            command: SpecCommand::Check { files },
-        } => tasks::check_specs(&files),
+            command: SpecCommand::Check { files, machine },
+        } => tasks::check_specs(&files, machine.as_deref()),
         Command::Sim(args) => sim::run(args),
         Command::Annotate(args) => annotate::run(&args),
         Command::Train(args) => train::run(&args),

@@ -1,7 +1,7 @@
 //! `rafail tasks` and `rafail spec check`.
 
 use std::fmt::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use rafail::TaskTable;
@@ -164,8 +164,9 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
     };
 }
 
-/// Validates spec files like the build does. Exit status 1 when any has an error.
-pub fn check_specs(files: &[PathBuf]) -> ExitCode {
+/// Validates spec files like the build does, and with a machine file their budgets as the build
+/// does with `RAFAIL_MACHINE`. Exit status 1 when any has an error.
+pub fn check_specs(files: &[PathBuf], machine: Option<&Path>) -> ExitCode {
     let mut sources = Vec::with_capacity(files.len());
     let mut failed = false;
     for file in files {
@@ -189,6 +190,18 @@ pub fn check_specs(files: &[PathBuf]) -> ExitCode {
                     spec.relationships.len(),
                     spec.spec_hash()
                 );
+            }
+            if let Some(machine) = machine {
+                let shown = machine.display().to_string();
+                match rafail_spec::machine::check_file(machine, &shown, &specs) {
+                    Ok(summaries) => summaries.iter().for_each(|line| println!("ok: {line}")),
+                    Err(error) => {
+                        for line in error.lines() {
+                            eprintln!("error: {line}");
+                        }
+                        failed = true;
+                    }
+                }
             }
         }
         Err(errors) => {

@@ -179,6 +179,91 @@ fn bench_writes_a_timing_certificate() {
 }
 
 #[test]
+fn bench_calibrate_writes_a_machine_file_that_spec_check_judges_budgets_with() {
+    let dir = scratch("bench-calibrate");
+    let output = rafail_ok(
+        &[
+            "bench",
+            "--calibrate",
+            "--level",
+            "portable",
+            "--ticks",
+            "6",
+            "--warmup",
+            "1",
+            "--out",
+            "machine.toml",
+        ],
+        &dir,
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+    for task in ["pickplace", "pouring", "uprighting"] {
+        assert!(
+            stdout.contains(&format!("calibrate: {task}: p99.9 ")),
+            "{stdout}"
+        );
+    }
+    let text = std::fs::read_to_string(dir.join("machine.toml")).unwrap();
+    let machine = rafail_spec::machine::parse("machine.toml", &text).unwrap();
+    assert_eq!((machine.level.as_str(), machine.threads), ("portable", 1));
+    assert!(machine.worst_case_flops > 1e8, "{text}");
+
+    // The shipped specs against that machine: a verdict for every task either way, and against
+    // a machine three times slower, the error at each spec's points_per_entity line.
+    let specs = workspace().join("task-specs");
+    let spec_files: Vec<String> = ["pickplace", "pouring", "uprighting"]
+        .iter()
+        .map(|t| specs.join(format!("{t}.toml")).display().to_string())
+        .collect();
+    let mut args = vec!["spec", "check", "--machine", "machine.toml"];
+    args.extend(spec_files.iter().map(String::as_str));
+    let output = rafail(&args, &dir);
+    let all = format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert_eq!(
+        all.matches("budget check: ").count()
+            + all
+                .matches("budget.points_per_entity: the predicted worst tick")
+                .count(),
+        3,
+        "{all}"
+    );
+    let slow = text.replace(
+        &format!("worst_case_flops = {:e}", machine.worst_case_flops),
+        &format!(
+            "worst_case_flops = {:e}",
+            (machine.worst_case_flops / 3.0).floor()
+        ),
+    );
+    assert_ne!(slow, text);
+    std::fs::write(dir.join("slow.toml"), slow).unwrap();
+    args[3] = "slow.toml";
+    let output = rafail(&args, &dir);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    let pouring = &spec_files[1];
+    let line = std::fs::read_to_string(pouring)
+        .unwrap()
+        .lines()
+        .position(|l| l.starts_with("points_per_entity"))
+        .unwrap()
+        + 1;
+    assert!(
+        stderr.contains(&format!(
+            "error: {pouring}:{line}: budget.points_per_entity: the predicted worst tick is "
+        )),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("help: lower budget.points_per_entity to at most "),
+        "{stderr}"
+    );
+}
+
+#[test]
 fn bench_refuses_bad_options_with_a_reason() {
     let dir = scratch("bench-refusals");
     for (args, expected) in [

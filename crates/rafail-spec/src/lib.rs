@@ -15,12 +15,14 @@ pub mod codegen;
 pub mod compile;
 pub mod error;
 pub mod hash;
+pub mod machine;
 pub mod model;
 mod parse;
 
 pub use compile::{Compiled, compile_dir, parse_sources, select, spec_files};
 pub use error::{CompileError, SpecError};
 pub use model::{
-    BudgetSpec, DetectionSpec, EntitySpec, RelationshipSpec, TaskSpec, TrainingSpec, defaults,
+    BudgetLines, BudgetSpec, DetectionSpec, EntitySpec, RelationshipSpec, TaskSpec, TrainingSpec,
+    defaults,
 };
 pub use parse::parse_spec;

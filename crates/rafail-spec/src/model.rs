@@ -32,6 +32,9 @@ pub mod defaults {
     pub const AUX_WIDTHS: [usize; 1] = [64];
     /// `budget.deadline_ms`.
     pub const DEADLINE_MS: f64 = 10.0;
+    /// `budget.deadline_margin`: the share of the deadline a predicted worst tick leaves free
+    /// (the build's budget check against a machine file).
+    pub const DEADLINE_MARGIN: f64 = 0.2;
     /// `detection.theta_imp`: the paper's importance gate.
     pub const THETA_IMP: f64 = 0.5;
     /// `detection.alpha`: reachable with 12 demonstrations by cross-fitting (needs alpha >= 1/13).
@@ -97,6 +100,22 @@ pub struct BudgetSpec {
     pub aux_widths: Vec<usize>,
     /// Per-tick deadline in milliseconds.
     pub deadline_ms: f64,
+    /// Share of the deadline the predicted worst tick must leave free when the build checks
+    /// budgets against a machine file (`RAFAIL_MACHINE`). Timing only: not in the spec hash.
+    pub deadline_margin: f64,
+    /// Where some budget fields are written, for messages that point at them.
+    pub lines: BudgetLines,
+}
+
+/// Lines of budget fields in the spec file (`None`: not written, the default applies).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BudgetLines {
+    /// `budget.points_per_entity`.
+    pub points_per_entity: Option<usize>,
+    /// `budget.deadline_ms`.
+    pub deadline_ms: Option<usize>,
+    /// `budget.deadline_margin`.
+    pub deadline_margin: Option<usize>,
 }
 
 impl BudgetSpec {

@@ -17,7 +17,8 @@ use toml::de::{DeTable, DeValue};
 
 use crate::error::{SpecError, line_of};
 use crate::model::{
-    BudgetSpec, DetectionSpec, EntitySpec, RelationshipSpec, TaskSpec, TrainingSpec, defaults,
+    BudgetLines, BudgetSpec, DetectionSpec, EntitySpec, RelationshipSpec, TaskSpec, TrainingSpec,
+    defaults,
 };
 
 type Span = Range<usize>;
@@ -71,6 +72,7 @@ struct RawBudget {
     film_width: Option<Spanned<usize>>,
     aux_widths: Option<Spanned<Vec<Spanned<usize>>>>,
     deadline_ms: Option<Spanned<f64>>,
+    deadline_margin: Option<Spanned<f64>>,
 }
 
 #[derive(Deserialize)]
@@ -510,6 +512,7 @@ impl Checker<'_> {
             film_width: None,
             aux_widths: None,
             deadline_ms: None,
+            deadline_margin: None,
         });
         let span_of = |value: Option<Span>| value.unwrap_or_else(|| fallback.clone());
 
@@ -658,6 +661,30 @@ impl Checker<'_> {
             }
         }
 
+        let deadline_margin = raw
+            .deadline_margin
+            .as_ref()
+            .map_or(defaults::DEADLINE_MARGIN, |m| *m.get_ref());
+        if let Some(margin) = &raw.deadline_margin
+            && !(0.0..1.0).contains(margin.get_ref())
+        {
+            self.error(
+                &margin.span(),
+                "budget.deadline_margin",
+                format!(
+                    "is {}; the share of the deadline a predicted worst tick must leave free lies in [0, 1)",
+                    margin.get_ref()
+                ),
+                format!("for example {}", defaults::DEADLINE_MARGIN),
+            );
+        }
+        let line = |value: Option<Span>| value.map(|span| line_of(self.input, span.start));
+        let lines = BudgetLines {
+            points_per_entity: line(raw.points_per_entity.as_ref().map(Spanned::span)),
+            deadline_ms: line(raw.deadline_ms.as_ref().map(Spanned::span)),
+            deadline_margin: line(raw.deadline_margin.as_ref().map(Spanned::span)),
+        };
+
         BudgetSpec {
             points_per_entity,
             min_points_per_entity,
@@ -671,6 +698,8 @@ impl Checker<'_> {
             film_width,
             aux_widths,
             deadline_ms,
+            deadline_margin,
+            lines,
         }
     }
 
@@ -884,7 +913,7 @@ fn edit_distance(a: &str, b: &str) -> usize {
 }
 
 /// Turns a serde/TOML error into a [`SpecError`] with the field path of the offending value.
-fn serde_error(file: &str, input: &str, error: &toml::de::Error) -> SpecError {
+pub(crate) fn serde_error(file: &str, input: &str, error: &toml::de::Error) -> SpecError {
     let message = error.message().trim().to_owned();
     let offset = error.span().map_or(0, |span| span.start);
     let line = line_of(input, offset);
