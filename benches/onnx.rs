@@ -157,18 +157,9 @@ fn encoder_at<const P: usize>(c: &mut Criterion, rows: &mut Vec<Row>) {
 }
 
 fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
-    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     format!(
-        "{cpu}, {cores} cores, native {} path, onnxruntime {} (intra-op threads 1)",
+        "{}, native {} path, onnxruntime {} (intra-op threads 1)",
+        common::cpu_and_cores(),
         SimdLevel::detect().as_str(),
         rafail_ort::ONNXRUNTIME_VERSION
     )
@@ -213,14 +204,7 @@ fn onnx(c: &mut Criterion) {
     encoder_at::<512>(c, &mut rows);
     let table = table(&rows);
     print!("{table}");
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/onnx-bench.md");
-    if let Some(dir) = path.parent() {
-        let _ = std::fs::create_dir_all(dir);
-    }
-    match std::fs::write(&path, &table) {
-        Ok(()) => println!("wrote {}", path.display()),
-        Err(e) => eprintln!("cannot write {}: {e}", path.display()),
-    }
+    common::write_table("onnx-bench.md", &table);
 }
 
 criterion_group! {

@@ -16,12 +16,14 @@
 //!
 //! Besides criterion's estimates, each benchmark prints the median, p99 and worst of a fixed
 //! number of timed runs, and the tick benchmarks the deadline and misses, so the worst case is
-//! on record. Setup (allocation, bundle loading, observation generation) is outside the timed
-//! loops. Quick run: `cargo bench --bench runtime -- --warm-up-time 1 --measurement-time 3`.
+//! on record, and the run's table is written to `target/runtime-bench.md` (`bash
+//! scripts/bench-runtime.sh` runs the bench and puts the table into the README). Setup
+//! (allocation, bundle loading, observation generation) is outside the timed loops. Quick run: `cargo bench --bench runtime -- --warm-up-time 1 --measurement-time 3`.
 
 mod common;
 
 use std::hint::black_box;
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use common::{ms, timed};
@@ -36,6 +38,30 @@ use rafail::runtime::schedule::DeadlineStats;
 use rafail::runtime::synthetic::{self, SceneSpec};
 use rafail::runtime::yardstick;
 use rafail::runtime::{SimdLevel, Slot};
+
+/// The rows of this run's table, in bench order.
+static ROWS: Mutex<Vec<String>> = Mutex::new(Vec::new());
+
+/// One table row: `| case | median | p99 | worst | note |`.
+fn row(case: &str, (median, p99, worst): (Duration, Duration, Duration), note: &str) {
+    let line = format!(
+        "| {case} | {:.3} ms | {:.3} ms | {:.3} ms | {note} |",
+        ms(median),
+        ms(p99),
+        ms(worst)
+    );
+    ROWS.lock().unwrap_or_else(|e| e.into_inner()).push(line);
+}
+
+fn write_table() {
+    let rows = ROWS.lock().unwrap_or_else(|e| e.into_inner());
+    let table = format!(
+        "Measured on: {}, one thread.\n\n| case | median | p99 | worst | note |\n|---|---:|---:|---:|---|\n{}\n",
+        common::cpu_and_cores(),
+        rows.join("\n")
+    );
+    common::write_table("runtime-bench.md", &table);
+}
 
 fn ticks(c: &mut Criterion) {
     for name in rafail::compiled::TASK_NAMES {
@@ -70,7 +96,7 @@ fn ticks(c: &mut Criterion) {
 
             let mut stats = DeadlineStats::new(t::DEADLINE_NS);
             let mut i = 0;
-            let (median, p99, worst) = timed(300, || {
+            let timing = timed(300, || {
                 i = (i + 1) % observations.len();
                 let start = Instant::now();
                 tick(&mut det, &mut observations[i]);
@@ -81,6 +107,12 @@ fn ticks(c: &mut Criterion) {
                     ..Default::default()
                 });
             });
+            let (median, p99, worst) = timing;
+            row(
+                &format!("tick, {name} ({} relationships, {} points, {})", t::RELATIONSHIPS, t::OBSERVATION_POINTS, det.simd_level().as_str()),
+                timing,
+                &format!("deadline {:.0} ms, {} misses in 300 ticks", t::DEADLINE_NS as f64 / 1e6, stats.misses),
+            );
             println!(
                 "tick/{name}: {} relationships, {} points, {}: median {:.3} ms, p99 {:.3} ms, worst {:.3} ms over 300 ticks; deadline {:.1} ms, {} misses (p99 bucket <= {:.3} ms)",
                 t::RELATIONSHIPS,
@@ -148,7 +180,13 @@ fn yardstick(c: &mut Criterion) -> Yardstick {
             black_box(out[0]);
         };
         group.bench_function(level.as_str(), |bench| bench.iter(&mut run));
-        let (median, _, _) = timed(200, &mut run);
+        let timing = timed(200, &mut run);
+        let median = timing.0;
+        row(
+            &format!("sgemm {n}x{n}x{n}, the encoder's {} tiles", level.as_str()),
+            timing,
+            &format!("{:.1} GFLOP/s at the median", rate(median) / 1e9),
+        );
         println!(
             "yardstick/sgemm{n}/{}: median {:.3} ms, {:.1} GFLOP/s",
             level.as_str(),
@@ -182,7 +220,16 @@ fn yardstick(c: &mut Criterion) -> Yardstick {
     };
     group.bench_function("matrixmultiply", |bench| bench.iter(&mut independent));
     group.finish();
-    let (median, _, _) = timed(200, &mut independent);
+    let timing = timed(200, &mut independent);
+    let median = timing.0;
+    row(
+        &format!("sgemm {n}x{n}x{n}, matrixmultiply"),
+        timing,
+        &format!(
+            "{:.1} GFLOP/s at the median (independent yardstick)",
+            rate(median) / 1e9
+        ),
+    );
     println!(
         "yardstick/sgemm{n}/matrixmultiply: median {:.3} ms, {:.1} GFLOP/s",
         ms(median),
@@ -242,6 +289,17 @@ fn encoder_at<const P: usize>(c: &mut Criterion, yardstick: &Yardstick) {
         });
         medians.push((level, median));
         let floor = flop / yardstick.floor_rate(level);
+        row(
+            &format!("encoder, {P} points, {}", level.as_str()),
+            (median, p99, worst),
+            &format!(
+                "{:.0}% of the floor throughput (floor {:.3} ms: {:.1} MFLOP at {:.1} GFLOP/s)",
+                100.0 * floor / median.as_secs_f64(),
+                floor * 1e3,
+                flop / 1e6,
+                yardstick.floor_rate(level) / 1e9
+            ),
+        );
         println!(
             "encoder/{P}pts/{}: median {:.3} ms, p99 {:.3} ms, worst {:.3} ms over 200 runs; floor {:.3} ms ({:.1} MFLOP at {:.1} GFLOP/s): {:.0}% of the floor throughput",
             level.as_str(),
@@ -263,13 +321,27 @@ fn encoder_at<const P: usize>(c: &mut Criterion, yardstick: &Yardstick) {
             portable.as_secs_f64() / fastest.as_secs_f64(),
             best.as_str()
         );
+        ROWS.lock().unwrap_or_else(|e| e.into_inner()).push(format!(
+            "| encoder, {P} points: portable / {} | {:.2}x | | | median times |",
+            best.as_str(),
+            portable.as_secs_f64() / fastest.as_secs_f64()
+        ));
     }
     group.sample_size(10);
     group.bench_function("naive", |b| b.iter(|| black_box(naive.forward(&cloud)[0])));
     group.finish();
-    let (naive_median, _, _) = timed(5, || {
+    let naive_timing = timed(5, || {
         black_box(naive.forward(&cloud)[0]);
     });
+    let naive_median = naive_timing.0;
+    row(
+        &format!("encoder, {P} points, naive reference"),
+        naive_timing,
+        &format!(
+            "edge features, full sorts: {:.0}x the fastest level",
+            naive_median.as_secs_f64() / medians.last().map_or(naive_median, |m| m.1).as_secs_f64()
+        ),
+    );
     for (level, median) in medians {
         println!(
             "encoder/{P}pts: naive median {:.1} ms, {:.0}x the {} path",
@@ -284,6 +356,7 @@ fn encoders(c: &mut Criterion) {
     let yardstick = yardstick(c);
     encoder_at::<256>(c, &yardstick);
     encoder_at::<512>(c, &yardstick);
+    write_table();
 }
 
 criterion_group! {
