@@ -34,7 +34,7 @@ use crate::limits;
 pub enum SimdLevel {
     /// The target's baseline (SSE2 on x86-64, NEON on aarch64).
     Portable = 0,
-    /// x86-64 with AVX2 and FMA (256-bit vectors, fused multiply-add).
+    /// x86-64 with AVX2, FMA and POPCNT (256-bit vectors, fused multiply-add).
     Avx2 = 1,
     /// x86-64 with AVX-512F (512-bit vectors, fused multiply-add).
     Avx512 = 2,
@@ -443,7 +443,7 @@ mod fused {
 
     impl Fma256 {
         /// # Safety
-        /// The CPU must support AVX2 and FMA ([`super::SimdLevel::Avx2`] is supported).
+        /// The CPU must support AVX2, FMA and POPCNT ([`super::SimdLevel::Avx2`] is supported).
         pub(crate) const unsafe fn new_unchecked() -> Fma256 {
             Fma256(())
         }
@@ -966,10 +966,11 @@ const SCAN_BLOCK: usize = 16;
 ///    smallest of these minima, `t`, is at or above `K` distinct keys (one per column), so the
 ///    `K` smallest keys all satisfy `key <= t`. For random keys about 1.3 K keys pass.
 /// 2. Candidates: the keys `<= t` and their indices compacted in index order, 16 keys at a time
-///    without a branch (`vcompressps` on AVX-512).
+///    without a branch (`vcompressps` on AVX-512, a lookup-table lane permutation on AVX2).
 /// 3. Ranks by counting: the rank of candidate `c`, `#{d : key_d < key_c} + #{d < c : key_d ==
 ///    key_c}`, is its position in `(key, index)` order, so ranks below `K` go straight to their
-///    output slot (population counts of compare masks on AVX-512).
+///    output slot (population counts of compare masks on AVX-512, counts kept in vector lanes
+///    on AVX2 and in the portable code).
 ///
 /// Keys are finite in practice; a NaN key never panics, it only leaves the chosen set
 /// unspecified (every output is still an index below `keys.len()`).
