@@ -288,28 +288,26 @@ fn encoder_at<const P: usize>(c: &mut Criterion, yardstick: &Yardstick) {
             black_box(enc.forward()[0]);
         });
         medians.push((level, median));
-        let floor = flop / yardstick.floor_rate(level);
-        row(
-            &format!("encoder, {P} points, {}", level.as_str()),
-            (median, p99, worst),
-            &format!(
-                "{:.0}% of the floor throughput (floor {:.3} ms: {:.1} MFLOP at {:.1} GFLOP/s)",
-                100.0 * floor / median.as_secs_f64(),
-                floor * 1e3,
-                flop / 1e6,
-                yardstick.floor_rate(level) / 1e9
-            ),
+        let rate = yardstick.floor_rate(level);
+        let floor = flop / rate;
+        let share = format!(
+            "{:.0}% of the floor throughput (floor {:.3} ms: {:.1} MFLOP at {:.1} GFLOP/s)",
+            100.0 * floor / median.as_secs_f64(),
+            floor * 1e3,
+            flop / 1e6,
+            rate / 1e9
         );
         println!(
-            "encoder/{P}pts/{}: median {:.3} ms, p99 {:.3} ms, worst {:.3} ms over 200 runs; floor {:.3} ms ({:.1} MFLOP at {:.1} GFLOP/s): {:.0}% of the floor throughput",
+            "encoder/{P}pts/{}: median {:.3} ms, p99 {:.3} ms, worst {:.3} ms over 200 runs; {share}",
             level.as_str(),
             ms(median),
             ms(p99),
             ms(worst),
-            floor * 1e3,
-            flop / 1e6,
-            yardstick.floor_rate(level) / 1e9,
-            100.0 * floor / median.as_secs_f64()
+        );
+        row(
+            &format!("encoder, {P} points, {}", level.as_str()),
+            (median, p99, worst),
+            &share,
         );
     }
     if let (Some((_, portable)), Some((best, fastest))) = (

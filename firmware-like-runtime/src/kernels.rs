@@ -607,7 +607,8 @@ mod fused {
 
     /// Ranks with the counts in vector lanes: for each value `v_d` in turn, every candidate
     /// lane `c` adds one where `v_d < v_c`, or `v_d == v_c` and `d < c`. No mask leaves the
-    /// vector unit (a population count per compare was twice as slow).
+    /// vector unit (against a population count per compare mask: 1.16 -> 1.09 ms per
+    /// 256-point encoder).
     #[target_feature(enable = "avx2")]
     #[inline]
     fn ranks256(v: &[f32; RANK_LIMIT], n: usize, rank: &mut [u32; RANK_LIMIT]) {

@@ -109,13 +109,15 @@ pub fn run(args: &BenchArgs) -> ExitCode {
         Ok(level) => level,
         Err(message) => return fail(&message),
     };
+    // Read once per run, for the record.
+    let cpu = cpu_model();
     if args.calibrate {
-        return calibrate(args, level);
+        return calibrate(args, level, &cpu);
     }
     let Some(task_name) = args.task.as_deref() else {
         return fail("--task is required (or --calibrate)");
     };
-    let certificate = match certify(args, task_name, level) {
+    let certificate = match certify(args, task_name, level, &cpu) {
         Ok(certificate) => certificate,
         Err(message) => return fail(&message),
     };
@@ -140,10 +142,10 @@ pub fn run(args: &BenchArgs) -> ExitCode {
 }
 
 /// Times every compiled task and writes the machine file.
-fn calibrate(args: &BenchArgs, level: SimdLevel) -> ExitCode {
+fn calibrate(args: &BenchArgs, level: SimdLevel, cpu: &str) -> ExitCode {
     let mut certificates = Vec::new();
     for task in rafail::TASKS {
-        match certify(args, task.name, level) {
+        match certify(args, task.name, level, cpu) {
             Ok(certificate) => {
                 println!(
                     "calibrate: {}: p99.9 {:.3} ms, {:.1} GFLOP/s at p99.9",
@@ -218,8 +220,13 @@ fn machine_file(certificates: &[Certificate]) -> Option<String> {
     Some(text)
 }
 
-/// Times `task_name`'s detector as `args` say.
-fn certify(args: &BenchArgs, task_name: &str, level: SimdLevel) -> Result<Certificate, String> {
+/// Times `task_name`'s detector as `args` say, on the CPU `cpu` (for the record).
+fn certify(
+    args: &BenchArgs,
+    task_name: &str,
+    level: SimdLevel,
+    cpu: &str,
+) -> Result<Certificate, String> {
     rafail::with_task!(task_name, t => {
         let mut detector = match t::Detector::boxed(&t::TASK) {
             Ok(detector) => detector,
@@ -303,7 +310,7 @@ fn certify(args: &BenchArgs, task_name: &str, level: SimdLevel) -> Result<Certif
             ticks: args.ticks,
             warmup: args.warmup,
             source,
-            cpu: cpu_model(),
+            cpu: cpu.to_owned(),
             quantiles,
             over,
             cost: TickCost::of(&t::TASK),

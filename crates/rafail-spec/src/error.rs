@@ -108,11 +108,13 @@ impl std::error::Error for CompileError {}
 
 /// 1-based line number of byte offset `offset` in `input`.
 pub(crate) fn line_of(input: &str, offset: usize) -> usize {
-    let end = offset.min(input.len());
-    1 + input.as_bytes()[..end]
-        .iter()
-        .filter(|&&b| b == b'\n')
-        .count()
+    line_of_bytes(input.as_bytes(), offset)
+}
+
+/// [`line_of`] for bytes that may not be UTF-8 (where a file stops being text).
+pub(crate) fn line_of_bytes(bytes: &[u8], offset: usize) -> usize {
+    let end = offset.min(bytes.len());
+    1 + bytes[..end].iter().filter(|&&b| b == b'\n').count()
 }
 
 #[cfg(test)]

@@ -31,7 +31,7 @@ use firmware_like_runtime::cost::{CostShape, TickCost};
 use serde::Deserialize;
 use toml::Spanned;
 
-use crate::error::{CompileError, SpecError, line_of};
+use crate::error::{CompileError, SpecError, line_of, line_of_bytes};
 use crate::model::TaskSpec;
 use crate::parse::serde_error;
 
@@ -138,13 +138,6 @@ pub fn read(path: &Path, shown: &str) -> Result<Machine, CompileError> {
         }])
     })?;
     parse(shown, &text).map_err(|e| CompileError::Spec(vec![e]))
-}
-
-fn line_of_bytes(bytes: &[u8], offset: usize) -> usize {
-    1 + bytes[..offset.min(bytes.len())]
-        .iter()
-        .filter(|&&b| b == b'\n')
-        .count()
 }
 
 /// Parses a machine file's text.
