@@ -233,10 +233,7 @@ fn certify(
             Err(e) => return Err(e.to_string()),
         };
         let bundle = match &args.model {
-            Some(path) => match read_bundle(path) {
-                Ok(bundle) => bundle,
-                Err(message) => return Err(message),
-            },
+            Some(path) => read_bundle(path)?,
             None => Bundle::random(&t::TASK, 1),
         };
         if bundle.task != t::TASK.name {
@@ -266,10 +263,7 @@ fn certify(
                     })
                     .collect()
             }
-            Some(path) => match recorded(path, &t::TASK) {
-                Ok(frames) => frames,
-                Err(message) => return Err(message),
-            },
+            Some(path) => recorded(path, &t::TASK)?,
         };
 
         let frames = observations.len();

@@ -316,7 +316,7 @@ mod tests {
     fn a_fitting_budget_passes_with_its_prediction() {
         let machine = parse("m.toml", MACHINE).unwrap();
         let spec = spec(128, 10.0);
-        let predictions = check(&[spec.clone()], &machine).unwrap();
+        let predictions = check(std::slice::from_ref(&spec), &machine).unwrap();
         let ops = TickCost::of_shape(&CostShape {
             points_per_entity: 128,
             knn_k: spec.budget.knn_k,
