@@ -208,8 +208,11 @@ fn bench_calibrate_writes_a_machine_file_that_spec_check_judges_budgets_with() {
     assert_eq!((machine.level.as_str(), machine.threads), ("portable", 1));
     assert!(machine.worst_case_flops > 1e8, "{text}");
 
-    // The shipped specs against that machine: a verdict for every task either way, and against
-    // a machine three times slower, the error at each spec's points_per_entity line.
+    // The shipped specs against that machine: a verdict for every task either way. Against a
+    // machine of a fixed 30 GFLOP/s (not derived from this run's speed, which a loaded debug
+    // test run makes arbitrary): pouring's 397 MFLOP worst tick (13 ms) misses its 8 ms limit
+    // at 128 points per entity and fits at fewer, so the error sits at its points_per_entity
+    // line with a value that fits.
     let specs = workspace().join("task-specs");
     let spec_files: Vec<String> = ["pickplace", "pouring", "uprighting"]
         .iter()
@@ -233,10 +236,7 @@ fn bench_calibrate_writes_a_machine_file_that_spec_check_judges_budgets_with() {
     );
     let slow = text.replace(
         &format!("worst_case_flops = {:e}", machine.worst_case_flops),
-        &format!(
-            "worst_case_flops = {:e}",
-            (machine.worst_case_flops / 3.0).floor()
-        ),
+        "worst_case_flops = 3e10",
     );
     assert_ne!(slow, text);
     std::fs::write(dir.join("slow.toml"), slow).unwrap();
