@@ -167,7 +167,7 @@ fn yardstick(c: &mut Criterion) -> Yardstick {
     let b: Vec<f32> = (0..n * n).map(|_| rng.next_signed()).collect();
     let mut panels = vec![0.0; yardstick::panel_len(n, n)];
     yardstick::to_panels(&b, n, n, &mut panels);
-    let mut pack = vec![0.0; (n + yardstick::TAIL_ROWS) * n];
+    let mut scratch = vec![0.0; yardstick::SCRATCH_ROWS * n];
     let mut out = vec![0.0; n * n];
     let flop = 2.0 * (n * n * n) as f64;
     let rate = |median: Duration| flop / median.as_secs_f64();
@@ -176,7 +176,7 @@ fn yardstick(c: &mut Criterion) -> Yardstick {
     let mut own = Vec::new();
     for level in SimdLevel::ALL.into_iter().filter(|l| l.is_supported()) {
         let mut run = || {
-            yardstick::matmul(level, &a, &panels, (n, n, n), &mut pack, &mut out);
+            yardstick::matmul(level, &a, &panels, (n, n, n), &mut scratch, &mut out);
             black_box(out[0]);
         };
         group.bench_function(level.as_str(), |bench| bench.iter(&mut run));

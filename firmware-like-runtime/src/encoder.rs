@@ -84,7 +84,8 @@ const GATHER: usize = 32;
 /// Const parameters: `P` points per pair cloud, `K` neighbours, `WMAX` the widest EdgeConv layer
 /// (capacity), `CAT` the concatenated EdgeConv width (capacity), `S` the shared width
 /// (capacity), `L` the latent size (capacity), `ENC` the parameter count (capacity). About
-/// `4 (ENC + P (CAT + 3 WMAX + 8) + 8 S)` bytes: place it in a `static` or a `Box` (see
+/// `4 (ENC + P (CAT + 3 WMAX + 37) + 24 CAT + 2 S + L) + 6 P K` bytes (`TILE` = 24 rows of kNN keys
+/// among the per-point buffers): place it in a `static` or a `Box` (see
 /// [`Encoder::init`]).
 ///
 /// Every field is an integer, a float or an array or plain struct of them, so all-zero bytes
@@ -104,10 +105,8 @@ pub struct Encoder<
     weights: [f32; ENC],
     cloud: [[f32; PAIR_FEATURES]; P],
     feat: [[f32; CAT]; P],
-    pack: [[f32; CAT]; P],
-    pack0: [[f32; PAIR_FEATURES]; P],
-    /// The zero-padded last row block of a product (see [`kernels::gemm`]).
-    tail: [[f32; CAT]; kernels::MAX_TILE_ROWS],
+    /// A product's block scratch (see [`kernels::gemm`]).
+    block: [[f32; CAT]; kernels::BLOCK_ROWS],
     ab: [[[f32; WMAX]; 2]; P],
     xt0: [[f32; P]; PAIR_FEATURES],
     xt: [[f32; P]; WMAX],
@@ -390,12 +389,12 @@ impl<
                 cols: c_in,
             }
         };
-        let (xt, pack) = if l == 0 {
-            (self.xt0.as_flattened_mut(), self.pack0.as_flattened_mut())
+        let xt = if l == 0 {
+            self.xt0.as_flattened_mut()
         } else {
-            (self.xt.as_flattened_mut(), self.pack.as_flattened_mut())
+            self.xt.as_flattened_mut()
         };
-        let tail = self.tail.as_flattened_mut();
+        let block = self.block.as_flattened_mut();
 
         // Squared norms and the transposed features X^T, panel-major (one pass over X).
         let mut start = 0;
@@ -430,7 +429,7 @@ impl<
                 x.rows(t0, rows),
                 xt,
                 None,
-                (&mut *pack, &mut *tail),
+                &mut *block,
                 |r, o0, dots| {
                     let out = &mut keys[r * P + o0..][..dots.len()];
                     for ((key, &dot), &norm) in out.iter_mut().zip(dots).zip(&norms[o0..]) {
@@ -458,7 +457,7 @@ impl<
             cols: 2 * c_out,
         };
         let ab = self.ab.as_flattened_mut().as_flattened_mut();
-        kernels::gemm::<RB, CB, T>(kernel, x, w, None, (pack, tail), |r, o0, v| {
+        kernels::gemm::<RB, CB, T>(kernel, x, w, None, block, |r, o0, v| {
             ab[r * 2 * WMAX + o0..][..v.len()].copy_from_slice(v);
         });
 
@@ -536,7 +535,7 @@ impl<
             x,
             w,
             Some(bias),
-            (self.pack.as_flattened_mut(), self.tail.as_flattened_mut()),
+            self.block.as_flattened_mut(),
             |_, o0, v| {
                 let n = v.len();
                 for ((m, s), &v) in max[o0..o0 + n].iter_mut().zip(&mut sum[o0..o0 + n]).zip(v) {

@@ -159,13 +159,10 @@ pub(crate) const PORTABLE_TILE: (usize, usize) = (6, 8);
 pub(crate) const AVX2_TILE: (usize, usize) = (6, 16);
 /// AVX-512: 8 x 32, sixteen 512-bit accumulators.
 pub(crate) const AVX512_TILE: (usize, usize) = (8, 32);
-/// The tallest tile: the rows of [`gemm`]'s zero-padded tail block.
-pub(crate) const MAX_TILE_ROWS: usize = 8;
-const _: () = assert!(
-    PORTABLE_TILE.0 <= MAX_TILE_ROWS
-        && AVX2_TILE.0 <= MAX_TILE_ROWS
-        && AVX512_TILE.0 <= MAX_TILE_ROWS
-);
+/// Rows (of `c_in` values) of [`gemm`]'s block scratch: the portable tile's row block with
+/// every value broadcast to four lanes; the fused tiles use one row of it, zeros, to pad the
+/// last row block.
+pub const BLOCK_ROWS: usize = 4 * PORTABLE_TILE.0;
 
 /// Columns per weight panel. Matrices that [`gemm`] multiplies by are stored panel-major:
 /// columns in panels of `PANEL`, each panel a contiguous `rows x width` block (`width = PANEL`
@@ -198,11 +195,11 @@ pub(crate) struct Panels<'a> {
 /// One `RB x CB` register tile of a matrix product, and one scalar step: the instruction-set
 /// specific part of [`gemm`].
 pub(crate) trait TileKernel<const RB: usize, const CB: usize>: Copy {
-    /// `RB` rows packed channel-major (`xp[c][r]` is row `r`, channel `c`) times columns
+    /// `RB` rows of `c_in` values each (`rows[r][c]`, all the same length) times columns
     /// `0..CB` of `panel` (row `c` at `c * stride`), starting from `bias` (or zero).
     fn tile(
         self,
-        xp: &[[f32; RB]],
+        rows: &[&[f32]; RB],
         panel: &[f32],
         stride: usize,
         bias: Option<&[f32]>,
@@ -210,6 +207,20 @@ pub(crate) trait TileKernel<const RB: usize, const CB: usize>: Copy {
 
     /// One accumulation step `acc + x * w`, rounded like [`TileKernel::tile`].
     fn step(self, acc: f32, x: f32, w: f32) -> f32;
+
+    /// The whole product of [`gemm`] in the loop order and packing that suit the tile (by
+    /// default [`gemm_panels`]).
+    #[inline(always)]
+    fn gemm(
+        self,
+        x: Mat<'_>,
+        w: Panels<'_>,
+        bias: Option<&[f32]>,
+        block: &mut [f32],
+        epilogue: impl FnMut(usize, usize, &[f32]),
+    ) {
+        gemm_panels::<RB, CB, Self>(self, x, w, bias, block, epilogue);
+    }
 }
 
 /// The instruction-set specific compaction of the neighbour selection.
@@ -287,25 +298,28 @@ impl Lanes4 {
         Lanes4(v[..4].try_into().expect("4 lanes"))
     }
 
-    /// `self + x * w`, lane by lane (two roundings).
+    /// `self + x * w` with a lane of `x` per lane (two roundings).
     #[inline(always)]
-    fn mul_add(self, x: f32, w: Lanes4) -> Lanes4 {
+    fn mul_add_lanes(self, x: [f32; 4], w: Lanes4) -> Lanes4 {
         let (a, w) = (self.0, w.0);
         Lanes4([
-            a[0] + x * w[0],
-            a[1] + x * w[1],
-            a[2] + x * w[2],
-            a[3] + x * w[3],
+            a[0] + x[0] * w[0],
+            a[1] + x[1] * w[1],
+            a[2] + x[2] * w[2],
+            a[3] + x[3] * w[3],
         ])
     }
 }
 
-/// The portable tile of `RB` rows by `CB = 4 NV` columns in [`Lanes4`] accumulators. Not
-/// inlined: inside the whole forward pass LLVM splits the lanes and spills the tile (measured
-/// 5.1 ms against 2.9 ms per 256-point encoder); on its own it keeps all of it in registers.
+/// The portable tile of `RB` rows by `CB = 4 NV` columns in [`Lanes4`] accumulators, over rows
+/// packed pre-broadcast (`xb[c][r]` is row `r`, channel `c`, in all four lanes): a plain vector
+/// load per row instead of a scalar load and a shuffle (with them, a third of the SSE2 loop's
+/// instructions; measured 2.88 against 2.50 ms per 256-point encoder). Not inlined: inside the
+/// whole forward pass LLVM splits the lanes and spills the tile (measured 5.1 ms against 2.9 ms
+/// per 256-point encoder); on its own it keeps all of it in registers.
 #[inline(never)]
-fn tile_lanes4<const RB: usize, const NV: usize, const CB: usize>(
-    xp: &[[f32; RB]],
+fn tile_broadcast<const RB: usize, const NV: usize, const CB: usize>(
+    xb: &[[[f32; 4]; RB]],
     panel: &[f32],
     stride: usize,
     bias: Option<&[f32]>,
@@ -316,19 +330,18 @@ fn tile_lanes4<const RB: usize, const NV: usize, const CB: usize>(
         None => [Lanes4([0.0; 4]); NV],
     };
     let mut acc = [init; RB];
-    // One bounds check for the whole panel instead of one per channel.
-    let cin = xp.len();
+    let cin = xb.len();
     assert!(
         cin == 0 || (cin - 1) * stride + CB <= panel.len(),
         "panel bounds"
     );
-    for (c, xs) in xp.iter().enumerate() {
-        let row = &panel[c * stride..c * stride + CB];
+    for (c, xs) in xb.iter().enumerate() {
+        // SAFETY: the assertion above: `c * stride + CB <= panel.len()` for every `c < cin`.
+        let row = unsafe { panel.get_unchecked(c * stride..c * stride + CB) };
         let w: [Lanes4; NV] = core::array::from_fn(|q| Lanes4::load(&row[4 * q..]));
         for r in 0..RB {
-            let xv = xs[r];
             for q in 0..NV {
-                acc[r][q] = acc[r][q].mul_add(xv, w[q]);
+                acc[r][q] = acc[r][q].mul_add_lanes(xs[r], w[q]);
             }
         }
     }
@@ -341,10 +354,67 @@ fn tile_lanes4<const RB: usize, const NV: usize, const CB: usize>(
     out
 }
 
+/// The portable product: row blocks outermost, each packed once pre-broadcast into `block`
+/// (`RB x c_in x 4` values, in L1) and multiplied by every column tile, the weights streaming
+/// from L2; [`gemm_panels`]'s order would need the whole of `x` four times over. Per output
+/// element the operation order is [`gemm`]'s, and per column the rows still reach `epilogue`
+/// in ascending order.
+#[inline(always)]
+fn gemm_broadcast<const RB: usize, const NV: usize, const CB: usize>(
+    x: Mat<'_>,
+    w: Panels<'_>,
+    bias: Option<&[f32]>,
+    block: &mut [f32],
+    mut epilogue: impl FnMut(usize, usize, &[f32]),
+) {
+    const { assert!(PANEL.is_multiple_of(CB)) };
+    let cin = x.cols;
+    assert_eq!(w.rows, cin, "inner dimensions");
+    let (lanes, _) = block[..4 * RB * cin].as_chunks_mut::<4>();
+    let mut b0 = 0;
+    while b0 < x.rows {
+        let rows = RB.min(x.rows - b0);
+        for r in 0..RB {
+            if r < rows {
+                for (c, &v) in x.row(b0 + r).iter().enumerate() {
+                    lanes[c * RB + r] = [v; 4];
+                }
+            } else {
+                for c in 0..cin {
+                    lanes[c * RB + r] = [0.0; 4];
+                }
+            }
+        }
+        let (xb, _) = lanes.as_chunks::<RB>();
+        let mut start = 0;
+        while start < w.cols {
+            let width = PANEL.min(w.cols - start);
+            let panel = &w.data[start * cin..][..width * cin];
+            let mut sub = 0;
+            while sub + CB <= width {
+                let o0 = start + sub;
+                let bias = bias.map(|bias| &bias[o0..o0 + CB]);
+                let acc = tile_broadcast::<RB, NV, CB>(xb, &panel[sub..], width, bias);
+                for (r, acc) in acc.iter().enumerate().take(rows) {
+                    epilogue(b0 + r, o0, acc);
+                }
+                sub += CB;
+            }
+            if sub < width {
+                let cols = (start, sub, width);
+                let step = |acc: f32, x: f32, w: f32| acc + x * w;
+                narrow_columns(step, x.rows(b0, rows), b0, panel, cols, bias, &mut epilogue);
+            }
+            start += width;
+        }
+        b0 += rows;
+    }
+}
+
 /// Column by column: tiles narrower than one [`Lanes4`].
 #[inline(always)]
 fn tile_scalar<const RB: usize, const CB: usize>(
-    xp: &[[f32; RB]],
+    rows: &[&[f32]; RB],
     panel: &[f32],
     stride: usize,
     bias: Option<&[f32]>,
@@ -354,47 +424,61 @@ fn tile_scalar<const RB: usize, const CB: usize>(
         let bias: &[f32; CB] = bias[..CB].try_into().expect("CB columns");
         acc.fill(*bias);
     }
-    for (c, xs) in xp.iter().enumerate() {
+    for c in 0..rows[0].len() {
         let wrow = &panel[c * stride..c * stride + CB];
         for r in 0..RB {
             for l in 0..CB {
-                acc[r][l] += xs[r] * wrow[l];
+                acc[r][l] += rows[r][c] * wrow[l];
             }
         }
     }
     acc
 }
 
-/// The portable tiles: `CB` a multiple of 4 in [`Lanes4`], narrower ones column by column.
+/// The portable tiles: `CB` a multiple of 4 through [`gemm_broadcast`] (in [`Lanes4`]),
+/// narrower ones column by column through [`gemm_panels`] (the tests' reference order).
 macro_rules! mul_add_tiles {
-    ($($cb:literal => $tile:ident $(, $nv:literal)?;)*) => {$(
+    ($($cb:literal $(=> $nv:literal)?;)*) => {$(
         impl<const RB: usize> TileKernel<RB, $cb> for MulAdd {
             #[inline(always)]
             fn tile(
                 self,
-                xp: &[[f32; RB]],
+                rows: &[&[f32]; RB],
                 panel: &[f32],
                 stride: usize,
                 bias: Option<&[f32]>,
             ) -> [[f32; $cb]; RB] {
-                $tile::<RB, $($nv,)? $cb>(xp, panel, stride, bias)
+                tile_scalar::<RB, $cb>(rows, panel, stride, bias)
             }
 
             #[inline(always)]
             fn step(self, acc: f32, x: f32, w: f32) -> f32 {
                 acc + x * w
             }
+            $(
+                #[inline(always)]
+                fn gemm(
+                    self,
+                    x: Mat<'_>,
+                    w: Panels<'_>,
+                    bias: Option<&[f32]>,
+                    block: &mut [f32],
+                    epilogue: impl FnMut(usize, usize, &[f32]),
+                ) {
+                    gemm_broadcast::<RB, $nv, $cb>(x, w, bias, block, epilogue);
+                }
+            )?
         }
     )*};
 }
 
 mul_add_tiles! {
-    1 => tile_scalar;
-    2 => tile_scalar;
-    4 => tile_lanes4, 1;
-    8 => tile_lanes4, 2;
-    16 => tile_lanes4, 4;
-    32 => tile_lanes4, 8;
+    1;
+    2;
+    4 => 1;
+    8 => 2;
+    16 => 4;
+    32 => 8;
 }
 
 impl Compare for MulAdd {
@@ -457,6 +541,18 @@ mod fused {
         }
     }
 
+    /// The common length of a tile's rows and their start pointers (the broadcasts index them
+    /// without a bounds check per value).
+    #[inline(always)]
+    fn row_pointers<const RB: usize>(rows: &[&[f32]; RB]) -> (usize, [*const f32; RB]) {
+        let cin = rows.first().map_or(0, |r| r.len());
+        assert!(
+            rows.iter().all(|r| r.len() == cin),
+            "tile rows of one length"
+        );
+        (cin, core::array::from_fn(|r| rows[r].as_ptr()))
+    }
+
     /// The panel rows a tile reads: `c * stride .. c * stride + width` for every `c < cin`.
     #[inline(always)]
     fn check_panel(panel: &[f32], stride: usize, cin: usize, width: usize) {
@@ -470,13 +566,13 @@ mod fused {
         #[inline(always)]
         fn tile(
             self,
-            xp: &[[f32; RB]],
+            rows: &[&[f32]; RB],
             panel: &[f32],
             stride: usize,
             bias: Option<&[f32]>,
         ) -> [[f32; 16]; RB] {
             // SAFETY: an `Fma256` exists only when AVX2 and FMA are supported.
-            unsafe { tile256::<RB>(xp, panel, stride, bias) }
+            unsafe { tile256::<RB>(rows, panel, stride, bias) }
         }
 
         #[inline(always)]
@@ -490,13 +586,13 @@ mod fused {
         #[inline(always)]
         fn tile(
             self,
-            xp: &[[f32; RB]],
+            rows: &[&[f32]; RB],
             panel: &[f32],
             stride: usize,
             bias: Option<&[f32]>,
         ) -> [[f32; 32]; RB] {
             // SAFETY: an `Fma512` exists only when AVX-512F is supported.
-            unsafe { tile512::<RB, 2, 32>(xp, panel, stride, bias) }
+            unsafe { tile512::<RB, 2, 32>(rows, panel, stride, bias) }
         }
 
         #[inline(always)]
@@ -510,13 +606,13 @@ mod fused {
         #[inline(always)]
         fn tile(
             self,
-            xp: &[[f32; RB]],
+            rows: &[&[f32]; RB],
             panel: &[f32],
             stride: usize,
             bias: Option<&[f32]>,
         ) -> [[f32; 16]; RB] {
             // SAFETY: an `Fma512` exists only when AVX-512F is supported.
-            unsafe { tile512::<RB, 1, 16>(xp, panel, stride, bias) }
+            unsafe { tile512::<RB, 1, 16>(rows, panel, stride, bias) }
         }
 
         #[inline(always)]
@@ -726,12 +822,13 @@ mod fused {
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     fn tile256<const RB: usize>(
-        xp: &[[f32; RB]],
+        rows: &[&[f32]; RB],
         panel: &[f32],
         stride: usize,
         bias: Option<&[f32]>,
     ) -> [[f32; 16]; RB] {
-        check_panel(panel, stride, xp.len(), 16);
+        let (cin, x) = row_pointers(rows);
+        check_panel(panel, stride, cin, 16);
         let init = match bias {
             Some(bias) => {
                 let bias = &bias[..16];
@@ -746,15 +843,16 @@ mod fused {
             None => [_mm256_setzero_ps(); 2],
         };
         let mut acc: [[__m256; 2]; RB] = [init; RB];
-        for (c, xs) in xp.iter().enumerate() {
+        for c in 0..cin {
             // SAFETY: `check_panel` above: `c * stride + 16 <= panel.len()` for
-            // every `c < xp.len()`.
+            // every `c < cin`.
             let w = unsafe {
                 let p = panel.as_ptr().add(c * stride);
                 [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))]
             };
             for r in 0..RB {
-                let xv = _mm256_set1_ps(xs[r]);
+                // SAFETY: every row holds `cin` values (`row_pointers`).
+                let xv = _mm256_set1_ps(unsafe { *x[r].add(c) });
                 acc[r][0] = _mm256_fmadd_ps(xv, w[0], acc[r][0]);
                 acc[r][1] = _mm256_fmadd_ps(xv, w[1], acc[r][1]);
             }
@@ -774,13 +872,14 @@ mod fused {
     #[target_feature(enable = "avx512f")]
     #[inline]
     fn tile512<const RB: usize, const NV: usize, const CB: usize>(
-        xp: &[[f32; RB]],
+        rows: &[&[f32]; RB],
         panel: &[f32],
         stride: usize,
         bias: Option<&[f32]>,
     ) -> [[f32; CB]; RB] {
         const { assert!(CB == 16 * NV) };
-        check_panel(panel, stride, xp.len(), CB);
+        let (cin, x) = row_pointers(rows);
+        check_panel(panel, stride, cin, CB);
         let init: [__m512; NV] = match bias {
             Some(bias) => {
                 let bias = &bias[..CB];
@@ -790,14 +889,15 @@ mod fused {
             None => [_mm512_setzero_ps(); NV],
         };
         let mut acc: [[__m512; NV]; RB] = [init; RB];
-        for (c, xs) in xp.iter().enumerate() {
+        for c in 0..cin {
             // SAFETY: `check_panel` above: `c * stride + CB <= panel.len()` for every
-            // `c < xp.len()`.
+            // `c < cin`.
             let w: [__m512; NV] = core::array::from_fn(|q| unsafe {
                 _mm512_loadu_ps(panel.as_ptr().add(c * stride + 16 * q))
             });
             for r in 0..RB {
-                let xv = _mm512_set1_ps(xs[r]);
+                // SAFETY: every row holds `cin` values (`row_pointers`).
+                let xv = _mm512_set1_ps(unsafe { *x[r].add(c) });
                 for q in 0..NV {
                     acc[r][q] = _mm512_fmadd_ps(xv, w[q], acc[r][q]);
                 }
@@ -819,22 +919,38 @@ mod fused {
 /// piece; every element is handed over exactly once, and for each column the rows arrive in
 /// ascending order.
 ///
-/// Blocks of `RB` rows of `x` are first packed channel-major into `pack` (at least
-/// `x.rows * x.cols` values), so a tile reads its `RB` inputs of a channel from one place; the
-/// rows after the last full block go zero-padded to a full block into `tail` (at least
-/// `RB * x.cols` values), whose padding rows are computed and dropped: a one-row tile would
-/// leave the FMA units waiting on two accumulators (measured 10% of a 256 x 256 product at 6
-/// rows per tile). Loop order: `CB` columns of a panel outermost, so they (`c_in x CB`) stay in
-/// L1 while all row blocks stream past; inside, tiles of `RB` rows by `CB` columns accumulate
-/// in registers. Columns after the last full `CB` take the same operation order one at a
-/// time, so the tiling never changes a value. `CB` divides [`PANEL`].
+/// `block` is scratch of at least [`BLOCK_ROWS`] `* x.cols` values. The loop order and packing
+/// are the tile's ([`TileKernel::gemm`]): [`gemm_panels`] for the fused tiles,
+/// [`gemm_broadcast`] for the portable ones.
 #[inline(always)]
 pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
     kernel: T,
     x: Mat<'_>,
     w: Panels<'_>,
     bias: Option<&[f32]>,
-    (pack, tail): (&mut [f32], &mut [f32]),
+    block: &mut [f32],
+    epilogue: impl FnMut(usize, usize, &[f32]),
+) where
+    T: TileKernel<RB, CB>,
+{
+    kernel.gemm(x, w, bias, block, epilogue);
+}
+
+/// [`gemm`] with the columns outermost: `CB` columns of a panel (`c_in x CB`, read with the
+/// panel's 128-byte stride) stay in L1 while all row blocks stream past, each tile reading its
+/// `RB` rows where they are (no packing: a broadcast per row and channel is one load from any
+/// address). The rows after the last full block go as a full block padded with a zero row
+/// (from `block`), whose padding rows are computed and dropped: a one-row tile would leave the
+/// FMA units waiting on two accumulators (measured 10% of a 256 x 256 product at 6 rows per
+/// tile). Columns after the last full `CB` take the same operation order one at a time, so the
+/// tiling never changes a value. `CB` divides [`PANEL`].
+#[inline(always)]
+pub(crate) fn gemm_panels<const RB: usize, const CB: usize, T>(
+    kernel: T,
+    x: Mat<'_>,
+    w: Panels<'_>,
+    bias: Option<&[f32]>,
+    block: &mut [f32],
     mut epilogue: impl FnMut(usize, usize, &[f32]),
 ) where
     T: TileKernel<RB, CB>,
@@ -842,28 +958,9 @@ pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
     const { assert!(PANEL.is_multiple_of(CB)) };
     let cin = x.cols;
     assert_eq!(w.rows, cin, "inner dimensions");
-    let blocks = x.rows / RB;
-    let rest = x.rows - blocks * RB;
-    let packed = &mut pack[..blocks * RB * cin];
-    for b in 0..blocks {
-        let block = &mut packed[b * RB * cin..][..RB * cin];
-        for r in 0..RB {
-            for (c, &v) in x.row(b * RB + r).iter().enumerate() {
-                block[c * RB + r] = v;
-            }
-        }
-    }
-    let tail = &mut tail[..if rest > 0 { RB * cin } else { 0 }];
-    if rest > 0 {
-        tail.fill(0.0);
-        for r in 0..rest {
-            for (c, &v) in x.row(blocks * RB + r).iter().enumerate() {
-                tail[c * RB + r] = v;
-            }
-        }
-    }
-    let (packed, _) = packed.as_chunks::<RB>();
-    let (tail, _) = tail.as_chunks::<RB>();
+    let zeros = &mut block[..cin];
+    zeros.fill(0.0);
+    let zeros = &*zeros;
     let mut start = 0;
     while start < w.cols {
         let width = PANEL.min(w.cols - start);
@@ -873,39 +970,55 @@ pub(crate) fn gemm<const RB: usize, const CB: usize, T>(
             let o0 = start + sub;
             let cols = &panel[sub..];
             let bias = bias.map(|bias| &bias[o0..o0 + CB]);
-            for b in 0..blocks {
-                let xp = &packed[b * cin..][..cin];
-                let acc = kernel.tile(xp, cols, width, bias);
-                for (r, acc) in acc.iter().enumerate() {
-                    epilogue(b * RB + r, o0, acc);
+            let mut b0 = 0;
+            while b0 < x.rows {
+                let rows = RB.min(x.rows - b0);
+                let xs: [&[f32]; RB] =
+                    core::array::from_fn(|r| if r < rows { x.row(b0 + r) } else { zeros });
+                let acc = kernel.tile(&xs, cols, width, bias);
+                for (r, acc) in acc.iter().enumerate().take(rows) {
+                    epilogue(b0 + r, o0, acc);
                 }
-            }
-            if rest > 0 {
-                let acc = kernel.tile(tail, cols, width, bias);
-                for (r, acc) in acc.iter().enumerate().take(rest) {
-                    epilogue(blocks * RB + r, o0, acc);
-                }
+                b0 += rows;
             }
             sub += CB;
         }
         if sub < width {
-            // Fewer than CB columns left in the last panel: one element at a time.
-            let mut out = [0.0_f32; CB];
-            let out = &mut out[..width - sub];
-            for r in 0..x.rows {
-                let xr = x.row(r);
-                for (t, out) in out.iter_mut().enumerate() {
-                    let mut acc = bias.map_or(0.0, |bias| bias[start + sub + t]);
-                    for (c, &xv) in xr.iter().enumerate() {
-                        let wv = panel[c * width + sub + t];
-                        acc = kernel.step(acc, xv, wv);
-                    }
-                    *out = acc;
-                }
-                epilogue(r, start + sub, out);
-            }
+            let cols = (start, sub, width);
+            let step = |acc, x, w| kernel.step(acc, x, w);
+            narrow_columns(step, x, 0, panel, cols, bias, &mut epilogue);
         }
         start += width;
+    }
+}
+
+/// The columns `start + sub..start + width` of a product (fewer than one tile, at the end of
+/// the last panel, `panel` being that panel) one element at a time, in the tiles' operation
+/// order (`step` rounds like the tiles), for the rows of `x`, reported to `epilogue` as rows
+/// `row0..`.
+#[inline(always)]
+fn narrow_columns(
+    step: impl Fn(f32, f32, f32) -> f32,
+    x: Mat<'_>,
+    row0: usize,
+    panel: &[f32],
+    (start, sub, width): (usize, usize, usize),
+    bias: Option<&[f32]>,
+    epilogue: &mut impl FnMut(usize, usize, &[f32]),
+) {
+    let mut out = [0.0_f32; PANEL];
+    let out = &mut out[..width - sub];
+    for r in 0..x.rows {
+        let xr = x.row(r);
+        for (t, out) in out.iter_mut().enumerate() {
+            let mut acc = bias.map_or(0.0, |bias| bias[start + sub + t]);
+            for (c, &xv) in xr.iter().enumerate() {
+                let wv = panel[c * width + sub + t];
+                acc = step(acc, xv, wv);
+            }
+            *out = acc;
+        }
+        epilogue(row0 + r, start + sub, out);
     }
 }
 
@@ -1227,15 +1340,11 @@ mod tests {
             assert!(seen.iter().all(|&s| s == 1));
             out
         };
-        let mut pack = std::vec![0.0; rows * cin];
         // NaN scratch: the zero padding of the tail block must not depend on what was there.
-        let mut tail = std::vec![f32::NAN; 8 * cin];
-        let a =
-            run(&mut |e| gemm::<4, 16, _>(MulAdd, xm, wm, Some(&bias), (&mut pack, &mut tail), e));
-        let b =
-            run(&mut |e| gemm::<1, 1, _>(MulAdd, xm, wm, Some(&bias), (&mut pack, &mut tail), e));
-        let c =
-            run(&mut |e| gemm::<3, 16, _>(MulAdd, xm, wm, Some(&bias), (&mut pack, &mut tail), e));
+        let mut block = std::vec![f32::NAN; BLOCK_ROWS * cin];
+        let a = run(&mut |e| gemm::<4, 16, _>(MulAdd, xm, wm, Some(&bias), &mut block, e));
+        let b = run(&mut |e| gemm::<1, 1, _>(MulAdd, xm, wm, Some(&bias), &mut block, e));
+        let c = run(&mut |e| gemm::<3, 16, _>(MulAdd, xm, wm, Some(&bias), &mut block, e));
         assert_eq!(a, b);
         assert_eq!(a, c);
         #[cfg(target_arch = "x86_64")]
@@ -1246,14 +1355,14 @@ mod tests {
                 // SAFETY: support checked just above.
                 let k = unsafe { Fma256::new_unchecked() };
                 fused.push(run(&mut |e| {
-                    gemm::<6, 16, _>(k, xm, wm, Some(&bias), (&mut pack, &mut tail), e);
+                    gemm::<6, 16, _>(k, xm, wm, Some(&bias), &mut block, e);
                 }));
             }
             if SimdLevel::Avx512.is_supported() {
                 // SAFETY: support checked just above.
                 let k = unsafe { Fma512::new_unchecked() };
                 fused.push(run(&mut |e| {
-                    gemm::<8, 32, _>(k, xm, wm, Some(&bias), (&mut pack, &mut tail), e);
+                    gemm::<8, 32, _>(k, xm, wm, Some(&bias), &mut block, e);
                 }));
             }
             for f in &fused {

@@ -10,8 +10,8 @@ use crate::kernels::{self, Mat, MulAdd, PANEL, Panels, SimdLevel};
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::{Fma256, Fma512};
 
-/// Rows of the zero-padded last block of the product's packing (the tallest tile).
-pub const TAIL_ROWS: usize = kernels::MAX_TILE_ROWS;
+/// Rows of `k` values of the product's scratch (see [`matmul`]).
+pub const SCRATCH_ROWS: usize = kernels::BLOCK_ROWS;
 
 /// Values [`to_panels`] writes for a `rows x cols` matrix (the panel layout has no padding).
 pub const fn panel_len(rows: usize, cols: usize) -> usize {
@@ -33,8 +33,8 @@ pub fn to_panels(b: &[f32], rows: usize, cols: usize, out: &mut [f32]) {
 }
 
 /// `c = a b` for the row-major `m x k` matrix `a`, the `k x n` matrix `b_panels` (from
-/// [`to_panels`]) and the row-major `m x n` output `c`, at `level`; `pack` is scratch of at
-/// least `m * k + TAIL_ROWS * k` values. Returns `false` (and computes nothing) when this CPU lacks `level`.
+/// [`to_panels`]) and the row-major `m x n` output `c`, at `level`; `scratch` holds at least
+/// `SCRATCH_ROWS * k` values. Returns `false` (and computes nothing) when this CPU lacks `level`.
 ///
 /// # Panics
 /// When a buffer is shorter than its shape says.
@@ -44,7 +44,7 @@ pub fn matmul(
     a: &[f32],
     b_panels: &[f32],
     (m, k, n): (usize, usize, usize),
-    pack: &mut [f32],
+    scratch: &mut [f32],
     c: &mut [f32],
 ) -> bool {
     if !level.is_supported() {
@@ -62,28 +62,23 @@ pub fn matmul(
         cols: n,
     };
     let c = &mut c[..m * n];
-    let (pack, tail) = pack[..(m + TAIL_ROWS) * k].split_at_mut(m * k);
+    let block = &mut scratch[..SCRATCH_ROWS * k];
     let mut store = |r: usize, o0: usize, v: &[f32]| c[r * n + o0..][..v.len()].copy_from_slice(v);
     match level {
         #[cfg(target_arch = "x86_64")]
         SimdLevel::Avx512 => {
             // SAFETY: `level.is_supported()` was checked above.
-            unsafe { matmul_avx512(x, w, (pack, tail), &mut store) }
+            unsafe { matmul_avx512(x, w, block, &mut store) }
         }
         #[cfg(target_arch = "x86_64")]
         SimdLevel::Avx2 => {
             // SAFETY: as above.
-            unsafe { matmul_avx2(x, w, (pack, tail), &mut store) }
+            unsafe { matmul_avx2(x, w, block, &mut store) }
         }
         _ => {
             const { assert!(PANEL.is_multiple_of(kernels::PORTABLE_TILE.1)) };
             kernels::gemm::<{ kernels::PORTABLE_TILE.0 }, { kernels::PORTABLE_TILE.1 }, _>(
-                MulAdd,
-                x,
-                w,
-                None,
-                (pack, tail),
-                store,
+                MulAdd, x, w, None, block, store,
             );
         }
     }
@@ -95,18 +90,13 @@ pub fn matmul(
 fn matmul_avx2(
     x: Mat<'_>,
     w: Panels<'_>,
-    (pack, tail): (&mut [f32], &mut [f32]),
+    block: &mut [f32],
     store: &mut dyn FnMut(usize, usize, &[f32]),
 ) {
     // SAFETY: only called when AVX2 and FMA are supported (see `matmul`).
     let kernel = unsafe { Fma256::new_unchecked() };
     kernels::gemm::<{ kernels::AVX2_TILE.0 }, { kernels::AVX2_TILE.1 }, _>(
-        kernel,
-        x,
-        w,
-        None,
-        (pack, tail),
-        store,
+        kernel, x, w, None, block, store,
     );
 }
 
@@ -115,18 +105,13 @@ fn matmul_avx2(
 fn matmul_avx512(
     x: Mat<'_>,
     w: Panels<'_>,
-    (pack, tail): (&mut [f32], &mut [f32]),
+    block: &mut [f32],
     store: &mut dyn FnMut(usize, usize, &[f32]),
 ) {
     // SAFETY: only called when AVX-512F is supported (see `matmul`).
     let kernel = unsafe { Fma512::new_unchecked() };
     kernels::gemm::<{ kernels::AVX512_TILE.0 }, { kernels::AVX512_TILE.1 }, _>(
-        kernel,
-        x,
-        w,
-        None,
-        (pack, tail),
-        store,
+        kernel, x, w, None, block, store,
     );
 }
 
@@ -155,10 +140,10 @@ mod tests {
                     .sum();
             }
         }
-        let mut pack = vec![0.0; (m + TAIL_ROWS) * k];
+        let mut scratch = vec![0.0; SCRATCH_ROWS * k];
         for level in SimdLevel::ALL {
             let mut c = vec![f32::NAN; m * n];
-            if !matmul(level, &a, &panels, (m, k, n), &mut pack, &mut c) {
+            if !matmul(level, &a, &panels, (m, k, n), &mut scratch, &mut c) {
                 continue;
             }
             let worst = c
