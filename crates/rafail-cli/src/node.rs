@@ -91,10 +91,15 @@ pub struct NodeArgs {
     /// Print one line per tick report.
     #[arg(long)]
     pub verbose: bool,
+    /// Check the model and configuration (certificates and account files included), print
+    /// what the node would enforce (endpoints, authentication, who may publish and subscribe)
+    /// and exit without opening a session.
+    #[arg(long)]
+    pub check_config: bool,
 }
 
 /// Fault counters worth a line when they grow.
-fn problems(f: &Faults) -> [(&'static str, u64); 12] {
+fn problems(f: &Faults) -> [(&'static str, u64); 15] {
     [
         ("truncated", f.truncated),
         ("malformed", f.malformed),
@@ -103,6 +108,9 @@ fn problems(f: &Faults) -> [(&'static str, u64); 12] {
         ("duplicate", f.duplicate),
         ("out_of_order", f.out_of_order),
         ("old_episode", f.old_episode),
+        ("seq_jumps", f.seq_jumps),
+        ("episode_jumps", f.episode_jumps),
+        ("resyncs", f.resyncs),
         ("points_dropped", f.points_dropped),
         ("stale_gaps", f.stale_gaps),
         ("disconnects", f.disconnects),
@@ -206,6 +214,23 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
         Ok(bytes) => bytes,
         Err(e) => return fail(&format!("{}: cannot read: {e}", args.model.display())),
     };
+    if args.check_config {
+        return match Node::check_config(&model, &config) {
+            Ok(text) => {
+                print!("{text}");
+                ExitCode::SUCCESS
+            }
+            Err(e @ (NodeError::Bundle(_) | NodeError::UnknownTask(_))) => {
+                fail(&format!("{}: {e}", args.model.display()))
+            }
+            Err(e) => fail(&e.to_string()),
+        };
+    }
+    if !config.security.is_authenticated() {
+        eprintln!(
+            "warning: [security] mode = \"none\": no authentication — any process that reaches this node's endpoints can publish observations, start, reset or silence it and forge alarms; use mode = \"tls\" beside a robot (README: Securing the node)"
+        );
+    }
     let hooks = Hooks {
         on_publish: Some(Box::new(printer(args.verbose))),
         loop_probe: None,
@@ -262,7 +287,9 @@ pub struct ReplayArgs {
     /// Task of the store (default: the store's `task` attribute).
     #[arg(long)]
     pub task: Option<String>,
-    /// Node configuration to take the robot and [zenoh] settings from (the flags override it).
+    /// Configuration (TOML) to take the robot, [zenoh] and [security] settings from (the flags
+    /// override it); under `tls` its certificate is the replay's own (a policy identity), its
+    /// `nodes` the identities whose reports and alarms it takes.
     #[arg(long)]
     pub config: Option<PathBuf>,
     #[command(flatten)]
@@ -303,6 +330,7 @@ pub fn run_replay(args: &ReplayArgs) -> ExitCode {
     let config = ReplayConfig {
         robot: node_config.robot,
         zenoh: node_config.zenoh,
+        security: node_config.security,
         rate_hz: args.rate_hz,
         labels: if args.labels == "store" {
             Labels::Store

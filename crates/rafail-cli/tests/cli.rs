@@ -959,3 +959,72 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert!(stderr.contains("calibrated on this very store"), "{stderr}");
 }
+
+#[test]
+fn node_check_config_prints_what_will_be_enforced_and_refuses_an_open_tls_door() {
+    let dir = scratch("node-check-config");
+    rafail_ok(
+        &[
+            "model",
+            "random",
+            "--task",
+            "pickplace",
+            "--seed",
+            "1",
+            "--out",
+            "pp.rafail",
+        ],
+        &dir,
+    );
+    // The lab default: loopback only, no scouting, and the warning says so.
+    let out = rafail_ok(&["node", "--model", "pp.rafail", "--check-config"], &dir);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("listen [\"tcp/127.0.0.1:0\"]"), "{text}");
+    assert!(text.contains("multicast scouting false"), "{text}");
+    assert!(text.contains("security: none"), "{text}");
+    // Mutual TLS: the files must exist; then the rules are printed.
+    for file in ["ca.pem", "node.pem", "node.key"] {
+        std::fs::write(dir.join(file), "placeholder\n").unwrap();
+    }
+    let toml = "robot = \"ur10e\"\n[zenoh]\nlisten = [\"tls/0.0.0.0:7447\"]\n[security]\nmode = \"tls\"\nca = \"ca.pem\"\ncertificate = \"node.pem\"\nprivate_key = \"node.key\"\npolicy = [\"ur10e-policy\"]\nmonitors = [\"operator-console\"]\n";
+    std::fs::write(dir.join("node.toml"), toml).unwrap();
+    let out = rafail_ok(
+        &[
+            "node",
+            "--model",
+            "pp.rafail",
+            "--config",
+            "node.toml",
+            "--check-config",
+        ],
+        &dir,
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("security: mutual TLS"), "{text}");
+    assert!(
+        text.contains(
+            "publish on rafail/ur10e/pickplace/obs and rafail/ur10e/pickplace/control: ur10e-policy"
+        ),
+        "{text}"
+    );
+    // A tcp/ endpoint beside TLS would be a door without a lock.
+    let out = rafail(
+        &[
+            "node",
+            "--model",
+            "pp.rafail",
+            "--config",
+            "node.toml",
+            "--listen",
+            "tcp/0.0.0.0:7447",
+            "--check-config",
+        ],
+        &dir,
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("endpoint `tcp/0.0.0.0:7447`: mode = \"tls\" accepts only tls/ endpoints"),
+        "{err}"
+    );
+}

@@ -18,16 +18,24 @@
 //! # rate_hz = 10.0                 # default: the task's rate (10 Hz for the shipped tasks)
 //! stale_after_ticks = 5            # ticks without input that count as a stale gap
 //! # max_ticks = 600                # stop after this many ticks (default: run until killed)
+//!
+//! [security]                       # who may talk to the node (see `security`)
+//! mode = "none"                    # "tls", "password" or "none" (a lab bench: loopback only)
 //! ```
 //!
 //! Unknown fields are errors, so a typo does not silently fall back to a default.
+//!
+//! With `[security] mode = "none"` (the default) and no `listen` or `config_file`, the node
+//! listens on `tcp/127.0.0.1:0` and multicast scouting is off unless set: an unauthenticated
+//! detector is reachable from this machine only, unless told otherwise.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use crate::keys;
+use crate::keys::{self, Keys};
+use crate::security::{self, Role, Security, SecurityMode, json_string};
 
 /// The zenoh mode of the node's session.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
@@ -126,6 +134,9 @@ pub struct NodeConfig {
     /// The loop.
     #[serde(default, rename = "loop")]
     pub timing: LoopSettings,
+    /// Who may talk to the node.
+    #[serde(default)]
+    pub security: Security,
 }
 
 /// The robot name when none is configured.
@@ -141,6 +152,7 @@ impl Default for NodeConfig {
             robot: default_robot(),
             zenoh: ZenohSettings::default(),
             timing: LoopSettings::default(),
+            security: Security::default(),
         }
     }
 }
@@ -168,6 +180,7 @@ impl NodeConfig {
         {
             *file = base.join(&*file);
         }
+        config.security.resolve_paths(base);
         config
             .validate()
             .map_err(|e| ConfigError(format!("{origin}: {e}")))?;
@@ -207,7 +220,9 @@ impl NodeConfig {
                 "loop.stale_after_ticks = 0: must be at least 1".to_owned(),
             ));
         }
-        Ok(())
+        self.security.validate()?;
+        self.security
+            .check_endpoints(self.zenoh.listen.iter().chain(&self.zenoh.connect))
     }
 }
 
@@ -238,30 +253,8 @@ fn to_json5(value: &toml::Value) -> Result<String, ConfigError> {
     })
 }
 
-fn json_string(s: &str) -> String {
-    let mut out = String::with_capacity(s.len() + 2);
-    out.push('"');
-    for c in s.chars() {
-        match c {
-            '"' => out.push_str("\\\""),
-            '\\' => out.push_str("\\\\"),
-            c if (c as u32) < 0x20 => out.push_str(&format!("\\u{:04x}", c as u32)),
-            c => out.push(c),
-        }
-    }
-    out.push('"');
-    out
-}
-
 fn json_list(items: &[String]) -> String {
-    format!(
-        "[{}]",
-        items
-            .iter()
-            .map(|s| json_string(s))
-            .collect::<Vec<_>>()
-            .join(",")
-    )
+    security::json_list(items.iter().map(String::as_str))
 }
 
 impl ZenohSettings {
@@ -298,6 +291,44 @@ impl ZenohSettings {
         }
         for (key, value) in &self.set {
             set(key, to_json5(value)?)?;
+        }
+        Ok(config)
+    }
+
+    /// [`ZenohSettings::to_zenoh`] with `security` enforced for `role` on `keys`: the
+    /// transport's authentication and the access-control list, or for `mode = "none"` the lab
+    /// defaults (loopback listening, no multicast scouting, where nothing else is set).
+    pub fn to_zenoh_secured(
+        &self,
+        security: &Security,
+        role: Role,
+        keys: &Keys,
+    ) -> Result<zenoh::Config, ConfigError> {
+        security.validate()?;
+        security.check_endpoints(self.listen.iter().chain(&self.connect))?;
+        let mut config = self.to_zenoh()?;
+        let mut set = |key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| ConfigError(format!("zenoh option `{key}` from [security]: {e}")))
+        };
+        let defaults = self.config_file.is_none();
+        if defaults && self.listen.is_empty() && self.mode != Some(Mode::Client) {
+            let scheme = if security.mode == SecurityMode::Tls {
+                "tls"
+            } else {
+                "tcp"
+            };
+            set(
+                "listen/endpoints",
+                json_list(&[format!("{scheme}/127.0.0.1:0")]),
+            )?;
+        }
+        if defaults && self.multicast_scouting.is_none() && !security.is_authenticated() {
+            set("scouting/multicast/enabled", "false".to_owned())?;
+        }
+        for (key, value) in security.zenoh_options(role, keys)? {
+            set(&key, value)?;
         }
         Ok(config)
     }

@@ -50,6 +50,12 @@ pub struct Counters {
     pub reconnects: AtomicU64,
     /// See [`Faults::deadline_misses`].
     pub deadline_misses: AtomicU64,
+    /// See [`Faults::seq_jumps`].
+    pub seq_jumps: AtomicU64,
+    /// See [`Faults::episode_jumps`].
+    pub episode_jumps: AtomicU64,
+    /// See [`Faults::resyncs`].
+    pub resyncs: AtomicU64,
 }
 
 /// Adds one to `counter`.
@@ -84,6 +90,9 @@ impl Counters {
             disconnects: get(&self.disconnects),
             reconnects: get(&self.reconnects),
             deadline_misses: get(&self.deadline_misses),
+            seq_jumps: get(&self.seq_jumps),
+            episode_jumps: get(&self.episode_jumps),
+            resyncs: get(&self.resyncs),
         }
     }
 }

@@ -13,6 +13,7 @@
 //! - [`wire`]: the schema, the encoders and the allocation-free observation decoder.
 //! - [`keys`]: the key expressions.
 //! - [`config`]: the node's TOML configuration, flag overrides, the zenoh configuration.
+//! - [`security`]: who may talk to the node: authentication and access control.
 //! - [`slot`]: the newest-wins triple buffer between the zenoh threads and the loop.
 //! - [`input`]: what happens to a payload on the receiving thread (decode, checks, counts).
 //! - [`counters`]: the fault counters every report carries ([`wire::Faults`]).
@@ -34,6 +35,7 @@ pub mod input;
 pub mod keys;
 pub mod node;
 pub mod replay;
+pub mod security;
 pub mod slot;
 pub mod wire;
 
@@ -41,4 +43,5 @@ pub use config::{LoopSettings, Mode, NodeConfig, ZenohSettings};
 pub use keys::Keys;
 pub use node::{Hooks, LoopProbe, Node, NodeError, NodeSummary, Summary};
 pub use replay::{Labels, ReplayConfig, ReplayOutcome, replay};
+pub use security::{Role, Security, SecurityMode};
 pub use wire::{Faults, SCHEMA_VERSION};

@@ -40,6 +40,7 @@ use crate::config::NodeConfig;
 use crate::counters::{Counters, bump};
 use crate::input::Receiver;
 use crate::keys::Keys;
+use crate::security::Role;
 use crate::slot::{EpisodeChange, NewestSlot};
 use crate::wire::{self, ALARM_CAPACITY, AlarmMessage, Faults, Kind, REPORT_CAPACITY};
 
@@ -611,6 +612,42 @@ impl Node {
         }, _ => Err(NodeError::UnknownTask(task)))
     }
 
+    /// What a node with `model` and `config` would enforce, in words, after every check
+    /// [`Node::start`] makes short of opening the session (the bundle, the configuration, the
+    /// certificate and account files): `rafail node --check-config`.
+    pub fn check_config(model: &[u8], config: &NodeConfig) -> Result<String, NodeError> {
+        let bad = |e: crate::config::ConfigError| NodeError::Config(e.to_string());
+        config.validate().map_err(bad)?;
+        let bundle = Bundle::from_bytes(model).map_err(|e| NodeError::Bundle(e.to_string()))?;
+        let task = rafail::task(&bundle.task)
+            .ok_or_else(|| NodeError::UnknownTask(bundle.task.clone()))?;
+        let keys =
+            Keys::new(&config.robot, task.name).map_err(|e| NodeError::Config(e.to_string()))?;
+        let zenoh = config
+            .zenoh
+            .to_zenoh_secured(&config.security, Role::Node, &keys)
+            .map_err(bad)?;
+        let get = |key: &str| {
+            zenoh
+                .get_json(key)
+                .unwrap_or_else(|_| "(zenoh's default)".to_owned())
+        };
+        Ok(format!(
+            "task {} (spec hash {:#018x}); keys {}, {}, {}, {}\nzenoh: mode {}, listen {}, connect {}, multicast scouting {}\n{}",
+            task.name,
+            task.spec_hash,
+            keys.obs,
+            keys.control,
+            keys.report,
+            keys.alarm,
+            get("mode"),
+            get("listen/endpoints"),
+            get("connect/endpoints"),
+            get("scouting/multicast/enabled"),
+            config.security.describe(Role::Node, &keys)
+        ))
+    }
+
     /// The task.
     pub fn task(&self) -> &'static TaskTable {
         self.task
@@ -703,7 +740,7 @@ fn start_typed<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
     };
     let zenoh_config = config
         .zenoh
-        .to_zenoh()
+        .to_zenoh_secured(&config.security, Role::Node, &keys)
         .map_err(|e| NodeError::Config(e.to_string()))?;
     let session = zenoh::open(zenoh_config)
         .wait()

@@ -27,6 +27,7 @@ use zenoh::qos::CongestionControl;
 use crate::config::{DEFAULT_ROBOT, ZenohSettings};
 use crate::keys::Keys;
 use crate::node::zenoh_error;
+use crate::security::{Role, Security};
 use crate::wire::{self, Command, Faults};
 
 /// Where the observations' importance and progress come from (as `rafail run --labels`).
@@ -46,6 +47,8 @@ pub struct ReplayConfig {
     pub robot: String,
     /// How to reach the node.
     pub zenoh: ZenohSettings,
+    /// How to authenticate, and whose reports and alarms to take.
+    pub security: Security,
     /// Observations per second (default: the task's rate).
     pub rate_hz: Option<f64>,
     /// Importance and progress source.
@@ -63,6 +66,7 @@ impl Default for ReplayConfig {
         ReplayConfig {
             robot: DEFAULT_ROBOT.to_owned(),
             zenoh: ZenohSettings::default(),
+            security: Security::default(),
             rate_hz: None,
             labels: Labels::Estimator,
             episode_id: None,
@@ -309,7 +313,7 @@ fn replay_typed<const N: usize, const R: usize>(
         .unwrap_or_else(|| u32::try_from(episode).unwrap_or(u32::MAX));
     let zenoh_config = config
         .zenoh
-        .to_zenoh()
+        .to_zenoh_secured(&config.security, Role::Policy, &keys)
         .map_err(|e| ReplayError(e.to_string()))?;
     let session = zenoh::open(zenoh_config)
         .wait()

@@ -453,11 +453,21 @@ pub struct Faults {
     pub reconnects: u64,
     /// Ticks whose response time exceeded the deadline (the runtime's accounting).
     pub deadline_misses: u64,
+    /// Observations whose `seq` was more than `input::SEQ_WINDOW` past the last accepted one
+    /// (refused). Fields from here on were added after schema version 1 first shipped; they
+    /// follow the older ones, so a reader of the older fields still decodes a report.
+    pub seq_jumps: u64,
+    /// Observations of an episode more than `input::EPISODE_WINDOW` past the current one
+    /// (refused).
+    pub episode_jumps: u64,
+    /// Times the node followed a publisher it had lost track of (`input::RESYNC_RUN` refused
+    /// observations in a row that continue each other).
+    pub resyncs: u64,
 }
 
 impl Faults {
     /// Number of fields (all varints).
-    pub const FIELDS: usize = 21;
+    pub const FIELDS: usize = 24;
     /// Upper bound on the encoding.
     pub const MAX_ENCODED_LEN: usize = Self::FIELDS * 10;
 }
@@ -710,6 +720,9 @@ mod tests {
             disconnects: max,
             reconnects: max,
             deadline_misses: max,
+            seq_jumps: max,
+            episode_jumps: max,
+            resyncs: max,
         };
         let mut buf = [0u8; REPORT_CAPACITY];
         let n = encode_report(u64::MAX, Some(u32::MAX), &report, &faults, &mut buf).unwrap();

@@ -9,7 +9,10 @@
 //!   the router going away and coming back;
 //! - `soak`: 3,000 ticks at an accelerated rate, with episodes and alarms, counting the loop
 //!   thread's heap allocations (none) and checking that no latch is ever lost;
-//! - `python`: the Python alarm monitor (`examples/zenoh/alarms.py`) against a node.
+//! - `python`: the Python alarm monitor (`examples/zenoh/alarms.py`) against a node;
+//! - `security`: a node under mutual TLS takes observations and control only from the policy's
+//!   certificate, reports only to the policy and monitors; sessions without a certificate of
+//!   the network's CA get no link at all.
 //!
 //! One test binary for the crate (link time on a 2-core CI). Its global allocator counts the
 //! allocations of threads that switched counting on (the loop thread, through the node's
@@ -25,6 +28,8 @@ mod equivalence;
 mod faults;
 #[path = "node/python.rs"]
 mod python;
+#[path = "node/security.rs"]
+mod security;
 #[path = "node/soak.rs"]
 mod soak;
 

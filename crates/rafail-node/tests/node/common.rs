@@ -191,6 +191,7 @@ pub fn peer_config(robot: &str, port: u16, rate_hz: Option<f64>) -> NodeConfig {
             rate_hz,
             ..LoopSettings::default()
         },
+        security: Default::default(),
     }
 }
 
@@ -239,7 +240,12 @@ impl Peer {
     }
 
     pub fn with_wait(settings: &ZenohSettings, robot: &str, wait: bool) -> Peer {
-        let session = zenoh::open(settings.to_zenoh().unwrap()).wait().unwrap();
+        Self::from_config(settings.to_zenoh().unwrap(), robot, wait)
+    }
+
+    /// A session opened with a ready zenoh configuration (see [`Peer::with_wait`]).
+    pub fn from_config(config: zenoh::Config, robot: &str, wait: bool) -> Peer {
+        let session = zenoh::open(config).wait().unwrap();
         let keys = Keys::new(robot, "pickplace").unwrap();
         let seen = Arc::new((Mutex::new(Collected::default()), Condvar::new()));
         let s = seen.clone();

@@ -280,6 +280,7 @@ fn the_router_going_away_and_coming_back_is_survived_and_counted() {
             rate_hz: Some(50.0),
             ..LoopSettings::default()
         },
+        security: Default::default(),
     };
     let node = start_node(&config, Default::default());
     let peer = Peer::new(&client, "faults-router");
