@@ -99,9 +99,15 @@ fn keys() -> Keys {
     Keys::new(ROBOT, "pickplace").unwrap()
 }
 
-/// A session as a policy or monitor with `security`, connecting to the node's port.
-fn client(security: &Security, port: u16, wait: bool) -> Peer {
-    let config = endpoint_settings("tls", None, Some(port))
+/// A session as a policy or monitor with `security`, listening on `listen` (or a random
+/// loopback port) and connecting to the `connect` ports.
+fn client(security: &Security, listen: Option<u16>, connect: &[u16], wait: bool) -> Peer {
+    let mut settings = endpoint_settings("tls", listen, None);
+    settings.connect = connect
+        .iter()
+        .map(|p| format!("tls/localhost:{p}"))
+        .collect();
+    let config = settings
         .to_zenoh_secured(security, Role::Policy, &keys())
         .unwrap();
     Peer::from_config(config, ROBOT, wait)
@@ -128,25 +134,29 @@ fn a_tls_node_takes_input_only_from_the_policy_and_reports_only_to_its_monitors(
     };
     let node = start_node(&node_config, Default::default());
 
-    // The policy: connects, is subscribed to, gets reports, and its observations count.
-    let policy = client(&tls(&ca, &dir.0, &authority, POLICY), port, true);
+    // The policy: connects, is subscribed to, gets reports, and its observations count. It
+    // listens on a port of its own too, which the intruder below connects to directly.
+    let policy_port = free_port();
+    let policy_security = tls(&ca, &dir.0, &authority, POLICY);
+    let policy = client(&policy_security, Some(policy_port), &[port], true);
     policy.put(&blind(1, None), 0);
     assert!(policy.wait_evaluated(0, 1), "the policy's observation");
     policy.command(Command::Start { episode: 1 });
     assert!(eventually(TIMEOUT, || node.faults().controls == 1));
 
     // A monitor: authenticated, gets reports, but may not publish observations or control.
-    let monitor = client(&tls(&ca, &dir.0, &authority, MONITOR), port, false);
+    let monitor = client(&tls(&ca, &dir.0, &authority, MONITOR), None, &[port], false);
     assert!(
         monitor.wait_for(TIMEOUT, |c| !c.reports.is_empty()),
         "the monitor gets reports"
     );
     // An intruder: a certificate of the network's CA with a common name the node does not
     // know. It connects, and gets nothing through in either direction.
-    let intruder = client(&tls(&ca, &dir.0, &authority, "intruder"), port, false);
+    let intruder_security = tls(&ca, &dir.0, &authority, "intruder");
+    let intruder = client(&intruder_security, None, &[port, policy_port], false);
     assert!(
-        eventually(TIMEOUT, || peers(&intruder) > 0),
-        "the intruder links"
+        eventually(TIMEOUT, || peers(&intruder) >= 2),
+        "the intruder links to the node and to the policy"
     );
     let before = node.faults();
     for (i, peer) in [&monitor, &intruder].into_iter().enumerate() {
@@ -155,6 +165,12 @@ fn a_tls_node_takes_input_only_from_the_policy_and_reports_only_to_its_monitors(
         }
         peer.command(Command::Reset);
         peer.command(Command::Start { episode: 99 });
+        // And a forged alarm: the policy's own rules take alarms from the node only.
+        let keys = keys();
+        peer.session
+            .put(keys.alarm, b"forged alarm".as_slice())
+            .wait()
+            .unwrap();
     }
     // A session with a certificate of another CA, claiming the policy's name, and a session
     // without TLS: neither gets a link.
@@ -164,7 +180,8 @@ fn a_tls_node_takes_input_only_from_the_policy_and_reports_only_to_its_monitors(
     let forger_ca = forger_authority.write(&other_dir);
     let forger = client(
         &tls(&forger_ca, &other_dir, &forger_authority, POLICY),
-        port,
+        None,
+        &[port],
         false,
     );
     let plain = Peer::from_config(
@@ -200,6 +217,10 @@ fn a_tls_node_takes_input_only_from_the_policy_and_reports_only_to_its_monitors(
     let reports = |peer: &Peer| peer.wait_for(Duration::ZERO, |c| !c.reports.is_empty());
     assert!(!reports(&intruder), "the intruder got reports");
     assert!(!reports(&forger) && !reports(&plain));
+    assert!(
+        policy.wait_for(Duration::ZERO, |c| c.alarms.is_empty()),
+        "a forged alarm reached the policy"
+    );
     drop((policy, monitor, intruder, forger, plain));
     node.stop().unwrap();
 }
