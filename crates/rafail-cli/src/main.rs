@@ -21,6 +21,7 @@ mod eval;
 mod export;
 mod memory;
 mod node;
+mod pipe;
 mod run;
 mod sim;
 mod tasks;
@@ -155,6 +156,9 @@ pub(crate) fn fail(message: &str) -> ExitCode {
 fn main() -> ExitCode {
     memory::keep_freed_memory();
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Node(_) | Command::Replay(_)) {
+        pipe::end_quietly_on_closed_stdout();
+    }
     match cli.command {
         Command::Tasks { task } => tasks::list(task.as_deref()),
         Command::Spec {

@@ -1028,3 +1028,25 @@ fn node_check_config_prints_what_will_be_enforced_and_refuses_an_open_tls_door()
         "{err}"
     );
 }
+
+#[test]
+fn a_closed_stdout_ends_a_command_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    // The pipe's read end is closed before the command writes: as in `rafail tasks | head -0`.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let output = Command::new(env!("CARGO_BIN_EXE_rafail"))
+        .arg("tasks")
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(
+        output.status.signal(),
+        Some(13),
+        "ended by SIGPIPE, not an exit code: {:?} {stderr}",
+        output.status
+    );
+}
