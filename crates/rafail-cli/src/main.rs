@@ -153,6 +153,19 @@ pub(crate) fn fail(message: &str) -> ExitCode {
     ExitCode::FAILURE
 }
 
+/// The most threads any command starts (`--threads`).
+pub(crate) const MAX_THREADS: usize = 256;
+
+/// A count flag's parser: `0..=max`, with clap's message naming the range.
+pub(crate) fn count(max: usize) -> clap::builder::RangedU64ValueParser<usize> {
+    count_from(0, max)
+}
+
+/// A count flag's parser: `min..=max`.
+pub(crate) fn count_from(min: usize, max: usize) -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::new().range(min as u64..=max as u64)
+}
+
 fn main() -> ExitCode {
     memory::keep_freed_memory();
     let cli = Cli::parse();

@@ -210,6 +210,9 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
     if args.max_ticks.is_some() {
         config.timing.max_ticks = args.max_ticks;
     }
+    if let Err(e) = config.validate() {
+        return fail(&e.to_string());
+    }
     let model = match std::fs::read(&args.model) {
         Ok(bytes) => bytes,
         Err(e) => return fail(&format!("{}: cannot read: {e}", args.model.display())),

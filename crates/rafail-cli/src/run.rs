@@ -37,8 +37,8 @@ pub struct RunArgs {
     /// Everything else (sampling, gating, latch) is the engine's either way.
     #[arg(long, default_value = "native", value_parser = ["native", "ort"])]
     pub backend: String,
-    /// onnxruntime intra-op threads (`--backend ort`).
-    #[arg(long, default_value_t = 1)]
+    /// onnxruntime intra-op threads (`--backend ort`; 1 to 256).
+    #[arg(long, default_value_t = 1, value_parser = crate::count_from(1, crate::MAX_THREADS))]
     pub threads: usize,
 }
 

@@ -17,16 +17,16 @@ pub struct SimArgs {
     /// Task(s) to simulate: names, comma-separated or repeated, or `all`.
     #[arg(long = "task", default_value = "all")]
     pub tasks: Vec<String>,
-    /// Successful demonstrations per task.
-    #[arg(long, default_value_t = 12)]
+    /// Successful demonstrations per task (0 to 10000).
+    #[arg(long, default_value_t = 12, allow_negative_numbers = true, value_parser = crate::count(MAX_EPISODES))]
     pub demos: usize,
-    /// Rollouts with induced variations per task.
-    #[arg(long, default_value_t = 60)]
+    /// Rollouts with induced variations per task (0 to 10000).
+    #[arg(long, default_value_t = 60, allow_negative_numbers = true, value_parser = crate::count(MAX_EPISODES))]
     pub rollouts: usize,
     /// Extra demonstrations per task in `fresh-demos.zarr`, drawn like `demos.zarr`'s from
     /// disjoint seeds: never for training or calibration, they measure the detector's
-    /// false-alarm rate (0: no such store).
-    #[arg(long, default_value_t = 0)]
+    /// false-alarm rate (0: no such store; at most 10000).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = crate::count(MAX_EPISODES))]
     pub fresh_demos: usize,
     /// Seed of the whole run; same seed, same bytes.
     #[arg(long, default_value_t = 7)]
@@ -40,10 +40,14 @@ pub struct SimArgs {
     /// Print the scenario (the default one, or --scenario's) as TOML and exit.
     #[arg(long)]
     pub print_scenario: bool,
-    /// Worker threads (default: all cores).
-    #[arg(long)]
+    /// Worker threads (default: all cores; 1 to 256).
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::count_from(1, crate::MAX_THREADS))]
     pub threads: Option<usize>,
 }
+
+/// The most episodes of one kind `rafail sim` writes per task (the frozen benchmark uses 120;
+/// 10000 rollouts of a task are about 15 GB of store).
+const MAX_EPISODES: usize = 10_000;
 
 fn load_scenario(path: Option<&Path>) -> Result<Scenario, String> {
     match path {

@@ -1050,3 +1050,39 @@ fn a_closed_stdout_ends_a_command_quietly() {
         output.status
     );
 }
+
+#[test]
+fn numeric_flags_have_upper_bounds() {
+    let dir = scratch("numeric-bounds");
+    for (args, expected) in [
+        (
+            &["sim", "--rollouts", "999999999999"][..],
+            "999999999999 is not in 0..=10000",
+        ),
+        (
+            &["sim", "--threads", "100000"][..],
+            "100000 is not in 1..=256",
+        ),
+        (
+            &["sim", "--demos", "-1"][..],
+            "invalid value '-1' for '--demos <DEMOS>'",
+        ),
+        (
+            &["run", "--model", "m", "--data", "d", "--threads", "0"][..],
+            "0 is not in 1..=256",
+        ),
+    ] {
+        let out = rafail(args, &dir);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(expected), "{args:?}: {err}");
+        assert!(!dir.join("sim").exists(), "{args:?} wrote output");
+    }
+    let out = rafail(
+        &["node", "--model", "absent.rafail", "--rate-hz", "1e-12"],
+        &dir,
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("must be from 0.1 to 10000"), "{err}");
+}

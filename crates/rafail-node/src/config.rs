@@ -209,10 +209,10 @@ impl NodeConfig {
             )));
         }
         if let Some(rate) = self.timing.rate_hz
-            && !(rate.is_finite() && rate > 0.0 && rate <= 10_000.0)
+            && !(rate.is_finite() && (0.1..=10_000.0).contains(&rate))
         {
             return Err(ConfigError(format!(
-                "loop.rate_hz = {rate}: must be above 0 and at most 10000 — leave it out to use the task's rate"
+                "loop.rate_hz = {rate}: must be from 0.1 to 10000 — leave it out to use the task's rate"
             )));
         }
         if self.timing.stale_after_ticks == 0 {
