@@ -174,7 +174,8 @@ impl Exported {
         let mut written = Vec::new();
         for (name, bytes) in self.files() {
             let path = dir.join(name);
-            std::fs::write(&path, bytes)?;
+            // Each model complete or absent under its name (onnxruntime loads them).
+            firmware_like_runtime::files::write_atomically(&path, &bytes)?;
             written.push(path);
         }
         Ok(written)

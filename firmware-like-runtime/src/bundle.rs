@@ -741,9 +741,10 @@ mod owned {
             Ok(bundle)
         }
 
-        /// Writes the bundle file.
+        /// Writes the bundle file, complete or not at all ([`crate::files`]): a node or a
+        /// script never loads a half-written bundle.
         pub fn write_file(&self, path: &std::path::Path) -> std::io::Result<()> {
-            std::fs::write(path, self.to_bytes())
+            crate::files::write_atomically(path, &self.to_bytes())
         }
 
         /// The number of parameters the shapes call for, per block: (encoder, RND, estimator).

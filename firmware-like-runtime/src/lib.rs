@@ -32,7 +32,8 @@
 //! - `reference` (`std`): naive implementations the fast paths are tested against;
 //!   `workers` (`std`): a fixed pool of threads sharing each tick's relationships.
 //!
-//! Feature `std` adds the owned `bundle::Bundle` (writer, reader, seeded random bundles),
+//! Feature `std` adds the owned `bundle::Bundle` (writer, reader, seeded random bundles), `files`
+//! (files written complete or not at all),
 //! boxed constructors, the monotonic `clock::StdClock` and `reference`. Without it the crate
 //! uses neither `std` nor `alloc`.
 #![no_std]
@@ -48,6 +49,8 @@ pub mod decision;
 pub mod encoder;
 pub mod engine;
 pub mod estimator;
+#[cfg(feature = "std")]
+pub mod files;
 pub mod hash;
 pub mod kernels;
 pub mod layout;

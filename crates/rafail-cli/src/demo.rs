@@ -34,7 +34,8 @@ use crate::fail;
 /// Arguments of `rafail demo`.
 #[derive(Debug, Args)]
 pub struct DemoArgs {
-    /// Output directory (replaced with `--force`).
+    /// Output directory (with `--force`, what an earlier run wrote there is replaced: the task
+    /// directories, `report`, `seed-N` and the replicate tables; other files stay).
     #[arg(long, default_value = "rafail-demo")]
     out: PathBuf,
     /// A small run for tests and a first look (4 demonstrations, 6 rollouts and 2 fresh
@@ -175,6 +176,36 @@ struct Trained {
     baselines: Option<rafail_baselines::Fitted>,
 }
 
+/// Whether `name`, an entry of the output directory, is something `rafail demo` writes: a task's
+/// directory, the report, a seed's directory, the replicate tables.
+fn is_own_output(name: &str) -> bool {
+    rafail::TASKS.iter().any(|t| t.name == name)
+        || matches!(name, "report" | "replicates.csv" | "replicates.md")
+        || name
+            .strip_prefix("seed-")
+            .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// `--force`: removes what an earlier run wrote into `out`, and nothing else.
+fn remove_own_outputs(out: &Path) -> Result<(), String> {
+    let entries = std::fs::read_dir(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| format!("{}: {e}", out.display()))?;
+        let name = entry.file_name();
+        if !name.to_str().is_some_and(is_own_output) {
+            continue;
+        }
+        let path = entry.path();
+        let removed = if path.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        removed.map_err(|e| format!("{}: cannot remove: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
 fn demo(args: &DemoArgs) -> Result<(), String> {
     let started = Instant::now();
     if args.out.exists() {
@@ -184,9 +215,9 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
                 args.out.display()
             ));
         }
-        std::fs::remove_dir_all(&args.out)
-            .map_err(|e| format!("{}: cannot remove: {e}", args.out.display()))?;
+        remove_own_outputs(&args.out)?;
     }
+    crate::output::ensure_writable_dir(&args.out)?;
     let Some(seed_set) = &args.seeds else {
         let evals = run_once(args, args.seed, &args.out)?;
         print_overall(&evals);
@@ -690,5 +721,24 @@ mod tests {
         assert_eq!(listed.seeds(), [7, 8, 9], "repeated seeds run once");
         let err = parse_seeds("7,frozen").unwrap_err();
         assert!(err.contains("`frozen` is not a seed"), "{err}");
+    }
+
+    #[test]
+    fn force_removes_only_what_a_demo_writes() {
+        let out = std::env::temp_dir().join(format!("rafail-demo-force-{}", std::process::id()));
+        for dir in ["pickplace", "report", "seed-7", "seed-x", "data"] {
+            std::fs::create_dir_all(out.join(dir)).unwrap();
+        }
+        for file in ["replicates.md", "notes.txt"] {
+            std::fs::write(out.join(file), "x").unwrap();
+        }
+        remove_own_outputs(&out).unwrap();
+        let mut left: Vec<String> = std::fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(left, ["data", "notes.txt", "seed-x"]);
+        std::fs::remove_dir_all(out).unwrap();
     }
 }

@@ -198,6 +198,8 @@ fn untrained_encoder(
 }
 
 fn eval(args: &EvalArgs) -> Result<(), String> {
+    // Before the evaluation: the report directory must be writable.
+    crate::output::ensure_writable_dir(&args.out)?;
     let bundle = read_bundle(&args.model)?;
     let task = rafail::task(&bundle.task).ok_or_else(|| {
         format!(

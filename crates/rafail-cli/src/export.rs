@@ -19,6 +19,9 @@ pub struct ExportArgs {
     /// manifest.json.
     #[arg(long)]
     out: PathBuf,
+    /// Replace an existing output directory's models.
+    #[arg(long)]
+    force: bool,
 }
 
 /// Runs `rafail export`.
@@ -30,6 +33,8 @@ pub fn run(args: &ExportArgs) -> ExitCode {
 }
 
 fn export(args: &ExportArgs) -> Result<(), String> {
+    crate::output::refuse_existing(&args.out, args.force)?;
+    crate::output::ensure_writable_dir(&args.out)?;
     let model = &args.model;
     let bytes =
         std::fs::read(model).map_err(|e| format!("{}: cannot read: {e}", model.display()))?;

@@ -21,6 +21,7 @@ mod eval;
 mod export;
 mod memory;
 mod node;
+mod output;
 mod pipe;
 mod run;
 mod sim;
@@ -108,6 +109,9 @@ enum ModelCommand {
         /// Output file.
         #[arg(long)]
         out: PathBuf,
+        /// Replace an existing file.
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -188,8 +192,14 @@ fn main() -> ExitCode {
         Command::Replay(args) => node::run_replay(&args),
         Command::Bench(args) => bench::run(&args),
         Command::Model {
-            command: ModelCommand::Random { task, seed, out },
-        } => run::random_model(&task, seed, &out),
+            command:
+                ModelCommand::Random {
+                    task,
+                    seed,
+                    out,
+                    force,
+                },
+        } => run::random_model(&task, seed, &out, force),
         Command::Data {
             command:
                 DataCommand::Inspect {

@@ -182,10 +182,13 @@ pub fn run(args: &RunArgs) -> ExitCode {
 }
 
 /// Runs `rafail model random`: writes a bundle with seeded random (untrained) weights.
-pub fn random_model(task: &str, seed: u64, out: &Path) -> ExitCode {
+pub fn random_model(task: &str, seed: u64, out: &Path, force: bool) -> ExitCode {
     let Some(table) = rafail::task(task) else {
         return fail(&format!("task `{task}` is not compiled into this build"));
     };
+    if let Err(e) = crate::output::refuse_existing(out, force) {
+        return fail(&e);
+    }
     if let Err(e) = Bundle::random(table, seed).write_file(out) {
         return fail(&format!("{}: cannot write: {e}", out.display()));
     }

@@ -40,6 +40,10 @@ pub struct SimArgs {
     /// Print the scenario (the default one, or --scenario's) as TOML and exit.
     #[arg(long)]
     pub print_scenario: bool,
+    /// Replace existing stores of this command's (demos.zarr, rollouts.zarr, fresh-demos.zarr
+    /// in the output directory); nothing else there is touched.
+    #[arg(long)]
+    pub force: bool,
     /// Worker threads (default: all cores; 1 to 256).
     #[arg(long, allow_negative_numbers = true, value_parser = crate::count_from(1, crate::MAX_THREADS))]
     pub threads: Option<usize>,
@@ -150,16 +154,32 @@ pub fn run(args: SimArgs) -> ExitCode {
         .expect("valid template")
         .progress_chars("=> "),
     );
-    let started = Instant::now();
     let single = tasks.len() == 1;
-    for table in tasks {
+    let dirs: Vec<PathBuf> = tasks
+        .iter()
+        .map(|t| {
+            if single {
+                out.clone()
+            } else {
+                out.join(t.name)
+            }
+        })
+        .collect();
+    // Before the simulation: no store is replaced without --force, and the output is writable.
+    for dir in &dirs {
+        let stores = ["demos.zarr", "rollouts.zarr", "fresh-demos.zarr"].map(|s| dir.join(s));
+        let check = stores
+            .iter()
+            .try_for_each(|store| crate::output::refuse_existing(store, args.force))
+            .and_then(|()| crate::output::ensure_writable_dir(dir));
+        if let Err(e) = check {
+            return fail(&e);
+        }
+    }
+    let started = Instant::now();
+    for (table, dir) in tasks.into_iter().zip(dirs) {
         bar.set_message(table.name);
         // One task: DIR/demos.zarr; several: DIR/<task>/demos.zarr.
-        let dir = if single {
-            out.clone()
-        } else {
-            out.join(table.name)
-        };
         match generate(table, &scenario, counts, args.seed, &dir, &|| bar.inc(1)) {
             Ok(generated) => {
                 let stores = [

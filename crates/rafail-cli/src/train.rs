@@ -90,14 +90,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         ));
     }
     // Before hours of training: the bundle's directory must be writable.
-    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| {
-            format!(
-                "{}: cannot create the output directory: {e}",
-                parent.display()
-            )
-        })?;
-    }
+    crate::output::ensure_writable_parent(out)?;
     let task_name = match &args.task {
         Some(t) => t.clone(),
         None => rafail_data::EpisodeStore::open(data)

@@ -425,6 +425,61 @@ fn sim_is_deterministic_and_its_stores_can_be_inspected() {
     assert!(!a.is_empty());
     assert!(a == b, "same seed, same bytes");
 
+    // Existing stores are not replaced without --force; with it, only the stores are.
+    let sim = |out: &str, rollouts: &str, force: bool| {
+        let mut args = vec![
+            "sim",
+            "--task",
+            "pickplace",
+            "--demos",
+            "1",
+            "--rollouts",
+            rollouts,
+            "--seed",
+            "3",
+            "--scenario",
+            scenario.to_str().unwrap(),
+            "--out",
+            out,
+        ];
+        if force {
+            args.push("--force");
+        }
+        Command::new(env!("CARGO_BIN_EXE_rafail"))
+            .args(args)
+            .current_dir(&tmp)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let refused = sim("a", "2", false).wait_with_output().unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("demos.zarr exists; pass --force"), "{err}");
+    std::fs::write(tmp.join("a").join("notes.txt"), "mine").unwrap();
+    assert!(sim("a", "2", true).wait().unwrap().success());
+    assert_eq!(
+        std::fs::read(tmp.join("a").join("notes.txt")).unwrap(),
+        b"mine"
+    );
+    let rollouts = tree_bytes(&tmp.join("a").join("rollouts.zarr"));
+    // A writer killed mid-way leaves the complete stores as they were, and its half-written
+    // store only under `.partial`.
+    let mut long = sim("a", "400", true);
+    let partial = tmp.join("a").join("rollouts.zarr.partial");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while !partial.exists() && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    long.kill().unwrap();
+    let _ = long.wait();
+    assert!(partial.exists(), "the long run got to the rollouts");
+    assert!(
+        tree_bytes(&tmp.join("a").join("rollouts.zarr")) == rollouts,
+        "the complete store is untouched"
+    );
+
     let png = tmp.join("frame.png");
     let output = rafail(
         &[
@@ -1085,4 +1140,68 @@ fn numeric_flags_have_upper_bounds() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("must be from 0.1 to 10000"), "{err}");
+}
+
+#[test]
+fn outputs_are_not_replaced_without_force_and_unwritable_ones_fail_first() {
+    let dir = scratch("outputs-force");
+    let model = [
+        "model",
+        "random",
+        "--task",
+        "pickplace",
+        "--out",
+        "m.rafail",
+    ];
+    rafail_ok(&model, &dir);
+    let again = rafail(&model, &dir);
+    assert!(!again.status.success());
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(err.contains("m.rafail exists; pass --force"), "{err}");
+    rafail_ok(&[&model[..], &["--force", "--seed", "2"]].concat(), &dir);
+    // No temporary file is left beside the bundle.
+    let names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names, ["m.rafail"], "{names:?}");
+    let export = ["export", "--model", "m.rafail", "--out", "onnx"];
+    rafail_ok(&export, &dir);
+    let again = rafail(&export, &dir);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("onnx exists; pass --force"));
+    rafail_ok(&[&export[..], &["--force"]].concat(), &dir);
+    // An output below a regular file cannot be created: the commands say so before working.
+    std::fs::write(dir.join("file"), "x").unwrap();
+    for args in [
+        &["train", "--data", "absent.zarr", "--out", "file/m.rafail"][..],
+        &[
+            "sim",
+            "--task",
+            "pickplace",
+            "--demos",
+            "1",
+            "--rollouts",
+            "1",
+            "--out",
+            "file/sim",
+        ][..],
+        &[
+            "eval",
+            "--model",
+            "m.rafail",
+            "--data",
+            "absent.zarr",
+            "--out",
+            "file/report",
+        ][..],
+    ] {
+        let out = rafail(args, &dir);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("cannot create the output directory"),
+            "{args:?}: {err}"
+        );
+    }
 }

@@ -187,7 +187,32 @@ fn rollout(
     Ok(EpisodeRunner::new(table, scenario, mode, episode)?.run())
 }
 
-/// Writes `count` episodes made by `make(index)` to `path`, calling `progress` once per episode.
+/// Where a store is written before it is complete: `<name>.partial` beside it.
+pub fn partial_path(path: &Path) -> std::path::PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".partial");
+    path.with_file_name(name)
+}
+
+/// Moves the complete store at `partial` to `path`, replacing what was there: until this point
+/// an earlier store at `path` is untouched, so a writer killed mid-way never leaves a
+/// half-written store under the name readers open.
+fn publish_store(partial: &Path, path: &Path) -> Result<(), String> {
+    if path.exists() {
+        std::fs::remove_dir_all(path)
+            .map_err(|e| format!("{}: cannot replace: {e}", path.display()))?;
+    }
+    std::fs::rename(partial, path).map_err(|e| {
+        format!(
+            "{}: cannot move the finished store to {}: {e}",
+            partial.display(),
+            path.display()
+        )
+    })
+}
+
+/// Writes `count` episodes made by `make(index)` to `path` (through [`partial_path`], see
+/// [`publish_store`]), calling `progress` once per episode.
 fn write_store(
     path: &Path,
     table: &TaskTable,
@@ -196,6 +221,9 @@ fn write_store(
     make: &(dyn Fn(usize) -> Result<(Recording, usize), String> + Sync),
     progress: &(dyn Fn() + Sync),
 ) -> Result<StoreStats, String> {
+    let final_path = path;
+    let partial = partial_path(path);
+    let path = partial.as_path();
     // A fresh directory: chunks left by an earlier, longer run would survive otherwise.
     if path.exists() {
         std::fs::remove_dir_all(path)
@@ -237,6 +265,7 @@ fn write_store(
     writer
         .finish()
         .map_err(|e| format!("{}: {e}", path.display()))?;
+    publish_store(path, final_path)?;
     Ok(stats)
 }
 

@@ -1,0 +1,44 @@
+//! The rules every command follows for what it writes: nothing that exists is replaced without
+//! `--force` (and `--force` replaces only what the command itself writes), and an output
+//! location is checked for writability before the long work starts, not at the final write.
+//! The writes themselves are complete or absent under their real names: bundles and ONNX
+//! models through `runtime::files`, episode stores through `<name>.partial` directories.
+
+use std::path::Path;
+
+/// Refuses an existing `path` unless `force`.
+pub fn refuse_existing(path: &Path, force: bool) -> Result<(), String> {
+    if path.exists() && !force {
+        return Err(format!(
+            "{} exists; pass --force to replace it (or choose another output path)",
+            path.display()
+        ));
+    }
+    Ok(())
+}
+
+/// Creates `dir` if needed and checks that files can be created in it (a probe file, removed
+/// again): an unwritable output fails in a second, not after hours of work.
+pub fn ensure_writable_dir(dir: &Path) -> Result<(), String> {
+    let dir = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
+    std::fs::create_dir_all(dir)
+        .map_err(|e| format!("{}: cannot create the output directory: {e}", dir.display()))?;
+    let probe = dir.join(format!(".rafail-write-probe-{}", std::process::id()));
+    std::fs::File::create(&probe).map_err(|e| {
+        format!(
+            "{}: cannot write into the output directory: {e}",
+            dir.display()
+        )
+    })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// [`ensure_writable_dir`] for the directory a file `path` goes into.
+pub fn ensure_writable_parent(path: &Path) -> Result<(), String> {
+    ensure_writable_dir(path.parent().unwrap_or(Path::new(".")))
+}
