@@ -9,6 +9,8 @@
 //!   the router going away and coming back;
 //! - `soak`: 3,000 ticks at an accelerated rate, with episodes and alarms, counting the loop
 //!   thread's heap allocations (none) and checking that no latch is ever lost;
+//! - `wire_fuzz`: every wire decoder on 100,000 valid and 100,000 mutated messages each (no
+//!   panic, valid ones round-trip);
 //! - `python`: the Python alarm monitor (`examples/zenoh/alarms.py`) against a node;
 //! - `security`: a node under mutual TLS takes observations and control only from the policy's
 //!   certificate, reports only to the policy and monitors; sessions without a certificate of
@@ -32,6 +34,8 @@ mod python;
 mod security;
 #[path = "node/soak.rs"]
 mod soak;
+#[path = "node/wire_fuzz.rs"]
+mod wire_fuzz;
 
 pub use counting_alloc::{start_counting, stop_counting};
 
