@@ -254,3 +254,72 @@ fn unusable_values_and_other_detection_settings_are_refused() {
         }
     ));
 }
+
+/// A valid bundle with every weight array cut to a few values: its payload is small enough to
+/// mutate 100,000 times in a debug test, and it exercises every field of the decoder.
+fn small_bundle_bytes(seed: u64) -> Vec<u8> {
+    let mut bundle = Bundle::random(&t::TASK, seed);
+    bundle.encoder.truncate(7);
+    bundle.estimator.truncate(5);
+    for rnd in &mut bundle.rnd {
+        rnd.params.truncate(3);
+    }
+    bundle.to_bytes()
+}
+
+#[test]
+fn the_loader_survives_100k_mutated_bundles() {
+    use rafail::runtime::prng::SplitMix64;
+    let mut rng = SplitMix64::new(0xb0_0d1e);
+    let valid = small_bundle_bytes(3);
+    let payload_at = bundle::HEADER_LEN;
+    let mut decoded = 0_u32;
+    for case in 0..100_000_u64 {
+        let mut m = valid.clone();
+        let body_len = m.len() - payload_at;
+        let at = payload_at + (rng.next_u64() % body_len as u64) as usize;
+        match case % 5 {
+            0 => m[at] ^= 1 << (rng.next_u64() % 8),
+            1 => m[at] = rng.next_u64() as u8,
+            // A huge length or count written over a varint.
+            2 => {
+                let end = (at + 5).min(m.len());
+                m.splice(at..end, [0xff, 0xff, 0xff, 0xff, 0x0f]);
+            }
+            3 => m.truncate(at),
+            _ => m.extend((0..1 + rng.next_u64() % 8).map(|_| rng.next_u64() as u8)),
+        }
+        // Re-sealed, so the decoder behind the checksum sees the damage; unsealed, so the
+        // checksum does.
+        let unsealed = m.clone();
+        let body = m.split_off(payload_at);
+        let mut sealed = bundle::header(&body).to_vec();
+        sealed.extend_from_slice(&body);
+        for bytes in [&sealed, &unsealed] {
+            let outcome = std::panic::catch_unwind(|| Bundle::from_bytes(bytes).is_ok());
+            match outcome {
+                Ok(ok) => decoded += u32::from(ok),
+                Err(_) => panic!("case {case}: the loader panicked on {bytes:02x?}"),
+            }
+        }
+    }
+    // Some mutations leave a decodable bundle (a flipped weight bit): the test reaches the
+    // decoder's accepting path too.
+    assert!(decoded > 0);
+    // The full-size bundle through the detector's checks: mutated shapes, lengths and values
+    // are refused with a typed error, never a panic.
+    let full = Bundle::random(&t::TASK, 5).to_bytes();
+    let mut det = fresh();
+    for case in 0..200_u64 {
+        let mut m = full.clone();
+        let at = payload_at + (rng.next_u64() % 256) as usize;
+        m[at] ^= 1 << (case % 8);
+        let body = m.split_off(payload_at);
+        let mut sealed = bundle::header(&body).to_vec();
+        sealed.extend_from_slice(&body);
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let _ = det.load(&sealed);
+        }));
+        assert!(outcome.is_ok(), "case {case}: load panicked");
+    }
+}
