@@ -286,9 +286,16 @@ pub fn chat_url(endpoint: &str) -> String {
 /// FNV-1a, 64 bits: the cache key of a request body.
 pub use firmware_like_runtime::hash::fnv1a64;
 
+/// The longest reply read (a comparison's answer is a few hundred bytes; a reasoning model's
+/// `<think>` text a few tens of kilobytes): anything longer is refused, not searched.
+pub const MAX_REPLY_LEN: usize = 1 << 20;
+/// How many `{` positions [`extract_json_object`] tries as the start of an object: each try is
+/// a scan to the object's end, so a reply of nothing but `{` would be quadratic without it.
+const MAX_JSON_CANDIDATES: usize = 64;
+
 /// The first JSON object in `text`: the whole text, else the inside of a ```` ``` ```` fence,
-/// else the first balanced `{...}` that parses (preferring one with an `importance` key).
-/// A `<think>...</think>` prefix is skipped.
+/// else the first balanced `{...}` that parses (preferring one with an `importance` key) among
+/// the first [`MAX_JSON_CANDIDATES`]. A `<think>...</think>` prefix is skipped.
 pub fn extract_json_object(text: &str) -> Option<serde_json::Map<String, Value>> {
     let text = match text.rfind("</think>") {
         Some(end) => &text[end + "</think>".len()..],
@@ -312,7 +319,7 @@ pub fn extract_json_object(text: &str) -> Option<serde_json::Map<String, Value>>
         }
     }
     let mut fallback = None;
-    for (start, _) in text.match_indices('{') {
+    for (start, _) in text.match_indices('{').take(MAX_JSON_CANDIDATES) {
         let Some(end) = balanced_end(&text[start..]) else {
             continue;
         };
@@ -388,11 +395,26 @@ fn relationship_of(key: &str, table: &TaskTable) -> Option<usize> {
 fn choice_of(value: &Value, what: &str) -> Result<Choice, String> {
     match value {
         Value::String(text) => Choice::parse(text).ok_or_else(|| {
-            format!("{what} is \"{text}\"; expected \"first\", \"second\" or \"equal\"")
+            format!(
+                "{what} is \"{}\"; expected \"first\", \"second\" or \"equal\"",
+                shown(text)
+            )
         }),
         other => Err(format!(
-            "{what} is {other}; expected \"first\", \"second\" or \"equal\""
+            "{what} is {}; expected \"first\", \"second\" or \"equal\"",
+            shown(&other.to_string())
         )),
+    }
+}
+
+/// Reply text as an error message may show it: control characters escaped (a reply cannot
+/// drive the terminal), at most 80 characters.
+fn shown(text: &str) -> String {
+    let escaped: String = text.escape_debug().take(80).collect();
+    if escaped.len() < text.escape_debug().count() {
+        format!("{escaped}...")
+    } else {
+        escaped
     }
 }
 
@@ -400,6 +422,12 @@ fn choice_of(value: &Value, what: &str) -> Result<Choice, String> {
 /// the progress label, in the sign convention of [`Preference`](crate::Preference). Errors
 /// say what is missing or wrong.
 pub fn parse_answer(content: &str, table: &TaskTable) -> Result<(Vec<i8>, i8), String> {
+    if content.len() > MAX_REPLY_LEN {
+        return Err(format!(
+            "the reply is {} bytes, more than the {MAX_REPLY_LEN} an answer can need",
+            content.len()
+        ));
+    }
     let object = extract_json_object(content).ok_or("the reply holds no JSON object")?;
     let names: Vec<&str> = table.relationships.iter().map(|r| r.name).collect();
     let importance = match object.get("importance") {
@@ -409,7 +437,9 @@ pub fn parse_answer(content: &str, table: &TaskTable) -> Result<(Vec<i8>, i8), S
             let mut unknown = Vec::new();
             for (key, value) in map {
                 let Some(k) = relationship_of(key, table) else {
-                    unknown.push(format!("\"{key}\""));
+                    if unknown.len() < 8 {
+                        unknown.push(format!("\"{}\"", shown(key)));
+                    }
                     continue;
                 };
                 let label =
@@ -906,5 +936,79 @@ mod tests {
         .unwrap_err();
         assert!(err.contains("--max-tokens"), "{err}");
         assert!(message_content("<html>").unwrap_err().contains("not JSON"));
+    }
+
+    /// Hostile replies at scale: valid answers (bare, fenced, after a `<think>` block, with
+    /// prose around them), then mutated (bytes replaced by JSON punctuation, control and
+    /// escape characters, truncation, splices, duplicated keys): `parse_answer` returns labels
+    /// or a message, never panics, and its messages carry no raw control characters.
+    #[test]
+    fn the_reply_parser_survives_100k_mutated_replies() {
+        use firmware_like_runtime::prng::SplitMix64;
+        let table = table();
+        let words = [
+            "first",
+            "second",
+            "equal",
+            "First sequence",
+            "tie",
+            "\\u001b[2J",
+            "7",
+        ];
+        let punct = b"{}[]\":,\\\x1b\n\t`<>/ ";
+        let mut rng = SplitMix64::new(0x7e11_5eed);
+        let mut parsed = 0;
+        for case in 0..100_000_u64 {
+            let mut word = || words[(rng.next_u64() % words.len() as u64) as usize];
+            let answer = format!(
+                "{{\"importance\": {{\"gripper-cylinder\": \"{}\", \"gripper-bowl\": \"{}\", \"cylinder-bowl\": \"{}\"}}, \"progress\": \"{}\"}}",
+                word(),
+                word(),
+                word(),
+                word()
+            );
+            let framed = match case % 4 {
+                0 => answer,
+                1 => format!("```json\n{answer}\n```"),
+                2 => format!("<think>{{ not json }}</think>{answer}"),
+                _ => format!("Here you go: {answer} Hope this helps {{"),
+            };
+            let mut bytes = framed.into_bytes();
+            for _ in 0..rng.next_u64() % 4 {
+                let at = (rng.next_u64() % bytes.len().max(1) as u64) as usize;
+                match rng.next_u64() % 4 {
+                    0 if at < bytes.len() => {
+                        bytes[at] = punct[(rng.next_u64() % punct.len() as u64) as usize];
+                    }
+                    1 => bytes.truncate(at),
+                    2 => {
+                        let copy = bytes[at..].to_vec();
+                        bytes.extend_from_slice(&copy);
+                    }
+                    _ => bytes.insert(at.min(bytes.len()), b'{'),
+                }
+            }
+            let reply = String::from_utf8_lossy(&bytes);
+            match parse_answer(&reply, &table) {
+                Ok((labels, _)) => {
+                    assert_eq!(labels.len(), 3);
+                    parsed += 1;
+                }
+                Err(e) => assert!(
+                    !e.chars().any(|c| c.is_control() && c != '\n'),
+                    "case {case}: raw control character in {e:?}"
+                ),
+            }
+        }
+        assert!(parsed > 1000, "the valid path is exercised: {parsed}");
+        // Nothing but braces, the longest reply accepted: refused after a bounded search.
+        let braces = "{".repeat(MAX_REPLY_LEN);
+        assert!(parse_answer(&braces, &table).is_err());
+        let longer = "{".repeat(MAX_REPLY_LEN + 1);
+        assert!(
+            parse_answer(&longer, &table)
+                .unwrap_err()
+                .contains("more than")
+        );
     }
 }
