@@ -1,4 +1,6 @@
-//! A bounded soak: 3,000 ticks of the node at an accelerated rate, fed by a publisher faster
+//! Soaks: 3,000 ticks of the node at an accelerated rate (in CI), and 36,000 (an hour of
+//! ticks at 10 Hz, accelerated; ignored: `cargo test --release -p rafail-node --test node
+//! soak_36000 -- --ignored`), fed by a publisher faster
 //! than the loop (overwrites), with pauses (stale ticks), episodes started by control messages
 //! and by observations, and an alarm in every episode. The loop thread's heap allocations are
 //! counted from its first tick to its last (none allowed), and the reports show that no latch
@@ -15,7 +17,6 @@ use rafail_node::{Hooks, LoopProbe};
 
 use crate::common::*;
 
-const TICKS: u64 = 3_000;
 /// Observations per episode. In every `ALARM_EVERY`-th episode the `persistence()`
 /// observations up to `ALARM_SEQ` show gripper and cylinder with high importance (the last one
 /// trips the latch); every other observation observes nothing. A debug build's detector costs about 0.25 s per evaluated relationship
@@ -36,9 +37,22 @@ fn probe_finished() {
 
 #[test]
 fn a_3000_tick_soak_allocates_nothing_in_the_loop_and_never_loses_a_latch() {
+    soak(3_000, 400.0);
+}
+
+#[test]
+#[ignore = "an hour of 10 Hz ticks at 400 Hz (90 s); release build"]
+fn soak_36000_ticks_allocates_nothing_in_the_loop_and_never_loses_a_latch() {
+    soak(36_000, 400.0);
+}
+
+/// `ticks` ticks at `rate_hz` with the publisher below; checks every property in the module
+/// docs and one report per tick.
+fn soak(ticks: u64, rate_hz: f64) {
+    let started = std::time::Instant::now();
     let port = free_port();
-    let mut config = peer_config("soak", port, Some(400.0));
-    config.timing.max_ticks = Some(TICKS);
+    let mut config = peer_config("soak", port, Some(rate_hz));
+    config.timing.max_ticks = Some(ticks);
     let hooks = Hooks {
         on_publish: None,
         loop_probe: Some(LoopProbe {
@@ -92,18 +106,19 @@ fn a_3000_tick_soak_allocates_nothing_in_the_loop_and_never_loses_a_latch() {
             sent
         })
     };
+    let budget = Duration::from_secs_f64(ticks as f64 / rate_hz * 3.0 + 60.0);
     assert!(
-        eventually(Duration::from_secs(120), || node.is_finished()),
+        eventually(budget, || node.is_finished()),
         "the soak did not finish"
     );
     done.store(true, Ordering::Relaxed);
     let sent = publisher.join().unwrap();
     let summary = node.wait().unwrap();
-    assert_eq!(summary.ticks, TICKS);
+    assert_eq!(summary.ticks, ticks);
     assert_eq!(
         LOOP_ALLOCATIONS.load(Ordering::SeqCst),
         0,
-        "heap allocations on the loop thread during {TICKS} ticks"
+        "heap allocations on the loop thread during {ticks} ticks"
     );
     let f = summary.faults;
     assert!(
@@ -122,7 +137,7 @@ fn a_3000_tick_soak_allocates_nothing_in_the_loop_and_never_loses_a_latch() {
     std::thread::sleep(Duration::from_millis(200));
     let collected = peer.collected();
     assert!(
-        collected.reports.len() as u64 > TICKS / 2,
+        collected.reports.len() as u64 > ticks / 2,
         "most reports arrived"
     );
     let mut episodes_with_alarm = 0;
@@ -163,4 +178,14 @@ fn a_3000_tick_soak_allocates_nothing_in_the_loop_and_never_loses_a_latch() {
     unique.dedup();
     assert_eq!(unique, alarm_episodes, "one alarm message per episode");
     assert!(alarm_episodes.len() >= episodes_with_alarm - 1);
+    // One report per tick: every tick's report was published (none replaced in the outbox).
+    assert_eq!(f.reports_dropped, 0, "{f:?}");
+    println!(
+        "soak: {ticks} ticks at {rate_hz} Hz in {:.1} s: {} evaluated, {} episodes, {} with an alarm, worst response {:.2} ms, loop allocations 0; {f:?}",
+        started.elapsed().as_secs_f64(),
+        summary.evaluated,
+        f.episodes,
+        episodes_with_alarm,
+        summary.deadline.worst_response_ns as f64 / 1e6
+    );
 }
