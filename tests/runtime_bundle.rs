@@ -306,6 +306,17 @@ fn the_loader_survives_100k_mutated_bundles() {
     // Some mutations leave a decodable bundle (a flipped weight bit): the test reaches the
     // decoder's accepting path too.
     assert!(decoded > 0);
+    // A payload cut inside a field says where that field starts (the task string's length
+    // byte, its text and the 8-byte hash varint come first: the shapes start after them).
+    let body = &valid[payload_at..payload_at + 24];
+    let mut sealed = bundle::header(body).to_vec();
+    sealed.extend_from_slice(body);
+    match Bundle::from_bytes(&sealed) {
+        Err(BundleError::Malformed { offset }) => {
+            assert!(offset > 0 && offset <= 24, "offset {offset}")
+        }
+        other => panic!("a cut payload: {other:?}"),
+    }
     // The full-size bundle through the detector's checks: mutated shapes, lengths and values
     // are refused with a typed error, never a panic.
     let full = Bundle::random(&t::TASK, 5).to_bytes();

@@ -731,11 +731,24 @@ mod owned {
         /// `load` checks it against its compiled task).
         pub fn from_bytes(bytes: &[u8]) -> Result<Bundle, BundleError> {
             let body = payload(bytes)?;
-            let (bundle, rest) = postcard::take_from_bytes::<Bundle>(body)
-                .map_err(|_| BundleError::Malformed { offset: 0 })?;
-            if !rest.is_empty() {
+            // Field by field in declaration order (postcard's), so a failure names the byte
+            // where the field that failed starts.
+            let mut r = super::Reader::new(body);
+            let bundle = Bundle {
+                task: r.take()?,
+                spec_hash: r.take()?,
+                shapes: r.take()?,
+                gate_mode: r.take()?,
+                theta_imp: r.take()?,
+                thresholds: r.take()?,
+                encoder: r.take()?,
+                rnd: r.take()?,
+                estimator: r.take()?,
+                calibration: r.take()?,
+            };
+            if r.remaining() > 0 {
                 return Err(BundleError::TrailingBytes {
-                    count: rest.len() as u64,
+                    count: r.remaining() as u64,
                 });
             }
             Ok(bundle)
