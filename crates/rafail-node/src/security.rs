@@ -228,6 +228,7 @@ impl Security {
         endpoints: impl IntoIterator<Item = &'a String>,
     ) -> Result<(), ConfigError> {
         for endpoint in endpoints {
+            check_endpoint_syntax(endpoint)?;
             let tls = endpoint.starts_with("tls/");
             match self.mode {
                 SecurityMode::Tls if !tls => {
@@ -500,6 +501,33 @@ fn shown(path: &Option<PathBuf>) -> String {
         .map_or_else(|| "?".to_owned(), |p| p.display().to_string())
 }
 
+/// `tcp/<host>:<port>` or `tls/<host>:<port>` (zenoh's own parser would answer a typo with a
+/// raw JSON5 error).
+fn check_endpoint_syntax(endpoint: &str) -> Result<(), ConfigError> {
+    let fix = "write tcp/<host>:<port> or tls/<host>:<port>, e.g. tcp/127.0.0.1:7447";
+    let shown = endpoint.escape_debug().take(120).collect::<String>();
+    let Some((protocol, address)) = endpoint.split_once('/') else {
+        return Err(err(format!("endpoint `{shown}`: not an endpoint; {fix}")));
+    };
+    if !matches!(protocol, "tcp" | "tls") {
+        return Err(err(format!(
+            "endpoint `{shown}`: protocol `{}` is not built in (tcp and tls are); {fix}",
+            protocol.escape_debug()
+        )));
+    }
+    // The address may carry zenoh's `#` or `?` options after the port.
+    let address = address.split(['#', '?']).next().unwrap_or("");
+    let port_ok = address
+        .rsplit_once(':')
+        .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok());
+    if !port_ok {
+        return Err(err(format!(
+            "endpoint `{shown}`: the address needs a host and a port (0-65535); {fix}"
+        )));
+    }
+    Ok(())
+}
+
 /// An identity: 1-256 printable characters, no spaces at either end.
 fn check_identity(field: &str, id: &str) -> Result<(), ConfigError> {
     let printable = id.chars().all(|c| !c.is_control());
@@ -714,6 +742,18 @@ policy = ["policy"]
             (
                 "[security]\nmode = \"kerberos\"",
                 "unknown variant `kerberos`",
+            ),
+            (
+                "[zenoh]\nlisten = [\"garbage\"]",
+                "endpoint `garbage`: not an endpoint; write tcp/<host>:<port>",
+            ),
+            (
+                "[zenoh]\nconnect = [\"udp/10.0.0.2:7447\"]",
+                "protocol `udp` is not built in",
+            ),
+            (
+                "[zenoh]\nlisten = [\"tcp/0.0.0.0\"]",
+                "the address needs a host and a port",
             ),
             (
                 "[security]\ncertificates = \"x\"",
