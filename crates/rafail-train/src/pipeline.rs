@@ -349,6 +349,18 @@ pub fn train(
             }),
         );
     }
+    // Nothing to learn from when no demonstration frame shows a relationship (every entity
+    // under its point minimum: all background, or a segmentation that failed).
+    let observes_any = |e: &usize| episodes[*e].observed.iter().any(|&o| o);
+    if !train_idx.iter().chain(&cal_idx).any(observes_any) {
+        return Err(format!(
+            "{}: no frame of the successful demonstrations observes a relationship: every entity \
+             has fewer than budget.min_points_per_entity = {} points (are the points' \
+             data/point_entity labels all background, 255?)",
+            data.display(),
+            task.budget.min_points_per_entity
+        ));
+    }
     let mut images: Vec<EpisodeImages> = Vec::with_capacity(episodes.len());
     for ep in &mut episodes {
         match ep.images.take() {
