@@ -171,10 +171,13 @@ pub fn check_specs(files: &[PathBuf], machine: Option<&Path>) -> ExitCode {
     let mut failed = false;
     for file in files {
         let shown = file.display().to_string();
-        match std::fs::read_to_string(file) {
+        // Bounded like the build's read; a non-UTF-8 byte is reported with its line.
+        match rafail_spec::read_spec(file, &shown) {
             Ok(contents) => sources.push((shown, contents)),
-            Err(e) => {
-                eprintln!("{shown}: cannot read: {e}; help: check the path");
+            Err(error) => {
+                for line in error.to_string().lines() {
+                    eprintln!("error: {line}");
+                }
                 failed = true;
             }
         }

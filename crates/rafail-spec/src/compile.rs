@@ -1,13 +1,14 @@
 //! A set of specs: loading a spec directory, checks across files, the task selection, and the
 //! whole compile step that `build.rs` runs.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use crate::codegen::render_tables;
 use crate::error::{CompileError, SpecError};
 use crate::model::TaskSpec;
 use crate::parse::parse_spec;
+use crate::read::read_spec;
 
 /// Output of [`compile_dir`].
 #[derive(Debug)]
@@ -100,19 +101,19 @@ pub fn select(
     if wanted.is_empty() {
         return Ok(specs);
     }
-    if let Some(unknown) = wanted
-        .iter()
-        .find(|name| !specs.iter().any(|s| s.name == **name))
-    {
+    // Sets, so that a long selection against many specs stays linear.
+    let defined: HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+    if let Some(unknown) = wanted.iter().find(|name| !defined.contains(**name)) {
         return Err(CompileError::UnknownTask {
             source: source.to_owned(),
             name: (*unknown).to_owned(),
             available: specs.iter().map(|s| s.name.clone()).collect(),
         });
     }
+    let wanted: HashSet<&str> = wanted.into_iter().collect();
     Ok(specs
         .into_iter()
-        .filter(|spec| wanted.contains(&spec.name.as_str()))
+        .filter(|spec| wanted.contains(spec.name.as_str()))
         .collect())
 }
 
@@ -134,10 +135,7 @@ pub fn compile_dir(
     let files = spec_files(dir, &shown_dir)?;
     let mut sources = Vec::with_capacity(files.len());
     for file in &files {
-        let contents = std::fs::read_to_string(file).map_err(|e| CompileError::Io {
-            path: shown(file),
-            message: e.to_string(),
-        })?;
+        let contents = read_spec(file, &shown(file))?;
         sources.push((shown(file), contents));
     }
     let specs = parse_sources(&sources).map_err(CompileError::Spec)?;
@@ -218,5 +216,15 @@ mod tests {
         assert!(source.contains(
             "pub static TASKS: [&crate::runtime::tables::TaskTable; 1] = [&beta::TASK];"
         ));
+    }
+
+    #[test]
+    fn paths_with_control_characters_cannot_end_a_generated_comment() {
+        let file = "a\npub fn injected() {}\n.toml".to_owned();
+        let specs = parse_sources(&[(file, spec("alpha"))]).unwrap();
+        let source = render_tables(&specs, "dir\r\nfn also() {}");
+        assert!(!source.contains("\npub fn injected") && !source.contains("\nfn also"));
+        assert!(source.contains("from `a\\npub fn injected() {}\\n.toml`"));
+        assert!(source.contains("from dir\\r\\nfn also() {};"));
     }
 }

@@ -1,8 +1,11 @@
 //! Spec errors: every one names the file, the line, the field, what is wrong and how to fix it.
 //!
 //! The one-line [`Display`](std::fmt::Display) form is what `build.rs` prints after
-//! `cargo::error=` and what `rafail spec check` prints, so both read the same.
+//! `cargo::error=` and what `rafail spec check` prints, so both read the same. Spec text is
+//! hostile input: messages echo it through `echo` (escaped, shortened), and `Display` escapes
+//! every part again, so no control character of a file reaches a terminal raw.
 
+use std::borrow::Cow;
 use std::fmt;
 
 /// One problem in one spec file.
@@ -25,7 +28,11 @@ impl fmt::Display for SpecError {
         write!(
             f,
             "{}:{}: {}: {}; help: {}",
-            self.file, self.line, self.field, self.message, self.help
+            escaped(&self.file),
+            self.line,
+            escaped(&self.field),
+            escaped(&self.message),
+            escaped(&self.help)
         )
     }
 }
@@ -44,6 +51,15 @@ pub enum CompileError {
         path: String,
         /// The operating system's message.
         message: String,
+    },
+    /// A file holds more than the bytes read from one (it may be endless, like `/dev/zero`).
+    TooLarge {
+        /// The path as the user should read it.
+        path: String,
+        /// The most bytes read.
+        limit: u64,
+        /// What the file should have been.
+        kind: FileKind,
     },
     /// The spec directory holds no `*.toml` file.
     NoSpecs {
@@ -85,26 +101,69 @@ impl fmt::Display for CompileError {
             }
             CompileError::Io { path, message } => write!(
                 f,
-                "{path}: cannot read: {message}; help: check the path (RAFAIL_SPEC_DIR selects the spec directory)"
+                "{}: cannot read: {}; help: check the path (RAFAIL_SPEC_DIR selects the spec directory)",
+                escaped(path),
+                escaped(message)
+            ),
+            CompileError::TooLarge { path, limit, kind } => write!(
+                f,
+                "{}: cannot read: larger than {limit} bytes, the most read from {}; help: {}",
+                escaped(path),
+                kind.what(),
+                kind.help()
             ),
             CompileError::NoSpecs { dir } => write!(
                 f,
-                "{dir}: no task spec (*.toml) found; help: add a spec (see task-specs/README.md) or point RAFAIL_SPEC_DIR at a directory that has them"
+                "{}: no task spec (*.toml) found; help: add a spec (see task-specs/README.md) or point RAFAIL_SPEC_DIR at a directory that has them",
+                escaped(dir)
             ),
             CompileError::UnknownTask {
                 source,
                 name,
                 available,
-            } => write!(
-                f,
-                "{source}: no spec defines task `{name}`; help: choose from {} (comma-separated), or unset {source} to build every task",
-                available.join(", ")
-            ),
+            } => {
+                let source = escaped(source);
+                write!(
+                    f,
+                    "{source}: no spec defines task `{}`; help: choose from {} (comma-separated), or unset {source} to build every task",
+                    echo(name),
+                    escaped(&available.join(", "))
+                )
+            }
         }
     }
 }
 
 impl std::error::Error for CompileError {}
+
+/// Which kind of file was refused, for the size-limit message.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileKind {
+    /// A task spec (`task-specs/*.toml`).
+    Spec,
+    /// A machine file from `rafail bench --calibrate`.
+    Machine,
+}
+
+impl FileKind {
+    fn what(self) -> &'static str {
+        match self {
+            FileKind::Spec => "a spec file",
+            FileKind::Machine => "a machine file",
+        }
+    }
+
+    fn help(self) -> &'static str {
+        match self {
+            FileKind::Spec => {
+                "a task spec is a few kilobytes of TOML (see task-specs/README.md); check that the path names a spec, not a device, pipe or data file"
+            }
+            FileKind::Machine => {
+                "a machine file from `rafail bench --calibrate` is a few hundred bytes; check the path, or write it again with `rafail bench --calibrate --out FILE`"
+            }
+        }
+    }
+}
 
 /// 1-based line number of byte offset `offset` in `input`.
 pub(crate) fn line_of(input: &str, offset: usize) -> usize {
@@ -115,6 +174,47 @@ pub(crate) fn line_of(input: &str, offset: usize) -> usize {
 pub(crate) fn line_of_bytes(bytes: &[u8], offset: usize) -> usize {
     let end = offset.min(bytes.len());
     1 + bytes[..end].iter().filter(|&&b| b == b'\n').count()
+}
+
+/// Most characters of hostile text echoed in a message: every valid name (at most
+/// `limits::MAX_NAME_LEN` bytes) and spelling shows whole, a megabyte of garbage does not.
+pub(crate) const MAX_ECHO_CHARS: usize = 64;
+
+/// `text` for a message: escaped like [`escaped`] and cut after [`MAX_ECHO_CHARS`] characters.
+pub(crate) fn echo(text: &str) -> String {
+    echo_at_most(text, MAX_ECHO_CHARS)
+}
+
+/// [`echo`] with another length limit (for messages of the TOML parser, which list fields).
+pub(crate) fn echo_at_most(text: &str, max_chars: usize) -> String {
+    match text.char_indices().nth(max_chars) {
+        None => escaped(text).into_owned(),
+        Some((cut, _)) => format!("{}... ({} bytes)", escaped(&text[..cut]), text.len()),
+    }
+}
+
+/// `text` with every character a terminal could act on written as a Rust escape (`\u{1b}`):
+/// control characters (ANSI sequences start with ESC) and the bidirectional overrides that
+/// reorder what is shown. Everything else, quotes included, stays as written.
+pub(crate) fn escaped(text: &str) -> Cow<'_, str> {
+    if !text.chars().any(is_unsafe) {
+        return Cow::Borrowed(text);
+    }
+    let mut out = String::with_capacity(text.len() + 8);
+    for c in text.chars() {
+        if is_unsafe(c) {
+            out.extend(c.escape_debug());
+        } else {
+            out.push(c);
+        }
+    }
+    Cow::Owned(out)
+}
+
+/// Control characters and the Unicode bidirectional formatting characters.
+pub(crate) fn is_unsafe(c: char) -> bool {
+    c.is_control()
+        || matches!(c, '\u{61c}' | '\u{200e}' | '\u{200f}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}')
 }
 
 #[cfg(test)]
@@ -142,6 +242,39 @@ mod tests {
         assert_eq!(
             error.to_string(),
             "task-specs/x.toml:3: budget.knn_k: is 0; help: use 16"
+        );
+    }
+
+    #[test]
+    fn display_escapes_control_characters_in_every_part() {
+        let hostile = "\u{1b}[2J\u{9b}\r\u{202e}\"ok\"";
+        let error = SpecError {
+            file: hostile.into(),
+            line: 1,
+            field: hostile.into(),
+            message: hostile.into(),
+            help: hostile.into(),
+        };
+        let shown = r#"\u{1b}[2J\u{9b}\r\u{202e}"ok""#;
+        assert_eq!(
+            error.to_string(),
+            format!("{shown}:1: {shown}: {shown}; help: {shown}")
+        );
+        let unknown = CompileError::UnknownTask {
+            source: "RAFAIL_TASKS".into(),
+            name: hostile.into(),
+            available: vec!["a\u{7}".into()],
+        };
+        assert!(!unknown.to_string().chars().any(is_unsafe), "{unknown}");
+    }
+
+    #[test]
+    fn echo_cuts_long_text_at_a_character() {
+        assert_eq!(echo("cup"), "cup");
+        let long = "é".repeat(MAX_ECHO_CHARS + 1);
+        assert_eq!(
+            echo(&long),
+            format!("{}... (130 bytes)", "é".repeat(MAX_ECHO_CHARS))
         );
     }
 }

@@ -3,6 +3,7 @@
 //! A task spec (`task-specs/<task>.toml`, schema in `task-specs/README.md`) declares a task's
 //! entities, relationships, fixed budget and detection settings. This crate
 //!
+//! - reads a spec file with a size bound ([`read_spec`]);
 //! - parses and validates one spec ([`parse_spec`]), reporting every violated rule as a
 //!   [`SpecError`] with file, line, field and a fix;
 //! - checks a set of specs and applies a task selection ([`compile_dir`], [`select`]);
@@ -18,11 +19,13 @@ pub mod hash;
 pub mod machine;
 pub mod model;
 mod parse;
+mod read;
 
 pub use compile::{Compiled, compile_dir, parse_sources, select, spec_files};
-pub use error::{CompileError, SpecError};
+pub use error::{CompileError, FileKind, SpecError};
 pub use model::{
     BudgetLines, BudgetSpec, DetectionSpec, EntitySpec, RelationshipSpec, TaskSpec, TrainingSpec,
     defaults,
 };
 pub use parse::parse_spec;
+pub use read::{MAX_SPEC_FILE_BYTES, read_spec};

@@ -24,16 +24,16 @@
 //! flops = 4.5e10
 //! ```
 
-use std::io::Read;
 use std::path::Path;
 
 use firmware_like_runtime::cost::{CostShape, TickCost};
 use serde::Deserialize;
 use toml::Spanned;
 
-use crate::error::{CompileError, SpecError, line_of, line_of_bytes};
+use crate::error::{CompileError, FileKind, SpecError, line_of};
 use crate::model::TaskSpec;
 use crate::parse::serde_error;
+use crate::read::{ReadError, read_text};
 
 /// Largest machine file read (a few hundred bytes in practice).
 pub const MAX_MACHINE_FILE_BYTES: u64 = 64 * 1024;
@@ -118,24 +118,20 @@ pub fn read(path: &Path, shown: &str) -> Result<Machine, CompileError> {
         path: shown.to_owned(),
         message,
     };
-    let file = std::fs::File::open(path).map_err(|e| io(e.to_string()))?;
-    let mut bytes = Vec::new();
-    file.take(MAX_MACHINE_FILE_BYTES + 1)
-        .read_to_end(&mut bytes)
-        .map_err(|e| io(e.to_string()))?;
-    if bytes.len() as u64 > MAX_MACHINE_FILE_BYTES {
-        return Err(io(format!(
-            "larger than {MAX_MACHINE_FILE_BYTES} bytes; a machine file from `rafail bench --calibrate` is a few hundred"
-        )));
-    }
-    let text = String::from_utf8(bytes).map_err(|e| {
-        CompileError::Spec(vec![SpecError {
+    let text = read_text(path, MAX_MACHINE_FILE_BYTES).map_err(|error| match error {
+        ReadError::Io(e) => io(e.to_string()),
+        ReadError::TooLarge => CompileError::TooLarge {
+            path: shown.to_owned(),
+            limit: MAX_MACHINE_FILE_BYTES,
+            kind: FileKind::Machine,
+        },
+        ReadError::NotUtf8(at) => CompileError::Spec(vec![SpecError {
             file: shown.to_owned(),
-            line: line_of_bytes(e.as_bytes(), e.utf8_error().valid_up_to()),
+            line: at.line,
             field: "machine file".into(),
             message: "is not UTF-8 text".into(),
             help: "write it again with `rafail bench --calibrate --out FILE`".into(),
-        }])
+        }]),
     })?;
     parse(shown, &text).map_err(|e| CompileError::Spec(vec![e]))
 }

@@ -5,6 +5,11 @@
 //! all violations (not just the first), each with the line of the offending value. Serde's own
 //! errors (unknown field, missing field, wrong type) get their field path from the parsed
 //! document tree, so they read like the rule violations.
+//!
+//! Input is hostile: a list over its engine limit (entities, relationships, layer widths) is
+//! one error and its items are not checked, so the work and the number of errors are bounded
+//! by the limits, never by the file; text from the file is echoed escaped and shortened
+//! ([`echo`]).
 
 use std::collections::HashMap;
 use std::ops::Range;
@@ -15,7 +20,7 @@ use serde::Deserialize;
 use toml::Spanned;
 use toml::de::{DeTable, DeValue};
 
-use crate::error::{SpecError, line_of};
+use crate::error::{SpecError, echo, echo_at_most, line_of};
 use crate::model::{
     BudgetLines, BudgetSpec, DetectionSpec, EntitySpec, RelationshipSpec, TaskSpec, TrainingSpec,
     defaults,
@@ -142,6 +147,7 @@ impl Checker<'_> {
         let task = raw.task.into_inner();
         self.check_name(&task.name, "task.name");
         let description = task.description.get_ref().trim();
+        let description_control = control_char(description, &['\n', '\t']);
         if description.is_empty() {
             self.error(
                 &task.description.span(),
@@ -158,6 +164,17 @@ impl Checker<'_> {
                     "shorten it to at most {} bytes",
                     limits::MAX_DESCRIPTION_LEN
                 ),
+            );
+        } else if let Some(c) = description_control {
+            // `rafail tasks` prints it and the generated tables hold it in a doc comment.
+            self.error(
+                &task.description.span(),
+                "task.description",
+                format!(
+                    "holds the control character `{}`; a description is plain text, with newlines and tabs at most",
+                    c.escape_debug()
+                ),
+                "remove it".into(),
             );
         }
         let rate_hz = task
@@ -188,10 +205,17 @@ impl Checker<'_> {
         }
 
         let entities = self.check_entities(&raw.entities);
-        let relationships = match &raw.relationships {
-            Some(list) => self.check_relationships(list, &entities),
-            None => all_pairs(&entities),
+        let relationships = match (&raw.relationships, &entities) {
+            (Some(list), Some(entities)) => self.check_relationships(list, entities),
+            (Some(list), None) => {
+                self.relationship_count(list);
+                Vec::new()
+            }
+            (None, Some(entities)) => all_pairs(entities),
+            (None, None) => Vec::new(),
         };
+        // Over the entity limit: an error is reported, the rest sees no entity.
+        let entities = entities.unwrap_or_default();
         let budget_fallback = raw.budget.as_ref().map_or(task_span.clone(), Spanned::span);
         let budget = self.check_budget(
             raw.budget.map(Spanned::into_inner),
@@ -235,7 +259,8 @@ impl Checker<'_> {
                 &span,
                 field,
                 format!(
-                    "`{name}` is not a valid name: names start with a lowercase letter and hold only lowercase letters, digits and `_`"
+                    "`{}` is not a valid name: names start with a lowercase letter and hold only lowercase letters, digits and `_`",
+                    echo(name)
                 ),
                 format!("rename it, for example to `{}`", suggest_identifier(name)),
             );
@@ -243,7 +268,7 @@ impl Checker<'_> {
             self.error(
                 &span,
                 field,
-                format!("`{name}` is {} bytes long", name.len()),
+                format!("`{}` is {} bytes long", echo(name), name.len()),
                 format!("shorten it to at most {} bytes", limits::MAX_NAME_LEN),
             );
         } else if RESERVED_NAMES.contains(&name.as_str()) {
@@ -259,7 +284,12 @@ impl Checker<'_> {
         false
     }
 
-    fn check_entities(&mut self, list: &Spanned<Vec<Spanned<RawEntity>>>) -> Vec<EntitySpec> {
+    /// The entities, or `None` when there are more than the engine holds (then only that is
+    /// reported: nothing quadratic in the count, such as all pairs, is ever built).
+    fn check_entities(
+        &mut self,
+        list: &Spanned<Vec<Spanned<RawEntity>>>,
+    ) -> Option<Vec<EntitySpec>> {
         let count = list.get_ref().len();
         if count < 2 {
             self.error(
@@ -281,6 +311,7 @@ impl Checker<'_> {
                     limits::MAX_ENTITIES
                 ),
             );
+            return None;
         }
         let mut first_line: HashMap<String, usize> = HashMap::new();
         let mut entities = Vec::with_capacity(count);
@@ -307,7 +338,7 @@ impl Checker<'_> {
                     &entity.prompt.span(),
                     format!("{field}.prompt"),
                     "is empty".into(),
-                    format!("write the text prompt the segmenter uses to find `{name}`, e.g. \"small white bowl\""),
+                    format!("write the text prompt the segmenter uses to find `{}`, e.g. \"small white bowl\"", echo(name)),
                 );
             } else if prompt.len() > limits::MAX_PROMPT_LEN {
                 self.error(
@@ -316,13 +347,24 @@ impl Checker<'_> {
                     format!("is {} bytes long", prompt.len()),
                     format!("shorten it to at most {} bytes", limits::MAX_PROMPT_LEN),
                 );
+            } else if let Some(c) = control_char(prompt, &['\t']) {
+                // `rafail tasks` prints it; the segmenter takes one line of text.
+                self.error(
+                    &entity.prompt.span(),
+                    format!("{field}.prompt"),
+                    format!(
+                        "holds the control character `{}`; a prompt is one line of plain text, with tabs at most",
+                        c.escape_debug()
+                    ),
+                    "remove it".into(),
+                );
             }
             let kind = EntityKind::from_name(entity.kind.get_ref());
             if kind.is_none() {
                 self.error(
                     &entity.kind.span(),
                     format!("{field}.kind"),
-                    format!("unknown entity kind `{}`", entity.kind.get_ref()),
+                    format!("unknown entity kind `{}`", echo(entity.kind.get_ref())),
                     format!(
                         "use one of {}",
                         spellings(EntityKind::ALL.map(EntityKind::as_str))
@@ -335,7 +377,26 @@ impl Checker<'_> {
                 kind: kind.unwrap_or(EntityKind::MovableObject),
             });
         }
-        entities
+        Some(entities)
+    }
+
+    /// Reports a list of more relationships than the engine holds; `false` then.
+    fn relationship_count(&mut self, list: &Spanned<Vec<Spanned<RawRelationship>>>) -> bool {
+        let count = list.get_ref().len();
+        if count <= limits::MAX_RELATIONSHIPS {
+            return true;
+        }
+        self.error(
+            &list.span(),
+            "relationships",
+            format!(
+                "lists {count} relationships, over the engine limit of {} (firmware_like_runtime::limits::MAX_RELATIONSHIPS, every pair of {} entities)",
+                limits::MAX_RELATIONSHIPS,
+                limits::MAX_ENTITIES
+            ),
+            "list each pair the task depends on once, or remove `relationships` to use every unique entity pair".into(),
+        );
+        false
     }
 
     fn check_relationships(
@@ -343,6 +404,9 @@ impl Checker<'_> {
         list: &Spanned<Vec<Spanned<RawRelationship>>>,
         entities: &[EntitySpec],
     ) -> Vec<RelationshipSpec> {
+        if !self.relationship_count(list) {
+            return Vec::new();
+        }
         if list.get_ref().is_empty() {
             self.error(
                 &list.span(),
@@ -365,7 +429,7 @@ impl Checker<'_> {
                 self.error(
                     &rel.b.span(),
                     format!("{field}.b"),
-                    format!("relates `{}` with itself", entities[a].name),
+                    format!("relates `{}` with itself", echo(&entities[a].name)),
                     "a relationship pairs two different entities; name another entity in `b`"
                         .into(),
                 );
@@ -378,7 +442,8 @@ impl Checker<'_> {
                     field.clone(),
                     format!(
                         "pairs `{}` and `{}` again (first listed on line {first}); relationships are unordered pairs",
-                        entities[a].name, entities[b].name
+                        echo(&entities[a].name),
+                        echo(&entities[b].name)
                     ),
                     "remove the repeated relationship".into(),
                 );
@@ -406,15 +471,16 @@ impl Checker<'_> {
         }
         let declared: Vec<&str> = entities.iter().map(|e| e.name.as_str()).collect();
         let hint = closest(wanted, &declared)
-            .map(|best| format!("did you mean `{best}`? "))
+            .map(|best| format!("did you mean `{}`? ", echo(best)))
             .unwrap_or_default();
+        let wanted = echo(wanted);
         self.error(
             &name.span(),
             field,
             format!("unknown entity `{wanted}`"),
             format!(
                 "{hint}name one of the declared entities ({}) or declare `{wanted}` in an `[[entities]]` table",
-                declared.join(", ")
+                declared.iter().map(|name| echo(name)).collect::<Vec<_>>().join(", ")
             ),
         );
         None
@@ -476,6 +542,8 @@ impl Checker<'_> {
                 ),
                 format!("use at most {max_layers} layers"),
             );
+            // One error for the list, none per width: the count is the file's, not bounded.
+            return default.to_vec();
         }
         list.get_ref()
             .iter()
@@ -750,7 +818,7 @@ impl Checker<'_> {
                 self.error(
                     &mode.span(),
                     "detection.gate_mode",
-                    format!("unknown gate mode `{}`", mode.get_ref()),
+                    format!("unknown gate mode `{}`", echo(mode.get_ref())),
                     format!(
                         "use one of {}",
                         spellings(GateMode::ALL.map(GateMode::as_str))
@@ -781,7 +849,7 @@ impl Checker<'_> {
                 self.error(
                     &rule.span(),
                     "detection.calibration",
-                    format!("unknown calibration rule `{}`", rule.get_ref()),
+                    format!("unknown calibration rule `{}`", echo(rule.get_ref())),
                     format!(
                         "use one of {}: `relationship` bounds each relationship's false-alarm \
                          rate by alpha (the paper's rule), `detector` the whole detector's",
@@ -869,10 +937,19 @@ fn spellings<const N: usize>(names: [&str; N]) -> String {
     names.map(|n| format!("`{n}`")).join(", ")
 }
 
+/// The first character of `text` that a terminal could act on (a control character or a
+/// bidirectional override, [`is_unsafe`](crate::error::is_unsafe)) and not in `allowed`.
+fn control_char(text: &str, allowed: &[char]) -> Option<char> {
+    text.chars()
+        .find(|&c| crate::error::is_unsafe(c) && !allowed.contains(&c))
+}
+
+/// A valid spelling close to `name`, at most `MAX_NAME_LEN` bytes (whatever `name`'s length).
 fn suggest_identifier(name: &str) -> String {
     let mut out: String = name
         .trim()
         .chars()
+        .take(limits::MAX_NAME_LEN)
         .map(|c| {
             if c.is_ascii_alphanumeric() {
                 c.to_ascii_lowercase()
@@ -884,13 +961,20 @@ fn suggest_identifier(name: &str) -> String {
     if !out.starts_with(|c: char| c.is_ascii_lowercase()) {
         out.insert_str(0, "x_");
     }
+    // ASCII only, so any byte is a character boundary.
+    out.truncate(limits::MAX_NAME_LEN);
     out
 }
 
 /// The declared name closest to `wanted` by edit distance, if it is close enough to be a typo.
+/// Names longer than a valid name are not compared: the distance is quadratic in the lengths.
 fn closest<'a>(wanted: &str, declared: &[&'a str]) -> Option<&'a str> {
+    if wanted.len() > limits::MAX_NAME_LEN {
+        return None;
+    }
     declared
         .iter()
+        .filter(|name| name.len() <= limits::MAX_NAME_LEN)
         .map(|name| (edit_distance(wanted, name), *name))
         .filter(|(distance, name)| *distance <= (name.len().max(wanted.len()) / 3).max(2))
         .min_by_key(|(distance, _)| *distance)
@@ -912,9 +996,14 @@ fn edit_distance(a: &str, b: &str) -> usize {
     row[b.len()]
 }
 
+/// Most characters shown of a TOML parser message or field path: its longest own message, the
+/// fields of `[budget]`, is about 300.
+const MAX_SERDE_MESSAGE_CHARS: usize = 400;
+
 /// Turns a serde/TOML error into a [`SpecError`] with the field path of the offending value.
 pub(crate) fn serde_error(file: &str, input: &str, error: &toml::de::Error) -> SpecError {
-    let message = error.message().trim().to_owned();
+    // The parser's messages quote keys and values of the file.
+    let message = echo_at_most(error.message().trim(), MAX_SERDE_MESSAGE_CHARS);
     let offset = error.span().map_or(0, |span| span.start);
     let line = line_of(input, offset);
     let Ok(document) = DeTable::parse(input) else {
@@ -937,7 +1026,7 @@ pub(crate) fn serde_error(file: &str, input: &str, error: &toml::de::Error) -> S
     let field = if path.is_empty() {
         "(top level)".to_owned()
     } else {
-        path
+        echo_at_most(&path, MAX_SERDE_MESSAGE_CHARS)
     };
     let help = if message.starts_with("unknown field") {
         "remove the field or correct its spelling; task-specs/README.md lists every field"
@@ -1065,6 +1154,27 @@ kind = "movable_object"
     }
 
     #[test]
+    fn over_the_entity_limit_no_pair_is_built() {
+        let mut input = "[task]\nname = \"t\"\ndescription = \"d\"\n".to_owned();
+        for i in 0..200 {
+            input.push_str(&format!(
+                "[[entities]]\nname = \"e{i}\"\nprompt = \"p\"\nkind = \"environment\"\n"
+            ));
+        }
+        let raw: RawSpec = toml::from_str(&input).unwrap();
+        let mut checker = Checker {
+            file: "t.toml",
+            input: &input,
+            errors: Vec::new(),
+        };
+        let spec = checker.check(raw);
+        assert_eq!(checker.errors.len(), 1);
+        assert_eq!(checker.errors[0].field, "entities");
+        // All pairs of 200 entities would be 19900 relationships.
+        assert!(spec.entities.is_empty() && spec.relationships.is_empty());
+    }
+
+    #[test]
     fn typo_suggestions() {
         assert_eq!(
             closest("bolw", &["gripper", "cylinder", "bowl"]),
@@ -1074,5 +1184,7 @@ kind = "movable_object"
         assert_eq!(edit_distance("kitten", "sitting"), 3);
         assert_eq!(suggest_identifier("Pick Place"), "pick_place");
         assert_eq!(suggest_identifier("2cups"), "x_2cups");
+        assert_eq!(suggest_identifier(&"A".repeat(100)), "a".repeat(32));
+        assert_eq!(closest(&"b".repeat(1000), &["b"]), None);
     }
 }

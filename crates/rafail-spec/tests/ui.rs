@@ -1,6 +1,6 @@
-//! Bad-spec fixtures: every `tests/ui/<case>.toml` must fail validation with exactly the error
-//! text in `tests/ui/<case>.stderr` (one error per line, as `build.rs` and `rafail spec check`
-//! print them). `RAFAIL_BLESS=1 cargo test -p rafail-spec --test ui` rewrites the `.stderr`
+//! Bad-spec fixtures: every `tests/ui/<case>.toml`, read and validated as `build.rs` does,
+//! must fail with exactly the error text in `tests/ui/<case>.stderr` (one error per line, as
+//! `build.rs` and `rafail spec check` print them). `RAFAIL_BLESS=1 cargo test -p rafail-spec --test ui` rewrites the `.stderr`
 //! files after a deliberate message change; review the diff before committing.
 
 use std::path::{Path, PathBuf};
@@ -36,10 +36,13 @@ fn every_bad_spec_fails_with_its_expected_text() {
     let mut mismatches = Vec::new();
     for case in &cases {
         let file = case.file_name().unwrap().to_string_lossy().into_owned();
-        let contents = std::fs::read_to_string(case).unwrap();
-        let actual = match rafail_spec::parse_spec(&file, &contents) {
-            Ok(_) => format!("(no error: {file} is valid)\n"),
-            Err(errors) => errors.iter().map(|e| format!("{e}\n")).collect::<String>(),
+        // Read as `build.rs` and `rafail spec check` read, so that unreadable files are cases too.
+        let actual = match rafail_spec::read_spec(case, &file) {
+            Err(error) => error.lines().iter().map(|e| format!("{e}\n")).collect(),
+            Ok(contents) => match rafail_spec::parse_spec(&file, &contents) {
+                Ok(_) => format!("(no error: {file} is valid)\n"),
+                Err(errors) => errors.iter().map(|e| format!("{e}\n")).collect::<String>(),
+            },
         };
         let expected_path = case.with_extension("stderr");
         if bless {
