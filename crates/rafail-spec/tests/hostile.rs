@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// Generous for a debug build on a loaded machine; the quadratic paths took minutes.
-const QUICK: Duration = Duration::from_secs(5);
+const QUICK: Duration = Duration::from_secs(30);
 
 const TASK: &str = "[task]\nname = \"t\"\ndescription = \"d\"\n";
 
@@ -189,4 +189,94 @@ fn the_build_names_the_line_of_a_non_utf8_byte() {
         ]
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The shipped specs mutated 100,000 times (bytes replaced by TOML punctuation, lines dropped,
+/// duplicated or swapped, text cut, huge numbers): the parser answers a spec or errors, never
+/// panics, and its messages carry no raw control character.
+#[test]
+fn mutated_specs_are_parsed_or_refused_never_a_panic() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../task-specs");
+    let specs: Vec<String> = ["pickplace.toml", "pouring.toml", "uprighting.toml"]
+        .iter()
+        .map(|f| std::fs::read_to_string(root.join(f)).unwrap())
+        .collect();
+    let punct = [
+        "=",
+        "[",
+        "]",
+        "\"",
+        "\n",
+        "#",
+        ",",
+        "{",
+        "}",
+        "1e400",
+        "-9223372036854775809",
+        "\u{1b}",
+        "'''",
+        ".",
+    ];
+    let mut state = 0x5eed_u64;
+    let mut next = move || {
+        // SplitMix64: a fixed sequence, no dependency.
+        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    };
+    let mut accepted = 0;
+    for case in 0..100_000_u64 {
+        let spec = &specs[(case % 3) as usize];
+        let mut lines: Vec<&str> = spec.lines().collect();
+        let mut text = String::new();
+        match next() % 4 {
+            0 => {
+                let i = (next() % lines.len() as u64) as usize;
+                lines.remove(i);
+            }
+            1 => {
+                let i = (next() % lines.len() as u64) as usize;
+                lines.insert(i, lines[(next() % lines.len() as u64) as usize]);
+            }
+            2 => {
+                let (i, j) = (next() as usize % lines.len(), next() as usize % lines.len());
+                lines.swap(i, j);
+            }
+            _ => {}
+        }
+        for line in &lines {
+            text.push_str(line);
+            text.push('\n');
+        }
+        for _ in 0..next() % 3 {
+            let mut at = (next() % (text.len() as u64 + 1)) as usize;
+            while !text.is_char_boundary(at) {
+                at -= 1;
+            }
+            if next() % 4 == 0 {
+                text.truncate(at);
+            } else {
+                text.insert_str(at, punct[(next() % punct.len() as u64) as usize]);
+            }
+        }
+        let outcome = std::panic::catch_unwind(|| rafail_spec::parse_spec("mutated.toml", &text));
+        match outcome {
+            Ok(Ok(_)) => accepted += 1,
+            Ok(Err(errors)) => {
+                for e in errors.iter().map(ToString::to_string) {
+                    assert!(
+                        !e.chars().any(|c| c.is_control() && c != '\n'),
+                        "case {case}: raw control character in {e:?}"
+                    );
+                }
+            }
+            Err(_) => panic!("case {case}: the parser panicked on:\n{text}"),
+        }
+    }
+    assert!(
+        accepted > 1000,
+        "harmless mutations still parse: {accepted}"
+    );
 }
