@@ -228,12 +228,13 @@ pub fn inspect(
     episode: usize,
     step: usize,
 ) -> ExitCode {
+    // Implausible values become warning lines of the summary instead of stopping at the first.
     let opened = match task {
         Some(name) => match rafail::task(name) {
-            Some(table) => rafail_data::EpisodeStore::open_for_task(store, table),
+            Some(table) => rafail_data::EpisodeStore::open_for_inspection(store, Some(table)),
             None => return fail(&format!("task `{name}` is not compiled into this build")),
         },
-        None => rafail_data::EpisodeStore::open(store),
+        None => rafail_data::EpisodeStore::open_for_inspection(store, None),
     };
     let store_data = match opened {
         Ok(store) => store,

@@ -86,6 +86,34 @@ pub enum DataError {
         /// The store's `entities` attribute.
         store_entities: Vec<String>,
     },
+    /// A chunk inside an array's declared shape is not stored. Zarr would read it as the fill
+    /// value (zeros), which in an episode store is never data: the store is incomplete.
+    MissingChunk {
+        /// Array path inside the store.
+        array: String,
+        /// The chunk's grid indices.
+        chunk: Vec<u64>,
+        /// The elements it covers, e.g. `[128..256, 0..1024, 0..3]`.
+        covers: String,
+        /// The chunk's key (file path inside the store).
+        key: String,
+    },
+    /// A declared size (array shape, chunk shape, chunk count, episode length, or the decoded
+    /// size a chunk file claims) is beyond one of the reader's [`limits`](crate::limits).
+    Limit {
+        /// Array path inside the store (or attribute name).
+        array: String,
+        /// What is too large, in words (`frames T`, `decoded size of chunk [0, 0]`, ...).
+        what: String,
+        /// The declared value.
+        value: u64,
+        /// The limit.
+        limit: u64,
+        /// The limit's constant in [`limits`](crate::limits).
+        constant: &'static str,
+        /// How to fix it.
+        help: String,
+    },
     /// The zarr library failed on an array (unsupported codec, corrupt chunk, storage error).
     Zarr {
         /// Array or group path inside the store.
@@ -135,6 +163,8 @@ impl DataError {
             | DataError::WrongDtype { array, .. }
             | DataError::WrongShape { array, .. }
             | DataError::InvalidValue { array, .. }
+            | DataError::MissingChunk { array, .. }
+            | DataError::Limit { array, .. }
             | DataError::Zarr { array, .. } => Some(array),
             DataError::Attribute { name, .. } => Some(name),
             _ => None,
@@ -250,6 +280,31 @@ impl fmt::Display for DataError {
                  or fix the name in the store's `entities` if it is spelled differently",
                 store_entities.join(", ")
             ),
+            DataError::MissingChunk {
+                array,
+                chunk,
+                covers,
+                key,
+            } => write!(
+                f,
+                "{array}: chunk {chunk:?} (elements {covers}) is missing: no `{key}` in the \
+                 store, and reading it would give fill values (zeros) instead of data; help: the \
+                 store is incomplete (an interrupted copy or write?), copy or write it again; \
+                 zarr-python 3 leaves out chunks equal to the fill value unless told otherwise, \
+                 so write with `zarr.config.set({{\"array.write_empty_chunks\": True}})`"
+            ),
+            DataError::Limit {
+                array,
+                what,
+                value,
+                limit,
+                constant,
+                help,
+            } => write!(
+                f,
+                "{array}: {what} is {value}, above the reader's limit of {limit} \
+                 (rafail_data::limits::{constant}); help: {help}"
+            ),
             DataError::Zarr { array, problem } => write!(
                 f,
                 "{array}: cannot be read or written: {problem}; help: check that the store is \
@@ -296,6 +351,34 @@ mod tests {
         assert!(
             err.to_string()
                 .starts_with("data/state: data type is float64, expected float32")
+        );
+        let err = DataError::MissingChunk {
+            array: "data/state".into(),
+            chunk: vec![1, 0],
+            covers: "[128..256, 0..8]".into(),
+            key: "data/state/c/1/0".into(),
+        };
+        assert_eq!(err.array(), Some("data/state"));
+        assert!(
+            err.to_string().starts_with(
+                "data/state: chunk [1, 0] (elements [128..256, 0..8]) is missing: no \
+                 `data/state/c/1/0` in the store"
+            ),
+            "{err}"
+        );
+        let err = DataError::Limit {
+            array: "data/point_cloud".into(),
+            what: "the number of frames T".into(),
+            value: 7,
+            limit: 5,
+            constant: "MAX_FRAMES",
+            help: "split the store".into(),
+        };
+        assert_eq!(err.array(), Some("data/point_cloud"));
+        assert_eq!(
+            err.to_string(),
+            "data/point_cloud: the number of frames T is 7, above the reader's limit of 5 \
+             (rafail_data::limits::MAX_FRAMES); help: split the store"
         );
         let err = DataError::attribute("fps", "is missing", "set it");
         assert_eq!(

@@ -60,7 +60,7 @@ pub const STATE_DIM: usize = 8;
 pub enum ZarrFormat {
     /// Zarr v2 (`.zgroup`/`.zarray`, Blosc-compressed like DP3/ManiFlow stores).
     V2,
-    /// Zarr v3 (`zarr.json`, zstd-compressed); the writer's default.
+    /// Zarr v3 (`zarr.json`, zstd-compressed with its content checksum); the writer's default.
     #[default]
     V3,
 }
@@ -102,6 +102,26 @@ pub struct StoreLayout {
     /// episode's [`EpisodeVariation`]. The writer then writes `meta/rollout_mode`,
     /// `meta/perturbation` and `meta/distractors`, and every episode must name its mode.
     pub rollout_modes: Option<Vec<String>>,
+}
+
+impl StoreLayout {
+    /// Bytes of one frame in memory as [`EpisodeStore::episode`](crate::EpisodeStore::episode)
+    /// returns it (xyz and entity of each point, state, image, depth, ground truth): the measure
+    /// of [`MAX_EPISODE_BYTES`](crate::limits::MAX_EPISODE_BYTES).
+    pub(crate) fn frame_bytes(&self) -> u64 {
+        // Widened before multiplying; the reader checked every factor against its limits.
+        let pixels = |hw: Option<(usize, usize)>| hw.map_or(0, |(h, w)| h as u64 * w as u64);
+        let ground_truth = if self.ground_truth {
+            4 + 4 * self.relationships as u64
+        } else {
+            0
+        };
+        self.points_per_frame as u64 * (3 * 4 + 1)
+            + STATE_DIM as u64 * 4
+            + pixels(self.image_hw) * 3
+            + pixels(self.depth_hw) * 4
+            + ground_truth
+    }
 }
 
 /// Per-episode variation of a simulated episode (optional in a store, METHOD.md 5).

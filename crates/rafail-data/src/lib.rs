@@ -22,11 +22,18 @@
 //! Root group attributes: `task` (spec name), `entities` (names), `fps`, and with
 //! `meta/rollout_mode` the mode names `rollout_modes` (demonstrations are mode `demo`).
 //!
+//! Every chunk inside an array's shape is stored (a missing chunk is an error when reading, not
+//! the fill value), v3 chunks carry zstd's content checksum, and a store stays within the
+//! reader's [`limits`].
+//!
 //! Modules:
 //! - [`layout`]: the in-memory shapes, [`StoreLayout`] and [`Episode`], and the array names;
 //! - [`writer`]: [`StoreWriter`], the streaming, byte-deterministic writer;
 //! - [`reader`]: [`EpisodeStore`], the validating reader (any zarr v2/v3 store in the format,
 //!   including ones written by Python `zarr`, Blosc-compressed v2 like DP3/ManiFlow);
+//! - [`limits`]: what a store may declare (episodes, frames, points, chunk sizes, ...) and the
+//!   plausible range of coordinates, checked before anything sized by a store is allocated;
+//! - [`values`]: [`ValueIssue`], the implausible values the reader refuses or warns about;
 //! - [`summary`]: [`StoreSummary`], the statistics printed by `rafail data inspect`;
 //! - [`render`]: [`render_frame_png`], a picture of one frame for eyeballing a store;
 //! - [`error`]: [`DataError`], whose messages name the array, the problem and the fix.
@@ -36,9 +43,11 @@
 
 pub mod error;
 pub mod layout;
+pub mod limits;
 pub mod reader;
 pub mod render;
 pub mod summary;
+pub mod values;
 pub mod writer;
 mod zarr;
 
@@ -47,4 +56,5 @@ pub use layout::{Episode, EpisodeVariation, StoreLayout, ZarrFormat};
 pub use reader::{EpisodeLabels, EpisodeStore, Frame};
 pub use render::{entity_colour, frame_png_size, render_frame_png};
 pub use summary::{EntityPoints, FailureRecord, ModeSummary, StoreSummary};
+pub use values::{IssueKind, ValueIssue};
 pub use writer::StoreWriter;

@@ -1,14 +1,28 @@
 //! [`EpisodeStore`]: opens a store, validates all of it, and reads episodes and frames.
 //!
 //! Any zarr v2 or v3 store in the format is read, whoever wrote it (this crate, Python `zarr`,
-//! DP3/ManiFlow tools with Blosc). [`EpisodeStore::open`] checks the metadata of every array
-//! (presence, dtype, rank, shapes consistent with each other), the root attributes, the episode
-//! ends and labels (and the optional variation arrays `meta/rollout_mode`, `meta/perturbation`,
-//! `meta/distractors`, each on its own), and scans the values that would poison training silently: non-finite
-//! points, states or ground truth, and entity indices beyond the store's entities. Image and
-//! depth values are not scanned (any byte is a valid colour; depth is only displayed). The
-//! scan reads the store once, in blocks of frames, and also counts the points of each entity
-//! for [`EpisodeStore::summary`].
+//! DP3/ManiFlow tools with Blosc). [`EpisodeStore::open`] checks:
+//! - the metadata of every array (presence, dtype, rank, shapes consistent with each other) and
+//!   the root attributes;
+//! - every declared size against the [`limits`](crate::limits) (frames, points, channels, image
+//!   sides, relationships, episodes, chunk sizes and counts, each episode's size in memory),
+//!   before anything sized by it is allocated or read;
+//! - the episode ends (strictly increasing, at most T of them, the last = T) and labels, and the
+//!   optional variation arrays `meta/rollout_mode`, `meta/perturbation`, `meta/distractors`, each
+//!   on its own;
+//! - that every chunk inside each array's shape is stored, before any is decoded: zarr would
+//!   read a missing one as the fill value (zeros), and an incomplete store must not read as data
+//!   (the one exception, for stores written before issue 20, is in `may_miss_chunks`);
+//! - the values that would poison training silently ([`values`]): non-finite
+//!   points, states or ground truth, coordinates beyond the workspace, progress or importance
+//!   outside `[0, 1]`, and entity indices beyond the store's entities.
+//!
+//! Image and depth values are not scanned (any byte is a valid colour; depth is only displayed).
+//! The scan reads each scanned array once, in blocks of whole chunks, and also counts the points
+//! of each entity for [`EpisodeStore::summary`]. Every later read checks again that its chunks
+//! are stored, and that a zstd or Blosc chunk's header does not claim more than
+//! [`MAX_CHUNK_BYTES`](crate::limits::MAX_CHUNK_BYTES) decoded (zarrs allocates what it claims).
+//! [`EpisodeStore::open_for_inspection`] checks the same but only counts implausible values.
 //!
 //! [`EpisodeStore::open_for_task`] binds the store to a compiled task table: the store's
 //! entities are mapped onto the spec's by name, and every entity index handed out afterwards
@@ -24,6 +38,11 @@ use zarrs::array::ElementOwned;
 
 use crate::error::DataError;
 use crate::layout::{BACKGROUND, Episode, EpisodeVariation, STATE_DIM, StoreLayout, names};
+use crate::limits::{
+    MAX_EPISODE_BYTES, MAX_EPISODES, MAX_FRAMES, MAX_IMAGE_SIDE, MAX_POINT_CHANNELS,
+    MAX_POINTS_PER_FRAME, MAX_RELATIONSHIPS,
+};
+use crate::values::{self, IssueKind, ValueIssue};
 use crate::zarr::{self, Dtype, Store, ZArray};
 
 /// Point values decoded per validation block (at least one chunk): bounds the memory of the
@@ -82,6 +101,32 @@ struct Arrays {
     importance: Option<ZArray>,
 }
 
+impl Arrays {
+    /// [`check_chunk_grid`] of every data array: all their chunks stored, before the scan reads
+    /// any. Done once the episode ends are known to fit the frames, so that a store declaring
+    /// far more frames than it holds fails at its first missing chunk.
+    fn check_chunk_grids(&self) -> Result<(), DataError> {
+        let required = [
+            (&self.point_cloud, names::POINT_CLOUD),
+            (&self.point_entity, names::POINT_ENTITY),
+            (&self.state, names::STATE),
+        ];
+        let optional = [
+            (&self.img, names::IMG),
+            (&self.depth, names::DEPTH),
+            (&self.progress, names::PROGRESS),
+            (&self.importance, names::IMPORTANCE),
+        ];
+        let optional = optional
+            .into_iter()
+            .filter_map(|(array, name)| array.as_ref().map(|array| (array, name)));
+        for (array, name) in required.into_iter().chain(optional) {
+            check_chunk_grid(array, name)?;
+        }
+        Ok(())
+    }
+}
+
 /// An opened, validated episode store.
 #[derive(Debug)]
 pub struct EpisodeStore {
@@ -101,6 +146,8 @@ pub struct EpisodeStore {
     stored_points: Box<[u64; 256]>,
     /// The `num_relationships` attribute, when present.
     num_relationships_attr: Option<usize>,
+    /// What the value scan found (see [`value_issues`](Self::value_issues)).
+    issues: Vec<ValueIssue>,
     arrays: Arrays,
 }
 
@@ -108,6 +155,32 @@ impl EpisodeStore {
     /// Opens and validates the store at `path` (see the module docs for what is checked).
     /// Entity indices are those of the store's `entities` attribute.
     pub fn open(path: &Path) -> Result<Self, DataError> {
+        Self::open_checked(path, true)
+    }
+
+    /// Opens the store at `path` to look at it (`rafail data inspect`): everything
+    /// [`open`](Self::open) checks, except that implausible values (non-finite, beyond the
+    /// workspace, outside `[0, 1]`; see [`values`]) are counted in
+    /// [`value_issues`](Self::value_issues) and the summary's warnings instead of refused. With
+    /// `table`, bound to the task like [`open_for_task`](Self::open_for_task). Not for loaders:
+    /// they should refuse such a store.
+    pub fn open_for_inspection(path: &Path, table: Option<&TaskTable>) -> Result<Self, DataError> {
+        let mut store = Self::open_checked(path, false)?;
+        if let Some(table) = table {
+            store.bind_task(table)?;
+        }
+        Ok(store)
+    }
+
+    /// The implausible values found when the store was opened, one entry per array and kind:
+    /// only warnings ([`IssueKind::DegenerateFrame`]) after [`open`](Self::open), every kind
+    /// after [`open_for_inspection`](Self::open_for_inspection).
+    pub fn value_issues(&self) -> &[ValueIssue] {
+        &self.issues
+    }
+
+    /// `refuse`: whether implausible values are errors (else noted in `issues`).
+    fn open_checked(path: &Path, refuse: bool) -> Result<Self, DataError> {
         let store = zarr::open_store(path)?;
         let (zarr_format, attributes) = zarr::open_root(&store, path)?;
         let task = attr_task(&attributes)?;
@@ -128,6 +201,31 @@ impl EpisodeStore {
             ));
         }
         let (frames, n, channels) = (shape[0], shape[1], shape[2]);
+        // Before anything sized by them is allocated or read.
+        check_limit(
+            names::POINT_CLOUD,
+            "the number of frames T",
+            frames,
+            MAX_FRAMES,
+            "MAX_FRAMES",
+            "split the store into several",
+        )?;
+        check_limit(
+            names::POINT_CLOUD,
+            "the number of points per frame N",
+            n,
+            MAX_POINTS_PER_FRAME,
+            "MAX_POINTS_PER_FRAME",
+            "subsample the frames' points when writing the store",
+        )?;
+        check_limit(
+            names::POINT_CLOUD,
+            "the number of channels C",
+            channels,
+            MAX_POINT_CHANNELS,
+            "MAX_POINT_CHANNELS",
+            "keep xyz and the channels other tools need",
+        )?;
         let tn = format!("[T={frames}, N={n}] (frames and points of data/point_cloud)");
 
         let point_entity = require(&store, names::POINT_ENTITY)?;
@@ -155,6 +253,7 @@ impl EpisodeStore {
                         format!("[T={frames}, H, W, 3] (RGB)"),
                     ));
                 }
+                check_image_side(names::IMG, shape)?;
                 Some((to_usize(shape[1]), to_usize(shape[2])))
             }
             None => None,
@@ -171,6 +270,7 @@ impl EpisodeStore {
                         format!("[T={frames}, H, W]"),
                     ));
                 }
+                check_image_side(names::DEPTH, shape)?;
                 Some((to_usize(shape[1]), to_usize(shape[2])))
             }
             None => None,
@@ -197,6 +297,14 @@ impl EpisodeStore {
                         format!("[T={frames}, R>=1] (one column per relationship)"),
                     ));
                 }
+                check_limit(
+                    names::IMPORTANCE,
+                    "the number of relationships R (columns)",
+                    shape[1],
+                    MAX_RELATIONSHIPS,
+                    "MAX_RELATIONSHIPS",
+                    "one column per relationship of the task spec",
+                )?;
                 let columns = to_usize(shape[1]);
                 if let Some(attr) = num_relationships_attr
                     && attr != columns
@@ -244,6 +352,7 @@ impl EpisodeStore {
             zarr_format,
             rollout_modes,
         };
+        check_episode_bytes(&ends, layout.frame_bytes())?;
         let mut entity_map = [BACKGROUND; 256];
         for (value, slot) in entity_map
             .iter_mut()
@@ -262,6 +371,7 @@ impl EpisodeStore {
             labels,
             variations,
             stored_points: Box::new([0; 256]),
+            issues: Vec::new(),
             num_relationships_attr,
             arrays: Arrays {
                 point_cloud,
@@ -273,7 +383,8 @@ impl EpisodeStore {
                 importance,
             },
         };
-        store.scan_values()?;
+        store.arrays.check_chunk_grids()?;
+        store.scan_values(refuse)?;
         Ok(store)
     }
 
@@ -590,111 +701,216 @@ impl EpisodeStore {
         Ok(frames.start as u64..frames.end as u64)
     }
 
-    /// The value checks of [`open`](Self::open), block by block, and the entity point counts.
-    fn scan_values(&mut self) -> Result<(), DataError> {
+    /// The value checks of [`open`](Self::open) (see [`values`]), array by
+    /// array in blocks of whole chunks, and the entity point counts. With `refuse`, the first
+    /// value of a kind that [`IssueKind::is_error`] marks is an error; else it is noted.
+    fn scan_values(&mut self, refuse: bool) -> Result<(), DataError> {
         let total = self.frames();
         let n = self.layout.points_per_frame;
         let entities = self.stored_entities.len();
-        // Whole chunks of data/point_cloud per block, so that no chunk is decoded twice.
-        let chunk = self
-            .arrays
-            .point_cloud
-            .chunk_shape(&[0, 0, 0])
-            .ok()
-            .and_then(|shape| shape.first().map(|frames| to_usize(frames.get())))
-            .unwrap_or(1);
-        let budget = SCAN_BLOCK_VALUES / (n * self.channels as usize).max(1);
-        let block = (budget / chunk).max(1) * chunk;
-        let mut counts = [0u64; 256];
-        let mut start = 0;
-        while start < total {
-            let end = (start + block).min(total);
-            let range = start as u64..end as u64;
-            let xyz: Vec<f32> = read(
-                &self.arrays.point_cloud,
-                names::POINT_CLOUD,
-                vec![range.clone(), 0..n as u64, 0..3],
-            )?;
-            if let Some(i) = xyz.iter().position(|v| !v.is_finite()) {
-                let (frame, point) = (start + i / 3 / n, i / 3 % n);
-                let (episode, step) = locate(&self.ends, frame);
-                return Err(DataError::invalid(
-                    names::POINT_CLOUD,
-                    format!(
-                        "frame {frame} (episode {episode}, step {step}), point {point} has a \
-                         non-finite coordinate ({})",
-                        xyz[i]
-                    ),
-                    "drop invalid depth returns before sampling the frame's points",
-                ));
-            }
-            let entity: Vec<u8> = read(
-                &self.arrays.point_entity,
-                names::POINT_ENTITY,
-                vec![range.clone(), 0..n as u64],
-            )?;
-            for (i, &value) in entity.iter().enumerate() {
-                if usize::from(value) >= entities && value != BACKGROUND {
-                    let (frame, point) = (start + i / n, i % n);
-                    let (episode, step) = locate(&self.ends, frame);
-                    return Err(DataError::invalid(
-                        names::POINT_ENTITY,
-                        format!(
-                            "frame {frame} (episode {episode}, step {step}), point {point} has \
-                             entity {value}, but the store lists {entities} entities ({}): \
-                             values must be 0..={} or 255 (background)",
-                            self.stored_entities.join(", "),
-                            entities - 1
-                        ),
-                        "fix the labels, or add the missing entity to the root attribute \
-                         `entities`",
-                    ));
+        let arrays = &self.arrays;
+        let mut issues = Issues {
+            ends: &self.ends,
+            refuse,
+            found: Vec::new(),
+        };
+
+        let all_points = 0..n as u64;
+        scan_array::<f32>(
+            &arrays.point_cloud,
+            names::POINT_CLOUD,
+            total,
+            &[all_points.clone(), 0..3],
+            // Every channel is decoded with its chunk, though only xyz is kept.
+            n * self.channels as usize,
+            |first, xyz| {
+                for (f, frame) in xyz.chunks_exact(n * 3).enumerate() {
+                    let t = first + f;
+                    for (i, &v) in frame.iter().enumerate() {
+                        if let Some(kind) = values::coordinate_issue(v) {
+                            let within = || Some(format!("point {}", i / 3));
+                            issues.note(names::POINT_CLOUD, kind, t, within, v)?;
+                        }
+                    }
+                    if values::is_degenerate(frame) {
+                        let kind = IssueKind::DegenerateFrame;
+                        issues.note(names::POINT_CLOUD, kind, t, || None, frame[0])?;
+                    }
                 }
-                counts[usize::from(value)] += 1;
-            }
-            let state: Vec<f32> =
-                read(&self.arrays.state, names::STATE, vec![range.clone(), 0..8])?;
-            self.check_finite(names::STATE, &state, start, STATE_DIM)?;
-            if let Some(progress) = &self.arrays.progress {
-                let values: Vec<f32> = read(progress, names::PROGRESS, vec![range.clone()])?;
-                self.check_finite(names::PROGRESS, &values, start, 1)?;
-            }
-            if let Some(importance) = &self.arrays.importance {
-                let r = importance.shape()[1];
-                let values: Vec<f32> =
-                    read(importance, names::IMPORTANCE, vec![range.clone(), 0..r])?;
-                self.check_finite(names::IMPORTANCE, &values, start, to_usize(r))?;
-            }
-            start = end;
+                Ok(())
+            },
+        )?;
+
+        let mut counts = [0u64; 256];
+        let stored_entities = &self.stored_entities;
+        scan_array::<u8>(
+            &arrays.point_entity,
+            names::POINT_ENTITY,
+            total,
+            &[all_points],
+            n,
+            |first, entity| {
+                for (i, &value) in entity.iter().enumerate() {
+                    if usize::from(value) >= entities && value != BACKGROUND {
+                        let (frame, point) = (first + i / n, i % n);
+                        let (episode, step) = locate(issues.ends, frame);
+                        return Err(DataError::invalid(
+                            names::POINT_ENTITY,
+                            format!(
+                                "frame {frame} (episode {episode}, step {step}), point {point} \
+                                 has entity {value}, but the store lists {entities} entities \
+                                 ({}): values must be 0..={} or 255 (background)",
+                                stored_entities.join(", "),
+                                entities - 1
+                            ),
+                            "fix the labels, or add the missing entity to the root attribute \
+                             `entities`",
+                        ));
+                    }
+                    counts[usize::from(value)] += 1;
+                }
+                Ok(())
+            },
+        )?;
+
+        let all_state = 0..STATE_DIM as u64;
+        scan_array::<f32>(
+            &arrays.state,
+            names::STATE,
+            total,
+            &[all_state],
+            STATE_DIM,
+            |first, state| {
+                for (i, &v) in state.iter().enumerate() {
+                    let column = i % STATE_DIM;
+                    // Columns 0..3 are the end effector's position, in metres like the points.
+                    let issue = if column < 3 {
+                        values::coordinate_issue(v)
+                    } else {
+                        values::finite_issue(v)
+                    };
+                    if let Some(kind) = issue {
+                        let within = || Some(format!("column {column}"));
+                        issues.note(names::STATE, kind, first + i / STATE_DIM, within, v)?;
+                    }
+                }
+                Ok(())
+            },
+        )?;
+
+        if let Some(progress) = &arrays.progress {
+            scan_array::<f32>(progress, names::PROGRESS, total, &[], 1, |first, values| {
+                for (i, &v) in values.iter().enumerate() {
+                    if let Some(kind) = values::unit_issue(v) {
+                        issues.note(names::PROGRESS, kind, first + i, || None, v)?;
+                    }
+                }
+                Ok(())
+            })?;
         }
+        if let Some(importance) = &arrays.importance {
+            let r = importance.shape()[1];
+            let columns = to_usize(r);
+            let all_columns = 0..r;
+            scan_array::<f32>(
+                importance,
+                names::IMPORTANCE,
+                total,
+                &[all_columns],
+                columns,
+                |first, values| {
+                    for (i, &v) in values.iter().enumerate() {
+                        if let Some(kind) = values::unit_issue(v) {
+                            let within = || Some(format!("relationship {}", i % columns));
+                            issues.note(names::IMPORTANCE, kind, first + i / columns, within, v)?;
+                        }
+                    }
+                    Ok(())
+                },
+            )?;
+        }
+        self.issues = issues.found;
         *self.stored_points = counts;
         Ok(())
     }
+}
 
-    fn check_finite(
-        &self,
+/// The value issues found so far, one per array and kind.
+struct Issues<'a> {
+    ends: &'a [usize],
+    /// Whether an issue [`IssueKind::is_error`] marks is returned as the error.
+    refuse: bool,
+    found: Vec<ValueIssue>,
+}
+
+impl Issues<'_> {
+    /// Counts one bad `value` of `array` at global frame `frame`.
+    fn note(
+        &mut self,
         array: &str,
-        values: &[f32],
-        first_frame: usize,
-        per_frame: usize,
+        kind: IssueKind,
+        frame: usize,
+        within: impl FnOnce() -> Option<String>,
+        value: f32,
     ) -> Result<(), DataError> {
-        match values.iter().position(|v| !v.is_finite()) {
-            None => Ok(()),
-            Some(i) => {
-                let frame = first_frame + i / per_frame;
-                let (episode, step) = locate(&self.ends, frame);
-                Err(DataError::invalid(
-                    array,
-                    format!(
-                        "frame {frame} (episode {episode}, step {step}) holds {}, not a finite \
-                         number",
-                        values[i]
-                    ),
-                    "regenerate the frame's values; NaN and infinity are not allowed",
-                ))
-            }
+        if let Some(issue) = self
+            .found
+            .iter_mut()
+            .find(|issue| issue.array == array && issue.kind == kind)
+        {
+            issue.count += 1;
+            return Ok(());
         }
+        let (episode, step) = locate(self.ends, frame);
+        let issue = ValueIssue {
+            array: array.to_string(),
+            kind,
+            count: 1,
+            frame,
+            episode,
+            step,
+            within: within(),
+            value,
+        };
+        if self.refuse && kind.is_error() {
+            return Err(DataError::invalid(array, issue.problem(), issue.help()));
+        }
+        self.found.push(issue);
+        Ok(())
     }
+}
+
+/// Reads frames `0..total` of `array` (`inner`: the ranges of its other axes, `per_frame`
+/// values decoded per frame) in blocks of whole chunks of about [`SCAN_BLOCK_VALUES`] values,
+/// so that no chunk is decoded twice and memory stays bounded, and hands each block to `visit`
+/// with its first frame.
+fn scan_array<T: ElementOwned>(
+    array: &ZArray,
+    name: &str,
+    total: usize,
+    inner: &[Range<u64>],
+    per_frame: usize,
+    mut visit: impl FnMut(usize, &[T]) -> Result<(), DataError>,
+) -> Result<(), DataError> {
+    let origin = vec![0; array.dimensionality()];
+    let chunk = array
+        .chunk_shape(&origin)
+        .ok()
+        .and_then(|shape| shape.first().map(|frames| to_usize(frames.get())))
+        .unwrap_or(1);
+    let budget = SCAN_BLOCK_VALUES / per_frame.max(1);
+    let block = (budget / chunk).max(1).saturating_mul(chunk);
+    let mut start = 0;
+    while start < total {
+        let end = start.saturating_add(block).min(total);
+        let frames = start as u64..end as u64;
+        let mut subset = vec![frames];
+        subset.extend_from_slice(inner);
+        let values: Vec<T> = read(array, name, subset)?;
+        visit(start, &values)?;
+        start = end;
+    }
+    Ok(())
 }
 
 /// Episode and step of a global frame below `ends.last()`.
@@ -726,9 +942,38 @@ fn read<T: ElementOwned>(
     name: &str,
     subset: Vec<Range<u64>>,
 ) -> Result<Vec<T>, DataError> {
+    // A chunk missing since the store was opened must not read as zeros either.
+    zarr::check_chunks_of(array, name, &subset, may_miss_chunks(array, name))?;
     array
         .retrieve_array_subset::<Vec<T>>(&subset)
         .map_err(|err| DataError::zarr(name, err))
+}
+
+/// [`zarr::check_chunk_grid`] with the format's rule for missing chunks ([`may_miss_chunks`]).
+fn check_chunk_grid(array: &ZArray, name: &str) -> Result<(), DataError> {
+    zarr::check_chunk_grid(array, name, may_miss_chunks(array, name))
+}
+
+/// Whether a missing chunk of `name` reads as the array's fill value instead of being an error.
+/// Never for a data array or `meta/episode_ends`: there a missing chunk is an incomplete store,
+/// and fill values would be read as data. Only for the per-episode labels and variations, and
+/// only with the fill value this crate's writer declares for them, which is each array's
+/// "nothing happened": this writer left out chunks equal to the fill value before issue 20
+/// (zarrs' default), and in a store of demonstrations every one of these arrays is all fill
+/// (all successes, no failure step or relationship, mode 0 = `demo`, no perturbation, no
+/// distractors); such stores keep reading as written.
+fn may_miss_chunks(array: &ZArray, name: &str) -> bool {
+    match name {
+        names::EPISODE_SUCCESS => {
+            zarr::fill_value_is(array, &[1]) // u8 1 or bool true
+        }
+        names::FAILURE_STEP | names::FAILURE_RELATIONSHIP => {
+            zarr::fill_value_is(array, &(-1i64).to_ne_bytes())
+        }
+        names::ROLLOUT_MODE | names::DISTRACTORS => zarr::fill_value_is(array, &[0]),
+        names::PERTURBATION => zarr::fill_value_is_nan(array),
+        _ => false,
+    }
 }
 
 fn require(store: &Arc<Store>, name: &str) -> Result<ZArray, DataError> {
@@ -742,6 +987,68 @@ fn require(store: &Arc<Store>, name: &str) -> Result<ZArray, DataError> {
             _ => format!("every episode store has {name}; see METHOD.md section 5"),
         },
     })
+}
+
+fn check_limit(
+    array: &str,
+    what: &str,
+    value: u64,
+    limit: u64,
+    constant: &'static str,
+    help: &str,
+) -> Result<(), DataError> {
+    if value <= limit {
+        Ok(())
+    } else {
+        Err(DataError::Limit {
+            array: array.to_string(),
+            what: what.to_string(),
+            value,
+            limit,
+            constant,
+            help: help.to_string(),
+        })
+    }
+}
+
+/// H and W of `data/img` or `data/depth` (`shape` = `[T, H, W, ...]`).
+fn check_image_side(array: &str, shape: &[u64]) -> Result<(), DataError> {
+    for (what, side) in [
+        ("the image height H", shape[1]),
+        ("the image width W", shape[2]),
+    ] {
+        check_limit(
+            array,
+            what,
+            side,
+            MAX_IMAGE_SIDE,
+            "MAX_IMAGE_SIDE",
+            "store the frames at a lower resolution",
+        )?;
+    }
+    Ok(())
+}
+
+/// Every episode fits [`MAX_EPISODE_BYTES`] when read whole.
+fn check_episode_bytes(ends: &[usize], frame_bytes: u64) -> Result<(), DataError> {
+    let mut start = 0;
+    for (e, &end) in ends.iter().enumerate() {
+        let steps = (end - start) as u64;
+        start = end;
+        let bytes = steps.saturating_mul(frame_bytes);
+        check_limit(
+            names::EPISODE_ENDS,
+            &format!(
+                "the size in bytes of episode {e} when read whole ({steps} frames of \
+                 {frame_bytes} bytes)"
+            ),
+            bytes,
+            MAX_EPISODE_BYTES,
+            "MAX_EPISODE_BYTES",
+            "split long episodes, or store images at a lower resolution",
+        )?;
+    }
+    Ok(())
 }
 
 fn wrong_shape(array: &str, found: &[u64], expected: String) -> DataError {
@@ -776,6 +1083,24 @@ fn read_episode_ends(store: &Arc<Store>, frames: u64) -> Result<Vec<usize>, Data
         ));
     }
     let episodes = array.shape()[0];
+    check_limit(
+        names::EPISODE_ENDS,
+        "the number of episodes E",
+        episodes,
+        MAX_EPISODES,
+        "MAX_EPISODES",
+        "split the store into several",
+    )?;
+    if episodes > frames {
+        // Every episode has a frame: more ends than frames cannot be consistent, and reading
+        // them would cost memory the store's data does not justify.
+        return Err(wrong_shape(
+            names::EPISODE_ENDS,
+            array.shape(),
+            format!("[E<=T={frames}] (every episode has at least one frame of data/point_cloud)"),
+        ));
+    }
+    check_chunk_grid(&array, names::EPISODE_ENDS)?;
     let all = 0..episodes;
     let values: Vec<i64> = read(&array, names::EPISODE_ENDS, vec![all])?;
     let help = "episode_ends holds the cumulative frame count after each episode, e.g. [120, \
@@ -819,6 +1144,7 @@ fn read_labels(
             Some(array) => {
                 let dtype = zarr::check_dtype(&array, name, accepted)?;
                 check_shape(&array, name, &[episodes], &expected)?;
+                check_chunk_grid(&array, name)?;
                 Ok(Some((array, dtype)))
             }
             None => Ok(None),
@@ -949,6 +1275,7 @@ fn read_optional_episode_array<T: ElementOwned>(
     let e = episodes as u64;
     let expected = format!("[E={e}] (one entry per episode of meta/episode_ends)");
     check_shape(&array, name, &[e], &expected)?;
+    check_chunk_grid(&array, name)?;
     let every_episode = 0..e;
     read(&array, name, vec![every_episode]).map(Some)
 }
@@ -1084,12 +1411,15 @@ fn attr_num_relationships(attributes: &Map<String, Value>) -> Result<Option<usiz
         None => Ok(None),
         Some(value) => value
             .as_u64()
-            .filter(|&r| r > 0)
+            .filter(|&r| r > 0 && r <= MAX_RELATIONSHIPS)
             .map(|r| Some(to_usize(r)))
             .ok_or_else(|| {
                 DataError::attribute(
                     names::ATTR_NUM_RELATIONSHIPS,
-                    format!("is {value}, not a positive integer"),
+                    format!(
+                        "is {value}, not an integer in 1..={MAX_RELATIONSHIPS} \
+                         (rafail_data::limits::MAX_RELATIONSHIPS)"
+                    ),
                     "it is the task's relationship count R; remove it if unknown",
                 )
             }),

@@ -1,13 +1,15 @@
 //! [`StoreSummary`]: what a store holds, at a glance (`rafail data inspect STORE`).
 //!
 //! Computed from what [`EpisodeStore::open`] already read (episode ends, labels, the entity
-//! point counts of its validation scan), so it costs no further read of the store.
+//! point counts and value issues of its validation scan), so it costs no further read of the
+//! store. The value issues are printed last, one `warning:` line each.
 
 use std::fmt;
 use std::path::PathBuf;
 
 use crate::layout::ZarrFormat;
 use crate::reader::EpisodeStore;
+use crate::values::ValueIssue;
 
 /// One failed episode.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -90,6 +92,10 @@ pub struct StoreSummary {
     pub entity_points: Vec<EntityPoints>,
     /// Background points (value 255, or entities the task does not know) per frame.
     pub background_points: f64,
+    /// Implausible values, one per array and kind ([`EpisodeStore::value_issues`]): only
+    /// degenerate frames after [`EpisodeStore::open`], every kind after
+    /// [`EpisodeStore::open_for_inspection`].
+    pub warnings: Vec<ValueIssue>,
 }
 
 impl EpisodeStore {
@@ -163,6 +169,7 @@ impl EpisodeStore {
                 })
                 .collect(),
             background_points: per_frame(background),
+            warnings: self.value_issues().to_vec(),
         }
     }
 }
@@ -327,6 +334,12 @@ impl fmt::Display for StoreSummary {
                     label(failure.failure_step),
                     label(failure.failure_relationship)
                 )?;
+            }
+        }
+        if !self.warnings.is_empty() {
+            writeln!(f)?;
+            for warning in &self.warnings {
+                writeln!(f, "warning: {warning}")?;
             }
         }
         Ok(())

@@ -8,6 +8,9 @@
 //! store without `meta/episode_ends`, which the reader refuses, never a store that silently
 //! misses its last episodes.
 //!
+//! Complete: every chunk is written, also one that equals the fill value (which zarr libraries
+//! leave out by default), because the reader refuses a missing chunk of a data array.
+//!
 //! Byte-deterministic: the same layout and episodes give the same bytes in every file. Chunk
 //! sizes depend only on the layout, the metadata JSON is written by this crate with a fixed key
 //! order and no timestamps, ids or library versions, the partly filled last chunk is padded
@@ -22,6 +25,11 @@ use zarrs::filesystem::FilesystemStore;
 
 use crate::error::DataError;
 use crate::layout::{BACKGROUND, Episode, EpisodeVariation, STATE_DIM, StoreLayout, names};
+use crate::limits::{
+    MAX_EPISODE_BYTES, MAX_EPISODES, MAX_FRAMES, MAX_IMAGE_SIDE, MAX_POINTS_PER_FRAME,
+    MAX_RELATIONSHIPS,
+};
+use crate::values::{IssueKind, coordinate_issue, finite_issue, unit_issue};
 use crate::zarr::{self, ArraySpec, Dtype, Store, ZArray};
 
 /// At most this many frames per chunk (DP3 stores use chunks of about this size).
@@ -101,9 +109,7 @@ impl<T: Element + Copy> FrameArray<T> {
     fn store_buffer(&mut self) -> Result<(), DataError> {
         let mut index = vec![0; 1 + self.frame_shape.len()];
         index[0] = self.chunks_stored;
-        self.array
-            .store_chunk(&index, &self.buffer)
-            .map_err(|err| DataError::zarr(self.name, err))?;
+        zarr::store_chunk(&self.array, self.name, &index, &self.buffer)?;
         self.buffer.clear();
         self.chunks_stored += 1;
         Ok(())
@@ -162,9 +168,7 @@ fn store_episode_array<T: Element>(
     };
     let array = zarr::new_array(store, layout.zarr_format, &spec)?;
     if len > 0 {
-        array
-            .store_chunk(&[0], values)
-            .map_err(|err| DataError::zarr(name, err))?;
+        zarr::store_chunk(&array, name, &[0], values)?;
     }
     array
         .store_metadata()
@@ -481,6 +485,36 @@ impl StoreWriter {
         if steps == 0 {
             return err("steps", "is 0; an episode has at least one frame".into());
         }
+        // The reader's limits, so that no store is written that it refuses.
+        if index as u64 >= MAX_EPISODES {
+            return err(
+                "steps",
+                format!(
+                    "the store has {MAX_EPISODES} episodes already, the reader's limit \
+                     (rafail_data::limits::MAX_EPISODES); start another store"
+                ),
+            );
+        }
+        if self.frames + steps as u64 > MAX_FRAMES {
+            return err(
+                "steps",
+                format!(
+                    "is {steps}, which takes the store beyond the reader's limit of {MAX_FRAMES} \
+                     frames (rafail_data::limits::MAX_FRAMES); start another store"
+                ),
+            );
+        }
+        let bytes = steps as u64 * layout.frame_bytes();
+        if bytes > MAX_EPISODE_BYTES {
+            return err(
+                "steps",
+                format!(
+                    "is {steps}: {bytes} bytes in memory, above the reader's limit of \
+                     {MAX_EPISODE_BYTES} (rafail_data::limits::MAX_EPISODE_BYTES); split the \
+                     episode"
+                ),
+            );
+        }
         let n = layout.points_per_frame;
         check_len(
             index,
@@ -497,18 +531,18 @@ impl StoreWriter {
             "steps * N",
         )?;
         check_len(index, "state", episode.state.len(), steps, "steps")?;
-        if let Some(i) = episode
-            .point_cloud
-            .iter()
-            .position(|p| !p.iter().all(|v| v.is_finite()))
+        // The reader's value checks (crate::values), so that no store is written that it refuses.
+        if let Some((i, kind)) = first_issue(episode.point_cloud.iter().flatten(), coordinate_issue)
         {
             return err(
                 "point_cloud",
                 format!(
-                    "point {} of step {} is {:?}, not finite; drop invalid points when sampling",
-                    i % n,
-                    i / n,
-                    episode.point_cloud[i]
+                    "point {} of step {} is {:?}, {}; {}",
+                    i / 3 % n,
+                    i / 3 / n,
+                    episode.point_cloud[i / 3],
+                    kind.describe(),
+                    kind.help()
                 ),
             );
         }
@@ -530,14 +564,31 @@ impl StoreWriter {
                 ),
             );
         }
-        if let Some(i) = episode
+        if let Some((i, kind)) = episode
             .state
             .iter()
-            .position(|s| !s.iter().all(|v| v.is_finite()))
+            .flatten()
+            .enumerate()
+            .find_map(|(i, &v)| {
+                // Columns 0..3 are the end effector's position, in metres like the points.
+                let issue = if i % STATE_DIM < 3 {
+                    coordinate_issue(v)
+                } else {
+                    finite_issue(v)
+                };
+                issue.map(|kind| (i, kind))
+            })
         {
             return err(
                 "state",
-                format!("step {i} is {:?}, not finite", episode.state[i]),
+                format!(
+                    "step {} is {:?}: column {} is {}; {}",
+                    i / STATE_DIM,
+                    episode.state[i / STATE_DIM],
+                    i % STATE_DIM,
+                    kind.describe(),
+                    kind.help()
+                ),
             );
         }
         match (layout.image_hw, &episode.img) {
@@ -580,8 +631,16 @@ impl StoreWriter {
             match (layout.ground_truth, values) {
                 (true, Some(values)) => {
                     check_len(index, field, values.len(), len, what)?;
-                    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                        return err(field, format!("value {i} is {}, not finite", values[i]));
+                    if let Some((i, kind)) = first_issue(values.iter(), unit_issue) {
+                        return err(
+                            field,
+                            format!(
+                                "value {i} is {}, {}; {}",
+                                values[i],
+                                kind.describe(),
+                                kind.help()
+                            ),
+                        );
                     }
                 }
                 (false, None) => {}
@@ -629,6 +688,16 @@ impl StoreWriter {
         }
         Ok(())
     }
+}
+
+/// The index and kind of the first of `values` that `check` finds an issue with.
+fn first_issue<'a>(
+    values: impl Iterator<Item = &'a f32>,
+    check: fn(f32) -> Option<IssueKind>,
+) -> Option<(usize, IssueKind)> {
+    values
+        .enumerate()
+        .find_map(|(i, &v)| check(v).map(|kind| (i, kind)))
 }
 
 /// The variation fits the layout: none without `rollout_modes`; with them, a listed mode, a
@@ -746,6 +815,27 @@ fn validate_layout(layout: &StoreLayout) -> Result<(), DataError> {
     if layout.points_per_frame == 0 {
         return Err(DataError::layout("points_per_frame", "is 0"));
     }
+    // The reader's limits, so that no store is written that it refuses.
+    if layout.points_per_frame as u64 > MAX_POINTS_PER_FRAME {
+        return Err(DataError::layout(
+            "points_per_frame",
+            format!(
+                "is {}, above the reader's limit of {MAX_POINTS_PER_FRAME} \
+                 (rafail_data::limits::MAX_POINTS_PER_FRAME); subsample the points",
+                layout.points_per_frame
+            ),
+        ));
+    }
+    if layout.relationships as u64 > MAX_RELATIONSHIPS {
+        return Err(DataError::layout(
+            "relationships",
+            format!(
+                "is {}, above the reader's limit of {MAX_RELATIONSHIPS} \
+                 (rafail_data::limits::MAX_RELATIONSHIPS)",
+                layout.relationships
+            ),
+        ));
+    }
     for (field, hw) in [("image_hw", layout.image_hw), ("depth_hw", layout.depth_hw)] {
         if let Some((h, w)) = hw
             && (h == 0 || w == 0)
@@ -753,6 +843,17 @@ fn validate_layout(layout: &StoreLayout) -> Result<(), DataError> {
             return Err(DataError::layout(
                 field,
                 format!("is ({h}, {w}); use None for no images"),
+            ));
+        }
+        if let Some((h, w)) = hw
+            && h.max(w) as u64 > MAX_IMAGE_SIDE
+        {
+            return Err(DataError::layout(
+                field,
+                format!(
+                    "is ({h}, {w}), above the reader's limit of {MAX_IMAGE_SIDE} pixels a side \
+                     (rafail_data::limits::MAX_IMAGE_SIDE)"
+                ),
             ));
         }
     }

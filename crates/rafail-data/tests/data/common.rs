@@ -274,3 +274,83 @@ pub fn edit_root_attributes(
 }
 
 pub const FORMATS: [ZarrFormat; 2] = [ZarrFormat::V2, ZarrFormat::V3];
+
+/// Applies `edit` to the metadata JSON of array `name` (`zarr.json` or `.zarray`), leaving its
+/// chunks as they are: how a hostile or damaged store declares what it does not hold.
+pub fn edit_array_metadata(
+    root: &Path,
+    format: ZarrFormat,
+    name: &str,
+    edit: impl FnOnce(&mut Value),
+) {
+    let file = match format {
+        ZarrFormat::V2 => root.join(name).join(".zarray"),
+        ZarrFormat::V3 => root.join(name).join("zarr.json"),
+    };
+    let mut metadata: Value =
+        serde_json::from_slice(&std::fs::read(&file).expect("read array metadata"))
+            .expect("parse array metadata");
+    edit(&mut metadata);
+    std::fs::write(&file, serde_json::to_vec(&metadata).unwrap()).expect("write array metadata");
+}
+
+/// Declares `shape` (and, when given, `chunks`) for array `name`, chunks untouched.
+pub fn declare_shape(
+    root: &Path,
+    format: ZarrFormat,
+    name: &str,
+    shape: &[u64],
+    chunks: Option<&[u64]>,
+) {
+    edit_array_metadata(root, format, name, |metadata| {
+        metadata["shape"] = json!(shape);
+        if let Some(chunks) = chunks {
+            match format {
+                ZarrFormat::V2 => metadata["chunks"] = json!(chunks),
+                ZarrFormat::V3 => {
+                    metadata["chunk_grid"]["configuration"]["chunk_shape"] = json!(chunks);
+                }
+            }
+        }
+    });
+}
+
+/// The per-frame arrays of [`full_layout`] stores.
+pub const DATA_ARRAYS: [&str; 7] = [
+    "data/point_cloud",
+    "data/point_entity",
+    "data/state",
+    "data/img",
+    "data/depth",
+    "data/progress",
+    "data/importance",
+];
+
+/// Declares T = `frames` for every data array of the store at `root` (chunks untouched), and
+/// episode ends `[4, 9, frames]` to match, so that the metadata is consistent.
+pub fn declare_frames(root: &Path, format: ZarrFormat, frames: u64) {
+    for name in DATA_ARRAYS {
+        if root.join(name).exists() {
+            edit_array_metadata(root, format, name, |metadata| {
+                metadata["shape"][0] = json!(frames);
+            });
+        }
+    }
+    put_array(
+        root,
+        format,
+        "meta/episode_ends",
+        "int64",
+        &[3],
+        &[4i64, 9, frames as i64],
+    );
+}
+
+/// The file of chunk `indices` of array `name`, as this crate's writer names it.
+pub fn chunk_file(root: &Path, format: ZarrFormat, name: &str, indices: &[u64]) -> PathBuf {
+    let key: Vec<String> = indices.iter().map(u64::to_string).collect();
+    match format {
+        ZarrFormat::V2 => root.join(name).join(key.join(".")),
+        ZarrFormat::V3 => root.join(name).join("c").join(key.join("/")),
+    }
+}

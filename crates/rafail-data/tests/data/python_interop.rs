@@ -208,6 +208,25 @@ fn reads_stores_written_by_python_zarr() {
     run(&python, "write_store.py", &scratch.0);
     check_python_store(&scratch.path("v2.zarr"), ZarrFormat::V2);
     check_python_store(&scratch.path("v3.zarr"), ZarrFormat::V3);
+
+    // A chunk equal to the fill value (depth 0 = no return in frames 0 and 1): read when
+    // zarr-python was told to write it, refused (not read as zeros) when it left it out.
+    let blank = EpisodeStore::open(&scratch.path("v3-blank-depth.zarr")).expect("blank depth");
+    let depth = blank.depths(0..3).expect("depth").expect("has depth");
+    assert!(depth[..2 * 4 * 5].iter().all(|&d| d == 0.0), "{depth:?}");
+    assert_eq!(depth[2 * 4 * 5], 0.5, "frame 2 keeps its values");
+    let err = EpisodeStore::open(&scratch.path("v3-blank-depth-default.zarr"))
+        .expect_err("zarr-python's default leaves the chunk out");
+    assert!(
+        matches!(&err, rafail_data::DataError::MissingChunk { array, chunk, .. }
+            if array == "data/depth" && chunk == &[0, 0, 0]),
+        "{err:?}"
+    );
+    assert!(
+        err.to_string()
+            .contains("zarr.config.set({\"array.write_empty_chunks\": True})"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -214,6 +214,17 @@ fn writer_refuses_episodes_that_do_not_fit() {
         ("point_cloud", Box::new(|e| e.point_cloud[3][1] = f32::NAN)),
         ("point_entity", Box::new(|e| e.point_entity[2] = 3)),
         ("state", Box::new(|e| e.state[0][7] = f32::INFINITY)),
+        // The reader's value checks (issue 20): no store is written that it refuses.
+        ("point_cloud", Box::new(|e| e.point_cloud[3][1] = 1e37)),
+        ("state", Box::new(|e| e.state[1][0] = 500.0)),
+        (
+            "progress",
+            Box::new(|e| e.progress.as_mut().unwrap()[0] = 5.0),
+        ),
+        (
+            "importance",
+            Box::new(|e| e.importance.as_mut().unwrap()[2] = -3.0),
+        ),
         ("img", Box::new(|e| e.img = None)),
         ("depth", Box::new(|e| e.depth.as_mut().unwrap().push(0.0))),
         ("importance", Box::new(|e| e.importance = None)),
@@ -259,6 +270,15 @@ fn writer_refuses_episodes_that_do_not_fit() {
         );
         assert!(err.to_string().contains(field), "{err}");
     }
+    let mut far = good.clone();
+    far.point_cloud[5][2] = -250.0;
+    let err = writer.append(&far).expect_err("far point");
+    let text = err.to_string();
+    assert!(
+        text.starts_with("episode 0: point_cloud: point 5 of step 0 is [")
+            && text.contains(", -250.0], beyond ±100 m of the robot base"),
+        "{text}"
+    );
     // Refused episodes leave the writer usable.
     writer.append(&good).expect("good episode");
     writer.finish().expect("finish");
@@ -296,11 +316,21 @@ fn writer_refuses_bad_layouts_and_existing_stores() {
     fps.fps = f32::NAN;
     let mut modes = good.clone();
     modes.rollout_modes = Some(vec!["demo".into(), String::new()]);
+    // The reader's limits (issue 20).
+    let mut points = good.clone();
+    points.points_per_frame = 100_000;
+    let mut relationships = good.clone();
+    relationships.relationships = 29;
+    let mut image = good.clone();
+    image.image_hw = Some((5000, 10));
     for (field, layout) in [
         ("entities", duplicate),
         ("relationships", no_relationships),
         ("fps", fps),
         ("rollout_modes", modes),
+        ("points_per_frame", points),
+        ("relationships", relationships),
+        ("image_hw", image),
     ] {
         let err = StoreWriter::create(&scratch.path(field), layout).expect_err(field);
         assert!(

@@ -10,6 +10,12 @@ the rollout modes included).
 Both hold task `pickplace` with the entities in another order than the spec
 (bowl, gripper, cylinder), so the reader's remapping by name is exercised.
 
+rafail's reader refuses a missing chunk of a data array (zarr would read it as the fill value),
+and zarr-python 3 leaves out chunks equal to the fill value unless told otherwise: the stores are
+written with `array.write_empty_chunks` on. OUT_DIR/v3-blank-depth.zarr is v3.zarr with frames
+0 and 1 of data/depth at 0 (no return, all of its chunk 0) and the same setting; and
+OUT_DIR/v3-blank-depth-default.zarr the same with zarr's default, which leaves that chunk out.
+
 Every value is an exact function of its indices (integers, or integers divided by a power of
 two, which float32 represents exactly); `tests/python_interop.rs` recomputes them in Rust.
 Keep the two in step.
@@ -67,6 +73,13 @@ def importance():
     return ((t + r) % 4).astype(np.float32) / np.float32(4)
 
 
+def blank(values):
+    """`values` with frames 0 and 1 at 0: all of the first chunk of data/depth."""
+    values = values.copy()
+    values[:2] = 0
+    return values
+
+
 def attributes():
     return {"task": "pickplace", "entities": ENTITIES, "fps": 10}
 
@@ -94,7 +107,7 @@ def write_v2(path):
         array[...] = data
 
 
-def write_v3(path):
+def write_v3(path, blank_depth=False):
     root = zarr.open_group(path, mode="w", zarr_format=3)
     root.attrs.update(attributes())
     root.attrs["rollout_modes"] = ROLLOUT_MODES
@@ -103,7 +116,7 @@ def write_v3(path):
         "data/point_entity": (point_entity(), (3, N)),
         "data/state": (state(), (5, 8)),
         "data/img": (img(), (2, H, W, 3)),
-        "data/depth": (depth(), (2, H, W)),
+        "data/depth": (blank(depth()) if blank_depth else depth(), (2, H, W)),
         "data/progress": (progress(), (4,)),
         "data/importance": (importance(), (4, R)),
         "meta/episode_ends": (np.array(EPISODE_ENDS, dtype=np.int64), (2,)),
@@ -125,8 +138,12 @@ def main():
         sys.exit("usage: write_store.py OUT_DIR")
     out = Path(sys.argv[1])
     out.mkdir(parents=True, exist_ok=True)
-    write_v2(str(out / "v2.zarr"))
-    write_v3(str(out / "v3.zarr"))
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        write_v2(str(out / "v2.zarr"))
+        write_v3(str(out / "v3.zarr"))
+        write_v3(str(out / "v3-blank-depth.zarr"), blank_depth=True)
+    with zarr.config.set({"array.write_empty_chunks": False}):
+        write_v3(str(out / "v3-blank-depth-default.zarr"), blank_depth=True)
 
 
 if __name__ == "__main__":
