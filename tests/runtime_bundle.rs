@@ -313,7 +313,7 @@ fn the_loader_survives_100k_mutated_bundles() {
     sealed.extend_from_slice(body);
     match Bundle::from_bytes(&sealed) {
         Err(BundleError::Malformed { offset }) => {
-            assert!(offset > 0 && offset <= 24, "offset {offset}")
+            assert!(offset > 0 && offset <= 24, "offset {offset}");
         }
         other => panic!("a cut payload: {other:?}"),
     }

@@ -37,10 +37,10 @@ fn observation(rng: &mut SplitMix64) -> Vec<u8> {
     let mut o = Obs::new(rng.next_u64() >> (rng.next_u64() % 64), rng.next_u64() >> 8);
     o.ee_pose.position = [f32_of(rng), f32_of(rng), f32_of(rng)];
     o.gripper = f32_of(rng);
-    if rng.next_u64() % 2 == 0 {
+    if rng.next_u64().is_multiple_of(2) {
         o.progress = Some(f32_of(rng));
     }
-    if rng.next_u64() % 2 == 0 {
+    if rng.next_u64().is_multiple_of(2) {
         o.importance = Some([f32_of(rng); R]);
     }
     let points = (rng.next_u64() % (N as u64 + 1)) as usize;
@@ -58,7 +58,7 @@ fn observation(rng: &mut SplitMix64) -> Vec<u8> {
 }
 
 fn control(rng: &mut SplitMix64) -> Vec<u8> {
-    let command = if rng.next_u64() % 2 == 0 {
+    let command = if rng.next_u64().is_multiple_of(2) {
         Command::Reset
     } else {
         Command::Start {
@@ -71,7 +71,7 @@ fn control(rng: &mut SplitMix64) -> Vec<u8> {
 }
 
 fn report(rng: &mut SplitMix64) -> Vec<u8> {
-    let mut report = if rng.next_u64() % 2 == 0 {
+    let mut report = if rng.next_u64().is_multiple_of(2) {
         TickReport::<R>::worst_case()
     } else {
         TickReport::<R>::default()
@@ -83,7 +83,7 @@ fn report(rng: &mut SplitMix64) -> Vec<u8> {
         ..Faults::default()
     };
     let mut buf = vec![0; wire::REPORT_CAPACITY];
-    let episode = (rng.next_u64() % 2 == 0).then(|| rng.next_u64() as u32);
+    let episode = (rng.next_u64().is_multiple_of(2)).then(|| rng.next_u64() as u32);
     let n = wire::encode_report(HASH, episode, &report, &faults, &mut buf).unwrap();
     buf.truncate(n);
     buf
@@ -145,7 +145,7 @@ fn mutate(rng: &mut SplitMix64, valid: &[u8], other: &[u8]) -> Vec<u8> {
         _ => {
             m = (0..rng.next_u64() % 64)
                 .map(|_| rng.next_u64() as u8)
-                .collect()
+                .collect();
         }
     }
     m
