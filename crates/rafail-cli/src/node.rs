@@ -22,13 +22,15 @@ pub struct ZenohArgs {
     /// zenoh mode: `peer` (default) or `client` (through a router).
     #[arg(long, value_parser = ["peer", "client"])]
     pub mode: Option<String>,
-    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 or tls/0.0.0.0:7447 (repeatable; default:
+    /// a random loopback port).
     #[arg(long)]
     pub listen: Vec<String>,
     /// Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; a router in client mode).
     #[arg(long)]
     pub connect: Vec<String>,
-    /// UDP multicast scouting `on` or `off` (default: zenoh's, on).
+    /// UDP multicast scouting `on` or `off` (default: off under `[security] mode = "none"`,
+    /// else zenoh's, on).
     #[arg(long, value_parser = ["on", "off"])]
     pub multicast_scouting: Option<String>,
     /// A zenoh JSON5 configuration file to start from (the flags above override it).

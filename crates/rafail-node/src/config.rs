@@ -6,9 +6,10 @@
 //!
 //! [zenoh]
 //! mode = "peer"                    # "peer" (default) or "client" (through a router)
-//! listen = ["tcp/0.0.0.0:7447"]    # endpoints to listen on (peer default: a random port)
+//! listen = ["tcp/0.0.0.0:7447"]    # endpoints to listen on (default: a random loopback port)
 //! connect = []                     # endpoints to connect to (a router in client mode)
-//! multicast_scouting = true        # find peers/routers by UDP multicast (zenoh's default)
+//! multicast_scouting = true        # find peers/routers by UDP multicast (default: off under
+//!                                  # [security] mode "none", else zenoh's: on)
 //! # config_file = "zenoh.json5"    # a complete zenoh configuration (relative to this file);
 //! #                                # the fields above and [zenoh.set] override it
 //! [zenoh.set]                      # any zenoh option by its path, e.g.
