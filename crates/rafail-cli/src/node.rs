@@ -13,6 +13,23 @@ use rafail_node::{Hooks, Node, NodeError, Summary};
 
 use crate::fail;
 
+/// `println!` that never panics: node and replay keep SIGPIPE ignored (they hold sockets), so
+/// a closed standard output (`rafail node ... | head -1`) is an error to drop, not a panic.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
+/// `print!` that never panics (see `say!`).
+macro_rules! say_raw {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = write!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 /// How to join the zenoh network (flags override the `--config` file).
 #[derive(Debug, clap::Args)]
 pub struct ZenohArgs {
@@ -147,15 +164,15 @@ fn printer(verbose: bool) -> impl FnMut(&Summary, &[u8]) + Send {
     move |s: &Summary, _payload: &[u8]| {
         if s.episode != episode {
             match s.episode {
-                Some(e) => println!("episode {e}: started"),
-                None => println!("episode reset"),
+                Some(e) => say!("episode {e}: started"),
+                None => say!("episode reset"),
             }
             episode = s.episode;
         }
         match s.kind {
             Kind::Alarm => {
                 if let Some(a) = s.alarm {
-                    println!(
+                    say!(
                         "episode {}: FAILURE at seq {} (relationship {}, score/threshold {:.2}; node tick {})",
                         s.episode.map_or("-".to_owned(), |e| e.to_string()),
                         a.seq,
@@ -174,11 +191,11 @@ fn printer(verbose: bool) -> impl FnMut(&Summary, &[u8]) + Send {
                     .map(|(now, _)| format!("{} {}", now.0, now.1))
                     .collect();
                 if !grown.is_empty() {
-                    println!("faults: {}", grown.join(", "));
+                    say!("faults: {}", grown.join(", "));
                 }
                 seen = s.faults;
                 if verbose {
-                    println!(
+                    say!(
                         "tick {} episode {} seq {} {:?}{} ({} us)",
                         s.tick,
                         s.episode.map_or("-".to_owned(), |e| e.to_string()),
@@ -222,7 +239,7 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
     if args.check_config {
         return match Node::check_config(&model, &config) {
             Ok(text) => {
-                print!("{text}");
+                say_raw!("{text}");
                 ExitCode::SUCCESS
             }
             Err(e @ (NodeError::Bundle(_) | NodeError::UnknownTask(_))) => {
@@ -249,7 +266,7 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
     };
     let task = node.task();
     let keys = node.keys();
-    println!(
+    say!(
         "rafail node: task {} (spec hash {:#018x}) at {:.1} Hz; observations on {}, control on {}, reports on {}, alarms on {}",
         task.name,
         task.spec_hash,
@@ -260,14 +277,14 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
         keys.alarm
     );
     if config.timing.max_ticks.is_none() {
-        println!("running until stopped (Ctrl-C)");
+        say!("running until stopped (Ctrl-C)");
     }
     while !node.is_finished() {
         std::thread::sleep(Duration::from_millis(100));
     }
     match node.wait() {
         Ok(summary) => {
-            println!(
+            say!(
                 "stopped after {} ticks ({} evaluated, worst response {:.1} ms); {}",
                 summary.ticks,
                 summary.evaluated,
@@ -355,7 +372,7 @@ pub fn run_replay(args: &ReplayArgs) -> ExitCode {
         Ok(outcome) => outcome,
         Err(e) => return fail(&e.to_string()),
     };
-    println!(
+    say!(
         "replayed episode {} of {} ({} steps, task {}) as node episode {}",
         outcome.store_episode,
         args.data.display(),
@@ -364,10 +381,10 @@ pub fn run_replay(args: &ReplayArgs) -> ExitCode {
         outcome.episode_id
     );
     if let Some(f) = &outcome.node_faults {
-        println!("node: {}", faults_line(f));
+        say!("node: {}", faults_line(f));
     }
     if outcome.timeouts > 0 {
-        println!(
+        say!(
             "warning: {} acknowledgement(s) from the node timed out",
             outcome.timeouts
         );
@@ -378,6 +395,6 @@ pub fn run_replay(args: &ReplayArgs) -> ExitCode {
             args.wait_s
         ));
     }
-    println!("episode {}: {}", outcome.store_episode, outcome.verdict());
+    say!("episode {}: {}", outcome.store_episode, outcome.verdict());
     ExitCode::SUCCESS
 }

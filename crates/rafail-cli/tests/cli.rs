@@ -1205,3 +1205,31 @@ fn outputs_are_not_replaced_without_force_and_unwritable_ones_fail_first() {
         );
     }
 }
+
+#[test]
+fn node_output_into_a_closed_pipe_is_dropped_not_a_panic() {
+    let dir = scratch("node-closed-stdout");
+    rafail_ok(
+        &[
+            "model",
+            "random",
+            "--task",
+            "pickplace",
+            "--out",
+            "m.rafail",
+        ],
+        &dir,
+    );
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let output = Command::new(env!("CARGO_BIN_EXE_rafail"))
+        .args(["node", "--model", "m.rafail", "--check-config"])
+        .current_dir(&dir)
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(output.status.success(), "{:?} {stderr}", output.status);
+}
