@@ -626,3 +626,84 @@ fn a_degenerate_frame_is_only_a_warning_for_loaders() {
         .to_string();
     assert!(!text.contains("warning"), "{text}");
 }
+
+/// Every `zarr.json` of a small v3 store mutated (JSON punctuation, huge and negative numbers,
+/// cut text), 10,000 times: opening and reading give a store or a typed error,
+/// never a panic or an abort (an allocation sized by a forged shape would abort the test).
+#[test]
+fn mutated_metadata_is_opened_or_refused_never_a_panic() {
+    let scratch = Scratch::new("mutated-metadata");
+    let layout = full_layout(ZarrFormat::V3);
+    let path = scratch.path("store");
+    write_store(&path, &layout, &small_episodes(&layout));
+    let mut files = Vec::new();
+    let mut stack = vec![path.clone()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let p = entry.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().is_some_and(|n| n == "zarr.json") {
+                let text = std::fs::read_to_string(&p).unwrap();
+                files.push((p, text));
+            }
+        }
+    }
+    files.sort();
+    assert!(files.len() > 5, "{files:?}");
+    let inserts = [
+        "{",
+        "}",
+        "[",
+        "]",
+        ",",
+        ":",
+        "\"",
+        "null",
+        "-1",
+        "1e308",
+        "18446744073709551616",
+        "4294967296",
+        "0",
+        "[1000000000000]",
+        "\"float64\"",
+        "\"\\u0000\"",
+    ];
+    let mut rng = Rng::new(0x3e7a_da7a);
+    let mut opened = 0;
+    for case in 0..10_000_u64 {
+        let (file, original) = &files[(rng.next_u64() % files.len() as u64) as usize];
+        let mut text = original.clone();
+        for _ in 0..1 + rng.next_u64() % 3 {
+            let mut at = (rng.next_u64() % (text.len() as u64 + 1)) as usize;
+            while !text.is_char_boundary(at) {
+                at -= 1;
+            }
+            if rng.next_u64().is_multiple_of(5) {
+                text.truncate(at);
+            } else {
+                text.insert_str(
+                    at,
+                    inserts[(rng.next_u64() % inserts.len() as u64) as usize],
+                );
+            }
+        }
+        std::fs::write(file, &text).unwrap();
+        let outcome = std::panic::catch_unwind(|| match EpisodeStore::open(&path) {
+            Ok(store) => {
+                for e in 0..store.len() {
+                    let _ = store.episode(e);
+                }
+                true
+            }
+            Err(_) => false,
+        });
+        std::fs::write(file, original).unwrap();
+        match outcome {
+            Ok(ok) => opened += u32::from(ok),
+            Err(_) => panic!("case {case}: a panic on {}:\n{text}", file.display()),
+        }
+    }
+    // Harmless mutations (inside an attribute string) still open.
+    assert!(opened > 0);
+}
