@@ -331,3 +331,48 @@ fn small_store_trains_calibrates_and_replays() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_store_whose_points_are_all_background_is_refused_before_training() {
+    let task = rafail::task("pickplace").unwrap();
+    let dir = std::env::temp_dir().join(format!("rafail-train-blank-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    rafail_sim::generate::generate(
+        task,
+        &rafail_sim::scenario::Scenario::default(),
+        rafail_sim::generate::Counts {
+            demos: 4,
+            rollouts: 0,
+            fresh_demos: 0,
+        },
+        6,
+        &dir,
+        &|| {},
+    )
+    .unwrap();
+    // The same demonstrations with every point labelled background (255).
+    let store = rafail_data::EpisodeStore::open(&dir.join("demos.zarr")).unwrap();
+    let blank = dir.join("blank.zarr");
+    let mut writer = rafail_data::StoreWriter::create(&blank, store.layout().clone()).unwrap();
+    for e in 0..store.len() {
+        let mut episode = store.episode(e).unwrap();
+        episode.point_entity.fill(255);
+        writer.append(&episode).unwrap();
+    }
+    writer.finish().unwrap();
+    let err = train(
+        task,
+        &blank,
+        Preferences::Oracle,
+        &quick_config(),
+        &Device::flex(),
+        &mut |_, _| {},
+    )
+    .err()
+    .expect("an all-background store is refused");
+    assert!(
+        err.contains("no frame of the successful demonstrations observes a relationship"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
