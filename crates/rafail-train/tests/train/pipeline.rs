@@ -360,16 +360,16 @@ fn a_store_whose_points_are_all_background_is_refused_before_training() {
         writer.append(&episode).unwrap();
     }
     writer.finish().unwrap();
-    let err = train(
+    let Err(err) = train(
         task,
         &blank,
         Preferences::Oracle,
         &quick_config(),
         &Device::flex(),
         &mut |_, _| {},
-    )
-    .err()
-    .expect("an all-background store is refused");
+    ) else {
+        panic!("an all-background store is refused");
+    };
     assert!(
         err.contains("no frame of the successful demonstrations observes a relationship"),
         "{err}"
