@@ -708,15 +708,12 @@ impl VlmClient {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename (creating the directory).
+/// Writes `bytes` to `path` complete or not at all (`runtime::files`), creating the directory.
 fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     if let Some(dir) = path.parent() {
         fs::create_dir_all(dir)?;
     }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(format!(".tmp{}", std::process::id()));
-    fs::write(&tmp, bytes)?;
-    fs::rename(&tmp, path)
+    firmware_like_runtime::files::write_atomically(path, bytes)
 }
 
 /// `choices[0].message.content` of a chat-completion response (a string, or a list of text

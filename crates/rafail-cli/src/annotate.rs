@@ -221,12 +221,7 @@ pub fn run(args: &AnnotateArgs) -> ExitCode {
 
 /// Does the work of `rafail annotate`; the summary line on success.
 fn annotate(args: &AnnotateArgs) -> Result<String, String> {
-    if args.out.exists() && !args.force {
-        return Err(format!(
-            "{} exists; pass --force to overwrite it",
-            args.out.display()
-        ));
-    }
+    crate::output::refuse_existing(&args.out, args.force)?;
     let annotator = annotator(args)?;
     let (store, table) = open_store(args)?;
     let cache = match &annotator {

@@ -208,13 +208,8 @@ fn remove_own_outputs(out: &Path) -> Result<(), String> {
 
 fn demo(args: &DemoArgs) -> Result<(), String> {
     let started = Instant::now();
+    crate::output::refuse_existing(&args.out, args.force)?;
     if args.out.exists() {
-        if !args.force {
-            return Err(format!(
-                "{} exists; pass --force to replace it",
-                args.out.display()
-            ));
-        }
         remove_own_outputs(&args.out)?;
     }
     crate::output::ensure_writable_dir(&args.out)?;

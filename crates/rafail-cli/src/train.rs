@@ -83,12 +83,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     if let Some(seed) = args.seed {
         config.seed = seed;
     }
-    if out.exists() && !args.force {
-        return Err(format!(
-            "{} exists; pass --force to replace it",
-            out.display()
-        ));
-    }
+    crate::output::refuse_existing(out, args.force)?;
     // Before hours of training: the bundle's directory must be writable.
     crate::output::ensure_writable_parent(out)?;
     let task_name = match &args.task {

@@ -305,7 +305,7 @@ impl ZenohSettings {
         role: Role,
         keys: &Keys,
     ) -> Result<zenoh::Config, ConfigError> {
-        security.validate()?;
+        // `zenoh_options` below validates the section itself.
         security.check_endpoints(self.listen.iter().chain(&self.connect))?;
         let mut config = self.to_zenoh()?;
         let mut set = |key: &str, value: String| {
