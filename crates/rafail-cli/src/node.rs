@@ -118,7 +118,7 @@ pub struct NodeArgs {
 }
 
 /// Fault counters worth a line when they grow.
-fn problems(f: &Faults) -> [(&'static str, u64); 15] {
+fn problems(f: &Faults) -> [(&'static str, u64); 16] {
     [
         ("truncated", f.truncated),
         ("malformed", f.malformed),
@@ -130,6 +130,7 @@ fn problems(f: &Faults) -> [(&'static str, u64); 15] {
         ("seq_jumps", f.seq_jumps),
         ("episode_jumps", f.episode_jumps),
         ("resyncs", f.resyncs),
+        ("acl_denied", f.acl_denied),
         ("points_dropped", f.points_dropped),
         ("stale_gaps", f.stale_gaps),
         ("disconnects", f.disconnects),

@@ -56,11 +56,18 @@ pub struct Counters {
     pub episode_jumps: AtomicU64,
     /// See [`Faults::resyncs`].
     pub resyncs: AtomicU64,
+    /// See [`Faults::acl_denied`].
+    pub acl_denied: AtomicU64,
 }
 
 /// Adds one to `counter`.
 pub fn bump(counter: &AtomicU64) {
     counter.fetch_add(1, Ordering::Relaxed);
+}
+
+/// Raises `counter` to `total` when that is more (a count read from elsewhere never goes back).
+pub fn raise(counter: &AtomicU64, total: u64) {
+    counter.fetch_max(total, Ordering::Relaxed);
 }
 
 impl Counters {
@@ -93,6 +100,7 @@ impl Counters {
             seq_jumps: get(&self.seq_jumps),
             episode_jumps: get(&self.episode_jumps),
             resyncs: get(&self.resyncs),
+            acl_denied: get(&self.acl_denied),
         }
     }
 }

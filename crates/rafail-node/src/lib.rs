@@ -17,6 +17,7 @@
 //! - [`slot`]: the newest-wins triple buffer between the zenoh threads and the loop.
 //! - [`input`]: what happens to a payload on the receiving thread (decode, checks, counts).
 //! - [`counters`]: the fault counters every report carries ([`wire::Faults`]).
+//! - [`denials`]: the count of messages the access-control list dropped, read from zenoh.
 //! - [`node`]: the session, the loop and publisher threads, the [`Node`] handle.
 //! - [`replay`]: the replay publisher behind `rafail replay`.
 //!
@@ -31,6 +32,7 @@
 
 pub mod config;
 pub mod counters;
+pub mod denials;
 pub mod input;
 pub mod keys;
 pub mod node;

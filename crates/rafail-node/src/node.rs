@@ -37,7 +37,8 @@ use zenoh::pubsub::Publisher;
 use zenoh::qos::{CongestionControl, Priority};
 
 use crate::config::NodeConfig;
-use crate::counters::{Counters, bump};
+use crate::counters::{Counters, bump, raise};
+use crate::denials;
 use crate::input::Receiver;
 use crate::keys::Keys;
 use crate::security::Role;
@@ -520,7 +521,12 @@ struct PublisherContext {
     outbox: Arc<Outbox>,
     counters: Arc<Counters>,
     hook: Option<PublishHook>,
+    /// Whether an access-control list runs, whose drops the thread reads ([`denials`]).
+    access_controlled: bool,
 }
+
+/// How often the publisher thread reads zenoh's access-control drop count.
+const DENIALS_PERIOD: Duration = Duration::from_secs(1);
 
 fn links(session: &zenoh::Session) -> usize {
     let info = session.info();
@@ -532,8 +538,15 @@ fn run_publisher(mut ctx: PublisherContext) {
     let mut connected = links(&ctx.session) > 0;
     let mut lost = false;
     let mut last_poll = Instant::now();
+    let mut last_denials = Instant::now();
     loop {
         let popped = ctx.outbox.pop(&mut bytes, Duration::from_millis(50));
+        if ctx.access_controlled && last_denials.elapsed() >= DENIALS_PERIOD {
+            last_denials = Instant::now();
+            if let Some(total) = denials::publications_denied(&ctx.session) {
+                raise(&ctx.counters.acl_denied, total);
+            }
+        }
         if last_poll.elapsed() >= Duration::from_millis(100) {
             last_poll = Instant::now();
             let up = links(&ctx.session) > 0;
@@ -801,6 +814,7 @@ fn start_typed<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
         outbox: outbox.clone(),
         counters: counters.clone(),
         hook: hooks.on_publish,
+        access_controlled: config.security.is_authenticated(),
     };
     let publisher_thread = std::thread::Builder::new()
         .name("rafail-node-pub".to_owned())

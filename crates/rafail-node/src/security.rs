@@ -22,7 +22,9 @@
 //! `report` and `alarm` from the `policy` and `monitors` identities (and the node's matching
 //! declarations and publications towards them). Anything else (an observation, a `Start` or a
 //! `Reset` from a monitor or an unknown certificate, a forged report) is dropped by zenoh
-//! before it reaches the node. A policy or monitor process ([`Role::Policy`], `rafail replay`)
+//! before it reaches the node. Every authenticated peer is told that the node subscribes to
+//! `obs` and `control`, so a forbidden publication is sent, dropped at the node's door and
+//! counted there (`acl_denied` in every report, [`crate::denials`]). A policy or monitor process ([`Role::Policy`], `rafail replay`)
 //! runs the mirror image: it takes reports and alarms only from the `nodes` identities, so a
 //! forged alarm never reaches it. `password` authenticates but does not encrypt: on a network
 //! others share, use `tls`.
@@ -300,6 +302,16 @@ impl Security {
             }
         }
         options.push(("access_control".to_owned(), self.acl(role, keys)));
+        if role == Role::Node {
+            // The node reads its own drop counters (`denials`); the list above denies every
+            // remote query, the admin space's included.
+            options.push(("adminspace/enabled".to_owned(), "true".to_owned()));
+            options.push(("adminspace/permissions/read".to_owned(), "true".to_owned()));
+            options.push((
+                "adminspace/permissions/write".to_owned(),
+                "false".to_owned(),
+            ));
+        }
         Ok(options)
     }
 
@@ -391,7 +403,7 @@ impl Security {
             .into_iter()
             .filter(|(_, ids, _)| !ids.is_empty())
             .collect();
-        let subjects: Vec<String> = grants
+        let mut subjects: Vec<String> = grants
             .iter()
             .map(|(id, ids, _)| {
                 format!(
@@ -401,7 +413,7 @@ impl Security {
                 )
             })
             .collect();
-        let policies: Vec<String> = grants
+        let mut policies: Vec<String> = grants
             .iter()
             .map(|(id, _, rules)| {
                 format!(
@@ -412,6 +424,17 @@ impl Security {
                 )
             })
             .collect();
+        if role == Role::Node {
+            // Every authenticated peer learns that the node subscribes to its input (a subject
+            // without properties matches every link). Without that, zenoh would not even send a
+            // forbidden publication; with it, the publication reaches the node's list, which
+            // drops it and counts it (`Faults::acl_denied`).
+            subjects.push("{id:\"linked-peers\"}".to_owned());
+            policies.push(
+                "{id:\"linked-peers-rights\",rules:[\"node-subscribes-input\"],subjects:[\"linked-peers\"]}"
+                    .to_owned(),
+            );
+        }
         format!(
             "{{enabled:true,default_permission:\"deny\",rules:[{}],subjects:[{}],policies:[{}]}}",
             rules.join(","),
@@ -456,7 +479,7 @@ impl Security {
         match role {
             Role::Node => {
                 out.push_str(&format!(
-                    "  publish on {} and {}: {}\n",
+                    "  publish on {} and {}: {} (anyone else's publication is dropped and counted in the reports' acl_denied)\n",
                     keys.obs,
                     keys.control,
                     list(&self.policy)
@@ -647,8 +670,12 @@ monitors = ["operator-console"]
         ] {
             assert!(acl.contains(needle), "{needle} in {acl}");
         }
+        // The node reads its drop counters from its own admin space, which nobody else may query.
+        assert_eq!(get("adminspace/enabled"), "true");
+        assert_eq!(get("adminspace/permissions/write"), "false");
+        assert!(acl.contains("linked-peers-rights"), "{acl}");
         let text = config.security.describe(Role::Node, &keys());
-        assert!(text.contains("publish on rafail/ur10e/pickplace/obs and rafail/ur10e/pickplace/control: ur10e-policy"), "{text}");
+        assert!(text.contains("publish on rafail/ur10e/pickplace/obs and rafail/ur10e/pickplace/control: ur10e-policy (anyone else"), "{text}");
         assert!(text.contains("ur10e-policy, operator-console"), "{text}");
         // The policy's side takes reports only from the node identities.
         let mut policy = config.security.clone();

@@ -463,11 +463,15 @@ pub struct Faults {
     /// Times the node followed a publisher it had lost track of (`input::RESYNC_RUN` refused
     /// observations in a row that continue each other).
     pub resyncs: u64,
+    /// Publications on `obs` or `control` that zenoh's access-control list dropped because the
+    /// sender's identity lacks the policy's right (read from zenoh's counters about once a
+    /// second, see [`crate::denials`]; 0 without `[security]`).
+    pub acl_denied: u64,
 }
 
 impl Faults {
     /// Number of fields (all varints).
-    pub const FIELDS: usize = 24;
+    pub const FIELDS: usize = 25;
     /// Upper bound on the encoding.
     pub const MAX_ENCODED_LEN: usize = Self::FIELDS * 10;
 }
@@ -723,6 +727,7 @@ mod tests {
             seq_jumps: max,
             episode_jumps: max,
             resyncs: max,
+            acl_denied: max,
         };
         let mut buf = [0u8; REPORT_CAPACITY];
         let n = encode_report(u64::MAX, Some(u32::MAX), &report, &faults, &mut buf).unwrap();

@@ -208,6 +208,13 @@ fn a_tls_node_takes_input_only_from_the_policy_and_reports_only_to_its_monitors(
         (before.received + 1, before.controls, before.episodes),
         "only the policy's observation reached the node: {before:?} -> {after:?}"
     );
+    // The monitor's and the intruder's 5 observations, Reset and Start each were sent, dropped
+    // by the node's access-control list and counted there.
+    assert!(
+        eventually(TIMEOUT, || node.faults().acl_denied == 14),
+        "denied publications counted: {:?}",
+        node.faults()
+    );
     assert_eq!(
         peers(&forger),
         0,

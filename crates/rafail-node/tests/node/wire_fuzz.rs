@@ -80,6 +80,7 @@ fn report(rng: &mut SplitMix64) -> Vec<u8> {
     let faults = Faults {
         received: rng.next_u64(),
         resyncs: rng.next_u64() % 7,
+        acl_denied: rng.next_u64() % 7,
         ..Faults::default()
     };
     let mut buf = vec![0; wire::REPORT_CAPACITY];
