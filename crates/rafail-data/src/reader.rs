@@ -90,7 +90,6 @@ struct Variations {
     distractors: Option<Vec<u8>>,
 }
 
-#[derive(Debug)]
 struct Arrays {
     point_cloud: ZArray,
     point_entity: ZArray,
@@ -99,6 +98,21 @@ struct Arrays {
     depth: Option<ZArray>,
     progress: Option<ZArray>,
     importance: Option<ZArray>,
+}
+
+impl std::fmt::Debug for Arrays {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let shape = |a: &Option<ZArray>| a.as_ref().map(|a| a.shape().to_vec());
+        f.debug_struct("Arrays")
+            .field("point_cloud", &self.point_cloud.shape())
+            .field("point_entity", &self.point_entity.shape())
+            .field("state", &self.state.shape())
+            .field("img", &shape(&self.img))
+            .field("depth", &shape(&self.depth))
+            .field("progress", &shape(&self.progress))
+            .field("importance", &shape(&self.importance))
+            .finish()
+    }
 }
 
 impl Arrays {
@@ -179,9 +193,40 @@ impl EpisodeStore {
         &self.issues
     }
 
+    /// Opens and validates, like [`open`](Self::open), a store whose files are held in memory:
+    /// `files` are (key relative to the store's root, e.g. `data/state/zarr.json`, contents).
+    /// `label` names the store in messages and [`path`](Self::path). For a store received as
+    /// bytes, and for the randomised tests, which open 10^5 mutated stores without touching a
+    /// disk.
+    pub fn open_in_memory(
+        files: impl IntoIterator<Item = (String, Vec<u8>)>,
+        label: &Path,
+    ) -> Result<Self, DataError> {
+        use zarrs::storage::WritableStorageTraits;
+        let memory = zarrs::storage::store::MemoryStore::new();
+        for (key, bytes) in files {
+            let key =
+                zarrs::storage::StoreKey::new(key.as_str()).map_err(|e| DataError::NotAStore {
+                    path: label.to_path_buf(),
+                    problem: format!("`{}` is not a store key: {e}", key.escape_debug()),
+                })?;
+            memory
+                .set(&key, bytes.into())
+                .map_err(|e| DataError::NotAStore {
+                    path: label.to_path_buf(),
+                    problem: e.to_string(),
+                })?;
+        }
+        Self::open_storage(Arc::new(memory), label, true)
+    }
+
     /// `refuse`: whether implausible values are errors (else noted in `issues`).
     fn open_checked(path: &Path, refuse: bool) -> Result<Self, DataError> {
-        let store = zarr::open_store(path)?;
+        Self::open_storage(zarr::open_store(path)?, path, refuse)
+    }
+
+    /// [`open_checked`](Self::open_checked) on any storage; `path` names it.
+    fn open_storage(store: Arc<Store>, path: &Path, refuse: bool) -> Result<Self, DataError> {
         let (zarr_format, attributes) = zarr::open_root(&store, path)?;
         let task = attr_task(&attributes)?;
         let stored_entities = attr_entities(&attributes)?;

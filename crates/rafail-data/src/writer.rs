@@ -44,7 +44,6 @@ fn chunk_frames(frame_bytes: usize) -> usize {
 }
 
 /// One per-frame array being written: the frames not yet in a full chunk are buffered.
-#[derive(Debug)]
 struct FrameArray<T> {
     name: &'static str,
     array: ZArray,
@@ -177,7 +176,6 @@ fn store_episode_array<T: Element>(
 
 /// Writes a new episode store: [`create`](Self::create), [`append`](Self::append) each episode,
 /// then [`finish`](Self::finish).
-#[derive(Debug)]
 pub struct StoreWriter {
     path: PathBuf,
     store: Arc<Store>,
@@ -201,17 +199,44 @@ pub struct StoreWriter {
     frames: u64,
 }
 
+impl<T> std::fmt::Debug for FrameArray<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FrameArray")
+            .field("name", &self.name)
+            .field("frame_shape", &self.frame_shape)
+            .field("chunk_frames", &self.chunk_frames)
+            .field(
+                "buffered_frames",
+                &(self.buffer.len() / self.frame_len.max(1)),
+            )
+            .field("chunks_stored", &self.chunks_stored)
+            .finish()
+    }
+}
+
+impl std::fmt::Debug for StoreWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StoreWriter")
+            .field("path", &self.path)
+            .field("layout", &self.layout)
+            .field("episodes", &self.episode_ends.len())
+            .field("point_cloud", &self.point_cloud)
+            .finish_non_exhaustive()
+    }
+}
+
 impl StoreWriter {
     /// Creates the store directory `path` (it must not exist, or be an empty directory: the
     /// writer never overwrites a store) and its groups and root attributes.
     pub fn create(path: &Path, layout: StoreLayout) -> Result<Self, DataError> {
         validate_layout(&layout)?;
         prepare_directory(path)?;
-        let store = Arc::new(FilesystemStore::new(path).map_err(|err| DataError::Io {
-            path: path.to_path_buf(),
-            problem: err.to_string(),
-            help: "the store path must be valid UTF-8".to_string(),
-        })?);
+        let store: Arc<Store> =
+            Arc::new(FilesystemStore::new(path).map_err(|err| DataError::Io {
+                path: path.to_path_buf(),
+                problem: err.to_string(),
+                help: "the store path must be valid UTF-8".to_string(),
+            })?);
 
         let mut attributes = Map::new();
         attributes.insert(names::ATTR_TASK.into(), json!(layout.task));

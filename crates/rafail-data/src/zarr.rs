@@ -29,7 +29,9 @@ use crate::error::DataError;
 use crate::layout::ZarrFormat;
 use crate::limits::{MAX_CHUNK_BYTES, MAX_CHUNKS_PER_ARRAY};
 
-pub(crate) type Store = FilesystemStore;
+/// Any zarr storage the format is read from or written to: a directory ([`FilesystemStore`])
+/// or memory ([`zarrs::storage::store::MemoryStore`], `EpisodeStore::open_in_memory`).
+pub(crate) type Store = dyn zarrs::storage::ReadableWritableListableStorageTraits;
 pub(crate) type ZArray = Array<Store>;
 
 /// The element types the format uses.
@@ -222,7 +224,7 @@ pub(crate) fn open_store(path: &Path) -> Result<Arc<Store>, DataError> {
         });
     }
     FilesystemStore::new(path)
-        .map(Arc::new)
+        .map(|store| Arc::new(store) as Arc<Store>)
         .map_err(|err| DataError::Io {
             path: path.to_path_buf(),
             problem: err.to_string(),

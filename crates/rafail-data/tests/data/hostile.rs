@@ -627,30 +627,51 @@ fn a_degenerate_frame_is_only_a_warning_for_loaders() {
     assert!(!text.contains("warning"), "{text}");
 }
 
+/// Every file of `root`, keyed by its path relative to `root` with `/` separators.
+fn store_files(root: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let p = entry.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let key = p
+                    .strip_prefix(root)
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .replace('\\', "/");
+                files.push((key, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    files.sort();
+    files
+}
+
 /// Every `zarr.json` of a small v3 store mutated (JSON punctuation, huge and negative numbers,
-/// cut text), 10,000 times: opening and reading give a store or a typed error,
-/// never a panic or an abort (an allocation sized by a forged shape would abort the test).
+/// cut text), 100,000 times, the store held in memory: opening and reading give a store or a
+/// typed error, never a panic or an abort (an allocation sized by a forged shape would abort
+/// the test). The same store opened from disk and from memory reads the same.
 #[test]
 fn mutated_metadata_is_opened_or_refused_never_a_panic() {
     let scratch = Scratch::new("mutated-metadata");
     let layout = full_layout(ZarrFormat::V3);
     let path = scratch.path("store");
     write_store(&path, &layout, &small_episodes(&layout));
-    let mut files = Vec::new();
-    let mut stack = vec![path.clone()];
-    while let Some(dir) = stack.pop() {
-        for entry in std::fs::read_dir(&dir).unwrap() {
-            let p = entry.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if p.file_name().is_some_and(|n| n == "zarr.json") {
-                let text = std::fs::read_to_string(&p).unwrap();
-                files.push((p, text));
-            }
-        }
-    }
-    files.sort();
-    assert!(files.len() > 5, "{files:?}");
+    let files = store_files(&path);
+    let from_disk = EpisodeStore::open(&path).unwrap().summary().to_string();
+    let from_memory = EpisodeStore::open_in_memory(files.clone(), &path)
+        .unwrap()
+        .summary()
+        .to_string();
+    assert_eq!(from_disk, from_memory);
+    let metadata: Vec<usize> = (0..files.len())
+        .filter(|&i| files[i].0.ends_with("zarr.json"))
+        .collect();
+    assert!(metadata.len() > 5, "{files:?}");
     let inserts = [
         "{",
         "}",
@@ -671,9 +692,9 @@ fn mutated_metadata_is_opened_or_refused_never_a_panic() {
     ];
     let mut rng = Rng::new(0x3e7a_da7a);
     let mut opened = 0;
-    for case in 0..10_000_u64 {
-        let (file, original) = &files[(rng.next_u64() % files.len() as u64) as usize];
-        let mut text = original.clone();
+    for case in 0..100_000_u64 {
+        let which = metadata[(rng.next_u64() % metadata.len() as u64) as usize];
+        let mut text = String::from_utf8(files[which].1.clone()).unwrap();
         for _ in 0..1 + rng.next_u64() % 3 {
             let mut at = (rng.next_u64() % (text.len() as u64 + 1)) as usize;
             while !text.is_char_boundary(at) {
@@ -688,20 +709,21 @@ fn mutated_metadata_is_opened_or_refused_never_a_panic() {
                 );
             }
         }
-        std::fs::write(file, &text).unwrap();
-        let outcome = std::panic::catch_unwind(|| match EpisodeStore::open(&path) {
-            Ok(store) => {
-                for e in 0..store.len() {
-                    let _ = store.episode(e);
+        let mut mutated = files.clone();
+        mutated[which].1 = text.clone().into_bytes();
+        let outcome =
+            std::panic::catch_unwind(|| match EpisodeStore::open_in_memory(mutated, &path) {
+                Ok(store) => {
+                    for e in 0..store.len() {
+                        let _ = store.episode(e);
+                    }
+                    true
                 }
-                true
-            }
-            Err(_) => false,
-        });
-        std::fs::write(file, original).unwrap();
+                Err(_) => false,
+            });
         match outcome {
             Ok(ok) => opened += u32::from(ok),
-            Err(_) => panic!("case {case}: a panic on {}:\n{text}", file.display()),
+            Err(_) => panic!("case {case}: a panic on {}:\n{text}", files[which].0),
         }
     }
     // Harmless mutations (inside an attribute string) still open.
