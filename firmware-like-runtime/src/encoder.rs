@@ -138,6 +138,20 @@ pub enum WeightsError {
     },
 }
 
+impl core::fmt::Display for WeightsError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            WeightsError::Length { expected, found } => write!(
+                f,
+                "the encoder has {expected} parameters, {found} values were given"
+            ),
+            WeightsError::Value { index, defect } => {
+                write!(f, "encoder parameter {index} (bundle order) {defect}")
+            }
+        }
+    }
+}
+
 impl<
     const P: usize,
     const K: usize,
@@ -600,6 +614,29 @@ mod tests {
                 fused = Some(z);
             }
         }
+    }
+
+    #[test]
+    fn refused_weights_say_which_and_why() {
+        use std::string::ToString;
+        let layout = EncoderLayout::new(&[16, 32, 32], 48, 16).unwrap();
+        let mut slot = small();
+        let enc = Small::init(&mut slot, layout, 8).unwrap();
+        let mut w: Vec<f32> = std::vec![0.1; layout.total];
+        w[3] = f32::NAN;
+        let err = enc.set_weights(&w).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "encoder parameter 3 (bundle order) is NaN or infinite"
+        );
+        let err = enc.set_weights(&w[..10]).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            std::format!(
+                "the encoder has {} parameters, 10 values were given",
+                layout.total
+            )
+        );
     }
 
     #[test]

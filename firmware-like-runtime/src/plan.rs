@@ -18,6 +18,15 @@ pub enum ValueDefect {
     NotPositive,
 }
 
+impl core::fmt::Display for ValueDefect {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            ValueDefect::NotFinite => "is NaN or infinite",
+            ValueDefect::NotPositive => "is a standard deviation of zero or below",
+        })
+    }
+}
+
 /// One tensor and its placement rule.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Segment {

@@ -316,8 +316,8 @@ pub fn embed(
             SCENE_POINTS, { t::KNN_K }, { t::MAX_ENCODER_WIDTH }, { t::ENCODER_CONCAT_WIDTH },
             { t::SHARED_WIDTH }, { t::LATENT_DIM }, { t::ENCODER_PARAMS },
         >;
-        let mut encoder = SceneEncoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("{e:?}"))?;
-        encoder.set_weights(weights).map_err(|e| format!("scene encoder weights: {e:?}"))?;
+        let mut encoder = SceneEncoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("scene encoder: {e}"))?;
+        encoder.set_weights(weights).map_err(|e| format!("scene encoder weights: {e}"))?;
         encoder.set_simd_level(SimdLevel::detect());
         let frames = clouds.frames;
         let mut out = Latents {

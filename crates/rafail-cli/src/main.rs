@@ -25,6 +25,7 @@ mod output;
 mod pipe;
 mod run;
 mod sim;
+mod stop;
 mod tasks;
 mod train;
 

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use rafail_node::config::{Mode, NodeConfig};
-use rafail_node::replay::{Labels, ReplayConfig};
+use rafail_node::replay::{FaultPlan, Labels, ReplayConfig};
 use rafail_node::wire::{Faults, Kind};
 use rafail_node::{Hooks, Node, NodeError, Summary};
 
@@ -277,13 +277,14 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
         keys.report,
         keys.alarm
     );
+    crate::stop::install();
     if config.timing.max_ticks.is_none() {
-        say!("running until stopped (Ctrl-C)");
+        say!("running until stopped (Ctrl-C or SIGTERM)");
     }
-    while !node.is_finished() {
+    while !node.is_finished() && !crate::stop::requested() {
         std::thread::sleep(Duration::from_millis(100));
     }
-    match node.wait() {
+    match node.stop() {
         Ok(summary) => {
             say!(
                 "stopped after {} ticks ({} evaluated, worst response {:.1} ms); {}",
@@ -334,6 +335,14 @@ pub struct ReplayArgs {
     /// Seconds to wait for the node to subscribe and to acknowledge.
     #[arg(long, default_value_t = 10.0)]
     pub wait_s: f64,
+    /// Faults to inject into the observations, to try a node under a bad link:
+    /// `drop=P,duplicate=P,reorder=P,truncate=P,corrupt=P` (any subset, probabilities per
+    /// observation; the last observation is always sent intact).
+    #[arg(long)]
+    pub faults: Option<String>,
+    /// Seed of the fault draws (the same seed, the same faults).
+    #[arg(long, default_value_t = 0)]
+    pub faults_seed: u64,
 }
 
 /// Runs `rafail replay`.
@@ -350,7 +359,17 @@ pub fn run_replay(args: &ReplayArgs) -> ExitCode {
     if !(args.wait_s.is_finite() && args.wait_s > 0.0) {
         return fail(&format!("--wait-s {}: must be above 0", args.wait_s));
     }
+    let faults = match args
+        .faults
+        .as_deref()
+        .map(|f| FaultPlan::parse(f, args.faults_seed))
+    {
+        Some(Ok(plan)) => Some(plan),
+        Some(Err(e)) => return fail(&e.to_string()),
+        None => None,
+    };
     let config = ReplayConfig {
+        faults,
         robot: node_config.robot,
         zenoh: node_config.zenoh,
         security: node_config.security,
@@ -383,6 +402,17 @@ pub fn run_replay(args: &ReplayArgs) -> ExitCode {
     );
     if let Some(f) = &outcome.node_faults {
         say!("node: {}", faults_line(f));
+    }
+    if config.faults.is_some() {
+        let i = outcome.injected;
+        say!(
+            "injected: {} dropped, {} duplicated, {} reordered, {} truncated, {} corrupted",
+            i.dropped,
+            i.duplicated,
+            i.reordered,
+            i.truncated,
+            i.corrupted
+        );
     }
     if outcome.timeouts > 0 {
         say!(

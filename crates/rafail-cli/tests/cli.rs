@@ -1233,3 +1233,48 @@ fn node_output_into_a_closed_pipe_is_dropped_not_a_panic() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(output.status.success(), "{:?} {stderr}", output.status);
 }
+
+/// SIGTERM (and Ctrl-C) stop a running node gracefully: it closes its session and prints its
+/// summary with the counters, exit status 0; it does not die mid-tick.
+#[cfg(unix)]
+#[test]
+fn node_stops_gracefully_on_sigterm_with_its_summary() {
+    let dir = scratch("node-sigterm");
+    rafail_ok(
+        &[
+            "model",
+            "random",
+            "--task",
+            "pickplace",
+            "--out",
+            "m.rafail",
+        ],
+        &dir,
+    );
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rafail"))
+        .args(["node", "--model", "m.rafail", "--robot", "sigterm-test"])
+        .current_dir(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    // Wait until it runs (its "running until stopped" line), then ask it to stop.
+    while !line.contains("running until stopped") {
+        line.clear();
+        assert!(
+            std::io::BufRead::read_line(&mut stdout, &mut line).unwrap() > 0,
+            "the node ended before running"
+        );
+    }
+    // SAFETY: kill(2) on our own child's pid with a valid signal number.
+    let rc = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+    assert_eq!(rc, 0);
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status:?}: {rest}");
+    assert!(rest.contains("stopped after"), "{rest}");
+    assert!(rest.contains("received 0"), "{rest}");
+}

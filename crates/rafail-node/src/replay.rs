@@ -40,6 +40,141 @@ pub enum Labels {
     Store,
 }
 
+/// Faults a replay injects into its own stream of observations (`rafail replay --faults`), to
+/// try a node and its network under the faults a real link has. Each observation draws once:
+/// with probability `drop` it is not sent, `duplicate` sent twice, `reorder` held back and sent
+/// after the next one, `truncate` cut at a random byte, `corrupt` one random byte replaced; else
+/// sent as it is. The episode's last observation is always sent intact, so the replay can wait
+/// for the node's word on it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FaultPlan {
+    /// Probability of dropping an observation.
+    pub drop: f64,
+    /// Probability of sending it twice.
+    pub duplicate: f64,
+    /// Probability of sending it after the next one.
+    pub reorder: f64,
+    /// Probability of sending a prefix of it.
+    pub truncate: f64,
+    /// Probability of replacing one of its bytes.
+    pub corrupt: f64,
+    /// Seed of the draws (the same seed, the same faults).
+    pub seed: u64,
+}
+
+/// What a [`FaultPlan`] did to one observation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Fault {
+    None,
+    Drop,
+    Duplicate,
+    Reorder,
+    Truncate,
+    Corrupt,
+}
+
+impl FaultPlan {
+    /// Parses `drop=0.03,duplicate=0.03,reorder=0.03,truncate=0.02,corrupt=0.01` (any subset;
+    /// each a probability, their sum at most 1).
+    pub fn parse(text: &str, seed: u64) -> Result<FaultPlan, ReplayError> {
+        let mut plan = FaultPlan {
+            seed,
+            ..FaultPlan::default()
+        };
+        for item in text.split(',').map(str::trim).filter(|i| !i.is_empty()) {
+            let shown = item.escape_debug();
+            let Some((name, value)) = item.split_once('=') else {
+                return Err(ReplayError(format!(
+                    "--faults `{shown}`: expected name=probability, e.g. drop=0.03"
+                )));
+            };
+            let p: f64 = value.trim().parse().map_err(|_| {
+                ReplayError(format!(
+                    "--faults `{shown}`: `{}` is not a number",
+                    value.escape_debug()
+                ))
+            })?;
+            if !(0.0..=1.0).contains(&p) {
+                return Err(ReplayError(format!(
+                    "--faults `{shown}`: a probability must be in [0, 1]"
+                )));
+            }
+            let slot = match name.trim() {
+                "drop" => &mut plan.drop,
+                "duplicate" => &mut plan.duplicate,
+                "reorder" => &mut plan.reorder,
+                "truncate" => &mut plan.truncate,
+                "corrupt" => &mut plan.corrupt,
+                _ => {
+                    return Err(ReplayError(format!(
+                        "--faults `{shown}`: unknown fault (drop, duplicate, reorder, truncate, corrupt)"
+                    )));
+                }
+            };
+            *slot = p;
+        }
+        let total = plan.drop + plan.duplicate + plan.reorder + plan.truncate + plan.corrupt;
+        if total > 1.0 + 1e-9 {
+            return Err(ReplayError(format!(
+                "--faults `{}`: the probabilities add up to {total}, more than 1",
+                text.escape_debug()
+            )));
+        }
+        Ok(plan)
+    }
+
+    /// The fault for a draw `u` in [0, 1).
+    fn pick(&self, u: f64) -> Fault {
+        let mut edge = 0.0;
+        for (p, fault) in [
+            (self.drop, Fault::Drop),
+            (self.duplicate, Fault::Duplicate),
+            (self.reorder, Fault::Reorder),
+            (self.truncate, Fault::Truncate),
+            (self.corrupt, Fault::Corrupt),
+        ] {
+            edge += p;
+            if u < edge {
+                return fault;
+            }
+        }
+        Fault::None
+    }
+}
+
+/// What the fault plan did over the replay.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Injected {
+    /// Observations not sent.
+    pub dropped: u64,
+    /// Observations sent twice.
+    pub duplicated: u64,
+    /// Observations sent after their successor.
+    pub reordered: u64,
+    /// Observations cut short.
+    pub truncated: u64,
+    /// Observations with a byte replaced.
+    pub corrupted: u64,
+}
+
+/// SplitMix64: the replay's fault draws (small, seeded, the same on every platform).
+struct Draws(u64);
+
+impl Draws {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
 /// Settings of a replay.
 #[derive(Clone, Debug)]
 pub struct ReplayConfig {
@@ -59,6 +194,8 @@ pub struct ReplayConfig {
     pub lockstep: bool,
     /// How long to wait for the node's subscription, and for its acknowledgements.
     pub wait_for_node: Duration,
+    /// Faults to inject into the observations (none by default).
+    pub faults: Option<FaultPlan>,
 }
 
 impl Default for ReplayConfig {
@@ -72,6 +209,7 @@ impl Default for ReplayConfig {
             episode_id: None,
             lockstep: false,
             wait_for_node: Duration::from_secs(10),
+            faults: None,
         }
     }
 }
@@ -129,6 +267,8 @@ pub struct ReplayOutcome {
     pub node_faults: Option<Faults>,
     /// Lockstep waits or acknowledgements that timed out.
     pub timeouts: u64,
+    /// What the fault plan did (all 0 without one).
+    pub injected: Injected,
     /// Every report payload received during the replay, in arrival order.
     pub reports: Vec<Vec<u8>>,
 }
@@ -413,15 +553,23 @@ fn replay_typed<const N: usize, const R: usize>(
     outcome.timeouts += u64::from(!started);
 
     let mut observation = Box::<Observation<N, R>>::default();
+    let mut injector = config.faults.map(Injector::new);
     let t0 = Instant::now();
     for step in 0..frames.steps() {
         frames.fill(step, task.period_ns, config.labels, &mut observation);
         let n = wire::encode_observation(&observation, task.spec_hash, episode_id, &mut buf)
             .map_err(|e| ReplayError(e.to_string()))?;
-        observations
-            .put(&buf[..n])
-            .wait()
-            .map_err(zenoh_error("publish an observation"))?;
+        let last = step + 1 == frames.steps();
+        let mut put = |payload: &[u8]| {
+            observations
+                .put(payload)
+                .wait()
+                .map_err(zenoh_error("publish an observation"))
+        };
+        match injector.as_mut() {
+            Some(injector) => injector.send(&buf[..n], last, &mut outcome.injected, &mut put)?,
+            None => put(&buf[..n])?,
+        }
         outcome.sent += 1;
         let seq = observation.seq;
         if config.lockstep {
@@ -475,4 +623,165 @@ fn replay_typed<const N: usize, const R: usize>(
     drop(seen);
     let _ = session.close().wait();
     Ok(outcome)
+}
+
+/// Applies a [`FaultPlan`] to a stream of observation payloads.
+struct Injector {
+    plan: FaultPlan,
+    draws: Draws,
+    /// An observation held back, sent after the next one.
+    held: Option<Vec<u8>>,
+}
+
+impl Injector {
+    fn new(plan: FaultPlan) -> Injector {
+        Injector {
+            plan,
+            draws: Draws(plan.seed),
+            held: None,
+        }
+    }
+
+    /// Sends `payload` through `put` with this step's fault; `last` sends it intact (after any
+    /// held one).
+    fn send<E>(
+        &mut self,
+        payload: &[u8],
+        last: bool,
+        injected: &mut Injected,
+        put: &mut impl FnMut(&[u8]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let fault = if last {
+            Fault::None
+        } else {
+            self.plan.pick(self.draws.unit())
+        };
+        match fault {
+            Fault::Drop => injected.dropped += 1,
+            Fault::Duplicate => {
+                put(payload)?;
+                put(payload)?;
+                injected.duplicated += 1;
+            }
+            Fault::Reorder if self.held.is_none() => {
+                self.held = Some(payload.to_vec());
+                injected.reordered += 1;
+                return Ok(());
+            }
+            Fault::Truncate => {
+                let cut = (self.draws.next() % payload.len() as u64) as usize;
+                put(&payload[..cut])?;
+                injected.truncated += 1;
+            }
+            Fault::Corrupt => {
+                let mut bad = payload.to_vec();
+                let at = (self.draws.next() % bad.len() as u64) as usize;
+                bad[at] ^= 1 + (self.draws.next() % 255) as u8;
+                put(&bad)?;
+                injected.corrupted += 1;
+            }
+            Fault::Reorder | Fault::None => put(payload)?,
+        }
+        if let Some(late) = self.held.take() {
+            put(&late)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fault_plans_parse_with_clear_errors() {
+        let plan = FaultPlan::parse(
+            "drop=0.03, duplicate=0.03,reorder=0.03,truncate=0.02,corrupt=0.01",
+            5,
+        )
+        .unwrap();
+        assert_eq!((plan.drop, plan.corrupt, plan.seed), (0.03, 0.01, 5));
+        assert_eq!(FaultPlan::parse("", 0).unwrap(), FaultPlan::default());
+        for (text, expected) in [
+            ("drop", "expected name=probability"),
+            ("drop=x", "is not a number"),
+            ("drop=1.5", "must be in [0, 1]"),
+            ("lose=0.1", "unknown fault"),
+            ("drop=0.6,duplicate=0.6", "add up to"),
+            ("drop=NaN", "must be in [0, 1]"),
+        ] {
+            let err = FaultPlan::parse(text, 0).unwrap_err().0;
+            assert!(err.contains(expected), "{text}: {err}");
+        }
+    }
+
+    #[test]
+    fn the_injector_does_what_it_counts_and_sends_the_last_intact() {
+        let plan = FaultPlan::parse(
+            "drop=0.2,duplicate=0.2,reorder=0.2,truncate=0.1,corrupt=0.1",
+            9,
+        )
+        .unwrap();
+        let mut injector = Injector::new(plan);
+        let mut injected = Injected::default();
+        let mut sent: Vec<Vec<u8>> = Vec::new();
+        let steps = 2000_u16;
+        // A step's payload: its number, then 30 bytes that depend on all of its bits.
+        let payload_of = |step: u16| -> Vec<u8> {
+            let h = u32::from(step).wrapping_mul(2_654_435_761);
+            let body = (0..30u32).map(|k| (h >> (k % 24)) as u8 ^ k as u8);
+            step.to_le_bytes().into_iter().chain(body).collect()
+        };
+        for step in 0..steps {
+            let payload = payload_of(step);
+            injector
+                .send(
+                    &payload,
+                    step + 1 == steps,
+                    &mut injected,
+                    &mut |p: &[u8]| {
+                        sent.push(p.to_vec());
+                        Ok::<(), ()>(())
+                    },
+                )
+                .unwrap();
+        }
+        let intact =
+            |p: &Vec<u8>| p.len() == 32 && *p == payload_of(u16::from_le_bytes([p[0], p[1]]));
+        let total = injected.dropped + injected.reordered;
+        assert!(injected.dropped > 300 && injected.duplicated > 300 && injected.reordered > 200);
+        assert!(
+            injected.truncated > 100 && injected.corrupted > 100,
+            "{injected:?}"
+        );
+        // Every payload is sent once, except the dropped (none), duplicated (twice), truncated
+        // and corrupted (once, damaged).
+        assert_eq!(
+            sent.len() as u64,
+            u64::from(steps) - injected.dropped + injected.duplicated,
+            "{injected:?}, {total}"
+        );
+        assert_eq!(
+            sent.iter().filter(|p| !intact(p)).count() as u64,
+            injected.truncated + injected.corrupted
+        );
+        let last = sent.last().unwrap();
+        assert_eq!(u16::from_le_bytes([last[0], last[1]]), steps - 1);
+        assert!(intact(last));
+        // The same seed, the same faults.
+        let mut again = Injector::new(plan);
+        let mut counts = Injected::default();
+        for step in 0..steps {
+            let payload = payload_of(step);
+            again
+                .send(
+                    &payload,
+                    step + 1 == steps,
+                    &mut counts,
+                    &mut |_: &[u8]| Ok::<(), ()>(()),
+                )
+                .unwrap();
+        }
+        assert_eq!(counts, injected);
+    }
 }

@@ -645,8 +645,10 @@ pub fn embed_native(
     let latent = shapes.latent_dim as usize;
     let r = demo.relationships;
     rafail::with_task!(task.name, t => {
-        let mut encoder = t::Encoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("{e:?}"))?;
-        encoder.set_weights(weights).map_err(|e| format!("{e:?}"))?;
+        let mut encoder = t::Encoder::boxed(layout, shapes.knn_k as usize).map_err(|e| format!("{e}"))?;
+        encoder.set_weights(weights).map_err(|e| {
+            format!("the trained encoder cannot be loaded: {e} (training diverged: are the store's coordinates in metres, and is the learning rate sane?)")
+        })?;
         // The CPU's widest kernels: every level gives bit-identical latents.
         encoder.set_simd_level(firmware_like_runtime::SimdLevel::detect());
         let mut out = vec![0.0_f32; demo.frames * r * latent];
