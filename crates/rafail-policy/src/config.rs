@@ -1,0 +1,146 @@
+//! The policy's settings (`policy.toml`; every field optional): the network's sizes, the action
+//! chunk, the flow's integration and the training budget.
+
+use serde::{Deserialize, Serialize};
+
+/// Everything that shapes a policy and its training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Scene points per observation (entities and background alike, as a camera gives them),
+    /// drawn without replacement from the observation's cloud.
+    pub points: usize,
+    /// Steps of absolute TCP pose and gripper command in one action chunk.
+    pub horizon: usize,
+    /// Steps of each chunk executed before the policy is asked again (receding horizon).
+    pub execute: usize,
+    /// Euler steps integrating the learned velocity field from noise to a chunk.
+    pub integration_steps: usize,
+    /// Widths of the per-point shared MLP (max-pooled over the points).
+    pub point_widths: Vec<usize>,
+    /// Widths of the robot-state MLP.
+    pub state_widths: Vec<usize>,
+    /// Width of the observation embedding (what the OOD baselines read).
+    pub embedding: usize,
+    /// Hidden widths of the velocity network.
+    pub velocity_widths: Vec<usize>,
+    /// Training steps (one Adam step per batch).
+    pub steps: usize,
+    /// Frames per batch.
+    pub batch: usize,
+    /// Adam learning rate (cosine-decayed to a tenth).
+    pub learning_rate: f64,
+    /// Weight of the importance and progress heads' MSE beside the flow loss.
+    pub head_weight: f32,
+    /// Seed of the initialisation, the point draws and the noise.
+    pub seed: u64,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig {
+            points: 512,
+            horizon: 16,
+            execute: 8,
+            integration_steps: 10,
+            point_widths: vec![64, 128, 256],
+            state_widths: vec![64],
+            embedding: 256,
+            velocity_widths: vec![512, 512],
+            steps: 3000,
+            batch: 64,
+            learning_rate: 1e-3,
+            head_weight: 1.0,
+            seed: 7,
+        }
+    }
+}
+
+/// The most of any size a configuration may ask for (a file is outside input).
+const MAX_SIZE: usize = 1 << 16;
+
+impl PolicyConfig {
+    /// Reads a `policy.toml`; missing fields take the defaults, unknown ones are errors.
+    pub fn from_toml(text: &str) -> Result<PolicyConfig, String> {
+        let config: PolicyConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The configuration as TOML (`rafail policy train --print-config`).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a policy configuration serialises")
+    }
+
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = |name: &str, v: usize| {
+            if v == 0 || v > MAX_SIZE {
+                Err(format!("policy.{name} is {v}; expected 1..={MAX_SIZE}"))
+            } else {
+                Ok(())
+            }
+        };
+        positive("points", self.points)?;
+        positive("horizon", self.horizon)?;
+        positive("integration_steps", self.integration_steps)?;
+        positive("embedding", self.embedding)?;
+        positive("batch", self.batch)?;
+        if self.steps > 10_000_000 {
+            return Err(format!("policy.steps is {}; at most 10000000", self.steps));
+        }
+        if self.execute == 0 || self.execute > self.horizon {
+            return Err(format!(
+                "policy.execute is {}; expected 1..=horizon ({})",
+                self.execute, self.horizon
+            ));
+        }
+        for (name, widths) in [
+            ("point_widths", &self.point_widths),
+            ("state_widths", &self.state_widths),
+            ("velocity_widths", &self.velocity_widths),
+        ] {
+            if widths.is_empty() || widths.len() > 8 {
+                return Err(format!("policy.{name} needs 1 to 8 widths"));
+            }
+            for &w in widths {
+                positive(name, w)?;
+            }
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return Err(format!(
+                "policy.learning_rate is {}; expected a finite value > 0",
+                self.learning_rate
+            ));
+        }
+        if !(self.head_weight.is_finite() && self.head_weight >= 0.0) {
+            return Err(format!(
+                "policy.head_weight is {}; expected a finite value >= 0",
+                self.head_weight
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_defaults_round_trip_and_bad_fields_are_named() {
+        let config = PolicyConfig::default();
+        assert_eq!(PolicyConfig::from_toml(&config.to_toml()).unwrap(), config);
+        assert_eq!(PolicyConfig::from_toml("").unwrap(), config);
+        for (text, expected) in [
+            ("points = 0", "policy.points is 0"),
+            ("execute = 17", "policy.execute is 17"),
+            ("learning_rate = -1.0", "policy.learning_rate"),
+            ("velocity_widths = []", "policy.velocity_widths needs"),
+            ("speed = 3", "unknown field"),
+        ] {
+            let err = PolicyConfig::from_toml(text).unwrap_err();
+            assert!(err.contains(expected), "{text}: {err}");
+        }
+    }
+}

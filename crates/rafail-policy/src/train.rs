@@ -1,0 +1,227 @@
+//! Training on the demonstrations: the flow-matching loss on the action chunks plus the heads'
+//! MSE against the importance and progress labels, Adam with a cosine-decayed learning rate.
+
+use std::time::Instant;
+
+use burn::grad_clipping::GradientClippingConfig;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::Serialize;
+
+use crate::config::PolicyConfig;
+use crate::dataset::{Demonstrations, draw_points};
+use crate::model::{PolicyNet, STATE_DIM};
+use crate::policy::Policy;
+
+/// One training step, for progress bars.
+#[derive(Clone, Copy, Debug)]
+pub struct Step {
+    /// Steps done.
+    pub step: usize,
+    /// Of how many.
+    pub total: usize,
+    /// The step's total loss.
+    pub loss: f32,
+}
+
+/// What training did (`training-report.json` beside the policy).
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainingReport {
+    /// The task.
+    pub task: String,
+    /// Demonstration episodes and frames trained on.
+    pub episodes: usize,
+    /// Frames.
+    pub frames: usize,
+    /// Steps run.
+    pub steps: usize,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// Mean flow loss of the first and last tenth of the steps.
+    pub flow_loss: (f32, f32),
+    /// Mean head loss of the first and last tenth of the steps.
+    pub head_loss: (f32, f32),
+    /// Per 1% of the steps: (step, flow loss, head loss) averaged over it.
+    pub curve: Vec<(usize, f32, f32)>,
+}
+
+/// The learning rate at `step` of `total`: cosine from `base` to `base / 10`.
+fn learning_rate(base: f64, step: usize, total: usize) -> f64 {
+    let s = step as f64 / total.max(1) as f64;
+    base * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * s).cos()))
+}
+
+/// One batch's tensors.
+struct Batch {
+    points: Tensor<3>,
+    state: Tensor<2>,
+    chunk: Tensor<2>,
+    importance: Tensor<2>,
+    progress: Tensor<2>,
+}
+
+fn batch(
+    demos: &Demonstrations,
+    config: &PolicyConfig,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Batch {
+    let (b, p, h, r) = (
+        config.batch,
+        config.points,
+        config.horizon,
+        demos.relationships.max(1),
+    );
+    let mut points = Vec::with_capacity(b * p * 3);
+    let mut state = Vec::with_capacity(b * STATE_DIM);
+    let mut chunk = Vec::with_capacity(b * h * STATE_DIM);
+    let mut importance = Vec::with_capacity(b * r);
+    let mut progress = Vec::with_capacity(b);
+    for _ in 0..b {
+        let s = &demos.samples[rng.random_range(0..demos.samples.len())];
+        draw_points(&s.points, p, &demos.stats, rng, &mut points);
+        state.extend(demos.stats.state(&s.state));
+        for step in &s.chunk {
+            chunk.extend(demos.stats.state(step));
+        }
+        importance.extend(s.importance.iter().copied());
+        importance.resize(importance.len().div_ceil(r) * r, 0.0);
+        progress.push(s.progress);
+    }
+    let t2 = |v: Vec<f32>, w: usize| Tensor::<2>::from_data(TensorData::new(v, [b, w]), device);
+    Batch {
+        points: Tensor::<3>::from_data(TensorData::new(points, [b, p, 3]), device),
+        state: t2(state, STATE_DIM),
+        chunk: t2(chunk, h * STATE_DIM),
+        importance: t2(importance, r),
+        progress: t2(progress, 1),
+    }
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32")[0]
+}
+
+/// Trains a policy for `task` on `demos` on `device` (its autodiff form for training).
+pub fn train(
+    task: &str,
+    demos: &Demonstrations,
+    config: &PolicyConfig,
+    device: &Device,
+    on_step: &mut dyn FnMut(Step),
+) -> Result<(Policy, TrainingReport), String> {
+    config.validate()?;
+    let started = Instant::now();
+    let ad = device.clone().autodiff();
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x0090_11c7);
+    let mut net = rafail_labelers::seeded_init(&ad, config.seed, || {
+        PolicyNet::new(config, demos.relationships, &ad)
+    });
+    let mut optim = AdamConfig::new()
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(1.0)))
+        .init();
+    let width = config.horizon * STATE_DIM;
+    let mut history: Vec<(f32, f32)> = Vec::with_capacity(config.steps);
+    for step in 0..config.steps {
+        let x = batch(demos, config, &mut rng, &ad);
+        let b = config.batch;
+        let noise: Vec<f32> = (0..b * width)
+            .map(|_| StandardNormal.sample(&mut rng))
+            .collect();
+        let times: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+        let x0 = Tensor::<2>::from_data(TensorData::new(noise, [b, width]), &ad);
+        let t = Tensor::<2>::from_data(TensorData::new(times, [b, 1]), &ad);
+        let xt = x0.clone() * (t.clone().neg() + 1.0) + x.chunk.clone() * t.clone();
+        let embedding = net.embed(x.points, x.state);
+        let v = net.velocity(embedding.clone(), xt, t);
+        let flow = (v - (x.chunk - x0)).square().mean();
+        let (importance, progress) = net.heads(embedding);
+        let heads =
+            (importance - x.importance).square().mean() + (progress - x.progress).square().mean();
+        let total = flow.clone() + heads.clone() * config.head_weight;
+        let values = (scalar(flow), scalar(heads));
+        if !(values.0.is_finite() && values.1.is_finite()) {
+            return Err(format!(
+                "policy training diverged at step {} (flow loss {}, head loss {}); lower policy.learning_rate",
+                step + 1,
+                values.0,
+                values.1
+            ));
+        }
+        let grads = GradientsParams::from_grads(total.backward(), &net);
+        net = optim.step(
+            learning_rate(config.learning_rate, step, config.steps),
+            net,
+            grads,
+        );
+        history.push(values);
+        on_step(Step {
+            step: step + 1,
+            total: config.steps,
+            loss: values.0 + config.head_weight * values.1,
+        });
+    }
+    let report = report(
+        task,
+        demos,
+        config,
+        &history,
+        started.elapsed().as_secs_f64(),
+    );
+    let policy = Policy {
+        task: task.to_owned(),
+        relationships: demos.relationships,
+        config: config.clone(),
+        stats: demos.stats.clone(),
+        net: net.valid(),
+        device: device.clone(),
+    };
+    Ok((policy, report))
+}
+
+fn report(
+    task: &str,
+    demos: &Demonstrations,
+    config: &PolicyConfig,
+    history: &[(f32, f32)],
+    seconds: f64,
+) -> TrainingReport {
+    let mean = |part: &[(f32, f32)]| {
+        let n = part.len().max(1) as f32;
+        (
+            part.iter().map(|v| v.0).sum::<f32>() / n,
+            part.iter().map(|v| v.1).sum::<f32>() / n,
+        )
+    };
+    let tenth = (history.len() / 10).max(1).min(history.len());
+    let (first, last) = (
+        mean(&history[..tenth]),
+        mean(&history[history.len() - tenth..]),
+    );
+    let bucket = (history.len() / 100).max(1);
+    let curve = history
+        .chunks(bucket)
+        .enumerate()
+        .map(|(i, part)| {
+            let (f, h) = mean(part);
+            (i * bucket + part.len(), f, h)
+        })
+        .collect();
+    TrainingReport {
+        task: task.to_owned(),
+        episodes: demos.episodes,
+        frames: demos.samples.len(),
+        steps: config.steps,
+        seconds,
+        flow_loss: (first.0, last.0),
+        head_loss: (first.1, last.1),
+        curve,
+    }
+}
