@@ -23,6 +23,7 @@ mod memory;
 mod node;
 mod output;
 mod pipe;
+mod policy;
 mod run;
 mod sim;
 mod stop;
@@ -85,6 +86,11 @@ enum Command {
     /// p50, p99, p99.9 and the maximum tick time against its deadline, with the margin and a
     /// verdict (also as JSON). Exit status 1 when the worst tick missed the deadline.
     Bench(bench::BenchArgs),
+    /// The learned point-cloud policy (flow matching, with importance and progress heads).
+    Policy {
+        #[command(subcommand)]
+        command: policy::PolicyCommand,
+    },
     /// Model bundles.
     Model {
         #[command(subcommand)]
@@ -192,6 +198,7 @@ fn main() -> ExitCode {
         Command::Node(args) => node::run_node(&args),
         Command::Replay(args) => node::run_replay(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Policy { command } => policy::run(&command),
         Command::Model {
             command:
                 ModelCommand::Random {

@@ -1120,7 +1120,15 @@ fn numeric_flags_have_upper_bounds() {
         ),
         (
             &["sim", "--demos", "-1"][..],
-            "invalid value '-1' for '--demos <DEMOS>'",
+            "invalid value '-1' for '--demos <DEMOS>': -1 is not in 0..=10000",
+        ),
+        (
+            &["sim", "--threads", "-2"][..],
+            "invalid value '-2' for '--threads <THREADS>': -2 is not in 1..=256",
+        ),
+        (
+            &["demo", "--rollouts", "999999999999"][..],
+            "999999999999 is not in 0..=10000",
         ),
         (
             &["run", "--model", "m", "--data", "d", "--threads", "0"][..],
@@ -1171,10 +1179,20 @@ fn outputs_are_not_replaced_without_force_and_unwritable_ones_fail_first() {
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("onnx exists; pass --force"));
     rafail_ok(&[&export[..], &["--force"]].concat(), &dir);
-    // An output below a regular file cannot be created: the commands say so before working.
+    // An output below a regular file cannot be created: the commands say so before working
+    // (train for its report directory too, not after training).
     std::fs::write(dir.join("file"), "x").unwrap();
     for args in [
         &["train", "--data", "absent.zarr", "--out", "file/m.rafail"][..],
+        &[
+            "train",
+            "--data",
+            "absent.zarr",
+            "--out",
+            "t.rafail",
+            "--report",
+            "file",
+        ][..],
         &[
             "sim",
             "--task",
@@ -1200,10 +1218,11 @@ fn outputs_are_not_replaced_without_force_and_unwritable_ones_fail_first() {
         assert!(!out.status.success(), "{args:?}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(
-            err.contains("cannot create the output directory"),
+            err.contains("exists and is not a directory; help: name a directory"),
             "{args:?}: {err}"
         );
     }
+    assert!(!dir.join("t.rafail").exists());
 }
 
 #[test]
@@ -1277,4 +1296,93 @@ fn node_stops_gracefully_on_sigterm_with_its_summary() {
     assert!(status.success(), "{status:?}: {rest}");
     assert!(rest.contains("stopped after"), "{rest}");
     assert!(rest.contains("received 0"), "{rest}");
+}
+
+/// `rafail policy train` on a small demonstration store with a tiny configuration: a policy
+/// file `rafail policy info` reads, a JSON report with the losses, no overwrite without
+/// `--force`, and a damaged file refused with the reason.
+#[test]
+fn policy_train_writes_a_policy_and_its_report() {
+    let tmp = scratch("cli-policy");
+    let scenario = tmp.join("small.toml");
+    std::fs::write(&scenario, SMALL_SCENARIO).unwrap();
+    let scenario = scenario.to_str().unwrap();
+    rafail_ok(
+        &[
+            "sim",
+            "--task",
+            "pickplace",
+            "--demos",
+            "2",
+            "--rollouts",
+            "0",
+            "--seed",
+            "5",
+            "--scenario",
+            scenario,
+            "--out",
+            "data",
+        ],
+        &tmp,
+    );
+    std::fs::write(
+        tmp.join("tiny.toml"),
+        "points = 32\nhorizon = 4\nexecute = 2\npoint_widths = [16]\nstate_widths = [8]\nembedding = 16\nvelocity_widths = [32]\nbatch = 8\n",
+    )
+    .unwrap();
+    let train = |force: bool| {
+        let mut args = vec![
+            "policy",
+            "train",
+            "--data",
+            "data/demos.zarr",
+            "--out",
+            "p.rfp",
+            "--config",
+            "tiny.toml",
+            "--steps",
+            "50",
+        ];
+        if force {
+            args.push("--force");
+        }
+        rafail(&args, &tmp)
+    };
+    let out = train(false);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("on 2 demonstrations"), "{stdout}");
+    assert!(stdout.contains("open-loop chunk RMSE"), "{stdout}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.join("p.report.json")).unwrap()).unwrap();
+    assert_eq!(report["steps"], 50);
+    assert_eq!(report["task"], "pickplace");
+    assert!(report["flow_loss"][1].as_f64().unwrap().is_finite());
+    let info = rafail_ok(&["policy", "info", "p.rfp"], &tmp);
+    let info = String::from_utf8_lossy(&info.stdout);
+    assert!(
+        info.contains("pickplace policy, 3 relationships; 32 points"),
+        "{info}"
+    );
+
+    let again = train(false);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("pass --force"));
+    assert!(train(true).status.success());
+
+    let mut bytes = std::fs::read(tmp.join("p.rfp")).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 1;
+    std::fs::write(tmp.join("bad.rfp"), bytes).unwrap();
+    let bad = rafail(&["policy", "info", "bad.rfp"], &tmp);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("bad.rfp: checksum mismatch"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
 }

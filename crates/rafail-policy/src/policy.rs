@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::PolicyConfig;
-use crate::dataset::{Stats, draw_points};
+use crate::dataset::{Demonstrations, Stats, draw_points};
 use crate::model::{PolicyNet, STATE_DIM};
 
 /// A trained policy for one task.
@@ -98,4 +98,19 @@ impl Policy {
             embedding: floats(embedding),
         }
     }
+}
+
+/// Root-mean-square distance (metres) between the TCP positions of a chunk the policy samples
+/// and the demonstrated chunk, over every `every`-th frame of `demos` (seeded by the frame
+/// index): how well it reproduces what it was shown, open loop.
+pub fn chunk_rmse(policy: &Policy, demos: &Demonstrations, every: usize) -> f32 {
+    let (mut total, mut n) = (0.0_f64, 0_usize);
+    for (i, s) in demos.samples.iter().enumerate().step_by(every.max(1)) {
+        let decision = policy.decide(&s.points, &s.state, 1, i as u64);
+        for (a, b) in decision.chunks[0].iter().zip(&s.chunk) {
+            total += (0..3).map(|k| f64::from(a[k] - b[k]).powi(2)).sum::<f64>();
+            n += 1;
+        }
+    }
+    (total / n.max(1) as f64).sqrt() as f32
 }

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use burn::tensor::Device;
 use rafail_data::EpisodeStore;
-use rafail_policy::{Demonstrations, PolicyConfig, file, train};
+use rafail_policy::{Demonstrations, PolicyConfig, chunk_rmse, file, train};
 
 fn demo_store(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rafail-policy-{name}-{}", std::process::id()));
@@ -46,21 +46,6 @@ fn tiny() -> PolicyConfig {
     }
 }
 
-/// Mean squared distance (TCP xyz, metres) between a sampled chunk and the demonstrated one,
-/// over every 10th frame.
-fn chunk_error(policy: &rafail_policy::Policy, demos: &Demonstrations) -> f32 {
-    let mut total = 0.0;
-    let mut n = 0;
-    for (i, s) in demos.samples.iter().enumerate().step_by(10) {
-        let d = policy.decide(&s.points, &s.state, 1, i as u64);
-        for (a, b) in d.chunks[0].iter().zip(&s.chunk) {
-            total += (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>();
-            n += 1;
-        }
-    }
-    total / n as f32
-}
-
 #[test]
 fn a_tiny_policy_learns_the_demonstrations_and_round_trips() {
     let path = demo_store("learns");
@@ -95,11 +80,13 @@ fn a_tiny_policy_learns_the_demonstrations_and_round_trips() {
         "head loss {:?}",
         report.head_loss
     );
+    // Open loop, its chunks follow the demonstrated ones at less than half the untrained error.
     let (before, after) = (
-        chunk_error(&untrained, &demos),
-        chunk_error(&policy, &demos),
+        chunk_rmse(&untrained, &demos, 10),
+        chunk_rmse(&policy, &demos, 10),
     );
-    assert!(after < 0.25 * before, "chunk error {before} -> {after}");
+    eprintln!("chunk RMSE {before} m -> {after} m");
+    assert!(after < 0.5 * before, "chunk RMSE {before} m -> {after} m");
 
     // Reproducible for a seed; another seed samples another chunk.
     let s = &demos.samples[5];

@@ -1,0 +1,186 @@
+//! `rafail policy`: the learned point-cloud policy (`rafail_policy`): `train` on a task's
+//! demonstrations into a `.rfp` file and a JSON training report; `info` on a policy file.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use rafail_policy::{Demonstrations, PolicyConfig, chunk_rmse, file};
+
+use crate::fail;
+
+/// `rafail policy` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum PolicyCommand {
+    /// Train the flow-matching policy and its importance and progress heads on a
+    /// demonstration store; write the policy file and a training report.
+    Train(TrainArgs),
+    /// Print what a policy file holds (task, sizes, normalisation).
+    Info {
+        /// The policy file (`.rfp`).
+        policy: PathBuf,
+    },
+}
+
+/// Arguments of `rafail policy train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Demonstration store (zarr) with data/progress and data/importance.
+    #[arg(long, required_unless_present = "print_config")]
+    data: Option<PathBuf>,
+    /// Output policy file (`.rfp`).
+    #[arg(long, required_unless_present = "print_config")]
+    out: Option<PathBuf>,
+    /// Policy configuration (policy.toml); every field is optional, see `--print-config`.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Where to write the training report (default: `<out>.report.json`).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Training steps (overrides the config's `steps`).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(0..=10_000_000))]
+    steps: Option<u64>,
+    /// Seed (overrides the config's `seed`).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Compute device: `cpu` or, in a build with the `cuda` feature, `cuda` / `cuda:N`.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Print the default configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Replace an existing policy file and report.
+    #[arg(long)]
+    force: bool,
+}
+
+/// Runs `rafail policy ...`.
+pub fn run(command: &PolicyCommand) -> ExitCode {
+    let result = match command {
+        PolicyCommand::Train(args) => train(args),
+        PolicyCommand::Info { policy } => info(policy),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => fail(&e),
+    }
+}
+
+fn load_config(path: Option<&Path>) -> Result<PolicyConfig, String> {
+    match path {
+        Some(path) => {
+            let text =
+                std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+            PolicyConfig::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
+        }
+        None => Ok(PolicyConfig::default()),
+    }
+}
+
+fn train(args: &TrainArgs) -> Result<(), String> {
+    let mut config = load_config(args.config.as_deref())?;
+    if args.print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
+    }
+    let (Some(data), Some(out)) = (&args.data, &args.out) else {
+        return Err("--data and --out are required".into());
+    };
+    if let Some(steps) = args.steps {
+        config.steps = steps as usize;
+    }
+    if let Some(seed) = args.seed {
+        config.seed = seed;
+    }
+    config.validate()?;
+    let report_path = args
+        .report
+        .clone()
+        .unwrap_or_else(|| out.with_extension("report.json"));
+    for path in [out, &report_path] {
+        crate::output::refuse_existing(path, args.force)?;
+        crate::output::ensure_writable_parent(path)?;
+    }
+    let store = rafail_data::EpisodeStore::open(data).map_err(|e| e.to_string())?;
+    let task = store.layout().task.clone();
+    let demos = Demonstrations::from_store(&store, config.horizon)?;
+    let device = rafail_labelers::device(&args.device)?;
+    say_line(&format!(
+        "training the {task} policy on {} demonstrations ({} frames), {} steps of {} frames",
+        demos.episodes,
+        demos.samples.len(),
+        config.steps,
+        config.batch
+    ));
+    let bar = ProgressBar::new(config.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>8} [{bar:30}] {pos}/{len} loss {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix("policy");
+    let (policy, report) = rafail_policy::train(&task, &demos, &config, &device, &mut |s| {
+        bar.set_position(s.step as u64);
+        if s.step % 10 == 0 || s.step == s.total {
+            bar.set_message(format!("{:.4}", s.loss));
+        }
+    })?;
+    bar.finish_and_clear();
+    let rmse = chunk_rmse(&policy, &demos, 10);
+    firmware_like_runtime::files::write_atomically(out, &file::to_bytes(&policy))
+        .map_err(|e| format!("{}: {e}", out.display()))?;
+    let mut json = serde_json::to_value(&report).map_err(|e| e.to_string())?;
+    json["chunk_rmse_m"] = serde_json::json!(rmse);
+    json["config"] = serde_json::to_value(&config).map_err(|e| e.to_string())?;
+    let text = serde_json::to_string_pretty(&json).map_err(|e| e.to_string())?;
+    firmware_like_runtime::files::write_atomically(&report_path, text.as_bytes())
+        .map_err(|e| format!("{}: {e}", report_path.display()))?;
+    say_line(&format!(
+        "trained in {:.0} s: flow loss {:.4} -> {:.4}, head loss {:.4} -> {:.4}; open-loop chunk RMSE on the demonstrations {:.1} cm",
+        report.seconds,
+        report.flow_loss.0,
+        report.flow_loss.1,
+        report.head_loss.0,
+        report.head_loss.1,
+        100.0 * rmse
+    ));
+    say_line(&format!(
+        "policy: {}\nreport: {}",
+        out.display(),
+        report_path.display()
+    ));
+    Ok(())
+}
+
+fn info(path: &Path) -> Result<(), String> {
+    let policy = file::load(path, &burn_cpu())?;
+    let c = &policy.config;
+    say_line(&format!(
+        "{}: {} policy, {} relationships; {} points, chunks of {} steps ({} executed), {} integration steps; point MLP {:?}, state MLP {:?}, embedding {}, velocity {:?}; trained {} steps (seed {})",
+        path.display(),
+        policy.task,
+        policy.relationships,
+        c.points,
+        c.horizon,
+        c.execute,
+        c.integration_steps,
+        c.point_widths,
+        c.state_widths,
+        c.embedding,
+        c.velocity_widths,
+        c.steps,
+        c.seed
+    ));
+    Ok(())
+}
+
+fn burn_cpu() -> burn::tensor::Device {
+    burn::tensor::Device::flex()
+}
+
+fn say_line(text: &str) {
+    println!("{text}");
+}
