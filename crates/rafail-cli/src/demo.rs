@@ -56,17 +56,17 @@ pub struct DemoArgs {
     /// default or a hyperparameter on them (develop on 7-9).
     #[arg(long, value_parser = parse_seeds, conflicts_with = "seed")]
     seeds: Option<SeedSet>,
-    /// Demonstrations per task (default 12, `--quick` 4).
-    #[arg(long)]
+    /// Demonstrations per task (default 12, `--quick` 4; at most 10000).
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::sim::bounded_count(0, crate::sim::MAX_EPISODES))]
     demos: Option<usize>,
-    /// Rollouts per task (default 60, `--seeds frozen` 120, `--quick` 6).
-    #[arg(long)]
+    /// Rollouts per task (default 60, `--seeds frozen` 120, `--quick` 6; at most 10000).
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::sim::bounded_count(0, crate::sim::MAX_EPISODES))]
     rollouts: Option<usize>,
     /// Fresh demonstrations per task (`fresh-demos.zarr`, never trained or calibrated on), on
     /// which the detector's false-alarm rate is measured with a 95% interval per calibration
     /// rule (default 30: an interval about 25 points wide per task at a 10% rate; `--seeds
-    /// frozen` 100: about 13 points; `--quick` 2; 0: none).
-    #[arg(long)]
+    /// frozen` 100: about 13 points; `--quick` 2; 0: none; at most 10000).
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::sim::bounded_count(0, crate::sim::MAX_EPISODES))]
     fresh_demos: Option<usize>,
     /// Only these tasks (repeatable; default: every compiled task).
     #[arg(long = "task")]
@@ -209,6 +209,8 @@ fn remove_own_outputs(out: &Path) -> Result<(), String> {
 fn demo(args: &DemoArgs) -> Result<(), String> {
     let started = Instant::now();
     crate::output::refuse_existing(&args.out, args.force)?;
+    // An argument mistake must not cost the earlier run's outputs.
+    check_args(args)?;
     if args.out.exists() {
         remove_own_outputs(&args.out)?;
     }
@@ -224,13 +226,6 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         );
         return Ok(());
     };
-    if args.quick && *seed_set == SeedSet::Frozen {
-        return Err(
-            "--quick with --seeds frozen: the frozen seeds report the shipped configuration; \
-             a quick run's numbers are not meaningful"
-                .into(),
-        );
-    }
     let seeds = seed_set.seeds();
     let mut runs = Vec::with_capacity(seeds.len());
     for (&seed, evals) in seeds.iter().zip(run_seeds(args, &seeds)) {
@@ -322,6 +317,37 @@ fn counts(args: &DemoArgs) -> Counts {
     }
 }
 
+/// The tasks `--task` names (default: every compiled task).
+fn tasks(args: &DemoArgs) -> Result<Vec<&'static TaskTable>, String> {
+    if args.tasks.is_empty() {
+        return Ok(rafail::TASKS.to_vec());
+    }
+    args.tasks
+        .iter()
+        .map(|name| {
+            rafail::task(name).ok_or_else(|| {
+                let names: Vec<&str> = rafail::TASKS.iter().map(|t| t.name).collect();
+                format!(
+                    "task `{name}` is not compiled into this build (compiled: {})",
+                    names.join(", ")
+                )
+            })
+        })
+        .collect()
+}
+
+/// Refuses arguments that cannot run, before `--force` removes anything.
+fn check_args(args: &DemoArgs) -> Result<(), String> {
+    if args.quick && args.seeds == Some(SeedSet::Frozen) {
+        return Err(
+            "--quick with --seeds frozen: the frozen seeds report the shipped configuration; \
+             a quick run's numbers are not meaningful"
+                .into(),
+        );
+    }
+    tasks(args).map(drop)
+}
+
 /// One demo run with `seed` into `out`: benchmark, training, export, evaluation and report;
 /// returns the evaluations.
 fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::TaskEval>, String> {
@@ -335,22 +361,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
             ..TrainConfig::default()
         }
     };
-    let tasks: Vec<&'static TaskTable> = if args.tasks.is_empty() {
-        rafail::TASKS.to_vec()
-    } else {
-        args.tasks
-            .iter()
-            .map(|name| {
-                rafail::task(name).ok_or_else(|| {
-                    let names: Vec<&str> = rafail::TASKS.iter().map(|t| t.name).collect();
-                    format!(
-                        "task `{name}` is not compiled into this build (compiled: {})",
-                        names.join(", ")
-                    )
-                })
-            })
-            .collect::<Result<_, _>>()?
-    };
+    let tasks = tasks(args)?;
 
     // 1. The benchmark.
     let scenario = Scenario::default();
@@ -716,6 +727,40 @@ mod tests {
         assert_eq!(listed.seeds(), [7, 8, 9], "repeated seeds run once");
         let err = parse_seeds("7,frozen").unwrap_err();
         assert!(err.contains("`frozen` is not a seed"), "{err}");
+    }
+
+    #[test]
+    fn argument_mistakes_are_refused_before_force_removes_anything() {
+        let out = std::env::temp_dir().join(format!("rafail-demo-args-{}", std::process::id()));
+        std::fs::create_dir_all(out.join("report")).unwrap();
+        let dir = out.to_str().unwrap();
+        let err = demo(&parse(&["--out", dir, "--force", "--task", "bogus"]).unwrap()).unwrap_err();
+        assert!(err.contains("task `bogus` is not compiled"), "{err}");
+        let err = demo(&parse(&["--out", dir, "--force", "--quick", "--seeds", "frozen"]).unwrap())
+            .unwrap_err();
+        assert!(err.contains("--quick with --seeds frozen"), "{err}");
+        assert!(
+            out.join("report").is_dir(),
+            "the earlier run's report was removed"
+        );
+        std::fs::remove_dir_all(out).unwrap();
+    }
+
+    #[test]
+    fn episode_counts_are_bounded_and_negative_ones_name_the_bound() {
+        let err = parse(&["--rollouts", "99999999999"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("99999999999 is not in 0..=10000"), "{err}");
+        let err = parse(&["--demos", "-1"]).unwrap_err().to_string();
+        assert!(
+            err.contains("invalid value '-1' for '--demos <DEMOS>': -1 is not in 0..=10000"),
+            "{err}"
+        );
+        assert_eq!(
+            parse(&["--fresh-demos", "10000"]).unwrap().fresh_demos,
+            Some(10000)
+        );
     }
 
     #[test]

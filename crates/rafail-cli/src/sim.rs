@@ -18,15 +18,15 @@ pub struct SimArgs {
     #[arg(long = "task", default_value = "all")]
     pub tasks: Vec<String>,
     /// Successful demonstrations per task (0 to 10000).
-    #[arg(long, default_value_t = 12, allow_negative_numbers = true, value_parser = crate::count(MAX_EPISODES))]
+    #[arg(long, default_value_t = 12, allow_negative_numbers = true, value_parser = bounded_count(0, MAX_EPISODES))]
     pub demos: usize,
     /// Rollouts with induced variations per task (0 to 10000).
-    #[arg(long, default_value_t = 60, allow_negative_numbers = true, value_parser = crate::count(MAX_EPISODES))]
+    #[arg(long, default_value_t = 60, allow_negative_numbers = true, value_parser = bounded_count(0, MAX_EPISODES))]
     pub rollouts: usize,
     /// Extra demonstrations per task in `fresh-demos.zarr`, drawn like `demos.zarr`'s from
     /// disjoint seeds: never for training or calibration, they measure the detector's
     /// false-alarm rate (0: no such store; at most 10000).
-    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = crate::count(MAX_EPISODES))]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = bounded_count(0, MAX_EPISODES))]
     pub fresh_demos: usize,
     /// Seed of the whole run; same seed, same bytes.
     #[arg(long, default_value_t = 7)]
@@ -45,13 +45,56 @@ pub struct SimArgs {
     #[arg(long)]
     pub force: bool,
     /// Worker threads (default: all cores; 1 to 256).
-    #[arg(long, allow_negative_numbers = true, value_parser = crate::count_from(1, crate::MAX_THREADS))]
+    #[arg(long, allow_negative_numbers = true, value_parser = bounded_count(1, crate::MAX_THREADS))]
     pub threads: Option<usize>,
 }
 
 /// The most episodes of one kind `rafail sim` writes per task (the frozen benchmark uses 120;
 /// 10000 rollouts of a task are about 15 GB of store).
-const MAX_EPISODES: usize = 10_000;
+pub(crate) const MAX_EPISODES: usize = 10_000;
+
+/// A count flag's parser, `min..=max`: `crate::count_from`'s, with the range named for a
+/// negative number too (the unsigned parser alone answers `-1` with "invalid digit found in
+/// string"). Such a flag also needs `allow_negative_numbers = true`, or clap takes `-1` for an
+/// unknown flag.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BoundedCount {
+    min: usize,
+    max: usize,
+}
+
+/// [`BoundedCount`] for `min..=max`.
+pub(crate) const fn bounded_count(min: usize, max: usize) -> BoundedCount {
+    BoundedCount { min, max }
+}
+
+impl clap::builder::TypedValueParser for BoundedCount {
+    type Value = usize;
+
+    fn parse_ref(
+        &self,
+        cmd: &clap::Command,
+        arg: Option<&clap::Arg>,
+        value: &std::ffi::OsStr,
+    ) -> Result<usize, clap::Error> {
+        let (min, max) = (self.min, self.max);
+        if let Some(text) = value.to_str().map(str::trim)
+            && text.starts_with('-')
+        {
+            let flag = arg.map_or_else(|| "the count".to_string(), |a| format!("'{a}'"));
+            return Err(clap::Error::raw(
+                clap::error::ErrorKind::ValueValidation,
+                format!("invalid value '{text}' for {flag}: {text} is not in {min}..={max}\n"),
+            )
+            .with_cmd(cmd));
+        }
+        if min == 0 {
+            crate::count(max).parse_ref(cmd, arg, value)
+        } else {
+            crate::count_from(min, max).parse_ref(cmd, arg, value)
+        }
+    }
+}
 
 fn load_scenario(path: Option<&Path>) -> Result<Scenario, String> {
     match path {

@@ -86,6 +86,13 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     crate::output::refuse_existing(out, args.force)?;
     // Before hours of training: the bundle's directory must be writable.
     crate::output::ensure_writable_parent(out)?;
+    // And the report's: a bundle without its report cannot be evaluated with the ablations.
+    let report_dir = args.report.clone().unwrap_or_else(|| {
+        out.parent()
+            .map(|p| p.join("training-report"))
+            .unwrap_or_else(|| PathBuf::from("training-report"))
+    });
+    crate::output::ensure_writable_dir(&report_dir)?;
     let task_name = match &args.task {
         Some(t) => t.clone(),
         None => rafail_data::EpisodeStore::open(data)
@@ -177,11 +184,6 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         })?,
         None => {}
     }
-    let report_dir = args.report.clone().unwrap_or_else(|| {
-        out.parent()
-            .map(|p| p.join("training-report"))
-            .unwrap_or_else(|| PathBuf::from("training-report"))
-    });
     rafail_train::write_report(&report_dir, &trained.report)?;
     let r = &trained.report;
     let thresholds: Vec<String> = r
