@@ -991,7 +991,7 @@ fn read<T: ElementOwned>(
     zarr::check_chunks_of(array, name, &subset, may_miss_chunks(array, name))?;
     array
         .retrieve_array_subset::<Vec<T>>(&subset)
-        .map_err(|err| DataError::zarr(name, err))
+        .map_err(|err| zarr::name_failing_chunk(array, name, &subset, err))
 }
 
 /// [`zarr::check_chunk_grid`] with the format's rule for missing chunks ([`may_miss_chunks`]).

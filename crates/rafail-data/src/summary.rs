@@ -336,12 +336,54 @@ impl fmt::Display for StoreSummary {
                 )?;
             }
         }
-        if !self.warnings.is_empty() {
+        let unobserved = self.unobserved_warnings();
+        if !self.warnings.is_empty() || !unobserved.is_empty() {
             writeln!(f)?;
             for warning in &self.warnings {
                 writeln!(f, "warning: {warning}")?;
             }
+            for warning in &unobserved {
+                writeln!(f, "warning: {warning}")?;
+            }
         }
         Ok(())
+    }
+}
+
+impl StoreSummary {
+    /// Entities with no point in any frame, as warnings: their relationships are never scored
+    /// (and training refuses a store where no entity is observed).
+    pub fn unobserved_warnings(&self) -> Vec<String> {
+        if self.frames == 0 || self.points_per_frame == 0 {
+            return Vec::new();
+        }
+        let missing: Vec<&EntityPoints> = self
+            .entity_points
+            .iter()
+            .filter(|e| e.mean_per_frame == 0.0)
+            .collect();
+        if missing.is_empty() {
+            return Vec::new();
+        }
+        if missing.len() == self.entity_points.len() {
+            return vec![
+                "data/point_entity: every point of every frame is background (255, or an entity \
+                 the task does not know): no entity is observed, so no relationship can be \
+                 scored; help: data/point_entity holds each point's index into the root \
+                 attribute `entities`, 255 for background points only"
+                    .to_string(),
+            ];
+        }
+        missing
+            .iter()
+            .map(|e| {
+                format!(
+                    "data/point_entity: entity `{}` has no point in any frame: its \
+                     relationships are never scored; help: check its segmentation and its \
+                     index in the root attribute `entities`",
+                    e.name.escape_debug()
+                )
+            })
+            .collect()
     }
 }

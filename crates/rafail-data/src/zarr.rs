@@ -9,6 +9,7 @@
 //! keeps every byte of the metadata files under this crate's control (byte-determinism, and
 //! the same codec settings Python `zarr` and DP3 tools read).
 
+use std::fmt;
 use std::ops::Range;
 use std::path::Path;
 use std::sync::Arc;
@@ -390,6 +391,38 @@ fn check_chunks(
         }
     }
     Ok(())
+}
+
+/// The error of a failed read of `subset`, naming the chunk that does not decode (a damaged
+/// file fails its zstd checksum, say): each chunk of the subset is decoded alone until one
+/// fails. `err` as it is when none fails alone.
+pub(crate) fn name_failing_chunk(
+    array: &ZArray,
+    name: &str,
+    subset: &[Range<u64>],
+    err: impl fmt::Display,
+) -> DataError {
+    let failing = match array.chunks_in_array_subset(&subset.to_vec()) {
+        Ok(Some(chunks)) => chunks.indices().into_iter().find_map(|indices| {
+            let indices: &[u64] = &indices;
+            array
+                .retrieve_chunk::<zarrs::array::ArrayBytes<'static>>(indices)
+                .err()
+                .map(|e| (indices.to_vec(), e))
+        }),
+        _ => None,
+    };
+    match failing {
+        Some((indices, chunk_err)) => DataError::Zarr {
+            array: name.to_string(),
+            problem: format!(
+                "chunk {indices:?} (`{}`) does not decode: {chunk_err} (a damaged file; copy \
+                 or write the store again)",
+                array.chunk_key(&indices)
+            ),
+        },
+        None => DataError::zarr(name, err),
+    }
 }
 
 fn missing_chunk(array: &ZArray, name: &str, indices: &[u64], key: &str) -> DataError {

@@ -483,6 +483,25 @@ fn a_chunk_header_claiming_a_huge_decoded_size_is_refused_before_allocating() {
 }
 
 #[test]
+fn a_flipped_byte_in_a_chunk_names_the_chunk_that_fails_its_checksum() {
+    let err = refused("flipped-byte", ZarrFormat::V3, |root| {
+        let file = chunk_file(root, ZarrFormat::V3, "data/point_cloud", &[0, 0, 0]);
+        let mut bytes = std::fs::read(&file).unwrap();
+        let middle = bytes.len() / 2;
+        bytes[middle] ^= 0x01;
+        std::fs::write(file, bytes).unwrap();
+    });
+    let text = err.to_string();
+    assert!(
+        text.starts_with(
+            "data/point_cloud: cannot be read or written: chunk [0, 0, 0] \
+             (`data/point_cloud/c/0/0/0`) does not decode: "
+        ) && text.contains("(a damaged file; copy or write the store again)"),
+        "{text}"
+    );
+}
+
+#[test]
 fn implausible_values_are_refused_with_their_episode_and_frame() {
     // (array, flat index, value, expected text); frame 7 = episode 1, step 3.
     let cases: [(&str, usize, f32, &str); 6] = [
@@ -625,6 +644,45 @@ fn a_degenerate_frame_is_only_a_warning_for_loaders() {
         .summary()
         .to_string();
     assert!(!text.contains("warning"), "{text}");
+}
+
+#[test]
+fn entities_without_points_are_warnings_of_the_summary() {
+    let scratch = Scratch::new("unobserved");
+    let layout = minimal_layout(ZarrFormat::V3);
+    let path = scratch.path("store");
+    let mut episodes = small_episodes(&layout);
+    for episode in &mut episodes {
+        episode.point_entity.iter_mut().for_each(|e| *e = 255);
+    }
+    write_store(&path, &layout, &episodes);
+    let text = EpisodeStore::open(&path).unwrap().summary().to_string();
+    assert!(
+        text.contains(
+            "warning: data/point_entity: every point of every frame is background (255, or an \
+             entity the task does not know): no entity is observed, so no relationship can be \
+             scored"
+        ),
+        "{text}"
+    );
+    // One entity never labelled: that entity is named.
+    let mut episodes = small_episodes(&layout);
+    for episode in &mut episodes {
+        episode
+            .point_entity
+            .iter_mut()
+            .filter(|e| **e == 1)
+            .for_each(|e| *e = 0);
+    }
+    let one = scratch.path("one");
+    write_store(&one, &layout, &episodes);
+    let text = EpisodeStore::open(&one).unwrap().summary().to_string();
+    let expected = format!(
+        "warning: data/point_entity: entity `{}` has no point in any frame: its relationships \
+         are never scored",
+        layout.entities[1]
+    );
+    assert!(text.contains(&expected), "{text}");
 }
 
 /// Every file of `root`, keyed by its path relative to `root` with `/` separators.
