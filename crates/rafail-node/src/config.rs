@@ -190,7 +190,7 @@ impl NodeConfig {
 
     /// Reads and parses a TOML file.
     pub fn from_file(path: &Path) -> Result<NodeConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| {
+        let text = read_bounded(path).map_err(|e| {
             ConfigError(format!(
                 "{}: cannot read: {e} — check the --config path",
                 path.display()
@@ -225,6 +225,74 @@ impl NodeConfig {
         self.security
             .check_endpoints(self.zenoh.listen.iter().chain(&self.zenoh.connect))
     }
+}
+
+/// The most bytes read from a configuration file: a node or zenoh configuration is a few
+/// kilobytes; `/dev/zero` or a data file passed by mistake must not be read until memory ends.
+const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// `path`'s text, at most [`MAX_CONFIG_BYTES`].
+fn read_bounded(path: &Path) -> Result<String, String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let mut bytes = Vec::new();
+    file.take(MAX_CONFIG_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| e.to_string())?;
+    if bytes.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(format!(
+            "larger than {MAX_CONFIG_BYTES} bytes, the most read from a configuration file (a \
+             device, pipe or data file?)"
+        ));
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        format!(
+            "byte {} is not UTF-8; a configuration is UTF-8 text",
+            e.utf8_error().valid_up_to()
+        )
+    })
+}
+
+/// A zenoh error as words: without the source locations zenoh appends (` at
+/// /home/…/zenoh-config-1.10.2/src/lib.rs:1484.`, a build machine's path) and with serde's
+/// `Message { msg: "…", location: Some(Location { line: L, column: C }) }` as `line L, column
+/// C: …`.
+fn zenoh_error_words(error: &str) -> String {
+    let mut text = error.to_owned();
+    // ` at <path>.rs:<line>.` anywhere (nested errors carry one each).
+    while let Some(end) = text.find(".rs:").map(|i| i + 4) {
+        let Some(start) = text[..end].rfind(" at ") else {
+            break;
+        };
+        let digits = text[end..].bytes().take_while(u8::is_ascii_digit).count();
+        let mut stop = end + digits;
+        if text[stop..].starts_with('.') {
+            stop += 1;
+        }
+        text.replace_range(start..stop, "");
+    }
+    if let (Some(open), Some(close)) = (text.find("Message { msg: \""), text.rfind('}')) {
+        let inner = &text[open + "Message { msg: \"".len()..close];
+        let (msg, location) = match inner.rfind("\", location: ") {
+            Some(i) => (&inner[..i], &inner[i..]),
+            None => (inner.trim_end_matches(['"', ' ']), ""),
+        };
+        let number = |key: &str| {
+            let at = location.find(key)? + key.len();
+            let digits: String = location[at..]
+                .chars()
+                .take_while(char::is_ascii_digit)
+                .collect();
+            (!digits.is_empty()).then_some(digits)
+        };
+        let place = match (number("line: "), number("column: ")) {
+            (Some(line), Some(column)) => format!("line {line}, column {column}: "),
+            _ => String::new(),
+        };
+        let msg = msg.replace("\\\"", "\"");
+        text = format!("{}{place}{msg}", &text[..open]);
+    }
+    text.trim().to_owned()
 }
 
 /// A TOML value as JSON5 text (zenoh options are set as JSON5).
@@ -263,18 +331,29 @@ impl ZenohSettings {
     /// `connect`, `multicast_scouting` and `set` on top.
     pub fn to_zenoh(&self) -> Result<zenoh::Config, ConfigError> {
         let mut config = match &self.config_file {
-            Some(path) => zenoh::Config::from_file(path).map_err(|e| {
-                ConfigError(format!(
-                    "{}: not a usable zenoh configuration: {e}",
-                    path.display()
-                ))
-            })?,
+            Some(path) => {
+                // Bounded first: zenoh reads the whole file, /dev/zero until memory ends.
+                read_bounded(path).map_err(|e| {
+                    ConfigError(format!(
+                        "{}: cannot read: {e} — check the --zenoh-config path",
+                        path.display()
+                    ))
+                })?;
+                zenoh::Config::from_file(path).map_err(|e| {
+                    ConfigError(format!(
+                        "{}: not a usable zenoh configuration: {}",
+                        path.display(),
+                        zenoh_error_words(&e.to_string())
+                    ))
+                })?
+            }
             None => zenoh::Config::default(),
         };
         let mut set = |key: &str, value: String| {
             config.insert_json5(key, &value).map_err(|e| {
                 ConfigError(format!(
-                    "zenoh option `{key}` = {value}: {e} — see zenoh's DEFAULT_CONFIG.json5 for the option's path and type"
+                    "zenoh option `{key}` = {value}: {} — see zenoh's DEFAULT_CONFIG.json5 for the option's path and type",
+                    zenoh_error_words(&e.to_string())
                 ))
             })
         };
@@ -390,6 +469,50 @@ stale_after_ticks = 3
                 .contains("rafail \\\"node\\\"")
         );
         assert!(z.get_json("connect/retry").unwrap().contains("250"));
+    }
+
+    #[test]
+    fn zenoh_configuration_errors_are_words_without_paths_or_debug_output() {
+        let dir = std::env::temp_dir().join(format!("rafail-zenoh-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let settings = |file: &str, text: &str| {
+            let path = dir.join(file);
+            std::fs::write(&path, text).unwrap();
+            ZenohSettings {
+                config_file: Some(path),
+                ..ZenohSettings::default()
+            }
+        };
+        for (file, text, expected) in [
+            (
+                "mode.json5",
+                r#"{"mode": 5}"#,
+                "line 1, column 10: invalid type: integer `5`, expected either 'router', \
+                 'peer' or 'client'",
+            ),
+            ("syntax.json5", "{ bad json5 ", "1:1"),
+            (
+                "endpoint.json5",
+                r#"{"listen": {"endpoints": ["garbage"]}}"#,
+                "Endpoints must be of the form <protocol>/<address>[?<metadata>][#<config>]: \
+                 garbage",
+            ),
+        ] {
+            let err = settings(file, text).to_zenoh().unwrap_err().0;
+            assert!(err.contains(expected), "{file}: {err}");
+            for debris in [".rs:", "Message {", "Location {", "Some("] {
+                assert!(!err.contains(debris), "{file}: `{debris}` in {err}");
+            }
+        }
+        let zero = ZenohSettings {
+            config_file: Some("/dev/zero".into()),
+            ..ZenohSettings::default()
+        };
+        let err = zero.to_zenoh().unwrap_err().0;
+        assert!(err.contains("larger than 1048576 bytes"), "{err}");
+        let err = NodeConfig::from_file(Path::new("/dev/zero")).unwrap_err().0;
+        assert!(err.contains("larger than 1048576 bytes"), "{err}");
+        std::fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]
