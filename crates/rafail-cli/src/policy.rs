@@ -6,7 +6,9 @@ use std::process::ExitCode;
 
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use rafail_policy::{Demonstrations, PolicyConfig, chunk_rmse, file};
+use rafail_policy::{Demonstrations, Policy, PolicyConfig, chunk_rmse, file};
+use rafail_sim::episode::ChunkPolicy;
+use rafail_sim::generate::{PolicyRollouts, StoreStats};
 
 use crate::fail;
 
@@ -183,4 +185,79 @@ fn burn_cpu() -> burn::tensor::Device {
 
 fn say_line(text: &str) {
     println!("{text}");
+}
+
+/// A policy driving one simulated rollout: one sampled chunk per decision, the noise seeded by
+/// the rollout's seed and the step.
+struct Driver {
+    policy: Policy,
+    seed: u64,
+}
+
+impl ChunkPolicy for Driver {
+    fn chunk(&mut self, cloud: &[[f32; 3]], state: &[f32; 8], step: usize) -> Vec<[f32; 8]> {
+        let seed = self.seed ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        let mut decision = self.policy.decide(cloud, state, 1, seed);
+        decision.chunks.swap_remove(0)
+    }
+}
+
+/// What `rafail sim --policy` runs.
+#[derive(Debug)]
+pub struct PolicySim<'a> {
+    /// The policy file.
+    pub policy: &'a Path,
+    /// Its task.
+    pub table: &'static rafail::TaskTable,
+    /// The scene's settings.
+    pub scenario: &'a rafail_sim::scenario::Scenario,
+    /// Rollouts.
+    pub count: usize,
+    /// Frames per rollout.
+    pub max_steps: usize,
+    /// Seed of the scenes and of the policy's noise.
+    pub seed: u64,
+    /// The store written.
+    pub out: &'a Path,
+}
+
+/// The task of the policy file at `path`.
+pub fn policy_task(path: &Path) -> Result<String, String> {
+    Ok(file::load(path, &burn_cpu())?.task)
+}
+
+/// Closed-loop rollouts of `sim.policy` in `sim.count` scenes of
+/// [`rafail_sim::generate::POLICY_MIX`], written to `sim.out`.
+pub fn simulate(sim: &PolicySim<'_>, progress: &(dyn Fn() + Sync)) -> Result<StoreStats, String> {
+    let bytes = std::fs::read(sim.policy).map_err(|e| format!("{}: {e}", sim.policy.display()))?;
+    let name = sim.policy.display().to_string();
+    let device = burn_cpu();
+    let first = file::from_bytes(&bytes, &name, &device)?;
+    if first.task != sim.table.name {
+        return Err(format!(
+            "{name}: a policy for task `{}`, not `{}`",
+            first.task, sim.table.name
+        ));
+    }
+    let execute = first.config.execute;
+    let make = |episode: u64| -> Box<dyn ChunkPolicy> {
+        let policy = file::from_bytes(&bytes, &name, &device).expect("decoded once already");
+        Box::new(Driver {
+            policy,
+            seed: episode,
+        })
+    };
+    rafail_sim::generate::generate_policy_rollouts(
+        sim.table,
+        sim.scenario,
+        &PolicyRollouts {
+            count: sim.count,
+            execute,
+            max_steps: sim.max_steps,
+            policy: &make,
+        },
+        sim.seed,
+        sim.out,
+        progress,
+    )
 }

@@ -47,6 +47,14 @@ pub struct SimArgs {
     /// Worker threads (default: all cores; 1 to 256).
     #[arg(long, allow_negative_numbers = true, value_parser = bounded_count(1, crate::MAX_THREADS))]
     pub threads: Option<usize>,
+    /// Closed-loop rollouts of this learned policy (`rafail policy train`) instead of the
+    /// scripted benchmark: `--rollouts` scenes (nominal, distractors and mild shifts, outside
+    /// the demonstration region), every failure the policy's own; writes DIR/rollouts.zarr only.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Frames per policy rollout (with --policy; 1 to 2000).
+    #[arg(long, default_value_t = 200, allow_negative_numbers = true, value_parser = bounded_count(1, 2000))]
+    pub max_steps: usize,
 }
 
 /// The most episodes of one kind `rafail sim` writes per task (the frozen benchmark uses 120;
@@ -169,7 +177,7 @@ pub fn run(args: SimArgs) -> ExitCode {
         print!("{}", scenario.to_toml());
         return ExitCode::SUCCESS;
     }
-    let Some(out) = args.out else {
+    let Some(out) = args.out.clone() else {
         return fail("--out DIR is required (or --print-scenario)");
     };
     let tasks = match resolve_tasks(&args.tasks) {
@@ -182,6 +190,9 @@ pub fn run(args: SimArgs) -> ExitCode {
             .build_global()
     {
         return fail(&format!("cannot set up {threads} threads: {e}"));
+    }
+    if let Some(policy) = &args.policy {
+        return run_policy(&args, policy, &scenario, &out, &tasks);
     }
     let counts = Counts {
         demos: args.demos,
@@ -291,4 +302,78 @@ pub fn inspect(
         println!("wrote {} (episode {episode}, step {step})", png.display());
     }
     ExitCode::SUCCESS
+}
+
+/// `rafail sim --policy`: closed-loop rollouts of a learned policy.
+fn run_policy(
+    args: &SimArgs,
+    policy: &Path,
+    scenario: &Scenario,
+    out: &Path,
+    tasks: &[&'static TaskTable],
+) -> ExitCode {
+    let task = match crate::policy::policy_task(policy) {
+        Ok(task) => task,
+        Err(e) => return fail(&e),
+    };
+    let Some(table) = rafail::task(&task) else {
+        return fail(&format!(
+            "{}: a policy for task `{task}`, which this build does not compile",
+            policy.display()
+        ));
+    };
+    let explicit = args.tasks.iter().any(|t| t != "all");
+    if explicit && tasks != [table] {
+        return fail(&format!(
+            "{}: a policy for task `{task}`; --task names another (leave --task out)",
+            policy.display()
+        ));
+    }
+    let store = out.join("rollouts.zarr");
+    if let Err(e) = crate::output::refuse_existing(&store, args.force)
+        .and_then(|()| crate::output::ensure_writable_dir(out))
+    {
+        return fail(&e);
+    }
+    let bar = ProgressBar::new(args.rollouts as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg:12} [{bar:30}] {pos}/{len} rollouts  {elapsed_precise} (eta {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(table.name);
+    let started = Instant::now();
+    let sim = crate::policy::PolicySim {
+        policy,
+        table,
+        scenario,
+        count: args.rollouts,
+        max_steps: args.max_steps,
+        seed: args.seed,
+        out: &store,
+    };
+    match crate::policy::simulate(&sim, &|| bar.inc(1)) {
+        Ok(stats) => {
+            bar.finish_and_clear();
+            println!(
+                "{}: {} (policy {}): {}",
+                table.name,
+                store.display(),
+                policy.display(),
+                describe(&stats)
+            );
+            println!(
+                "simulated in {:.1} s with {} threads",
+                started.elapsed().as_secs_f64(),
+                rayon::current_num_threads()
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            bar.abandon();
+            fail(&e)
+        }
+    }
 }

@@ -432,6 +432,15 @@ fn min_jerk(s: f32) -> f32 {
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
+/// What drives an episode instead of the scripted controller (`rafail sim --policy`): a
+/// learned policy, asked for an action chunk every few steps.
+pub trait ChunkPolicy {
+    /// The next action chunk (absolute TCP xyz in metres, quaternion xyzw, gripper command: above
+    /// 0.5 closes) for the newest frame's scene cloud (every point the camera gave, entities and
+    /// background alike) and robot state; `step` is that frame's index.
+    fn chunk(&mut self, cloud: &[[f32; 3]], state: &[f32; 8], step: usize) -> Vec<[f32; 8]>;
+}
+
 /// Runs and records one episode.
 #[allow(missing_debug_implementations)] // holds the physics world, which has no Debug
 pub struct EpisodeRunner<'a> {
@@ -682,6 +691,28 @@ impl<'a> EpisodeRunner<'a> {
         }
     }
 
+    /// Moves the gripper to `to` at constant velocity over `duration` (a servo tracking the
+    /// waypoints of a policy's chunk: no stop at each waypoint), the fingers going to `opening`.
+    fn track(&mut self, to: Pose, opening: f32, duration: f32) {
+        let from = self.scene.gripper_pose();
+        let start_opening = self.scene.opening;
+        let dt = self.physics_dt();
+        let steps = ((duration / dt).round() as usize).max(1);
+        for i in 1..=steps {
+            let s = i as f32 / steps as f32;
+            let pose = Pose::from_parts(
+                from.translation.lerp(to.translation, s),
+                from.rotation.slerp(to.rotation, s),
+            );
+            if self.scene.grasp.is_none() || opening > self.scene.opening {
+                self.scene
+                    .set_opening(start_opening + (opening - start_opening) * s);
+            }
+            self.physics_step(pose);
+            self.phase_elapsed += dt;
+        }
+    }
+
     fn hold(&mut self, duration: f32) {
         let pose = self.scene.gripper_pose();
         let opening = self.scene.opening;
@@ -893,6 +924,89 @@ impl<'a> EpisodeRunner<'a> {
             SimTask::Uprighting => self.run_uprighting(),
         }
         self.finish()
+    }
+
+    /// Runs the episode with `policy` in the loop instead of the scripted controller: every
+    /// `execute` steps it gets the newest frame and returns a chunk, whose first `execute`
+    /// actions are carried out one control period each (the TCP moved to the action's pose, the
+    /// gripper closed on the object or opened when the command crosses 0.5), for `max_steps`
+    /// recorded frames in all. The outcome is judged by the same physics monitor. The
+    /// recording's progress and importance are not meaningful (no scripted phases); stores of
+    /// such rollouts carry no ground-truth labels.
+    pub fn run_policy(
+        mut self,
+        policy: &mut dyn ChunkPolicy,
+        execute: usize,
+        max_steps: usize,
+    ) -> Recording {
+        let settle_steps = (self.scenario.physics.settle_time / self.physics_dt()).round() as usize;
+        let home = self.scene.gripper_pose();
+        for _ in 0..settle_steps {
+            self.scene.step(home);
+        }
+        self.scene.reset_motion_history();
+        self.record_frame();
+        let per_frame = self.scenario.sampling.points_per_frame;
+        while self.recording.steps < max_steps.max(1) {
+            let last = self.recording.steps - 1;
+            let cloud =
+                self.recording.point_cloud[last * per_frame..(last + 1) * per_frame].to_vec();
+            let state = self.recording.state[last];
+            let chunk = policy.chunk(&cloud, &state, last);
+            if chunk.is_empty() {
+                // A policy with nothing to say holds still for a period.
+                self.hold(1.0 / self.scenario.physics.control_hz);
+                continue;
+            }
+            for action in chunk.iter().take(execute.max(1)) {
+                if self.recording.steps >= max_steps {
+                    break;
+                }
+                self.act(action);
+            }
+        }
+        self.finish()
+    }
+
+    /// Carries out one action over one control period.
+    fn act(&mut self, action: &[f32; 8]) {
+        let period = 1.0 / self.scenario.physics.control_hz;
+        let finite = action.iter().all(|v| v.is_finite());
+        let q = Vec4Like(action[3], action[4], action[5], action[6]);
+        let target = if finite && q.norm() > 1e-3 {
+            let n = q.norm();
+            Pose::from_parts(
+                Vec3::new(action[0], action[1], action[2]),
+                Rot3::from_xyzw(action[3] / n, action[4] / n, action[5] / n, action[6] / n),
+            )
+        } else {
+            // A non-finite or degenerate action: stay where the gripper is.
+            self.scene.gripper_pose()
+        };
+        let close = finite && action[7] > 0.5;
+        if close && !self.closed {
+            let width = self
+                .scene
+                .probe_grasp(self.object)
+                .map_or(0.0, |(w, _, _)| w);
+            self.track(target, width.max(0.0), period);
+            self.closed = true;
+            if !self.scene.try_grasp(self.object) {
+                self.scene.set_opening(width + 0.002);
+                let step = self.recording.steps;
+                let rel = self.relationship_gripper_object();
+                self.failure_events
+                    .push((step, rel, "the grasp missed the object".into()));
+            }
+        } else if !close && self.closed {
+            // Where the policy lets go is judged by the final state, not by a scripted phase.
+            self.phase = Phase::Release;
+            self.release();
+            self.track(target, self.scenario.gripper.max_opening, period);
+        } else {
+            let opening = self.scene.opening;
+            self.track(target, opening, period);
+        }
     }
 
     /// Approach, descend (or advance, for a side grasp) and close on the object. `rotation` is
@@ -1288,6 +1402,15 @@ impl<'a> EpisodeRunner<'a> {
     }
 }
 
+/// A quaternion's four values, for its norm.
+struct Vec4Like(f32, f32, f32, f32);
+
+impl Vec4Like {
+    fn norm(&self) -> f32 {
+        (self.0 * self.0 + self.1 * self.1 + self.2 * self.2 + self.3 * self.3).sqrt()
+    }
+}
+
 /// Height above the table of the lowest point of a cup (base disc rim or mouth rim).
 fn lowest_point_of_cup(pose: &Pose, radius: f32, height: f32) -> f32 {
     let axis = pose.rotation * Vec3::Z;
@@ -1356,6 +1479,59 @@ mod tests {
                     r.steps
                 );
             }
+        }
+    }
+
+    /// Replays a recorded trajectory as absolute actions, `execute` at a time.
+    struct Replay(Vec<[f32; 8]>);
+
+    impl ChunkPolicy for Replay {
+        fn chunk(&mut self, _: &[[f32; 3]], _: &[f32; 8], step: usize) -> Vec<[f32; 8]> {
+            let last = self.0.len() - 1;
+            (1..=4).map(|k| self.0[(step + k).min(last)]).collect()
+        }
+    }
+
+    /// Holds the gripper where it is, open.
+    struct Still;
+
+    impl ChunkPolicy for Still {
+        fn chunk(&mut self, _: &[[f32; 3]], state: &[f32; 8], _: usize) -> Vec<[f32; 8]> {
+            let mut s = *state;
+            s[7] = 0.0;
+            vec![s; 4]
+        }
+    }
+
+    /// The closed loop carries actions out faithfully: a policy that replays a demonstration's
+    /// own states in the same scene succeeds on every task; one that never moves fails, with
+    /// "goal not reached"; the same policy and seed give the same rollout.
+    #[test]
+    fn a_policy_in_the_loop_succeeds_by_replaying_a_demonstration_and_fails_standing_still() {
+        let s = small();
+        for table in tasks() {
+            let demo = EpisodeRunner::new(table, &s, Mode::Demo, 1).unwrap().run();
+            assert!(demo.success);
+            let run = |policy: &mut dyn ChunkPolicy| {
+                EpisodeRunner::new(table, &s, Mode::Demo, 1)
+                    .unwrap()
+                    .run_policy(policy, 4, demo.steps + 10)
+            };
+            let replayed = run(&mut Replay(demo.state.clone()));
+            assert!(replayed.success, "{}: {:?}", table.name, replayed.events);
+            assert_eq!(replayed.steps, demo.steps + 10);
+            let still = run(&mut Still);
+            assert!(!still.success, "{}", table.name);
+            assert!(
+                still
+                    .events
+                    .iter()
+                    .any(|e| e.1 == "goal not reached at the end"),
+                "{}: {:?}",
+                table.name,
+                still.events
+            );
+            assert_eq!(run(&mut Still), still);
         }
     }
 

@@ -17,7 +17,7 @@ use rayon::prelude::*;
 use rafail::TaskTable;
 use rafail_data::{Episode, StoreLayout, StoreWriter, ZarrFormat};
 
-use crate::episode::{EpisodeRunner, Mode, Recording};
+use crate::episode::{ChunkPolicy, EpisodeRunner, Mode, Recording};
 use crate::scenario::Scenario;
 use rafail_data::EpisodeVariation;
 
@@ -41,6 +41,8 @@ pub enum Stream {
     Rollout,
     /// `fresh-demos.zarr`.
     FreshDemo,
+    /// Closed-loop rollouts of a learned policy (`rafail sim --policy`).
+    PolicyRollout,
 }
 
 impl Stream {
@@ -51,6 +53,7 @@ impl Stream {
             Stream::Demo => 0,
             Stream::Rollout => 1,
             Stream::FreshDemo => 2,
+            Stream::PolicyRollout => 3,
         }
     }
 }
@@ -124,7 +127,75 @@ pub fn layout(table: &TaskTable, scenario: &Scenario) -> StoreLayout {
     }
 }
 
-fn to_episode(recording: Recording) -> Episode {
+/// The scene variations of closed-loop policy rollouts and their weights: nominal placements,
+/// distractors with mild shifts, placements outside the demonstration region. Only the scene
+/// varies: every failure is the policy's own.
+pub const POLICY_MIX: [(Mode, f32); 3] = [
+    (Mode::Demo, 0.4),
+    (Mode::Harmless, 0.3),
+    (Mode::OodPlacement, 0.3),
+];
+
+/// How a closed-loop rollout store is made.
+#[allow(missing_debug_implementations)] // holds the policy factory
+pub struct PolicyRollouts<'a> {
+    /// Rollouts to run.
+    pub count: usize,
+    /// Actions of each chunk carried out before the policy is asked again.
+    pub execute: usize,
+    /// Frames per rollout.
+    pub max_steps: usize,
+    /// A fresh policy for one rollout (each rollout's own, seeded by its episode seed).
+    pub policy: &'a (dyn Fn(u64) -> Box<dyn ChunkPolicy> + Sync),
+}
+
+/// Runs `rollouts.count` closed-loop rollouts of a learned policy from scenes drawn from
+/// [`POLICY_MIX`] and writes them to `path` (episode seeds of [`Stream::PolicyRollout`]: the
+/// same seed and policy, the same bytes). The store has no ground-truth progress or importance
+/// (nothing scripted decides the phase); success, failure step and relationship come from the
+/// physics monitor as for scripted rollouts.
+pub fn generate_policy_rollouts(
+    table: &TaskTable,
+    scenario: &Scenario,
+    rollouts: &PolicyRollouts<'_>,
+    seed: u64,
+    path: &Path,
+    progress: &(dyn Fn() + Sync),
+) -> Result<StoreStats, String> {
+    scenario.validate()?;
+    crate::episode::SimTask::from_name(table.name).ok_or_else(|| {
+        format!(
+            "no simulated scene for task `{}` (simulated: pickplace, pouring, uprighting)",
+            table.name
+        )
+    })?;
+    let make = |index: usize| -> Result<(Recording, usize), String> {
+        use rand::{Rng, SeedableRng};
+        let episode = episode_seed(seed, table.name, Stream::PolicyRollout, index, 0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(episode ^ 0x5eed);
+        let total: f32 = POLICY_MIX.iter().map(|(_, w)| w).sum();
+        let mut x = rng.random::<f32>() * total;
+        let mut mode = Mode::Demo;
+        for (m, w) in POLICY_MIX {
+            if x < w {
+                mode = m;
+                break;
+            }
+            x -= w;
+        }
+        let mut policy = (rollouts.policy)(episode);
+        let runner = EpisodeRunner::new(table, scenario, mode, episode)?;
+        Ok((
+            runner.run_policy(policy.as_mut(), rollouts.execute, rollouts.max_steps),
+            0,
+        ))
+    };
+    let mut layout = layout(table, scenario);
+    layout.ground_truth = false;
+    write_store_with(path, layout, rollouts.count, &make, progress, false)
+}
+
+fn to_episode(recording: Recording, ground_truth: bool) -> Episode {
     Episode {
         steps: recording.steps,
         point_cloud: recording.point_cloud,
@@ -135,8 +206,8 @@ fn to_episode(recording: Recording) -> Episode {
         success: recording.success,
         failure_step: recording.failure_step,
         failure_relationship: recording.failure_relationship,
-        progress: Some(recording.progress),
-        importance: Some(recording.importance),
+        progress: ground_truth.then_some(recording.progress),
+        importance: ground_truth.then_some(recording.importance),
         variation: EpisodeVariation {
             mode: Some(recording.mode.as_str().to_owned()),
             perturbation: recording.perturbation,
@@ -221,6 +292,19 @@ fn write_store(
     make: &(dyn Fn(usize) -> Result<(Recording, usize), String> + Sync),
     progress: &(dyn Fn() + Sync),
 ) -> Result<StoreStats, String> {
+    write_store_with(path, layout(table, scenario), count, make, progress, true)
+}
+
+/// [`write_store`] with a given layout; `ground_truth`: whether the recordings' progress and
+/// importance are written.
+fn write_store_with(
+    path: &Path,
+    layout: StoreLayout,
+    count: usize,
+    make: &(dyn Fn(usize) -> Result<(Recording, usize), String> + Sync),
+    progress: &(dyn Fn() + Sync),
+    ground_truth: bool,
+) -> Result<StoreStats, String> {
     let final_path = path;
     let partial = partial_path(path);
     let path = partial.as_path();
@@ -229,8 +313,8 @@ fn write_store(
         std::fs::remove_dir_all(path)
             .map_err(|e| format!("{}: cannot replace: {e}", path.display()))?;
     }
-    let mut writer = StoreWriter::create(path, layout(table, scenario))
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut writer =
+        StoreWriter::create(path, layout).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut stats = StoreStats::default();
     // Large enough batches that stragglers do not idle the other threads.
     let batch = (rayon::current_num_threads() * 8).max(1);
@@ -258,7 +342,7 @@ fn write_store(
                 None => stats.modes.push((mode, 1, usize::from(!recording.success))),
             }
             writer
-                .append(&to_episode(recording))
+                .append(&to_episode(recording, ground_truth))
                 .map_err(|e| format!("{}: {e}", path.display()))?;
         }
     }
