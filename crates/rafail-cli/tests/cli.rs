@@ -1374,6 +1374,53 @@ fn policy_train_writes_a_policy_and_its_report() {
     assert!(String::from_utf8_lossy(&again.stderr).contains("pass --force"));
     assert!(train(true).status.success());
 
+    // Closed-loop rollouts of the policy: a store of its own failures, the same bytes for the
+    // same seed.
+    let rollouts = |out: &str| {
+        let output = rafail_ok(
+            &[
+                "sim",
+                "--policy",
+                "p.rfp",
+                "--rollouts",
+                "3",
+                "--max-steps",
+                "12",
+                "--scenario",
+                scenario,
+                "--seed",
+                "4",
+                "--out",
+                out,
+            ],
+            &tmp,
+        );
+        String::from_utf8_lossy(&output.stdout).into_owned()
+    };
+    let first = rollouts("closed-a");
+    assert!(
+        first.contains("rollouts.zarr (policy p.rfp): 3 episodes, 36 frames"),
+        "{first}"
+    );
+    rollouts("closed-b");
+    let (a, b) = (
+        tree_bytes(&tmp.join("closed-a")),
+        tree_bytes(&tmp.join("closed-b")),
+    );
+    assert!(
+        !a.is_empty() && a == b,
+        "same policy and seed, same rollouts"
+    );
+    let inspect = rafail_ok(&["data", "inspect", "closed-a/rollouts.zarr"], &tmp);
+    assert!(String::from_utf8_lossy(&inspect.stdout).contains("episodes       3: "));
+    let wrong = rafail(
+        &[
+            "sim", "--policy", "p.rfp", "--task", "pouring", "--out", "x",
+        ],
+        &tmp,
+    );
+    assert!(String::from_utf8_lossy(&wrong.stderr).contains("a policy for task `pickplace`"));
+
     let mut bytes = std::fs::read(tmp.join("p.rfp")).unwrap();
     let middle = bytes.len() / 2;
     bytes[middle] ^= 1;
