@@ -363,7 +363,7 @@ fn chosen_level(asked: Option<&str>) -> Result<SimdLevel, String> {
 }
 
 fn read_bundle(path: &Path) -> Result<Bundle, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+    let bytes = crate::input::read_bounded(path, crate::input::MAX_MODEL_BYTES, "model bundle")?;
     Bundle::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 

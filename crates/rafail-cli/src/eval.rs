@@ -133,7 +133,8 @@ macro_rules! optional {
 }
 
 fn training_report(path: &Path) -> Result<TrainingReport, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let text =
+        crate::input::read_text_bounded(path, crate::input::MAX_REPORT_BYTES, "training report")?;
     let json: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
     let bad = |what: &str| format!("{}: no valid `{what}`", path.display());
@@ -167,8 +168,12 @@ fn training_report(path: &Path) -> Result<TrainingReport, String> {
 }
 
 fn read_bundle(path: &Path) -> Result<Bundle, String> {
-    Bundle::from_bytes(&std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?)
-        .map_err(|e| format!("{}: {e}", path.display()))
+    Bundle::from_bytes(&crate::input::read_bounded(
+        path,
+        crate::input::MAX_MODEL_BYTES,
+        "model bundle",
+    )?)
+    .map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// The untrained-encoder variant's bundle: `--untrained-encoder`, or the default path when a

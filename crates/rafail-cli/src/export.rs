@@ -36,8 +36,7 @@ fn export(args: &ExportArgs) -> Result<(), String> {
     crate::output::refuse_existing(&args.out, args.force)?;
     crate::output::ensure_writable_dir(&args.out)?;
     let model = &args.model;
-    let bytes =
-        std::fs::read(model).map_err(|e| format!("{}: cannot read: {e}", model.display()))?;
+    let bytes = crate::input::read_bounded(model, crate::input::MAX_MODEL_BYTES, "model bundle")?;
     // Header, version and checksum: a damaged file is refused with the loader's message.
     let bundle = Bundle::from_bytes(&bytes).map_err(|e| format!("{}: {e}", model.display()))?;
     let task = rafail::task(&bundle.task).ok_or_else(|| {

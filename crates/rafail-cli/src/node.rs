@@ -98,11 +98,11 @@ pub struct NodeArgs {
     pub config: Option<PathBuf>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
-    /// Loop rate in Hz (default: the task's; faster only for accelerated tests).
-    #[arg(long)]
+    /// Loop rate in Hz (default: the task's; faster only for accelerated tests; 0.1 to 10000).
+    #[arg(long, allow_negative_numbers = true)]
     pub rate_hz: Option<f64>,
     /// Ticks without a new observation that count as one stale gap.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub stale_after_ticks: Option<u32>,
     /// Stop after this many ticks (default: run until killed).
     #[arg(long)]
@@ -233,9 +233,13 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
     if let Err(e) = config.validate() {
         return fail(&e.to_string());
     }
-    let model = match std::fs::read(&args.model) {
+    let model = match crate::input::read_bounded(
+        &args.model,
+        crate::input::MAX_MODEL_BYTES,
+        "model bundle",
+    ) {
         Ok(bytes) => bytes,
-        Err(e) => return fail(&format!("{}: cannot read: {e}", args.model.display())),
+        Err(e) => return fail(&e),
     };
     if args.check_config {
         return match Node::check_config(&model, &config) {
@@ -323,7 +327,7 @@ pub struct ReplayArgs {
     #[arg(long, default_value = "estimator", value_parser = ["estimator", "store"])]
     pub labels: String,
     /// Observations per second (default: the task's rate).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub rate_hz: Option<f64>,
     /// Episode id sent to the node (default: the store's episode index).
     #[arg(long)]

@@ -72,8 +72,11 @@ pub fn run(command: &PolicyCommand) -> ExitCode {
 fn load_config(path: Option<&Path>) -> Result<PolicyConfig, String> {
     match path {
         Some(path) => {
-            let text =
-                std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+            let text = crate::input::read_text_bounded(
+                path,
+                crate::input::MAX_CONFIG_BYTES,
+                "policy configuration",
+            )?;
             PolicyConfig::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
         }
         None => Ok(PolicyConfig::default()),
@@ -229,7 +232,8 @@ pub fn policy_task(path: &Path) -> Result<String, String> {
 /// Closed-loop rollouts of `sim.policy` in `sim.count` scenes of
 /// [`rafail_sim::generate::POLICY_MIX`], written to `sim.out`.
 pub fn simulate(sim: &PolicySim<'_>, progress: &(dyn Fn() + Sync)) -> Result<StoreStats, String> {
-    let bytes = std::fs::read(sim.policy).map_err(|e| format!("{}: {e}", sim.policy.display()))?;
+    let bytes =
+        crate::input::read_bounded(sim.policy, rafail_policy::file::MAX_FILE_LEN, "policy file")?;
     let name = sim.policy.display().to_string();
     let device = burn_cpu();
     let first = file::from_bytes(&bytes, &name, &device)?;

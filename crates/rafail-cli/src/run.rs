@@ -44,9 +44,13 @@ pub struct RunArgs {
 
 /// Runs `rafail run`.
 pub fn run(args: &RunArgs) -> ExitCode {
-    let bytes = match std::fs::read(&args.model) {
+    let bytes = match crate::input::read_bounded(
+        &args.model,
+        crate::input::MAX_MODEL_BYTES,
+        "model bundle",
+    ) {
         Ok(bytes) => bytes,
-        Err(e) => return fail(&format!("{}: cannot read: {e}", args.model.display())),
+        Err(e) => return fail(&e),
     };
     let bundle = match Bundle::from_bytes(&bytes) {
         Ok(bundle) => bundle,

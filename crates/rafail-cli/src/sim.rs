@@ -108,8 +108,11 @@ fn load_scenario(path: Option<&Path>) -> Result<Scenario, String> {
     match path {
         None => Ok(Scenario::default()),
         Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+            let text = crate::input::read_text_bounded(
+                path,
+                crate::input::MAX_CONFIG_BYTES,
+                "scenario file",
+            )?;
             Scenario::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
         }
     }

@@ -67,8 +67,11 @@ pub fn run(args: &TrainArgs) -> ExitCode {
 fn train(args: &TrainArgs) -> Result<(), String> {
     let mut config = match &args.config {
         Some(path) => {
-            let text =
-                std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+            let text = crate::input::read_text_bounded(
+                path,
+                crate::input::MAX_CONFIG_BYTES,
+                "training configuration",
+            )?;
             TrainConfig::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))?
         }
         None => TrainConfig::default(),

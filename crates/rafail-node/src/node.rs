@@ -653,7 +653,10 @@ impl Node {
             keys.control,
             keys.report,
             keys.alarm,
-            get("mode"),
+            match get("mode").as_str() {
+                "null" => "peer (zenoh's default)".to_owned(),
+                mode => mode.to_owned(),
+            },
             get("listen/endpoints"),
             get("connect/endpoints"),
             get("scouting/multicast/enabled"),
