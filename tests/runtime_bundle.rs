@@ -312,8 +312,18 @@ fn the_loader_survives_100k_mutated_bundles() {
     let mut sealed = bundle::header(body).to_vec();
     sealed.extend_from_slice(body);
     match Bundle::from_bytes(&sealed) {
-        Err(BundleError::Malformed { offset }) => {
+        Err(e @ BundleError::Malformed { field, offset }) => {
             assert!(offset > 0 && offset <= 24, "offset {offset}");
+            assert_eq!(field, "shapes");
+            let text = e.to_string();
+            assert!(
+                text.starts_with("model bundle field `shapes` does not decode at payload byte"),
+                "{text}"
+            );
+            assert!(
+                text.contains(&format!("(file byte {})", offset + 20)),
+                "{text}"
+            );
         }
         other => panic!("a cut payload: {other:?}"),
     }

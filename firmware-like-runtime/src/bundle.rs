@@ -163,6 +163,33 @@ pub enum Shape {
     AuxParams,
 }
 
+impl Shape {
+    /// The field's name without its index (for [`BundleError::Malformed`]).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Shape::Entities => "entities",
+            Shape::Relationships => "relationships",
+            Shape::PointsPerPair => "points per pair",
+            Shape::KnnK => "knn_k",
+            Shape::EncoderLayers => "EdgeConv layers",
+            Shape::EncoderWidth(_) => "encoder_widths",
+            Shape::SharedWidth => "shared_width",
+            Shape::LatentDim => "latent_dim",
+            Shape::RndLayers => "RND hidden layers",
+            Shape::RndWidth(_) => "rnd_widths",
+            Shape::RndOutputDim => "rnd_output_dim",
+            Shape::FilmWidth => "film_width",
+            Shape::AuxLayers => "estimator hidden layers",
+            Shape::AuxWidth(_) => "aux_widths",
+            Shape::Thresholds => "thresholds",
+            Shape::EncoderParams => "encoder parameters",
+            Shape::RndBlocks => "RND parameter blocks",
+            Shape::RndParams(_) => "RND parameters",
+            Shape::AuxParams => "estimator parameters",
+        }
+    }
+}
+
 impl fmt::Display for Shape {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
@@ -202,6 +229,19 @@ pub enum Section {
     Rnd(u8),
     /// The estimator.
     Estimator,
+}
+
+impl Section {
+    /// The block's name without its index (for [`BundleError::Malformed`]).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Section::ThetaImp => "theta_imp",
+            Section::Thresholds => "thresholds",
+            Section::Encoder => "encoder parameters",
+            Section::Rnd(_) => "RND parameters",
+            Section::Estimator => "estimator parameters",
+        }
+    }
 }
 
 impl fmt::Display for Section {
@@ -244,7 +284,9 @@ pub enum BundleError {
     },
     /// The payload does not decode as the format (a writer bug).
     Malformed {
-        /// Payload offset where decoding failed.
+        /// The field that failed (e.g. `thresholds`, `encoder parameters`).
+        field: &'static str,
+        /// Payload offset where that field starts (the file offset is `HEADER_LEN` more).
         offset: u64,
     },
     /// Bytes after the last field.
@@ -305,9 +347,10 @@ impl fmt::Display for BundleError {
                 f,
                 "model bundle checksum mismatch (stored {stored:#010x}, computed {computed:#010x}): the file is damaged"
             ),
-            BundleError::Malformed { offset } => write!(
+            BundleError::Malformed { field, offset } => write!(
                 f,
-                "model bundle payload does not decode at byte {offset} (writer bug or foreign file)"
+                "model bundle field `{field}` does not decode at payload byte {offset} (file byte {}): a writer bug or a foreign file",
+                offset + HEADER_LEN as u64
             ),
             BundleError::TrailingBytes { count } => {
                 write!(f, "model bundle has {count} unexpected bytes after its last field")
@@ -412,23 +455,27 @@ impl<'a> Reader<'a> {
         }
     }
 
-    fn malformed(&self) -> BundleError {
+    fn malformed(&self, field: &'static str) -> BundleError {
         BundleError::Malformed {
+            field,
             offset: (self.total - self.rest.len()) as u64,
         }
     }
 
-    /// The next value (postcard).
-    pub(crate) fn take<T: serde::Deserialize<'a>>(&mut self) -> Result<T, BundleError> {
+    /// The next value (postcard), the bundle's `field`.
+    pub(crate) fn take<T: serde::Deserialize<'a>>(
+        &mut self,
+        field: &'static str,
+    ) -> Result<T, BundleError> {
         let (value, rest) =
-            postcard::take_from_bytes::<T>(self.rest).map_err(|_| self.malformed())?;
+            postcard::take_from_bytes::<T>(self.rest).map_err(|_| self.malformed(field))?;
         self.rest = rest;
         Ok(value)
     }
 
-    /// A sequence length.
-    pub(crate) fn len(&mut self) -> Result<usize, BundleError> {
-        self.take::<usize>()
+    /// A sequence length, of the bundle's `field`.
+    pub(crate) fn len(&mut self, field: &'static str) -> Result<usize, BundleError> {
+        self.take::<usize>(field)
     }
 
     /// `n` `f32` (postcard writes each as 4 little-endian bytes) handed to `sink(k, value)`.
@@ -438,9 +485,11 @@ impl<'a> Reader<'a> {
         mut sink: impl FnMut(usize, f32) -> Result<(), ValueDefect>,
         section: Section,
     ) -> Result<(), BundleError> {
-        let bytes = n.checked_mul(4).ok_or_else(|| self.malformed())?;
+        let bytes = n
+            .checked_mul(4)
+            .ok_or_else(|| self.malformed(section.name()))?;
         if self.rest.len() < bytes {
-            return Err(self.malformed());
+            return Err(self.malformed(section.name()));
         }
         let (data, rest) = self.rest.split_at(bytes);
         for (k, chunk) in data.chunks_exact(4).enumerate() {
@@ -735,16 +784,16 @@ mod owned {
             // where the field that failed starts.
             let mut r = super::Reader::new(body);
             let bundle = Bundle {
-                task: r.take()?,
-                spec_hash: r.take()?,
-                shapes: r.take()?,
-                gate_mode: r.take()?,
-                theta_imp: r.take()?,
-                thresholds: r.take()?,
-                encoder: r.take()?,
-                rnd: r.take()?,
-                estimator: r.take()?,
-                calibration: r.take()?,
+                task: r.take("task")?,
+                spec_hash: r.take("spec hash")?,
+                shapes: r.take("shapes")?,
+                gate_mode: r.take("gate mode")?,
+                theta_imp: r.take("theta imp")?,
+                thresholds: r.take("thresholds")?,
+                encoder: r.take("encoder")?,
+                rnd: r.take("rnd")?,
+                estimator: r.take("estimator")?,
+                calibration: r.take("calibration")?,
             };
             if r.remaining() > 0 {
                 return Err(BundleError::TrailingBytes {

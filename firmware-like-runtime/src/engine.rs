@@ -308,14 +308,14 @@ impl<
         let task = self.state.task;
         let b = &task.budget;
         let mut r = Reader::new(payload);
-        let name: &str = r.take()?;
+        let name: &str = r.take("task")?;
         if name != task.name {
             return Err(BundleError::WrongTask {
                 expected: task.name,
                 found: Name::new(name),
             });
         }
-        let hash: u64 = r.take()?;
+        let hash: u64 = r.take("spec hash")?;
         if hash != task.spec_hash {
             return Err(BundleError::SpecHash {
                 expected: task.spec_hash,
@@ -323,7 +323,7 @@ impl<
             });
         }
         let scalar = |r: &mut Reader<'_>, shape: Shape, expected: usize| {
-            let found: u32 = r.take()?;
+            let found: u32 = r.take("shapes")?;
             if found as usize != expected {
                 return Err(BundleError::Shape {
                     shape,
@@ -334,7 +334,7 @@ impl<
             Ok(())
         };
         let list = |r: &mut Reader<'_>, count: Shape, item: fn(u8) -> Shape, expected: &[usize]| {
-            let n = r.len()?;
+            let n = r.len("shapes")?;
             if n != expected.len() {
                 return Err(BundleError::Shape {
                     shape: count,
@@ -343,7 +343,7 @@ impl<
                 });
             }
             for (i, &want) in expected.iter().enumerate() {
-                let found: u32 = r.take()?;
+                let found: u32 = r.take("shapes")?;
                 if found as usize != want {
                     return Err(BundleError::Shape {
                         shape: item(i as u8),
@@ -371,8 +371,8 @@ impl<
         scalar(&mut r, Shape::FilmWidth, b.film_width)?;
         list(&mut r, Shape::AuxLayers, Shape::AuxWidth, b.aux_widths)?;
 
-        let code: u8 = r.take()?;
-        let theta_imp: f32 = r.take()?;
+        let code: u8 = r.take("gate mode")?;
+        let theta_imp: f32 = r.take("theta imp")?;
         if !(theta_imp > 0.0 && theta_imp < 1.0) {
             return Err(BundleError::BadValue {
                 section: Section::ThetaImp,
@@ -386,7 +386,7 @@ impl<
         }
 
         let count = |r: &mut Reader<'_>, shape: Shape, expected: usize| {
-            let n = r.len()?;
+            let n = r.len(shape.name())?;
             if n != expected {
                 return Err(BundleError::Shape {
                     shape,
@@ -431,11 +431,11 @@ impl<
         stream(&mut r, &aux_plan, &mut self.aux, Section::Estimator)?;
 
         // The calibration record documents the thresholds; the detector does not need it.
-        let _alpha: f32 = r.take()?;
-        let _achieved_alpha: f32 = r.take()?;
-        let _episodes: u32 = r.take()?;
-        let _method: u8 = r.take()?;
-        let _data_hash: u64 = r.take()?;
+        let _alpha: f32 = r.take("calibration")?;
+        let _achieved_alpha: f32 = r.take("calibration")?;
+        let _episodes: u32 = r.take("calibration")?;
+        let _method: u8 = r.take("calibration")?;
+        let _data_hash: u64 = r.take("calibration")?;
 
         if r.remaining() != 0 {
             return Err(BundleError::TrailingBytes {
