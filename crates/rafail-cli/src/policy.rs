@@ -109,7 +109,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     }
     let store = rafail_data::EpisodeStore::open(data).map_err(|e| e.to_string())?;
     let task = store.layout().task.clone();
-    let demos = Demonstrations::from_store(&store, config.horizon)?;
+    let demos = Demonstrations::from_store(&store, config.horizon, config.crop_below_z)?;
     let device = rafail_labelers::device(&args.device)?;
     say_line(&format!(
         "training the {task} policy on {} demonstrations ({} frames), {} steps of {} frames",

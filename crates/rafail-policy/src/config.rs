@@ -16,6 +16,10 @@ pub struct PolicyConfig {
     pub execute: usize,
     /// Euler steps integrating the learned velocity field from noise to a chunk.
     pub integration_steps: usize,
+    /// Points at or below this height (metres, robot base frame) are left out before the
+    /// draw, as DP3 crops its cloud to the workspace: the table's points say nothing about where
+    /// the objects are and would be most of the draw. `None`: every point.
+    pub crop_below_z: Option<f32>,
     /// Widths of the per-point shared MLP (max-pooled over the points).
     pub point_widths: Vec<usize>,
     /// Widths of the robot-state MLP.
@@ -43,6 +47,7 @@ impl Default for PolicyConfig {
             horizon: 16,
             execute: 8,
             integration_steps: 10,
+            crop_below_z: Some(0.005),
             // Sized for training on one CPU core within minutes (about 60 ms a step here):
             // widths 64-128-256 and 64 frames a batch took 280 ms a step (14 min for 3000).
             point_widths: vec![32, 64, 128],
@@ -114,6 +119,9 @@ impl PolicyConfig {
                 "policy.learning_rate is {}; expected a finite value > 0",
                 self.learning_rate
             ));
+        }
+        if self.crop_below_z.is_some_and(|z| !z.is_finite()) {
+            return Err("policy.crop_below_z must be a finite height in metres".into());
         }
         if !(self.head_weight.is_finite() && self.head_weight >= 0.0) {
             return Err(format!(

@@ -97,7 +97,11 @@ impl Demonstrations {
     /// Reads every successful episode of `store` for chunks of `horizon` steps. Importance and
     /// progress come from the store's `data/importance` and `data/progress` (the labels a
     /// simulated benchmark records; a store without them is refused).
-    pub fn from_store(store: &EpisodeStore, horizon: usize) -> Result<Demonstrations, String> {
+    pub fn from_store(
+        store: &EpisodeStore,
+        horizon: usize,
+        crop_below_z: Option<f32>,
+    ) -> Result<Demonstrations, String> {
         let name = store.path().display().to_string();
         let mut samples = Vec::new();
         let mut relationships = None;
@@ -137,7 +141,8 @@ impl Demonstrations {
                     .map(|k| same_hemisphere(states[(t + k).min(steps - 1)], &states[t]))
                     .collect();
                 samples.push(Sample {
-                    points: points[t * per_frame..(t + 1) * per_frame].to_vec(),
+                    points: crop(&points[t * per_frame..(t + 1) * per_frame], crop_below_z)
+                        .into_owned(),
                     state: states[t],
                     chunk,
                     importance: importance[t * r..(t + 1) * r].to_vec(),
@@ -189,6 +194,22 @@ impl Demonstrations {
             state_mean,
             state_std,
         }
+    }
+}
+
+/// The points of `cloud` above `crop_below_z` (all of them without a crop, or when none is
+/// above it).
+pub fn crop(cloud: &[[f32; 3]], crop_below_z: Option<f32>) -> std::borrow::Cow<'_, [[f32; 3]]> {
+    match crop_below_z {
+        Some(z) => {
+            let kept: Vec<[f32; 3]> = cloud.iter().copied().filter(|p| p[2] > z).collect();
+            if kept.is_empty() {
+                std::borrow::Cow::Borrowed(cloud)
+            } else {
+                std::borrow::Cow::Owned(kept)
+            }
+        }
+        None => std::borrow::Cow::Borrowed(cloud),
     }
 }
 

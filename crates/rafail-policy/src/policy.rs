@@ -7,7 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::PolicyConfig;
-use crate::dataset::{Demonstrations, Stats, draw_points};
+use crate::dataset::{Demonstrations, Stats, crop, draw_points};
 use crate::model::{PolicyNet, STATE_DIM};
 
 /// A trained policy for one task.
@@ -63,7 +63,8 @@ impl Policy {
         let c = &self.config;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut points = Vec::with_capacity(c.points * 3);
-        draw_points(cloud, c.points, &self.stats, &mut rng, &mut points);
+        let cloud = crop(cloud, c.crop_below_z);
+        draw_points(&cloud, c.points, &self.stats, &mut rng, &mut points);
         let points =
             Tensor::<3>::from_data(TensorData::new(points, [1, c.points, 3]), &self.device);
         let s = self.stats.state(state);

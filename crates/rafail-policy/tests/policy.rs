@@ -34,6 +34,7 @@ fn tiny() -> PolicyConfig {
         horizon: 4,
         execute: 2,
         integration_steps: 4,
+        crop_below_z: Some(0.005),
         point_widths: vec![16, 32],
         state_widths: vec![16],
         embedding: 32,
@@ -51,7 +52,7 @@ fn a_tiny_policy_learns_the_demonstrations_and_round_trips() {
     let path = demo_store("learns");
     let store = EpisodeStore::open(&path).unwrap();
     let config = tiny();
-    let demos = Demonstrations::from_store(&store, config.horizon).unwrap();
+    let demos = Demonstrations::from_store(&store, config.horizon, config.crop_below_z).unwrap();
     assert_eq!(demos.episodes, 2);
     assert_eq!(demos.relationships, 3);
     let device = Device::flex();
