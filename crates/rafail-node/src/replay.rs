@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use rafail::TaskTable;
 use rafail::runtime::observation::{EePose, Observation};
+use rafail::runtime::prng::SplitMix64;
 use rafail::runtime::report::Alarm;
 use rafail_data::EpisodeStore;
 use zenoh::Wait;
@@ -157,16 +158,13 @@ pub struct Injected {
     pub corrupted: u64,
 }
 
-/// SplitMix64: the replay's fault draws (small, seeded, the same on every platform).
-struct Draws(u64);
+/// The replay's fault draws: the runtime's SplitMix64 (small, seeded, the same on every
+/// platform), with 53-bit uniforms for the probabilities.
+struct Draws(SplitMix64);
 
 impl Draws {
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in [0, 1).
@@ -637,7 +635,7 @@ impl Injector {
     fn new(plan: FaultPlan) -> Injector {
         Injector {
             plan,
-            draws: Draws(plan.seed),
+            draws: Draws(SplitMix64::new(plan.seed)),
             held: None,
         }
     }

@@ -908,9 +908,8 @@ impl<'a> EpisodeRunner<'a> {
         Pose::from_parts(position, rotation)
     }
 
-    /// Runs the controller to the end and judges the outcome.
-    pub fn run(mut self) -> Recording {
-        // Let objects settle on the table before the first frame.
+    /// Lets the objects settle on the table, then records the first frame.
+    fn settle(&mut self) {
         let settle_steps = (self.scenario.physics.settle_time / self.physics_dt()).round() as usize;
         let home = self.scene.gripper_pose();
         for _ in 0..settle_steps {
@@ -918,6 +917,11 @@ impl<'a> EpisodeRunner<'a> {
         }
         self.scene.reset_motion_history();
         self.record_frame();
+    }
+
+    /// Runs the controller to the end and judges the outcome.
+    pub fn run(mut self) -> Recording {
+        self.settle();
         match self.task {
             SimTask::PickPlace => self.run_pickplace(),
             SimTask::Pouring => self.run_pouring(),
@@ -939,13 +943,7 @@ impl<'a> EpisodeRunner<'a> {
         execute: usize,
         max_steps: usize,
     ) -> Recording {
-        let settle_steps = (self.scenario.physics.settle_time / self.physics_dt()).round() as usize;
-        let home = self.scene.gripper_pose();
-        for _ in 0..settle_steps {
-            self.scene.step(home);
-        }
-        self.scene.reset_motion_history();
-        self.record_frame();
+        self.settle();
         let per_frame = self.scenario.sampling.points_per_frame;
         while self.recording.steps < max_steps.max(1) {
             let last = self.recording.steps - 1;

@@ -162,13 +162,7 @@ pub fn generate_policy_rollouts(
     path: &Path,
     progress: &(dyn Fn() + Sync),
 ) -> Result<StoreStats, String> {
-    scenario.validate()?;
-    crate::episode::SimTask::from_name(table.name).ok_or_else(|| {
-        format!(
-            "no simulated scene for task `{}` (simulated: pickplace, pouring, uprighting)",
-            table.name
-        )
-    })?;
+    check_simulated(table, scenario)?;
     let make = |index: usize| -> Result<(Recording, usize), String> {
         use rand::{Rng, SeedableRng};
         let episode = episode_seed(seed, table.name, Stream::PolicyRollout, index, 0);
@@ -193,6 +187,18 @@ pub fn generate_policy_rollouts(
     let mut layout = layout(table, scenario);
     layout.ground_truth = false;
     write_store_with(path, layout, rollouts.count, &make, progress, false)
+}
+
+/// A valid scenario and a task the simulator has a scene for.
+fn check_simulated(table: &TaskTable, scenario: &Scenario) -> Result<(), String> {
+    scenario.validate()?;
+    crate::episode::SimTask::from_name(table.name).ok_or_else(|| {
+        format!(
+            "no simulated scene for task `{}` (simulated: pickplace, pouring, uprighting)",
+            table.name
+        )
+    })?;
+    Ok(())
 }
 
 fn to_episode(recording: Recording, ground_truth: bool) -> Episode {
@@ -364,13 +370,7 @@ pub fn generate(
     out: &Path,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Generated, String> {
-    scenario.validate()?;
-    crate::episode::SimTask::from_name(table.name).ok_or_else(|| {
-        format!(
-            "no simulated scene for task `{}` (simulated: pickplace, pouring, uprighting)",
-            table.name
-        )
-    })?;
+    check_simulated(table, scenario)?;
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let demos = write_store(
         &out.join("demos.zarr"),
