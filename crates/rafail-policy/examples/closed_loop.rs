@@ -2,7 +2,8 @@
 //! pickplace scenes, the step and TCP position where the scripted demonstration closes the
 //! gripper, and where the policy (in the loop, `EpisodeRunner::run_policy`) closes it and what
 //! the physics monitor said. The diagnosis behind docs/results.md's issue-21 table:
-//! `cargo run --release -p rafail-policy --example closed_loop -- POLICY.rfp [SCENES]`.
+//! `cargo run --release -p rafail-policy --example closed_loop -- POLICY.rfp [SCENES] [EXECUTE]`
+//! (EXECUTE: actions per decision, default the policy's own).
 
 use burn::tensor::Device;
 use rafail_policy::{Policy, file};
@@ -28,10 +29,11 @@ fn first_close(states: &[[f32; 8]]) -> Option<(usize, [f32; 3])> {
 fn main() {
     let mut args = std::env::args().skip(1);
     let Some(path) = args.next() else {
-        eprintln!("usage: closed_loop POLICY.rfp [SCENES]");
+        eprintln!("usage: closed_loop POLICY.rfp [SCENES] [EXECUTE]");
         std::process::exit(2);
     };
     let scenes: u64 = args.next().and_then(|s| s.parse().ok()).unwrap_or(3);
+    let execute: Option<usize> = args.next().and_then(|s| s.parse().ok());
     let device = Device::flex();
     let load = || match file::load(std::path::Path::new(&path), &device) {
         Ok(policy) => policy,
@@ -49,7 +51,11 @@ fn main() {
             .run();
         let rollout = EpisodeRunner::new(table, &scenario, Mode::Demo, seed)
             .expect("a simulated task")
-            .run_policy(&mut Driver(load()), load().config.execute, 200);
+            .run_policy(
+                &mut Driver(load()),
+                execute.unwrap_or(load().config.execute),
+                200,
+            );
         println!(
             "scene {scene}: demonstration closes at {:?}; policy closes at {:?}, success {}, events {:?}",
             first_close(&demo.state),

@@ -34,6 +34,10 @@ pub struct PolicyNet {
     pub importance: Linear,
     /// `embedding -> 1` (sigmoid).
     pub progress: Linear,
+    /// `embedding -> horizon` logits: whether the gripper is closed at each step of the chunk.
+    /// A binary command is classified from the observation, not regressed through the flow,
+    /// whose noise made it cross 0.5 at random heights.
+    pub gripper: Linear,
 }
 
 /// `input -> widths..` as a list of layers.
@@ -88,6 +92,7 @@ impl PolicyNet {
             velocity,
             importance: LinearConfig::new(config.embedding, relationships.max(1)).init(device),
             progress: LinearConfig::new(config.embedding, 1).init(device),
+            gripper: LinearConfig::new(config.embedding, config.horizon).init(device),
         }
     }
 
@@ -122,7 +127,12 @@ impl PolicyNet {
         )
     }
 
-    /// Every layer in file order (point, state, fuse, velocity, importance, progress).
+    /// The gripper logits `[B, H]` (closed at each chunk step when positive).
+    pub fn gripper_logits(&self, embedding: Tensor<2>) -> Tensor<2> {
+        self.gripper.forward(embedding)
+    }
+
+    /// Every layer in file order (point, state, fuse, velocity, importance, progress, gripper).
     pub fn layers(&self) -> Vec<&Linear> {
         let mut all: Vec<&Linear> = self.point_mlp.iter().collect();
         all.extend(&self.state_mlp);
@@ -130,6 +140,7 @@ impl PolicyNet {
         all.extend(&self.velocity);
         all.push(&self.importance);
         all.push(&self.progress);
+        all.push(&self.gripper);
         all
     }
 
@@ -141,6 +152,7 @@ impl PolicyNet {
         all.extend(self.velocity.iter_mut());
         all.push(&mut self.importance);
         all.push(&mut self.progress);
+        all.push(&mut self.gripper);
         all
     }
 }

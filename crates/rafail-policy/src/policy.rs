@@ -30,7 +30,8 @@ pub struct Policy {
 /// What the policy says about one observation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Decision {
-    /// `samples` action chunks of `horizon` steps (TCP xyz, quaternion xyzw, gripper).
+    /// `samples` action chunks of `horizon` steps (TCP xyz, quaternion xyzw, gripper 0 or 1
+    /// from the gripper head, the same in every sample).
     pub chunks: Vec<Vec<[f32; STATE_DIM]>>,
     /// Importance per relationship, in (0, 1).
     pub importance: Vec<f32>,
@@ -83,12 +84,21 @@ impl Policy {
             x = x.clone() + self.net.velocity(e.clone(), x, t) * dt;
         }
         let values = floats(x);
+        let closed: Vec<f32> = floats(self.net.gripper_logits(embedding.clone()))
+            .into_iter()
+            .map(|logit| if logit > 0.0 { 1.0 } else { 0.0 })
+            .collect();
         let chunks = values
             .chunks_exact(width)
             .map(|chunk| {
                 chunk
                     .chunks_exact(STATE_DIM)
-                    .map(|step| self.stats.unstate(step))
+                    .zip(&closed)
+                    .map(|(step, &closed)| {
+                        let mut action = self.stats.unstate(step);
+                        action[STATE_DIM - 1] = closed;
+                        action
+                    })
                     .collect()
             })
             .collect();

@@ -43,7 +43,8 @@ pub struct TrainingReport {
     pub seconds: f64,
     /// Mean flow loss of the first and last tenth of the steps.
     pub flow_loss: (f32, f32),
-    /// Mean head loss of the first and last tenth of the steps.
+    /// Mean head loss (importance and progress MSE, gripper cross-entropy) of the first and
+    /// last tenth of the steps.
     pub head_loss: (f32, f32),
     /// Per 1% of the steps: (step, flow loss, head loss) averaged over it.
     pub curve: Vec<(usize, f32, f32)>,
@@ -60,6 +61,8 @@ struct Batch {
     points: Tensor<3>,
     state: Tensor<2>,
     chunk: Tensor<2>,
+    /// `[B, H]`: the gripper closed (1) or open (0) at each chunk step.
+    closed: Tensor<2>,
     importance: Tensor<2>,
     progress: Tensor<2>,
 }
@@ -79,6 +82,7 @@ fn batch(
     let mut points = Vec::with_capacity(b * p * 3);
     let mut state = Vec::with_capacity(b * STATE_DIM);
     let mut chunk = Vec::with_capacity(b * h * STATE_DIM);
+    let mut closed = Vec::with_capacity(b * h);
     let mut importance = Vec::with_capacity(b * r);
     let mut progress = Vec::with_capacity(b);
     for _ in 0..b {
@@ -87,6 +91,7 @@ fn batch(
         state.extend(demos.stats.state(&s.state));
         for step in &s.chunk {
             chunk.extend(demos.stats.state(step));
+            closed.push(if step[STATE_DIM - 1] > 0.5 { 1.0 } else { 0.0 });
         }
         importance.extend(s.importance.iter().copied());
         importance.resize(importance.len().div_ceil(r) * r, 0.0);
@@ -97,9 +102,17 @@ fn batch(
         points: Tensor::<3>::from_data(TensorData::new(points, [b, p, 3]), device),
         state: t2(state, STATE_DIM),
         chunk: t2(chunk, h * STATE_DIM),
+        closed: t2(closed, h),
         importance: t2(importance, r),
         progress: t2(progress, 1),
     }
+}
+
+/// Mean binary cross-entropy of `logits` against 0/1 `targets`, in the stable form
+/// `max(x, 0) - x y + ln(1 + e^-|x|)`.
+fn binary_cross_entropy(logits: Tensor<2>, targets: Tensor<2>) -> Tensor<1> {
+    let softplus = (logits.clone().abs().neg().exp() + 1.0).log();
+    (logits.clone().clamp_min(0.0) - logits * targets + softplus).mean()
 }
 
 fn scalar(t: Tensor<1>) -> f32 {
@@ -142,9 +155,11 @@ pub fn train(
         let embedding = net.embed(x.points, x.state);
         let v = net.velocity(embedding.clone(), xt, t);
         let flow = (v - (x.chunk - x0)).square().mean();
+        let logits = net.gripper_logits(embedding.clone());
         let (importance, progress) = net.heads(embedding);
-        let heads =
-            (importance - x.importance).square().mean() + (progress - x.progress).square().mean();
+        let heads = (importance - x.importance).square().mean()
+            + (progress - x.progress).square().mean()
+            + binary_cross_entropy(logits, x.closed);
         let total = flow.clone() + heads.clone() * config.head_weight;
         let values = (scalar(flow), scalar(heads));
         if !(values.0.is_finite() && values.1.is_finite()) {
@@ -223,5 +238,23 @@ fn report(
         flow_loss: (first.0, last.0),
         head_loss: (first.1, last.1),
         curve,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn binary_cross_entropy_matches_its_definition_and_stays_finite() {
+        let device = Device::flex();
+        let t = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [1, 4]), &device);
+        // Logit 0: ln 2 whatever the target; large logits of the right sign: about 0, of the
+        // wrong sign: about |x|, never inf.
+        let at = |x: Vec<f32>, y: Vec<f32>| scalar(binary_cross_entropy(t(x), t(y)));
+        assert!((at(vec![0.0; 4], vec![0.0, 1.0, 0.0, 1.0]) - std::f32::consts::LN_2).abs() < 1e-6);
+        assert!(at(vec![100.0, -100.0, 100.0, -100.0], vec![1.0, 0.0, 1.0, 0.0]) < 1e-6);
+        let wrong = at(vec![100.0, -100.0, 100.0, -100.0], vec![0.0, 1.0, 0.0, 1.0]);
+        assert!((wrong - 100.0).abs() < 1e-3, "{wrong}");
     }
 }
