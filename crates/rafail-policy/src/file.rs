@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::PolicyConfig;
 use crate::dataset::Stats;
-use crate::model::PolicyNet;
+use crate::model::{PolicyNet, floats};
 use crate::policy::Policy;
 
 const MAGIC: &[u8; 8] = b"RFPOLICY";
@@ -37,13 +37,6 @@ struct Body {
     config: PolicyConfig,
     stats: Stats,
     layers: Vec<Layer>,
-}
-
-fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("f32 tensor data")
 }
 
 /// The file's bytes for `policy`.

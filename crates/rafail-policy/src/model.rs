@@ -40,6 +40,14 @@ pub struct PolicyNet {
     pub gripper: Linear,
 }
 
+/// A tensor's values, row-major.
+pub(crate) fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32 tensor data")
+}
+
 /// `input -> widths..` as a list of layers.
 fn stack(input: usize, widths: &[usize], device: &Device) -> Vec<Linear> {
     let mut layers = Vec::with_capacity(widths.len());

@@ -8,7 +8,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::PolicyConfig;
 use crate::dataset::{Demonstrations, Stats, crop, draw_points};
-use crate::model::{PolicyNet, STATE_DIM};
+use crate::model::{PolicyNet, STATE_DIM, floats};
 
 /// A trained policy for one task.
 #[derive(Debug)]
@@ -39,13 +39,6 @@ pub struct Decision {
     pub progress: f32,
     /// The observation embedding (what the OOD baselines read).
     pub embedding: Vec<f32>,
-}
-
-fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("f32 tensor data")
 }
 
 impl Policy {

@@ -983,19 +983,9 @@ impl<'a> EpisodeRunner<'a> {
         };
         let close = finite && action[7] > 0.5;
         if close && !self.closed {
-            let width = self
-                .scene
-                .probe_grasp(self.object)
-                .map_or(0.0, |(w, _, _)| w);
+            let width = self.grasp_width();
             self.track(target, width.max(0.0), period);
-            self.closed = true;
-            if !self.scene.try_grasp(self.object) {
-                self.scene.set_opening(width + 0.002);
-                let step = self.recording.steps;
-                let rel = self.relationship_gripper_object();
-                self.failure_events
-                    .push((step, rel, "the grasp missed the object".into()));
-            }
+            self.complete_grasp(width);
         } else if !close && self.closed {
             // Where the policy lets go is judged by the final state, not by a scripted phase.
             self.phase = Phase::Release;
@@ -1069,11 +1059,20 @@ impl<'a> EpisodeRunner<'a> {
         let t = self.duration(0.5);
         self.begin_phase(Phase::Close, t);
         // Close until the pads meet the object (or fully when they miss it).
-        let width = self
-            .scene
-            .probe_grasp(self.object)
-            .map_or(0.0, |(w, _, _)| w);
+        let width = self.grasp_width();
         self.motion(self.scene.gripper_pose(), width.max(0.0), t, None);
+        self.complete_grasp(width);
+    }
+
+    /// The finger opening at which the pads meet the object (0 when they would miss it).
+    fn grasp_width(&self) -> f32 {
+        self.scene
+            .probe_grasp(self.object)
+            .map_or(0.0, |(w, _, _)| w)
+    }
+
+    /// After the fingers closed to `width`: the object is held, or the grasp missed.
+    fn complete_grasp(&mut self, width: f32) {
         self.closed = true;
         if !self.scene.try_grasp(self.object) {
             // Missed (or squeezed out): the fingers stop where they met the object, holding nothing.
