@@ -7,9 +7,10 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use rafail_node::config::{Mode, NodeConfig};
+use rafail_node::record::RecorderTap;
 use rafail_node::replay::{FaultPlan, Labels, ReplayConfig};
 use rafail_node::wire::{Faults, Kind};
-use rafail_node::{Hooks, Node, NodeError, Summary};
+use rafail_node::{Hooks, LiveView, Node, NodeError, Summary};
 
 use crate::fail;
 
@@ -115,6 +116,19 @@ pub struct NodeArgs {
     /// and exit without opening a session.
     #[arg(long)]
     pub check_config: bool,
+    /// Serve the operator's live page on this address (e.g. 127.0.0.1:8080; off by default):
+    /// scores against thresholds, importance and gate, progress, the alarm, faults, deadline
+    /// statistics and the latest pair clouds, updated every tick. Read-only, unauthenticated:
+    /// keep it on loopback or behind an authenticating proxy.
+    #[arg(long, value_name = "ADDR")]
+    pub http: Option<std::net::SocketAddr>,
+    /// Record every accepted observation (points per entity), tick report and alarm to this
+    /// MCAP file, which Foxglove opens (`rafail replay --mcap` plays it back).
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
+    /// Replace an existing --record file.
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Fault counters worth a line when they grow.
@@ -258,10 +272,29 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
             "warning: [security] mode = \"none\": no authentication — any process that reaches this node's endpoints can publish observations, start, reset or silence it and forge alarms; use mode = \"tls\" beside a robot (README: Securing the node)"
         );
     }
-    let hooks = Hooks {
+    let mut hooks = Hooks {
         on_publish: Some(Box::new(printer(args.verbose))),
-        loop_probe: None,
+        ..Hooks::default()
     };
+    let view = match args.http.map(serve_page).transpose() {
+        Ok(view) => view,
+        Err(e) => return fail(&e),
+    };
+    hooks.taps.extend(view.as_ref().map(LiveView::tap));
+    let recorder = match args
+        .record
+        .as_deref()
+        .map(|p| start_recording(p, args.force))
+        .transpose()
+    {
+        Ok(recorder) => recorder,
+        Err(e) => return fail(&e),
+    };
+    hooks.taps.extend(
+        recorder
+            .iter()
+            .map(|r| r.clone() as std::sync::Arc<dyn rafail_node::tap::Tap>),
+    );
     let node = match Node::start(&model, &config, hooks) {
         Ok(node) => node,
         Err(e @ (NodeError::Bundle(_) | NodeError::UnknownTask(_))) => {
@@ -288,7 +321,29 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
     while !node.is_finished() && !crate::stop::requested() {
         std::thread::sleep(Duration::from_millis(100));
     }
-    match node.stop() {
+    let stopped = node.stop();
+    if let Some(recorder) = &recorder {
+        match recorder.finish() {
+            Ok(s) => say!(
+                "recorded {} observations, {} reports and {} alarm(s) to {} ({:.1} MB{})",
+                s.frames,
+                s.ticks,
+                s.alarms,
+                recorder.path().display(),
+                s.bytes as f64 / 1e6,
+                if s.dropped > 0 {
+                    format!(
+                        "; {} messages dropped: the disk could not keep up",
+                        s.dropped
+                    )
+                } else {
+                    String::new()
+                }
+            ),
+            Err(e) => return fail(&e.to_string()),
+        }
+    }
+    match stopped {
         Ok(summary) => {
             say!(
                 "stopped after {} ticks ({} evaluated, worst response {:.1} ms); {}",
@@ -303,15 +358,39 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
     }
 }
 
+/// Starts the live page on `addr`, warning when anyone off this machine could open it.
+fn serve_page(addr: std::net::SocketAddr) -> Result<LiveView, String> {
+    let view = LiveView::serve(addr).map_err(|e| e.to_string())?;
+    if !addr.ip().is_loopback() {
+        eprintln!(
+            "warning: --http {addr} is not a loopback address: the live page has no authentication, and anyone who reaches it sees the task's state and point clouds (README: The operator's view)"
+        );
+    }
+    say!("live page on http://{}/", view.local_addr());
+    Ok(view)
+}
+
+/// Creates the `--record` file (refusing to replace one without `--force`).
+fn start_recording(path: &Path, force: bool) -> Result<std::sync::Arc<RecorderTap>, String> {
+    crate::output::refuse_existing(path, force)?;
+    crate::output::ensure_writable_parent(path)?;
+    RecorderTap::create(path).map_err(|e| e.to_string())
+}
+
 /// Options of `rafail replay`.
 #[derive(Debug, clap::Args)]
 pub struct ReplayArgs {
     /// Episode store (zarr) to replay from.
+    #[arg(long, required_unless_present = "mcap", conflicts_with = "mcap")]
+    pub data: Option<PathBuf>,
+    /// A recording (`rafail node --record`, `rafail run --record`) to replay instead: each
+    /// observation as the node received it, its own importance and progress included.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub mcap: Option<PathBuf>,
+    /// The episode to replay: the store's episode index (default 0), or the recorded episode
+    /// id with --mcap (default: the first recorded).
     #[arg(long)]
-    pub data: PathBuf,
-    /// The episode to replay.
-    #[arg(long, default_value_t = 0)]
-    pub episode: usize,
+    pub episode: Option<usize>,
     /// Task of the store (default: the store's `task` attribute).
     #[arg(long)]
     pub task: Option<String>,
@@ -384,19 +463,36 @@ pub fn run_replay(args: &ReplayArgs) -> ExitCode {
         lockstep: args.lockstep,
         wait_for_node: Duration::from_secs_f64(args.wait_s),
     };
-    let outcome = match rafail_node::replay::replay(
-        &args.data,
-        args.episode,
-        args.task.as_deref(),
-        &config,
-    ) {
+    let (source, replayed) = match (&args.data, &args.mcap) {
+        (Some(data), _) => (
+            data,
+            rafail_node::replay::replay(
+                data,
+                args.episode.unwrap_or(0),
+                args.task.as_deref(),
+                &config,
+            ),
+        ),
+        (None, Some(mcap)) => {
+            let episode = match args.episode.map(u32::try_from).transpose() {
+                Ok(episode) => episode,
+                Err(_) => return fail("--episode: a recorded episode id is at most 4294967295"),
+            };
+            (
+                mcap,
+                rafail_node::replay::replay_recording(mcap, episode, &config),
+            )
+        }
+        (None, None) => return fail("give --data STORE or --mcap FILE"),
+    };
+    let outcome = match replayed {
         Ok(outcome) => outcome,
         Err(e) => return fail(&e.to_string()),
     };
     say!(
         "replayed episode {} of {} ({} steps, task {}) as node episode {}",
         outcome.store_episode,
-        args.data.display(),
+        source.display(),
         outcome.steps,
         outcome.task,
         outcome.episode_id

@@ -8,10 +8,15 @@ use crate::fail;
 
 use rafail::runtime::bundle::Bundle;
 use rafail::runtime::observation::EePose;
+use rafail::runtime::observation::Observation;
+use rafail::runtime::report::TickReport;
 use rafail::runtime::report::TickStatus;
 use rafail::runtime::schedule::Slot;
 use rafail_data::EpisodeStore;
+use rafail_node::record::Recorder;
 use rafail_node::replay::Labels;
+use rafail_node::tap::{AlarmRecord, FrameTap, TickRecord};
+use rafail_node::wire::Faults;
 
 /// Options of `rafail run`.
 #[derive(Debug, clap::Args)]
@@ -42,6 +47,14 @@ pub struct RunArgs {
     /// onnxruntime intra-op threads (`--backend ort`; 1 to 256).
     #[arg(long, default_value_t = 1, value_parser = crate::count_from(1, crate::MAX_THREADS))]
     pub threads: usize,
+    /// Record every observation (points per entity), tick report and alarm to this MCAP file
+    /// (Foxglove opens it; `rafail replay --mcap` plays it into a node). Log times are the
+    /// logical clock's, episodes one after another.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
+    /// Replace an existing --record file.
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Runs `rafail run`.
@@ -85,6 +98,12 @@ pub fn run(args: &RunArgs) -> ExitCode {
             Some(e) => return fail(&format!("{}: episode {e} does not exist (the store has {})", args.data.display(), store.len())),
             None => (0..store.len()).collect(),
         };
+        let mut recorder = match args.record.as_deref().map(|path| open_recording(path, args.force, &t::TASK)).transpose() {
+            Ok(recorder) => recorder,
+            Err(e) => return fail(&e),
+        };
+        // Log time of the next recorded step: the episodes follow each other on one timeline.
+        let mut log_ns = 0_u64;
         let labels = Labels::from_name(&args.labels).unwrap_or_default();
         let use_store = labels != Labels::Estimator;
         let names: Vec<&str> = t::TASK.relationships.iter().map(|r| r.name).collect();
@@ -143,6 +162,9 @@ pub fn run(args: &RunArgs) -> ExitCode {
                         report
                     }
                 };
+                if let Some(recorder) = recorder.as_mut() {
+                    record_step(recorder, episode, &observation, report, names.as_slice(), log_ns + stamp);
+                }
                 if args.format == "jsonl" {
                     match serde_json::to_string(report) {
                         Ok(line) => println!("{{\"episode\":{episode},\"report\":{line}}}"),
@@ -172,6 +194,7 @@ pub fn run(args: &RunArgs) -> ExitCode {
                 }
                 None => "no alarm".to_owned(),
             };
+            log_ns += steps as u64 * t::PERIOD_NS;
             if args.format == "jsonl" {
                 eprintln!("episode {episode}: {verdict}");
             } else {
@@ -181,12 +204,60 @@ pub fn run(args: &RunArgs) -> ExitCode {
         if args.format == "table" {
             println!("{alarms} episode(s) with an alarm");
         }
+        if let (Some(recorder), Some(path)) = (recorder, &args.record) {
+            match recorder.finish() {
+                Ok(s) => eprintln!("recorded {} observations, {} reports and {} alarm(s) to {}", s.frames, s.ticks, s.alarms, path.display()),
+                Err(e) => return fail(&e.to_string()),
+            }
+        }
         ExitCode::SUCCESS
     }, _ => fail(&format!(
         "{}: the bundle is for task `{task_name}`, which is not compiled into this build (compiled: {})",
         args.model.display(),
         rafail::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
     )))
+}
+
+/// Creates the `--record` file (refusing to replace one without `--force`).
+fn open_recording(
+    path: &Path,
+    force: bool,
+    task: &'static rafail::TaskTable,
+) -> Result<Recorder, String> {
+    crate::output::refuse_existing(path, force)?;
+    crate::output::ensure_writable_parent(path)?;
+    Recorder::create(path, task).map_err(|e| e.to_string())
+}
+
+/// Records one step of `rafail run`: its observation, its report and, on the tick the episode's
+/// alarm latched, the alarm.
+fn record_step<const N: usize, const R: usize>(
+    recorder: &mut Recorder,
+    episode: usize,
+    observation: &Observation<N, R>,
+    report: &TickReport<R>,
+    names: &[&str],
+    log_ns: u64,
+) {
+    let episode = u32::try_from(episode).ok();
+    recorder.frame(&FrameTap::of(observation, episode), log_ns);
+    recorder.tick(
+        &TickRecord::new(episode, report, &Faults::default()),
+        log_ns,
+    );
+    if let Some(alarm) = report.alarm.filter(|a| a.tick == report.tick) {
+        let record = AlarmRecord {
+            episode,
+            alarm,
+            stamp_ns: observation.stamp_ns,
+            relationship: names
+                .get(usize::from(alarm.relationship))
+                .copied()
+                .unwrap_or("?")
+                .to_owned(),
+        };
+        recorder.alarm(&record, log_ns);
+    }
 }
 
 /// Runs `rafail model random`: writes a bundle with seeded random (untrained) weights.

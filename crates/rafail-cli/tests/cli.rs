@@ -1498,3 +1498,232 @@ fn policy_train_writes_a_policy_and_its_report() {
         String::from_utf8_lossy(&bad.stderr)
     );
 }
+
+/// The driver of the live-page test (`tests/browser/check_page.js`, playwright-core from npm
+/// driving Debian's Chromium), or `None` (the test skips) when `bash scripts/setup-browser.sh`
+/// has not installed them; with `RAFAIL_REQUIRE_BROWSER` set (CI sets it) that fails instead.
+fn page_driver() -> Option<PathBuf> {
+    let dir = workspace().join("crates/rafail-cli/tests/browser");
+    let chromium = std::env::var_os("RAFAIL_CHROMIUM")
+        .map_or_else(|| PathBuf::from("/usr/bin/chromium"), PathBuf::from);
+    let node = Command::new("node").arg("--version").output();
+    let missing = [
+        (!chromium.exists()).then_some("Chromium (/usr/bin/chromium or $RAFAIL_CHROMIUM)"),
+        (!dir.join("node_modules/playwright-core").exists()).then_some("playwright-core"),
+        (!node.is_ok_and(|o| o.status.success())).then_some("Node.js"),
+    ];
+    let missing: Vec<&str> = missing.into_iter().flatten().collect();
+    if missing.is_empty() {
+        return Some(dir.join("check_page.js"));
+    }
+    let why = format!(
+        "{} not installed; install with `bash scripts/setup-browser.sh`",
+        missing.join(", ")
+    );
+    assert!(
+        std::env::var_os("RAFAIL_REQUIRE_BROWSER").is_none(),
+        "RAFAIL_REQUIRE_BROWSER is set but {why}"
+    );
+    eprintln!("skipped: {why}");
+    None
+}
+
+/// Reads lines of `reader` until one contains `marker`; returns that line.
+fn line_with(reader: &mut impl std::io::BufRead, marker: &str, what: &str) -> String {
+    let mut line = String::new();
+    loop {
+        line.clear();
+        assert!(
+            reader.read_line(&mut line).unwrap() > 0,
+            "{what} ended before printing `{marker}`"
+        );
+        if line.contains(marker) {
+            return line.trim_end().to_owned();
+        }
+    }
+}
+
+/// `rafail node --http`: a real browser (headless Chromium) opens the live page before a
+/// failing episode is replayed into the node and sees the alarm banner name the relationship
+/// `rafail run` reports for that episode, with the score and threshold traces drawn; a second
+/// browser that connects after the alarm gets the same state. The screenshot is kept in
+/// `target/test-artefacts/live-page.png`.
+#[test]
+fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
+    let Some(driver) = page_driver() else {
+        return;
+    };
+    let dir = scratch("live-page");
+    std::fs::write(dir.join("small.toml"), SMALL_SCENARIO).unwrap();
+    rafail_ok(
+        &[
+            "sim",
+            "--task",
+            "pickplace",
+            "--demos",
+            "1",
+            "--rollouts",
+            "0",
+            "--scenario",
+            "small.toml",
+            "--out",
+            "store",
+        ],
+        &dir,
+    );
+    // Tiny thresholds: a relationship fires once the store's importance passes the gate.
+    let mut bundle = rafail::runtime::bundle::Bundle::random(&rafail::pickplace::TASK, 4);
+    bundle.thresholds.iter_mut().for_each(|t| *t = 1e-12);
+    std::fs::write(dir.join("m.rafail"), bundle.to_bytes()).unwrap();
+    let episode = [
+        "--data",
+        "store/demos.zarr",
+        "--episode",
+        "0",
+        "--labels",
+        "store",
+    ];
+    let run = rafail_ok(
+        &[&["run", "--model", "m.rafail"][..], &episode].concat(),
+        &dir,
+    );
+    let run_out = String::from_utf8_lossy(&run.stdout).into_owned();
+    let verdict = line_with(&mut run_out.as_bytes(), "FAILURE at step", "rafail run");
+    let relationship = verdict
+        .split("(relationship ")
+        .nth(1)
+        .and_then(|r| r.split(',').next())
+        .expect("a relationship in the verdict")
+        .to_owned();
+
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let zenoh = ["--robot", "live-page", "--multicast-scouting", "off"];
+    let mut node = Command::new(env!("CARGO_BIN_EXE_rafail"))
+        .args(
+            [
+                &[
+                    "node",
+                    "--model",
+                    "m.rafail",
+                    "--http",
+                    "127.0.0.1:0",
+                    "--listen",
+                    &listen,
+                ][..],
+                &zenoh,
+            ]
+            .concat(),
+        )
+        .current_dir(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut node_out = std::io::BufReader::new(node.stdout.take().unwrap());
+    let page = line_with(&mut node_out, "live page on ", "rafail node");
+    let url = page.split("live page on ").nth(1).unwrap().to_owned();
+    line_with(&mut node_out, "running until stopped", "rafail node");
+    // Keep reading the node's lines: a full pipe would stall its publisher thread.
+    let node_lines = std::thread::spawn(move || {
+        let mut rest = String::new();
+        std::io::Read::read_to_string(&mut node_out, &mut rest).map(|_| rest)
+    });
+
+    let shot = dir.join("live-page.png");
+    let mut browser = Command::new("node")
+        .arg(&driver)
+        .arg(&url)
+        .arg(&shot)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut browser_out = std::io::BufReader::new(browser.stdout.take().unwrap());
+    line_with(&mut browser_out, "ready", "the page driver");
+    let connect = format!("tcp/127.0.0.1:{port}");
+    let replay = rafail_ok(
+        &[
+            &["replay", "--lockstep", "--connect", &connect][..],
+            &episode,
+            &zenoh,
+        ]
+        .concat(),
+        &dir,
+    );
+    let replay_out = String::from_utf8_lossy(&replay.stdout).into_owned();
+    assert!(
+        replay_out.contains(&verdict.replace("episode 0: ", "")),
+        "the node's verdict is rafail run's: {verdict}\n{replay_out}"
+    );
+    let mut stdin = browser.stdin.take().unwrap();
+    std::io::Write::write_all(&mut stdin, b"done\n").unwrap();
+    drop(stdin);
+    let seen = line_with(&mut browser_out, "{", "the page driver");
+    assert!(browser.wait().unwrap().success(), "the page driver failed");
+    // SAFETY: kill(2) on our own child's pid with a valid signal number.
+    let killed = unsafe { libc::kill(node.id() as libc::pid_t, libc::SIGTERM) };
+    assert_eq!(killed, 0);
+    assert!(node.wait().unwrap().success());
+    let node_lines = node_lines.join().unwrap().unwrap();
+    assert!(node_lines.contains("stopped after"), "{node_lines}");
+
+    let seen: serde_json::Value = serde_json::from_str(&seen).unwrap();
+    assert_eq!(seen["errors"], serde_json::json!([]), "no script errors");
+    for (which, page) in [("live", &seen["live"]), ("late", &seen["late"])] {
+        assert_eq!(
+            page["relationship"],
+            relationship.as_str(),
+            "{which}: {page}"
+        );
+        let banner = page["banner"].as_str().unwrap();
+        assert!(
+            banner.starts_with(&format!("ALARM: {relationship} fired at ")),
+            "{which}: {banner}"
+        );
+        assert_eq!(
+            page["fired_cards"],
+            serde_json::json!([relationship]),
+            "{which}"
+        );
+        let traces = page["traces"].as_array().unwrap();
+        assert_eq!(
+            traces.len(),
+            rafail::pickplace::TASK.relationships.len(),
+            "{which}"
+        );
+        // Live at the alarm, a few ticks of the episode; late, all of it.
+        let least = if which == "live" { 2 } else { 20 };
+        assert!(
+            traces.iter().any(|n| n.as_u64().unwrap() >= least),
+            "{which}: traces drawn: {traces:?}"
+        );
+        assert_eq!(
+            page["traces"], page["thresholds"],
+            "{which}: a threshold beside every score"
+        );
+        assert!(
+            page["scene_points"].as_u64().unwrap() > 50,
+            "{which}: the scene's points"
+        );
+        assert!(
+            page["task"].as_str().unwrap().starts_with("pickplace"),
+            "{which}"
+        );
+        assert_eq!(page["deadline_rows"], 7, "{which}");
+        assert_eq!(
+            page["faults_rows"].as_u64().unwrap() as usize,
+            rafail_node::wire::Faults::FIELDS,
+            "{which}"
+        );
+    }
+    let png = std::fs::read(&shot).unwrap();
+    assert!(png.starts_with(b"\x89PNG"), "a PNG screenshot");
+    let artefacts = workspace().join("target/test-artefacts");
+    std::fs::create_dir_all(&artefacts).unwrap();
+    std::fs::write(artefacts.join("live-page.png"), png).unwrap();
+}

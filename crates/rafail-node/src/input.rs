@@ -34,6 +34,7 @@ use rafail::runtime::observation::Observation;
 
 use crate::counters::{Counters, bump};
 use crate::slot::{EpisodeChange, NewestSlot};
+use crate::tap::{FrameTap, Taps};
 use crate::wire::{self, Command, WireError};
 
 /// Why an observation or control payload was not handed to the loop.
@@ -120,6 +121,7 @@ pub struct Receiver<const N: usize, const R: usize> {
     counters: Arc<Counters>,
     slot: Arc<NewestSlot<Observation<N, R>>>,
     state: Mutex<State<N, R>>,
+    taps: Taps,
 }
 
 impl<const N: usize, const R: usize> Receiver<N, R> {
@@ -139,7 +141,15 @@ impl<const N: usize, const R: usize> Receiver<N, R> {
                 last_seq: None,
                 candidate: None,
             }),
+            taps: Taps::new(),
         }
+    }
+
+    /// Shows every accepted observation to `taps` (on the receiving thread, before the loop
+    /// gets it).
+    pub fn with_taps(mut self, taps: Taps) -> Self {
+        self.taps = taps;
+        self
     }
 
     fn count(&self, e: WireError) -> Rejected {
@@ -186,6 +196,10 @@ impl<const N: usize, const R: usize> Receiver<N, R> {
             }
         }
         bump(&self.counters.accepted);
+        if !self.taps.is_empty() {
+            let frame = FrameTap::of(&state.scratch, state.episode);
+            self.taps.iter().for_each(|t| t.frame(&frame));
+        }
         if self.slot.put(&mut state.scratch) {
             bump(&self.counters.overwritten);
         }

@@ -19,7 +19,10 @@
 //! - [`counters`]: the fault counters every report carries ([`wire::Faults`]).
 //! - [`denials`]: the count of messages the access-control list dropped, read from zenoh.
 //! - [`node`]: the session, the loop and publisher threads, the [`Node`] handle.
+//! - [`record`]: MCAP recordings of a node (Foxglove opens them; `rafail replay --mcap`).
 //! - [`replay`]: the replay publisher behind `rafail replay`.
+//! - [`tap`]: the node's observers beside zenoh (live page, recorder) and what they are given.
+//! - [`view`]: the operator's live page (`rafail node --http`).
 //!
 //! ```no_run
 //! use rafail_node::{Hooks, Node, NodeConfig};
@@ -36,9 +39,12 @@ pub mod denials;
 pub mod input;
 pub mod keys;
 pub mod node;
+pub mod record;
 pub mod replay;
 pub mod security;
 pub mod slot;
+pub mod tap;
+pub mod view;
 pub mod wire;
 
 pub use config::{LoopSettings, Mode, NodeConfig, ZenohSettings};
@@ -46,4 +52,5 @@ pub use keys::Keys;
 pub use node::{Hooks, LoopProbe, Node, NodeError, NodeSummary, Summary};
 pub use replay::{Labels, ReplayConfig, ReplayOutcome, replay};
 pub use security::{Role, Security, SecurityMode};
+pub use view::LiveView;
 pub use wire::{Faults, SCHEMA_VERSION};

@@ -43,6 +43,7 @@ use crate::input::Receiver;
 use crate::keys::Keys;
 use crate::security::Role;
 use crate::slot::{EpisodeChange, NewestSlot};
+use crate::tap::{AlarmRecord, Taps, TickRecord};
 use crate::wire::{self, ALARM_CAPACITY, AlarmMessage, Faults, Kind, REPORT_CAPACITY};
 
 /// Why the node did not start or stopped badly. The messages say how to fix it.
@@ -139,6 +140,9 @@ pub struct Hooks {
     pub on_publish: Option<PublishHook>,
     /// See [`LoopProbe`].
     pub loop_probe: Option<LoopProbe>,
+    /// Observers of the accepted observations, the reports and the alarms (the live page, the
+    /// recorder): see [`crate::tap`].
+    pub taps: Taps,
 }
 
 impl core::fmt::Debug for Hooks {
@@ -146,6 +150,7 @@ impl core::fmt::Debug for Hooks {
         f.debug_struct("Hooks")
             .field("on_publish", &self.on_publish.is_some())
             .field("loop_probe", &self.loop_probe)
+            .field("taps", &self.taps.len())
             .finish()
     }
 }
@@ -521,6 +526,9 @@ struct PublisherContext {
     outbox: Arc<Outbox>,
     counters: Arc<Counters>,
     hook: Option<PublishHook>,
+    /// The taps, and the decoder of the task's report payloads they are given.
+    taps: Taps,
+    decode_report: fn(&[u8]) -> Option<TickRecord>,
     /// Whether an access-control list runs, whose drops the thread reads ([`denials`]).
     access_controlled: bool,
 }
@@ -573,6 +581,26 @@ fn run_publisher(mut ctx: PublisherContext) {
         }
         if let Some(hook) = ctx.hook.as_mut() {
             hook(&summary, &bytes);
+        }
+        tap_message(&ctx, summary.kind, &bytes);
+    }
+}
+
+/// Hands a published report or alarm to the taps.
+fn tap_message(ctx: &PublisherContext, kind: Kind, payload: &[u8]) {
+    if ctx.taps.is_empty() {
+        return;
+    }
+    match kind {
+        Kind::Alarm => {
+            if let Some(alarm) = AlarmRecord::from_payload(payload) {
+                ctx.taps.iter().for_each(|t| t.alarm(&alarm));
+            }
+        }
+        _ => {
+            if let Some(tick) = (ctx.decode_report)(payload) {
+                ctx.taps.iter().for_each(|t| t.tick(&tick));
+            }
         }
     }
 }
@@ -763,11 +791,12 @@ fn start_typed<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
         .map_err(zenoh_error("open the session"))?;
     let counters = Arc::new(Counters::default());
     let slot = Arc::new(NewestSlot::new(Box::<Observation<N, R>>::default()));
-    let receiver = Arc::new(Receiver::new(
-        task.spec_hash,
-        counters.clone(),
-        slot.clone(),
-    ));
+    for tap in &hooks.taps {
+        tap.start(task);
+    }
+    let receiver = Arc::new(
+        Receiver::new(task.spec_hash, counters.clone(), slot.clone()).with_taps(hooks.taps.clone()),
+    );
     let mut subscribers = Vec::new();
     let rx = receiver.clone();
     subscribers.push(
@@ -817,6 +846,8 @@ fn start_typed<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
         outbox: outbox.clone(),
         counters: counters.clone(),
         hook: hooks.on_publish,
+        taps: hooks.taps,
+        decode_report: TickRecord::from_payload::<R>,
         access_controlled: config.security.is_authenticated(),
     };
     let publisher_thread = std::thread::Builder::new()

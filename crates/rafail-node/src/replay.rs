@@ -12,6 +12,10 @@
 //! fast as the node ticks, never overwriting one): the mode for comparing with `rafail run`
 //! on a loaded machine, where a 10 Hz publisher and a 10 Hz loop can drift into each other's
 //! phase and the newest-wins slot then drops observations (counted as `overwritten`).
+//!
+//! `rafail replay --mcap FILE` ([`replay_recording`]) replays one episode of a node's MCAP
+//! recording ([`crate::record`]) the same way: each frame's points, state and labels as the
+//! recorded node received them, numbered anew (`seq = step + 1`, `stamp_ns = step * period`).
 
 use std::path::Path;
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
@@ -28,6 +32,7 @@ use zenoh::qos::CongestionControl;
 use crate::config::{DEFAULT_ROBOT, ZenohSettings};
 use crate::keys::Keys;
 use crate::node::zenoh_error;
+use crate::record::{RecordedFrame, Recording};
 use crate::security::{Role, Security};
 use crate::wire::{self, Command, Faults};
 
@@ -236,9 +241,10 @@ pub struct ReplayConfig {
     pub security: Security,
     /// Observations per second (default: the task's rate).
     pub rate_hz: Option<f64>,
-    /// Importance and progress source.
+    /// Importance and progress source (not used for a recording, whose frames carry their
+    /// own).
     pub labels: Labels,
-    /// Episode id sent to the node (default: the store's episode index).
+    /// Episode id sent to the node (default: the store's episode index, or the recorded one).
     pub episode_id: Option<u32>,
     /// Wait for the node's report of each observation before sending the next.
     pub lockstep: bool,
@@ -301,7 +307,7 @@ pub struct ReplayAlarm {
 pub struct ReplayOutcome {
     /// The task.
     pub task: &'static str,
-    /// The store episode replayed.
+    /// The store episode replayed (a recording's: its recorded episode id).
     pub store_episode: usize,
     /// The episode id sent to the node.
     pub episode_id: u32,
@@ -336,15 +342,44 @@ impl ReplayOutcome {
     }
 }
 
-/// One episode's frames, loaded once, filling observations the way `rafail run` does.
+/// Where the frames' progress and importance come from.
+#[derive(Debug)]
+enum FrameLabels {
+    /// A store's label arrays (progress `[T]`, importance `[T * R]`, `None` where the store has
+    /// none), sent as [`Labels`] says.
+    Store {
+        progress: Option<Vec<f32>>,
+        importance: Option<Vec<f32>>,
+    },
+    /// Each frame's own, as the node received it (a recording): sent as they are.
+    Recorded {
+        progress: Vec<Option<f32>>,
+        importance: Vec<Option<Vec<f32>>>,
+    },
+}
+
+/// One episode's frames, loaded once, filling observations the way `rafail run` does. A frame
+/// has any number of points (a store's frames all have the store's `points_per_frame`, a
+/// recording's what the policy sent).
+///
+/// Frames of a store ([`EpisodeFrames::load`]) carry the store's labels, which
+/// [`EpisodeFrames::fill`] sends as its `labels` say. Frames of a recording
+/// ([`EpisodeFrames::from_recording`]) carry their own labels
+/// ([`EpisodeFrames::carries_own_labels`]): each frame's progress and importance as the node
+/// received them (none where the policy sent none), which `fill` sends as they are, whatever
+/// its `labels` say: a recording replays as it was received.
 #[derive(Debug)]
 pub struct EpisodeFrames {
     steps: usize,
+    /// Step `s`'s points are `offsets[s]..offsets[s + 1]` of `points` and `entities`.
+    offsets: Vec<usize>,
     points: Vec<[f32; 3]>,
     entities: Vec<u8>,
     states: Vec<[f32; 8]>,
-    progress: Option<Vec<f32>>,
-    importance: Option<Vec<f32>>,
+    /// The frames' labels, and whether they are their own.
+    labels: FrameLabels,
+    /// The episode recorded (frames of a recording).
+    episode: Option<u32>,
 }
 
 impl EpisodeFrames {
@@ -366,13 +401,85 @@ impl EpisodeFrames {
         let err = |e: DataError| ReplayError(e.to_string());
         let (points, entities) = store.points(range.clone()).map_err(err)?;
         let (progress, importance) = labels.read(store, range.clone()).map_err(err)?;
+        let steps = range.len();
+        let n = points.len() / steps.max(1);
         Ok(EpisodeFrames {
-            steps: range.len(),
+            steps,
+            offsets: (0..=steps).map(|s| s * n).collect(),
             points,
             entities,
             states: store.states(range).map_err(err)?,
-            progress,
-            importance,
+            labels: FrameLabels::Store {
+                progress,
+                importance,
+            },
+            episode: None,
+        })
+    }
+
+    /// The frames of one episode of `recording` (default: the episode of its first frame), in
+    /// the order recorded, up to the first frame whose `seq` is not above the one before (the
+    /// same episode id sent again after a reset). Their labels are their own (see the type's
+    /// docs); their `seq` and stamps are not kept (a replay numbers its observations anew).
+    pub fn from_recording(
+        recording: &Recording,
+        episode: Option<u32>,
+    ) -> Result<EpisodeFrames, ReplayError> {
+        let Some(first) = recording.frames.first() else {
+            return Err(ReplayError(format!(
+                "the recording of {} holds no observations: nothing to replay",
+                recording.task
+            )));
+        };
+        let wanted = episode.or(first.episode);
+        let mut chosen: Vec<&RecordedFrame> = Vec::new();
+        for frame in recording.frames.iter().skip_while(|f| f.episode != wanted) {
+            if frame.episode != wanted || chosen.last().is_some_and(|last| frame.seq <= last.seq) {
+                break;
+            }
+            chosen.push(frame);
+        }
+        if chosen.is_empty() {
+            let mut episodes: Vec<u32> =
+                recording.frames.iter().filter_map(|f| f.episode).collect();
+            episodes.sort_unstable();
+            episodes.dedup();
+            let shown = |e: Option<u32>| e.map_or("none".to_owned(), |e| e.to_string());
+            return Err(ReplayError(format!(
+                "the recording has no observations of episode {} (its episodes: {}) — pick one with --episode",
+                shown(wanted),
+                episodes
+                    .iter()
+                    .map(|e| e.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )));
+        }
+        let mut offsets = Vec::with_capacity(chosen.len() + 1);
+        offsets.push(0);
+        let total = chosen.iter().map(|f| f.points.len()).sum();
+        let mut points = Vec::with_capacity(total);
+        let mut entities = Vec::with_capacity(total);
+        let mut states = Vec::with_capacity(chosen.len());
+        for frame in &chosen {
+            points.extend(frame.points.iter().map(|p| p.xyz));
+            entities.extend(frame.points.iter().map(|p| p.entity));
+            offsets.push(points.len());
+            let [x, y, z] = frame.ee_pose.position;
+            let [qx, qy, qz, qw] = frame.ee_pose.orientation;
+            states.push([x, y, z, qx, qy, qz, qw, frame.gripper]);
+        }
+        Ok(EpisodeFrames {
+            steps: chosen.len(),
+            offsets,
+            points,
+            entities,
+            states,
+            labels: FrameLabels::Recorded {
+                progress: chosen.iter().map(|f| f.progress).collect(),
+                importance: chosen.iter().map(|f| f.importance.clone()).collect(),
+            },
+            episode: wanted,
         })
     }
 
@@ -381,12 +488,37 @@ impl EpisodeFrames {
         self.steps
     }
 
-    /// Whether the store has progress and importance labels.
-    pub fn has_labels(&self) -> bool {
-        self.progress.is_some() && self.importance.is_some()
+    /// Points of step `step`.
+    pub fn points_at(&self, step: usize) -> usize {
+        self.offsets[step + 1] - self.offsets[step]
     }
 
-    /// Fills `observation` with step `step` (`seq = step + 1`, `stamp_ns = step * period_ns`).
+    /// Whether the store has progress and importance labels (frames that carry their own
+    /// have them by definition, whether or not the policy sent any).
+    pub fn has_labels(&self) -> bool {
+        match &self.labels {
+            FrameLabels::Store {
+                progress,
+                importance,
+            } => progress.is_some() && importance.is_some(),
+            FrameLabels::Recorded { .. } => true,
+        }
+    }
+
+    /// Whether the frames carry their own labels (a recording's), which [`EpisodeFrames::fill`]
+    /// sends whatever its `labels` say.
+    pub fn carries_own_labels(&self) -> bool {
+        matches!(self.labels, FrameLabels::Recorded { .. })
+    }
+
+    /// The episode recorded (frames of a recording; `None` for a store's, or a recording of a
+    /// node that had no episode).
+    pub fn episode(&self) -> Option<u32> {
+        self.episode
+    }
+
+    /// Fills `observation` with step `step` (`seq = step + 1`, `stamp_ns = step * period_ns`);
+    /// progress and importance as `labels` say, or the frame's own (see the type's docs).
     pub fn fill<const N: usize, const R: usize>(
         &self,
         step: usize,
@@ -394,9 +526,8 @@ impl EpisodeFrames {
         labels: Labels,
         observation: &mut Observation<N, R>,
     ) {
-        let n = self.points.len() / self.steps.max(1);
         observation.clear(step as u64 + 1, step as u64 * period_ns);
-        let frame = step * n..(step + 1) * n;
+        let frame = self.offsets[step]..self.offsets[step + 1];
         for (xyz, &entity) in self.points[frame.clone()].iter().zip(&self.entities[frame]) {
             if observation.push_point(*xyz, entity).is_err() {
                 break;
@@ -408,14 +539,52 @@ impl EpisodeFrames {
             orientation: [s[3], s[4], s[5], s[6]],
         };
         observation.gripper = s[7];
-        if labels != Labels::Estimator {
-            observation.progress = self.progress.as_ref().map(|p| p[step]);
-            let mut row = [0.0; R];
-            if let Some(imp) = &self.importance {
-                row.copy_from_slice(&imp[step * R..(step + 1) * R]);
+        match &self.labels {
+            FrameLabels::Recorded {
+                progress,
+                importance,
+            } => {
+                observation.progress = progress[step];
+                observation.importance = importance[step].as_ref().map(|values| {
+                    let mut row = [0.0; R];
+                    for (to, from) in row.iter_mut().zip(values) {
+                        *to = *from;
+                    }
+                    row
+                });
             }
-            observation.importance = Some(row);
+            FrameLabels::Store {
+                progress,
+                importance,
+            } => {
+                if labels != Labels::Estimator {
+                    observation.progress = progress.as_ref().map(|p| p[step]);
+                    let mut row = [0.0; R];
+                    if let Some(imp) = importance {
+                        row.copy_from_slice(&imp[step * R..(step + 1) * R]);
+                    }
+                    observation.importance = Some(row);
+                }
+            }
         }
+    }
+
+    /// An error when a frame's importance row is not `r` long (frames of a recording of
+    /// another task).
+    fn check_relationships(&self, r: usize) -> Result<(), ReplayError> {
+        if let FrameLabels::Recorded { importance, .. } = &self.labels
+            && let Some((step, row)) = importance.iter().enumerate().find_map(|(s, row)| {
+                row.as_ref()
+                    .filter(|row| row.len() != r)
+                    .map(|row| (s, row))
+            })
+        {
+            return Err(ReplayError(format!(
+                "recorded frame {step} has {} importances, the task {r} relationships",
+                row.len()
+            )));
+        }
+        Ok(())
     }
 }
 
@@ -439,10 +608,50 @@ pub fn replay(
         None => store_task(store)?,
     };
     rafail::with_task!(name.as_str(), t => {
-        replay_typed::<{ t::OBSERVATION_POINTS }, { t::RELATIONSHIPS }>(&t::TASK, store, episode, config)
+        replay_store::<{ t::OBSERVATION_POINTS }, { t::RELATIONSHIPS }>(&t::TASK, store, episode, config)
     }, _ => Err(ReplayError(format!(
         "{}: task `{name}` is not compiled into this build (compiled: {})",
         store.display(),
+        rafail::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+    ))))
+}
+
+/// Replays one episode of the recording at `path` (default: the episode of its first frame) to
+/// the node of `config.robot`, each frame as the node received it: its points, state and own
+/// labels (`config.labels` is not used). Observations are numbered anew as a store's are
+/// (`seq = step + 1`, `stamp_ns = step * period`; the recorded ones are not sent). The episode
+/// id sent is `config.episode_id`, else the recorded one (0 if it had none). The recording must
+/// be of a compiled task with the same spec hash.
+pub fn replay_recording(
+    path: &Path,
+    episode: Option<u32>,
+    config: &ReplayConfig,
+) -> Result<ReplayOutcome, ReplayError> {
+    let recording = crate::record::read_recording(path)?;
+    let frames = EpisodeFrames::from_recording(&recording, episode)
+        .map_err(|e| ReplayError(format!("{}: {e}", path.display())))?;
+    let name = recording.task.as_str();
+    rafail::with_task!(name, t => {
+        if t::TASK.spec_hash != recording.spec_hash {
+            return Err(ReplayError(format!(
+                "{}: recorded for another spec of {name} (spec hash {:016x}, this build's {:016x}) — replay it with the build that recorded it, or record again",
+                path.display(),
+                recording.spec_hash,
+                t::TASK.spec_hash
+            )));
+        }
+        let id = frames.episode().unwrap_or(0);
+        replay_frames::<{ t::OBSERVATION_POINTS }, { t::RELATIONSHIPS }>(
+            &t::TASK,
+            &frames,
+            usize::try_from(id).unwrap_or(usize::MAX),
+            id,
+            config,
+        )
+    }, _ => Err(ReplayError(format!(
+        "{}: task `{}` is not compiled into this build (compiled: {})",
+        path.display(),
+        name.escape_debug(),
         rafail::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
     ))))
 }
@@ -481,7 +690,8 @@ fn wait_for<const R: usize>(
     }
 }
 
-fn replay_typed<const N: usize, const R: usize>(
+/// Replays episode `episode` of the store at `store_path`.
+fn replay_store<const N: usize, const R: usize>(
     task: &'static TaskTable,
     store_path: &Path,
     episode: usize,
@@ -498,6 +708,20 @@ fn replay_typed<const N: usize, const R: usize>(
             config.labels.arrays()
         )));
     }
+    let episode_id = u32::try_from(episode).unwrap_or(u32::MAX);
+    replay_frames::<N, R>(task, &frames, episode, episode_id, config)
+}
+
+/// Replays `frames` (`store_episode` in the outcome; `default_id` the episode id sent unless
+/// `config.episode_id` says another).
+fn replay_frames<const N: usize, const R: usize>(
+    task: &'static TaskTable,
+    frames: &EpisodeFrames,
+    store_episode: usize,
+    default_id: u32,
+    config: &ReplayConfig,
+) -> Result<ReplayOutcome, ReplayError> {
+    frames.check_relationships(R)?;
     let keys = Keys::new(&config.robot, task.name).map_err(|e| ReplayError(e.to_string()))?;
     let period = match config.rate_hz {
         Some(rate) if rate.is_finite() && rate > 0.0 => Duration::from_secs_f64(1.0 / rate),
@@ -506,9 +730,7 @@ fn replay_typed<const N: usize, const R: usize>(
         }
         None => Duration::from_nanos(task.period_ns),
     };
-    let episode_id = config
-        .episode_id
-        .unwrap_or_else(|| u32::try_from(episode).unwrap_or(u32::MAX));
+    let episode_id = config.episode_id.unwrap_or(default_id);
     let zenoh_config = config
         .zenoh
         .to_zenoh_secured(&config.security, Role::Policy, &keys)
@@ -585,7 +807,7 @@ fn replay_typed<const N: usize, const R: usize>(
 
     let mut outcome = ReplayOutcome {
         task: task.name,
-        store_episode: episode,
+        store_episode,
         episode_id,
         steps: frames.steps(),
         ..ReplayOutcome::default()

@@ -12,6 +12,8 @@
 //! - `wire_fuzz`: every wire decoder on 100,000 valid and 100,000 mutated messages each (no
 //!   panic, valid ones round-trip);
 //! - `python`: the Python alarm monitor (`examples/zenoh/alarms.py`) against a node;
+//! - `record`: MCAP recordings written and read back bit for bit, hostile files refused, a
+//!   node's recording read by Foxglove's Python `mcap` library and replayed to the same alarm;
 //! - `security`: a node under mutual TLS takes observations and control only from the policy's
 //!   certificate, reports only to the policy and monitors; sessions without a certificate of
 //!   the network's CA get no link at all.
@@ -30,6 +32,8 @@ mod equivalence;
 mod faults;
 #[path = "node/python.rs"]
 mod python;
+#[path = "node/record.rs"]
+mod record;
 #[path = "node/security.rs"]
 mod security;
 #[path = "node/soak.rs"]

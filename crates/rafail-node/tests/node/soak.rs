@@ -59,6 +59,7 @@ fn soak(ticks: u64, rate_hz: f64) {
             started: probe_started,
             finished: probe_finished,
         }),
+        ..Hooks::default()
     };
     let node = start_node(&config, hooks);
     let peer = Arc::new(Peer::new(

@@ -1,0 +1,168 @@
+//! Taps: the node's observers beside zenoh (the live page of [`crate::view`] and the MCAP
+//! recorder of [`crate::record`]), and the task-independent values they are given.
+//!
+//! A tap sees each accepted observation on the thread that received it (a zenoh callback),
+//! and each report and alarm on the publisher thread after it was published; never anything on
+//! the loop thread, which stays as it is (no allocation, no lock a tap could hold). A tap must
+//! return quickly: it copies what it needs and hands it on (a slow browser or disk costs the
+//! tap's own thread, not the node's). Reports the outbox dropped (`reports_dropped`) are not
+//! tapped either.
+
+use std::sync::Arc;
+
+use rafail::TaskTable;
+use rafail::runtime::observation::{EePose, Observation, ObservedPoint};
+use rafail::runtime::report::{
+    Alarm, InputReport, RelationshipReport, Source, TickReport, TickStatus, TickTiming,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::wire::{self, Faults};
+
+/// One accepted observation, borrowed from the receiver's storage.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameTap<'a> {
+    /// Its episode.
+    pub episode: Option<u32>,
+    /// Its sequence number.
+    pub seq: u64,
+    /// Its capture stamp (the publisher's clock).
+    pub stamp_ns: u64,
+    /// The end-effector pose.
+    pub ee_pose: EePose,
+    /// The gripper opening.
+    pub gripper: f32,
+    /// The policy's progress, if it sent one.
+    pub progress: Option<f32>,
+    /// The policy's importances (spec order), if it sent them.
+    pub importance: Option<&'a [f32]>,
+    /// The points (entity index, or 255 for background).
+    pub points: &'a [ObservedPoint],
+}
+
+impl<'a> FrameTap<'a> {
+    /// The tap of `observation` in `episode`.
+    pub fn of<const N: usize, const R: usize>(
+        observation: &'a Observation<N, R>,
+        episode: Option<u32>,
+    ) -> Self {
+        FrameTap {
+            episode,
+            seq: observation.seq,
+            stamp_ns: observation.stamp_ns,
+            ee_pose: observation.ee_pose,
+            gripper: observation.gripper,
+            progress: observation.progress,
+            importance: observation.importance.as_ref().map(|row| &row[..]),
+            points: &observation.points,
+        }
+    }
+}
+
+/// One tick report with the node's fault counters, for any number of relationships.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TickRecord {
+    /// The episode at that tick.
+    pub episode: Option<u32>,
+    /// The node's tick.
+    pub tick: u64,
+    /// The observation's sequence number (the last evaluated one on a stale tick).
+    pub seq: u64,
+    /// What the tick did.
+    pub status: TickStatus,
+    /// The progress used.
+    pub progress: f32,
+    /// Where it came from.
+    pub progress_source: Source,
+    /// Where the importances came from.
+    pub importance_source: Source,
+    /// Per relationship, spec order.
+    pub relationships: Vec<RelationshipReport>,
+    /// The relationship that fired this tick.
+    pub fired: Option<u8>,
+    /// The episode's latched alarm.
+    pub alarm: Option<Alarm>,
+    /// Input problems of the tick.
+    pub input: InputReport,
+    /// The tick's timing.
+    pub timing: TickTiming,
+    /// The node's fault counters at the end of the tick.
+    pub faults: Faults,
+}
+
+impl TickRecord {
+    /// The record of `report` in `episode`.
+    pub fn new<const R: usize>(
+        episode: Option<u32>,
+        report: &TickReport<R>,
+        faults: &Faults,
+    ) -> Self {
+        TickRecord {
+            episode,
+            tick: report.tick,
+            seq: report.seq,
+            status: report.status,
+            progress: report.progress,
+            progress_source: report.progress_source,
+            importance_source: report.importance_source,
+            relationships: report.relationships.to_vec(),
+            fired: report.fired,
+            alarm: report.alarm,
+            input: report.input,
+            timing: report.timing,
+            faults: *faults,
+        }
+    }
+
+    /// The record of a report payload of a task with `R` relationships (`None` when it does
+    /// not decode).
+    pub fn from_payload<const R: usize>(payload: &[u8]) -> Option<Self> {
+        let message = wire::decode_report::<R>(payload).ok()?;
+        Some(TickRecord::new(
+            message.episode,
+            &message.report,
+            &message.faults,
+        ))
+    }
+}
+
+/// The episode's alarm as the node published it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AlarmRecord {
+    /// The episode that failed.
+    pub episode: Option<u32>,
+    /// The runtime's latched alarm.
+    pub alarm: Alarm,
+    /// Capture stamp of the observation that fired.
+    pub stamp_ns: u64,
+    /// The relationship's name.
+    pub relationship: String,
+}
+
+impl AlarmRecord {
+    /// The record of an alarm payload (`None` when it does not decode).
+    pub fn from_payload(payload: &[u8]) -> Option<Self> {
+        let message = wire::decode_alarm(payload).ok()?;
+        Some(AlarmRecord {
+            episode: message.episode,
+            alarm: message.alarm,
+            stamp_ns: message.stamp_ns,
+            relationship: message.relationship.to_owned(),
+        })
+    }
+}
+
+/// An observer of a running node. Every method has an empty default.
+pub trait Tap: Send + Sync + core::fmt::Debug {
+    /// Once, when the node knows its task (before any other call).
+    fn start(&self, _task: &'static TaskTable) {}
+    /// Each accepted observation (on a zenoh thread).
+    fn frame(&self, _frame: &FrameTap<'_>) {}
+    /// Each published report (on the publisher thread).
+    fn tick(&self, _tick: &TickRecord) {}
+    /// Each published alarm (on the publisher thread, before the report of its tick).
+    fn alarm(&self, _alarm: &AlarmRecord) {}
+}
+
+/// The taps of a node.
+pub type Taps = Vec<Arc<dyn Tap>>;
