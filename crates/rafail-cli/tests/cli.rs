@@ -1584,7 +1584,11 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
         "store",
     ];
     let run = rafail_ok(
-        &[&["run", "--model", "m.rafail"][..], &episode].concat(),
+        &[
+            &["run", "--model", "m.rafail", "--record", "run.mcap"][..],
+            &episode,
+        ]
+        .concat(),
         &dir,
     );
     let run_out = String::from_utf8_lossy(&run.stdout).into_owned();
@@ -1614,6 +1618,8 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
                     "127.0.0.1:0",
                     "--listen",
                     &listen,
+                    "--record",
+                    "node.mcap",
                 ][..],
                 &zenoh,
             ]
@@ -1671,6 +1677,17 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
     assert!(node.wait().unwrap().success());
     let node_lines = node_lines.join().unwrap().unwrap();
     assert!(node_lines.contains("stopped after"), "{node_lines}");
+    assert!(
+        node_lines.contains("1 alarm(s) to node.mcap"),
+        "{node_lines}"
+    );
+    // Both recordings hold the episode and the alarm `rafail run` reported.
+    for file in ["run.mcap", "node.mcap"] {
+        let recording = rafail_node::record::read_recording(&dir.join(file)).unwrap();
+        assert_eq!(recording.frames.len(), 100, "{file}: one frame per step");
+        assert_eq!(recording.alarms.len(), 1, "{file}");
+        assert_eq!(recording.alarms[0].relationship, relationship, "{file}");
+    }
 
     let seen: serde_json::Value = serde_json::from_str(&seen).unwrap();
     assert_eq!(seen["errors"], serde_json::json!([]), "no script errors");

@@ -419,6 +419,7 @@ fn spawn_connection(mut stream: TcpStream, hub: &Arc<Hub>) -> Option<JoinHandle<
             "text/plain",
             b"too many connections\n",
         );
+        close_gracefully(stream);
         return None;
     }
     std::thread::Builder::new()
@@ -522,6 +523,15 @@ fn parse_request_line(head: &[u8]) -> Result<Request, BadRequest> {
     })
 }
 
+/// Closes a connection whose request may not have been read to its end: without reading what
+/// is left, the kernel would reset the connection and the client could lose the response.
+/// Bounded: at most 64 KiB within 200 ms.
+fn close_gracefully(mut stream: TcpStream) {
+    let _ = stream.shutdown(std::net::Shutdown::Write);
+    let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
+    let _ = std::io::copy(&mut (&mut stream).take(64 * 1024), &mut std::io::sink());
+}
+
 fn respond(
     stream: &mut TcpStream,
     status: &str,
@@ -553,21 +563,21 @@ fn serve_connection(mut stream: TcpStream, hub: &Arc<Hub>) -> std::io::Result<()
         Ok(request) => request,
         Err(e) => {
             let body = format!("{}\n", e.reason);
-            return respond(
+            respond(
                 &mut stream,
                 e.status,
                 "text/plain; charset=utf-8",
                 body.as_bytes(),
-            );
+            )?;
+            close_gracefully(stream);
+            return Ok(());
         }
     };
-    if request.method != "GET" && request.method != "HEAD" {
-        return respond(
-            &mut stream,
-            "405 Method Not Allowed",
-            "text/plain",
-            b"the page is read-only: GET only\n",
-        );
+    if request.method != "GET" {
+        let refusal = b"the page is read-only: GET only\n";
+        respond(&mut stream, "405 Method Not Allowed", "text/plain", refusal)?;
+        close_gracefully(stream);
+        return Ok(());
     }
     match request.path.as_str() {
         "/" | "/index.html" => respond(
@@ -688,6 +698,145 @@ fn stream_events(mut stream: TcpStream, hub: &Arc<Hub>) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn send(addr: SocketAddr, request: &[u8]) -> String {
+        let mut stream = TcpStream::connect(addr).unwrap();
+        stream.write_all(request).unwrap();
+        let mut response = String::new();
+        stream.read_to_string(&mut response).unwrap();
+        response
+    }
+
+    fn tick(tick: u64, episode: Option<u32>) -> TickRecord {
+        let report = rafail::runtime::report::TickReport::<3> {
+            tick,
+            seq: tick,
+            ..Default::default()
+        };
+        TickRecord::new(episode, &report, &crate::wire::Faults::default())
+    }
+
+    fn read_until(stream: &mut TcpStream, marker: &str) -> String {
+        let mut seen = Vec::new();
+        let mut buf = [0_u8; 4096];
+        while !String::from_utf8_lossy(&seen).contains(marker) {
+            let n = stream.read(&mut buf).unwrap();
+            assert!(
+                n > 0,
+                "closed before `{marker}`: {}",
+                String::from_utf8_lossy(&seen)
+            );
+            seen.extend_from_slice(&buf[..n]);
+        }
+        String::from_utf8_lossy(&seen).into_owned()
+    }
+
+    #[test]
+    fn the_server_answers_each_route_and_refuses_the_rest() {
+        let view = LiveView::serve("127.0.0.1:0".parse().unwrap()).unwrap();
+        let addr = view.local_addr();
+        let tap = view.tap();
+        tap.start(&rafail::pickplace::TASK);
+        tap.tick(&tick(0, Some(3)));
+        let page = send(addr, b"GET / HTTP/1.1\r\n\r\n");
+        assert!(page.starts_with("HTTP/1.1 200 OK\r\n"), "{page}");
+        assert!(page.contains("Content-Security-Policy: default-src 'self'"));
+        assert!(page.contains("<script src=\"/app.js\""));
+        assert!(send(addr, b"GET /app.js HTTP/1.1\r\n\r\n").contains("text/javascript"));
+        let state = send(addr, b"GET /state?x HTTP/1.1\r\n\r\n");
+        let body: serde_json::Value =
+            serde_json::from_str(state.split_once("\r\n\r\n").unwrap().1).unwrap();
+        assert_eq!(body["task"]["name"], "pickplace");
+        assert_eq!(body["task"]["relationships"][2]["name"], "cylinder-bowl");
+        assert_eq!(body["ticks"][0]["episode"], 3);
+        assert_eq!(body["latest"]["faults"]["received"], 0);
+        let refused = |request: &[u8], status: &str| {
+            let response = send(addr, request);
+            assert!(
+                response.starts_with(&format!("HTTP/1.1 {status}\r\n")),
+                "{response}"
+            );
+        };
+        refused(
+            b"POST /state HTTP/1.1\r\nContent-Length: 0\r\n\r\n",
+            "405 Method Not Allowed",
+        );
+        refused(b"GET /../etc/passwd HTTP/1.1\r\n\r\n", "404 Not Found");
+        refused(b"GET / HTTP/2.0\r\n\r\n", "505 HTTP Version Not Supported");
+        refused(b"BREW / HTTP/1.1\r\n\r\n", "405 Method Not Allowed");
+        let mut huge = b"GET / HTTP/1.1\r\nX: ".to_vec();
+        huge.extend(std::iter::repeat_n(b'a', 2 * MAX_REQUEST_BYTES));
+        refused(&huge, "431 Request Header Fields Too Large");
+    }
+
+    #[test]
+    fn an_event_stream_starts_with_the_state_and_follows_every_tick() {
+        let view = LiveView::serve("127.0.0.1:0".parse().unwrap()).unwrap();
+        let tap = view.tap();
+        tap.start(&rafail::pickplace::TASK);
+        tap.tick(&tick(0, Some(1)));
+        let mut early = TcpStream::connect(view.local_addr()).unwrap();
+        early.write_all(b"GET /events HTTP/1.1\r\n\r\n").unwrap();
+        let head = read_until(&mut early, "event: snapshot");
+        assert!(head.contains("Content-Type: text/event-stream"), "{head}");
+        tap.tick(&tick(1, Some(1)));
+        let alarm = AlarmRecord {
+            episode: Some(1),
+            alarm: Alarm {
+                tick: 1,
+                seq: 1,
+                relationship: 1,
+                ratio: 2.0,
+            },
+            stamp_ns: 0,
+            relationship: "gripper-bowl".into(),
+        };
+        tap.alarm(&alarm);
+        let events = read_until(&mut early, "event: alarm");
+        assert!(
+            events.contains("event: tick\ndata: {\"tick\":{"),
+            "{events}"
+        );
+        assert!(
+            events.contains("\"relationship\":\"gripper-bowl\""),
+            "{events}"
+        );
+        // A browser that connects now is sent both ticks and the alarm in its snapshot.
+        let mut late = TcpStream::connect(view.local_addr()).unwrap();
+        late.write_all(b"GET /events HTTP/1.1\r\n\r\n").unwrap();
+        // The head ends in CRLF CRLF; the snapshot is the first event ending in LF LF.
+        let snapshot = read_until(&mut late, "\n\n");
+        assert!(
+            snapshot.contains("\"relationship\":\"gripper-bowl\""),
+            "{snapshot}"
+        );
+        assert!(snapshot.contains("\"tick\":1"), "{snapshot}");
+        // A new episode clears the banner.
+        tap.tick(&tick(2, Some(2)));
+        let cleared = read_until(&mut late, "event: alarm\ndata: null");
+        assert!(cleared.contains("event: latest"), "{cleared}");
+    }
+
+    #[test]
+    fn connections_beyond_the_limit_are_answered_503() {
+        let view = LiveView::serve("127.0.0.1:0".parse().unwrap()).unwrap();
+        let addr = view.local_addr();
+        let held: Vec<TcpStream> = (0..MAX_CONNECTIONS)
+            .map(|_| {
+                let mut s = TcpStream::connect(addr).unwrap();
+                s.write_all(b"GET /events HTTP/1.1\r\n\r\n").unwrap();
+                read_until(&mut s, "event: snapshot");
+                s
+            })
+            .collect();
+        assert_eq!(view.connections(), MAX_CONNECTIONS);
+        let response = send(addr, b"GET / HTTP/1.1\r\n\r\n");
+        assert!(
+            response.starts_with("HTTP/1.1 503 Service Unavailable"),
+            "{response}"
+        );
+        drop(held);
+    }
 
     fn parse(text: &str) -> Result<Request, BadRequest> {
         read_request(&mut BufReader::new(text.as_bytes()))

@@ -6,14 +6,18 @@
 //! counted from its first tick to its last (none allowed), and the reports show that no latch
 //! is ever lost: once an episode's alarm is reported, every later report of that episode
 //! carries the same alarm, and every episode whose alarm observation was evaluated has one.
+//! The live page and the recorder are attached throughout, with one page connection that reads
+//! its events and one that never reads: the loop's allocations and latches are checked with
+//! them, and both keep working.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use rafail_node::config::{Mode, ZenohSettings};
+use rafail_node::record::RecorderTap;
 use rafail_node::wire::{self, Command};
-use rafail_node::{Hooks, LoopProbe};
+use rafail_node::{Hooks, LiveView, LoopProbe};
 
 use crate::common::*;
 
@@ -53,15 +57,30 @@ fn soak(ticks: u64, rate_hz: f64) {
     let port = free_port();
     let mut config = peer_config("soak", port, Some(rate_hz));
     config.timing.max_ticks = Some(ticks);
+    let view = LiveView::serve("127.0.0.1:0".parse().unwrap()).unwrap();
+    let scratch = Scratch::new("soak-record");
+    let recording = scratch.path("soak.mcap");
+    let recorder = RecorderTap::create(&recording).unwrap();
     let hooks = Hooks {
         on_publish: None,
         loop_probe: Some(LoopProbe {
             started: probe_started,
             finished: probe_finished,
         }),
-        ..Hooks::default()
+        taps: vec![view.tap(), recorder.clone()],
     };
     let node = start_node(&config, hooks);
+    let stalled = open_events(view.local_addr());
+    let reader = {
+        let mut stream = open_events(view.local_addr());
+        std::thread::spawn(move || {
+            let mut events = Vec::new();
+            let _ = std::io::Read::read_to_end(&mut stream, &mut events);
+            String::from_utf8_lossy(&events)
+                .matches("event: tick\n")
+                .count()
+        })
+    };
     let peer = Arc::new(Peer::new(
         &ZenohSettings::loopback(Mode::Peer, None, Some(port)),
         "soak",
@@ -115,6 +134,11 @@ fn soak(ticks: u64, rate_hz: f64) {
     done.store(true, Ordering::Relaxed);
     let sent = publisher.join().unwrap();
     let summary = node.wait().unwrap();
+    let state = get_state(view.local_addr());
+    drop(view);
+    drop(stalled);
+    let ticks_streamed = reader.join().unwrap();
+    let recorded = recorder.finish().unwrap();
     assert_eq!(summary.ticks, ticks);
     assert_eq!(
         LOOP_ALLOCATIONS.load(Ordering::SeqCst),
@@ -127,6 +151,18 @@ fn soak(ticks: u64, rate_hz: f64) {
         "{summary:?}"
     );
     assert!(f.episodes >= 3, "several episodes: {f:?}");
+    // The page kept its last 30 s (300 ticks at the task's 10 Hz) and streamed every tick it
+    // was given to the reading connection; the recorder wrote what it was handed.
+    let history = state["ticks"].as_array().unwrap().len();
+    assert_eq!(history as u64, ticks.min(300), "{}", state["deadline"]);
+    assert!(
+        ticks_streamed as u64 >= ticks / 2,
+        "{ticks_streamed} ticks streamed"
+    );
+    assert!(
+        recorded.frames > 0 && recorded.ticks + recorded.dropped >= ticks / 2,
+        "{recorded:?}"
+    );
     assert!(f.stale_ticks > 0, "some stale ticks: {f:?}");
     assert_eq!(
         f.malformed + f.truncated + f.wrong_version + f.other_task,
@@ -189,4 +225,21 @@ fn soak(ticks: u64, rate_hz: f64) {
         episodes_with_alarm,
         summary.deadline.worst_response_ns as f64 / 1e6
     );
+}
+
+/// A connection to the page's event stream, its request sent.
+fn open_events(addr: std::net::SocketAddr) -> std::net::TcpStream {
+    let mut stream = std::net::TcpStream::connect(addr).unwrap();
+    std::io::Write::write_all(&mut stream, b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+    stream
+}
+
+/// The page's `/state` document.
+fn get_state(addr: std::net::SocketAddr) -> serde_json::Value {
+    let mut stream = std::net::TcpStream::connect(addr).unwrap();
+    std::io::Write::write_all(&mut stream, b"GET /state HTTP/1.1\r\n\r\n").unwrap();
+    let mut response = String::new();
+    std::io::Read::read_to_string(&mut stream, &mut response).unwrap();
+    let body = response.split_once("\r\n\r\n").unwrap().1;
+    serde_json::from_str(body).unwrap()
 }
