@@ -173,10 +173,14 @@ fn faults_line(f: &Faults) -> String {
 
 /// The publisher-thread hook of `rafail node`: episode starts, alarms, growing fault
 /// counters, and with `verbose` every report.
-fn printer(verbose: bool) -> impl FnMut(&Summary, &[u8]) + Send {
+fn printer(verbose: bool, console: ConsoleLine) -> impl FnMut(&Summary, &[u8]) + Send {
     let mut episode = None;
     let mut seen = Faults::default();
     move |s: &Summary, _payload: &[u8]| {
+        // Shadows the module's `say!`: the publisher thread must never block on stdout.
+        macro_rules! say {
+            ($($arg:tt)*) => { console.send(format!($($arg)*)) };
+        }
         if s.episode != episode {
             match s.episode {
                 Some(e) => say!("episode {e}: started"),
@@ -228,6 +232,47 @@ fn printer(verbose: bool) -> impl FnMut(&Summary, &[u8]) + Send {
     }
 }
 
+/// Lines queued for the node's stdout thread. The printer runs on the node's publisher thread:
+/// a terminal or pipe that nobody reads would block it there, and with it the publication of
+/// reports and alarms; queued, a full queue drops the line instead (counted, and said once the
+/// output moves again).
+#[derive(Clone)]
+struct ConsoleLine {
+    queue: std::sync::mpsc::SyncSender<String>,
+    dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl ConsoleLine {
+    fn send(&self, line: String) {
+        if self.queue.try_send(line).is_err() {
+            self.dropped
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
+}
+
+/// Lines the stdout thread may hold before dropping them.
+const CONSOLE_LINES: usize = 1024;
+
+/// Starts the thread that writes queued lines to stdout; it ends when every sender is gone.
+fn console() -> (ConsoleLine, std::thread::JoinHandle<()>) {
+    let (queue, lines) = std::sync::mpsc::sync_channel::<String>(CONSOLE_LINES);
+    let dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let counted = dropped.clone();
+    let writer = std::thread::spawn(move || {
+        let mut said = 0;
+        for line in lines {
+            let now = counted.load(std::sync::atomic::Ordering::Relaxed);
+            if now > said {
+                say!("({} lines dropped: the output was not read)", now - said);
+                said = now;
+            }
+            say!("{line}");
+        }
+    });
+    (ConsoleLine { queue, dropped }, writer)
+}
+
 /// Runs `rafail node`.
 pub fn run_node(args: &NodeArgs) -> ExitCode {
     let mut config = match load_config(args.config.as_deref()) {
@@ -272,8 +317,9 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
             "warning: [security] mode = \"none\": no authentication — any process that reaches this node's endpoints can publish observations, start, reset or silence it and forge alarms; use mode = \"tls\" beside a robot (README: Securing the node)"
         );
     }
+    let (console_line, console_writer) = console();
     let mut hooks = Hooks {
-        on_publish: Some(Box::new(printer(args.verbose))),
+        on_publish: Some(Box::new(printer(args.verbose, console_line))),
         ..Hooks::default()
     };
     let view = match args.http.map(serve_page).transpose() {
@@ -322,6 +368,8 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
         std::thread::sleep(Duration::from_millis(100));
     }
     let stopped = node.stop();
+    // The publisher thread (and its printer) is gone: the queued lines come out first.
+    let _ = console_writer.join();
     if let Some(recorder) = &recorder {
         match recorder.finish() {
             Ok(s) => say!(

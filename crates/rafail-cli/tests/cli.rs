@@ -1744,3 +1744,52 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
     std::fs::create_dir_all(&artefacts).unwrap();
     std::fs::write(artefacts.join("live-page.png"), png).unwrap();
 }
+
+/// `rafail node` whose standard output nobody reads for a while (a full pipe): its printer
+/// drops lines, counted, instead of blocking the publisher thread, which keeps publishing every
+/// report (none dropped) until the node stops.
+#[test]
+fn a_node_whose_output_is_not_read_keeps_publishing() {
+    let dir = scratch("node-unread-output");
+    rafail_ok(
+        &[
+            "model",
+            "random",
+            "--task",
+            "pickplace",
+            "--out",
+            "m.rafail",
+        ],
+        &dir,
+    );
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rafail"))
+        .args([
+            "node",
+            "--model",
+            "m.rafail",
+            "--robot",
+            "unread",
+            "--rate-hz",
+            "1000",
+            "--max-ticks",
+            "4000",
+            "--verbose",
+        ])
+        .current_dir(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // A line per tick: far more than a pipe holds before the node stops.
+    std::thread::sleep(std::time::Duration::from_secs(6));
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut out).unwrap();
+    assert!(child.wait().unwrap().success());
+    let last = out.lines().last().unwrap_or_default();
+    assert!(last.starts_with("stopped after 4000 ticks"), "{last}");
+    assert!(!last.contains("reports_dropped"), "{last}");
+    assert!(
+        out.contains(" lines dropped: the output was not read)"),
+        "{last}"
+    );
+}
