@@ -17,7 +17,7 @@ use rafail_node::config::{Mode, ZenohSettings};
 
 use crate::common::*;
 
-fn workspace() -> PathBuf {
+pub(crate) fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
@@ -33,35 +33,46 @@ fn python() -> PathBuf {
     }
 }
 
-/// The interpreter, or `None` (after saying why) when it or eclipse-zenoh is missing and
-/// Python is not required.
-fn python_with_zenoh() -> Option<PathBuf> {
+/// The interpreter, or `None` (after saying why) when it cannot run `probe` (an import of
+/// `package`, installed from `requirements`) and Python is not required; `test` names the
+/// test that skips.
+pub(crate) fn python_with(
+    probe: &str,
+    package: &str,
+    requirements: &str,
+    test: &str,
+) -> Option<PathBuf> {
     let python = python();
-    let probe = Command::new(&python)
-        .args(["-c", "import zenoh; zenoh.Config()"])
-        .output();
-    let why = match probe {
+    let why = match Command::new(&python).args(["-c", probe]).output() {
         Ok(out) if out.status.success() => return Some(python),
         Ok(out) => format!(
-            "`{}` cannot import zenoh (eclipse-zenoh): {}",
+            "`{}` cannot import {package}: {}",
             python.display(),
             String::from_utf8_lossy(&out.stderr).trim()
         ),
         Err(err) => format!("cannot run `{}`: {err}", python.display()),
     };
-    let install = "install with `bash scripts/setup-python.sh` (or `.venv/bin/pip install -r \
-                   examples/zenoh/requirements.txt`) or set RAFAIL_PYTHON";
+    let install = format!(
+        "install with `bash scripts/setup-python.sh` (or `.venv/bin/pip install -r \
+         {requirements}`) or set RAFAIL_PYTHON"
+    );
     assert!(
         std::env::var_os("RAFAIL_REQUIRE_PYTHON").is_none(),
         "RAFAIL_REQUIRE_PYTHON is set but {why}; {install}"
     );
     // Straight to stderr, not through `eprintln!`, which the test harness captures: the skip
     // must show in the output of a plain `cargo test`.
-    let _ = writeln!(
-        std::io::stderr(),
-        "skipping the Python alarm monitor test: {why}; {install}"
-    );
+    let _ = writeln!(std::io::stderr(), "skipping {test}: {why}; {install}");
     None
+}
+
+fn python_with_zenoh() -> Option<PathBuf> {
+    python_with(
+        "import zenoh; zenoh.Config()",
+        "zenoh (eclipse-zenoh)",
+        "examples/zenoh/requirements.txt",
+        "the Python alarm monitor test",
+    )
 }
 
 #[test]

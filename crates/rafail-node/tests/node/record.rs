@@ -9,7 +9,6 @@
 //! unless `RAFAIL_REQUIRE_PYTHON` is set (CI sets it).
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Arc;
@@ -311,52 +310,21 @@ fn hostile_recordings_are_refused_with_what_is_wrong() {
     assert!(err.contains("cannot create the recording"), "{err}");
 }
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 /// The interpreter with `mcap`, or `None` (after saying why) when there is none and Python is
-/// not required (as `python.rs` finds it for eclipse-zenoh).
+/// not required.
 fn python_with_mcap() -> Option<PathBuf> {
-    let python = std::env::var_os("RAFAIL_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            let venv = workspace().join(".venv/bin/python");
-            if venv.exists() {
-                venv
-            } else {
-                PathBuf::from("python3")
-            }
-        });
-    let probe = Command::new(&python)
-        .args(["-c", "import mcap.reader"])
-        .output();
-    let why = match probe {
-        Ok(out) if out.status.success() => return Some(python),
-        Ok(out) => format!(
-            "`{}` cannot import mcap: {}",
-            python.display(),
-            String::from_utf8_lossy(&out.stderr).trim()
-        ),
-        Err(err) => format!("cannot run `{}`: {err}", python.display()),
-    };
-    let install = "install with `bash scripts/setup-python.sh` (or `.venv/bin/pip install -r \
-                   crates/rafail-node/tests/python/requirements.txt`) or set RAFAIL_PYTHON";
-    assert!(
-        std::env::var_os("RAFAIL_REQUIRE_PYTHON").is_none(),
-        "RAFAIL_REQUIRE_PYTHON is set but {why}; {install}"
-    );
-    let _ = writeln!(
-        std::io::stderr(),
-        "skipping the Python half of the recording test: {why}; {install}"
-    );
-    None
+    crate::python::python_with(
+        "import mcap.reader",
+        "mcap",
+        "crates/rafail-node/tests/python/requirements.txt",
+        "the Python half of the recording test",
+    )
 }
 
 /// What `read_mcap.py` prints for `path`.
 fn read_with_python(python: &Path, path: &Path) -> Value {
     let out = Command::new(python)
-        .arg(workspace().join("crates/rafail-node/tests/python/read_mcap.py"))
+        .arg(crate::python::workspace().join("crates/rafail-node/tests/python/read_mcap.py"))
         .arg(path)
         .output()
         .expect("run read_mcap.py");
