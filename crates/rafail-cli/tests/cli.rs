@@ -1634,7 +1634,7 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
     let page = line_with(&mut node_out, "live page on ", "rafail node");
     let url = page.split("live page on ").nth(1).unwrap().to_owned();
     line_with(&mut node_out, "running until stopped", "rafail node");
-    // Keep reading the node's lines: a full pipe would stall its publisher thread.
+    // Keep reading the node's lines (its printer drops those a full pipe cannot take).
     let node_lines = std::thread::spawn(move || {
         let mut rest = String::new();
         std::io::Read::read_to_string(&mut node_out, &mut rest).map(|_| rest)
@@ -1688,6 +1688,49 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
         assert_eq!(recording.alarms.len(), 1, "{file}");
         assert_eq!(recording.alarms[0].relationship, relationship, "{file}");
     }
+    // The node's recording, replayed into a fresh node, gives the same verdict.
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let again = format!("tcp/127.0.0.1:{}", free.local_addr().unwrap().port());
+    drop(free);
+    let mut fresh = Command::new(env!("CARGO_BIN_EXE_rafail"))
+        .args(
+            [
+                &["node", "--model", "m.rafail", "--listen", &again][..],
+                &zenoh,
+            ]
+            .concat(),
+        )
+        .current_dir(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut fresh_out = std::io::BufReader::new(fresh.stdout.take().unwrap());
+    line_with(&mut fresh_out, "running until stopped", "the fresh node");
+    let replayed = rafail_ok(
+        &[
+            &[
+                "replay",
+                "--mcap",
+                "node.mcap",
+                "--lockstep",
+                "--connect",
+                &again,
+            ][..],
+            &zenoh,
+        ]
+        .concat(),
+        &dir,
+    );
+    let replayed = String::from_utf8_lossy(&replayed.stdout).into_owned();
+    assert!(
+        replayed.contains(&verdict.replace("episode 0: ", "")),
+        "the recording's verdict is rafail run's: {verdict}\n{replayed}"
+    );
+    // SAFETY: kill(2) on our own child's pid with a valid signal number.
+    let killed = unsafe { libc::kill(fresh.id() as libc::pid_t, libc::SIGTERM) };
+    assert_eq!(killed, 0);
+    assert!(fresh.wait().unwrap().success());
 
     let seen: serde_json::Value = serde_json::from_str(&seen).unwrap();
     assert_eq!(seen["errors"], serde_json::json!([]), "no script errors");
