@@ -420,8 +420,7 @@ fn serve_page(addr: std::net::SocketAddr) -> Result<LiveView, String> {
 
 /// Creates the `--record` file (refusing to replace one without `--force`).
 fn start_recording(path: &Path, force: bool) -> Result<std::sync::Arc<RecorderTap>, String> {
-    crate::output::refuse_existing(path, force)?;
-    crate::output::ensure_writable_parent(path)?;
+    crate::output::check_new_file(path, force)?;
     RecorderTap::create(path).map_err(|e| e.to_string())
 }
 

@@ -17,6 +17,13 @@ pub fn refuse_existing(path: &Path, force: bool) -> Result<(), String> {
     Ok(())
 }
 
+/// A new output file at `path`: refused if it exists without `force`, and its folder checked
+/// for writability (both before any work).
+pub fn check_new_file(path: &Path, force: bool) -> Result<(), String> {
+    refuse_existing(path, force)?;
+    ensure_writable_parent(path)
+}
+
 /// Creates `dir` if needed and checks that files can be created in it (a probe file, removed
 /// again): an unwritable output fails in a second, not after hours of work.
 pub fn ensure_writable_dir(dir: &Path) -> Result<(), String> {

@@ -104,8 +104,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         .clone()
         .unwrap_or_else(|| out.with_extension("report.json"));
     for path in [out, &report_path] {
-        crate::output::refuse_existing(path, args.force)?;
-        crate::output::ensure_writable_parent(path)?;
+        crate::output::check_new_file(path, args.force)?;
     }
     let store = rafail_data::EpisodeStore::open(data).map_err(|e| e.to_string())?;
     let task = store.layout().task.clone();

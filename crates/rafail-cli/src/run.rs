@@ -7,14 +7,13 @@ use std::process::ExitCode;
 use crate::fail;
 
 use rafail::runtime::bundle::Bundle;
-use rafail::runtime::observation::EePose;
 use rafail::runtime::observation::Observation;
 use rafail::runtime::report::TickReport;
 use rafail::runtime::report::TickStatus;
 use rafail::runtime::schedule::Slot;
 use rafail_data::EpisodeStore;
 use rafail_node::record::Recorder;
-use rafail_node::replay::Labels;
+use rafail_node::replay::{EpisodeFrames, Labels};
 use rafail_node::tap::{AlarmRecord, FrameTap, TickRecord};
 use rafail_node::wire::Faults;
 
@@ -105,26 +104,19 @@ pub fn run(args: &RunArgs) -> ExitCode {
         // Log time of the next recorded step: the episodes follow each other on one timeline.
         let mut log_ns = 0_u64;
         let labels = Labels::from_name(&args.labels).unwrap_or_default();
-        let use_store = labels != Labels::Estimator;
         let names: Vec<&str> = t::TASK.relationships.iter().map(|r| r.name).collect();
         let mut observation = Box::new(t::Observation::default());
         let mut alarms = 0;
         for episode in episodes {
-            let range = store.episode_range(episode);
-            let steps = range.len();
-            let loaded = store.points(range.clone()).and_then(|points| {
-                let (progress, importance) = labels.read(&store, range.clone())?;
-                Ok((points, store.states(range.clone())?, progress, importance))
-            });
-            let ((points, entities), states, progress, importance) = match loaded {
-                Ok(data) => data,
+            // Filled exactly as `rafail replay` fills the observations it publishes.
+            let frames = match EpisodeFrames::load(&store, episode, labels) {
+                Ok(frames) => frames,
                 Err(e) => return fail(&e.to_string()),
             };
-            if use_store && (progress.is_none() || importance.is_none()) {
+            if labels != Labels::Estimator && !frames.has_labels() {
                 return fail(&format!("{}: --labels {} needs {}", args.data.display(), labels.name(), labels.arrays()));
             }
-            let n = points.len() / steps.max(1);
-            let r = t::RELATIONSHIPS;
+            let steps = frames.steps();
             detector.reset();
             if args.format == "table" {
                 println!("episode {episode} ({steps} steps)");
@@ -133,23 +125,7 @@ pub fn run(args: &RunArgs) -> ExitCode {
             for step in 0..steps {
                 // Logical clock: one period per step, as recorded at the task's rate.
                 let stamp = step as u64 * t::PERIOD_NS;
-                observation.clear(step as u64 + 1, stamp);
-                for (xyz, &entity) in points[step * n..(step + 1) * n].iter().zip(&entities[step * n..(step + 1) * n]) {
-                    if observation.push_point(*xyz, entity).is_err() {
-                        break;
-                    }
-                }
-                let s = states[step];
-                observation.ee_pose = EePose { position: [s[0], s[1], s[2]], orientation: [s[3], s[4], s[5], s[6]] };
-                observation.gripper = s[7];
-                if use_store {
-                    observation.progress = progress.as_ref().map(|p| p[step]);
-                    let mut row = [0.0; t::RELATIONSHIPS];
-                    if let Some(imp) = importance.as_ref() {
-                        row.copy_from_slice(&imp[step * r..(step + 1) * r]);
-                    }
-                    observation.importance = Some(row);
-                }
+                frames.fill(step, t::PERIOD_NS, labels, &mut observation);
                 let slot = Slot { tick: step as u64, release_ns: stamp };
                 let report = match onnx.as_mut() {
                     None => detector.evaluate(Some(&observation), slot),
@@ -224,8 +200,7 @@ fn open_recording(
     force: bool,
     task: &'static rafail::TaskTable,
 ) -> Result<Recorder, String> {
-    crate::output::refuse_existing(path, force)?;
-    crate::output::ensure_writable_parent(path)?;
+    crate::output::check_new_file(path, force)?;
     Recorder::create(path, task).map_err(|e| e.to_string())
 }
 

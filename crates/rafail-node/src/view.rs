@@ -609,11 +609,22 @@ fn serve_connection(mut stream: TcpStream, hub: &Arc<Hub>) -> std::io::Result<()
 }
 
 /// Where a connection's event stream stands.
-#[derive(Debug, Default)]
+#[derive(Debug, PartialEq, Eq)]
 struct Cursor {
     next_tick: u64,
     cloud_version: u64,
     alarm_version: u64,
+}
+
+impl Cursor {
+    /// A stream that has been sent everything in `state`.
+    fn at(state: &ViewState) -> Self {
+        Cursor {
+            next_tick: state.next_tick,
+            cloud_version: state.cloud_version,
+            alarm_version: state.alarm_version,
+        }
+    }
 }
 
 fn event(out: &mut Vec<u8>, name: &str, data: &serde_json::Value) {
@@ -646,9 +657,7 @@ fn pending(state: &ViewState, cursor: &mut Cursor, out: &mut Vec<u8>) {
             event(out, "alarm", &json!(state.alarm));
         }
     }
-    cursor.next_tick = state.next_tick;
-    cursor.cloud_version = state.cloud_version;
-    cursor.alarm_version = state.alarm_version;
+    *cursor = Cursor::at(state);
 }
 
 fn stream_events(mut stream: TcpStream, hub: &Arc<Hub>) -> std::io::Result<()> {
@@ -657,14 +666,11 @@ fn stream_events(mut stream: TcpStream, hub: &Arc<Hub>) -> std::io::Result<()> {
     );
     stream.write_all(head.as_bytes())?;
     let mut out = Vec::new();
-    let mut cursor = Cursor::default();
-    {
+    let mut cursor = {
         let state = hub.lock();
         event(&mut out, "snapshot", &state.snapshot());
-        cursor.next_tick = state.next_tick;
-        cursor.cloud_version = state.cloud_version;
-        cursor.alarm_version = state.alarm_version;
-    }
+        Cursor::at(&state)
+    };
     let mut last_write = Instant::now();
     loop {
         if !out.is_empty() {
@@ -680,10 +686,7 @@ fn stream_events(mut stream: TcpStream, hub: &Arc<Hub>) -> std::io::Result<()> {
             return Ok(());
         }
         let state = hub.lock();
-        let state = if cursor.next_tick == state.next_tick
-            && cursor.cloud_version == state.cloud_version
-            && cursor.alarm_version == state.alarm_version
-        {
+        let state = if cursor == Cursor::at(&state) {
             hub.changed
                 .wait_timeout(state, Duration::from_millis(500))
                 .unwrap_or_else(PoisonError::into_inner)
