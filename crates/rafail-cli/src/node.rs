@@ -394,11 +394,19 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
     match stopped {
         Ok(summary) => {
             say!(
-                "stopped after {} ticks ({} evaluated, worst response {:.1} ms); {}",
+                "stopped after {} ticks ({} evaluated, worst response {:.1} ms); {}{}",
                 summary.ticks,
                 summary.evaluated,
                 summary.deadline.worst_response_ns as f64 / 1e6,
-                faults_line(&summary.faults)
+                faults_line(&summary.faults),
+                if summary.tap_messages_dropped > 0 {
+                    format!(
+                        "; {} published messages missed by the live page and recorder (their queue was full)",
+                        summary.tap_messages_dropped
+                    )
+                } else {
+                    String::new()
+                }
             );
             ExitCode::SUCCESS
         }

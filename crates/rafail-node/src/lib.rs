@@ -18,7 +18,7 @@
 //! - [`input`]: what happens to a payload on the receiving thread (decode, checks, counts).
 //! - [`counters`]: the fault counters every report carries ([`wire::Faults`]).
 //! - [`denials`]: the count of messages the access-control list dropped, read from zenoh.
-//! - [`node`]: the session, the loop and publisher threads, the [`Node`] handle.
+//! - [`node`]: the session, the loop, publisher and taps' threads, the [`Node`] handle.
 //! - [`record`]: MCAP recordings of a node (Foxglove opens them; `rafail replay --mcap`).
 //! - [`replay`]: the replay publisher behind `rafail replay`.
 //! - [`tap`]: the node's observers beside zenoh (live page, recorder) and what they are given.

@@ -13,11 +13,13 @@
 //!   the alarm) with postcard into fixed buffers and copies them into the fixed-capacity
 //!   [`Outbox`]. After start-up this thread does not allocate: the soak test counts.
 //! - **the publisher thread** (`rafail-node-pub`) takes messages out of the outbox, hands them
-//!   to zenoh (which allocates), calls the [`Hooks::on_publish`] hook, and polls the session's
-//!   routers and peers to count disconnects and reconnects.
+//!   to zenoh (which allocates), calls the [`Hooks::on_publish`] hook, queues a copy for the
+//!   taps, and polls the session's routers and peers to count disconnects and reconnects.
+//! - **the taps' thread** (`rafail-node-taps`, only with [`Hooks::taps`]) decodes the published
+//!   messages and hands them to the taps ([`crate::tap`]), so no tap delays a publication.
 //!
-//! A report the publisher has not sent when four newer ones are waiting is dropped
-//! (`reports_dropped`); alarms have their own queue, are sent first, with zenoh's blocking
+//! A report the publisher has not sent when sixteen newer ones are waiting (1.6 s at 10 Hz) is
+//! dropped (`reports_dropped`); alarms have their own queue, are sent first, with zenoh's blocking
 //! congestion control and the highest data priority.
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -43,7 +45,7 @@ use crate::input::Receiver;
 use crate::keys::Keys;
 use crate::security::Role;
 use crate::slot::{EpisodeChange, NewestSlot};
-use crate::tap::{AlarmRecord, Taps, TickRecord};
+use crate::tap::{TapFeed, Taps, TickRecord};
 use crate::wire::{self, ALARM_CAPACITY, AlarmMessage, Faults, Kind, REPORT_CAPACITY};
 
 /// Why the node did not start or stopped badly. The messages say how to fix it.
@@ -172,6 +174,9 @@ pub struct NodeSummary {
     pub episode: Option<u32>,
     /// The latched alarm at the end.
     pub alarm: Option<Alarm>,
+    /// Published messages the taps missed because their queue was full (the messages were
+    /// published; only the live page or the recording lacks them).
+    pub tap_messages_dropped: u64,
 }
 
 /// The detector as the loop needs it: the runtime's [`Engine`] plus an episode reset.
@@ -257,7 +262,10 @@ impl<const C: usize> Ring<C> {
     }
 }
 
-const OUTBOX_REPORTS: usize = 4;
+/// Reports the outbox holds: 1.6 s of a 10 Hz task, so that a publisher the scheduler or zenoh
+/// holds up for a while (a shared edge machine, a reconnect) catches up without a gap in the
+/// report stream; the soak (400 Hz on loaded CI cores) drops reports at 4.
+const OUTBOX_REPORTS: usize = 16;
 const OUTBOX_ALARMS: usize = 4;
 
 #[derive(Debug)]
@@ -513,6 +521,7 @@ fn run_loop<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
         faults: counters.snapshot(),
         episode: ctx.engine.episode,
         alarm: last.alarm,
+        tap_messages_dropped: 0,
     }
 }
 
@@ -526,9 +535,8 @@ struct PublisherContext {
     outbox: Arc<Outbox>,
     counters: Arc<Counters>,
     hook: Option<PublishHook>,
-    /// The taps, and the decoder of the task's report payloads they are given.
-    taps: Taps,
-    decode_report: fn(&[u8]) -> Option<TickRecord>,
+    /// The taps' thread, when there are taps.
+    taps: Option<TapFeed>,
     /// Whether an access-control list runs, whose drops the thread reads ([`denials`]).
     access_controlled: bool,
 }
@@ -541,7 +549,8 @@ fn links(session: &zenoh::Session) -> usize {
     info.routers_zid().wait().count() + info.peers_zid().wait().count()
 }
 
-fn run_publisher(mut ctx: PublisherContext) {
+/// The publisher thread; returns how many published messages the taps missed.
+fn run_publisher(mut ctx: PublisherContext) -> u64 {
     let mut bytes = Vec::with_capacity(REPORT_CAPACITY);
     let mut connected = links(&ctx.session) > 0;
     let mut lost = false;
@@ -570,7 +579,7 @@ fn run_publisher(mut ctx: PublisherContext) {
         let summary = match popped {
             Popped::Message(summary) => summary,
             Popped::Empty => continue,
-            Popped::Closed => return,
+            Popped::Closed => return ctx.taps.take().map_or(0, TapFeed::finish),
         };
         let publisher = match summary.kind {
             Kind::Alarm => &ctx.alarms,
@@ -582,25 +591,8 @@ fn run_publisher(mut ctx: PublisherContext) {
         if let Some(hook) = ctx.hook.as_mut() {
             hook(&summary, &bytes);
         }
-        tap_message(&ctx, summary.kind, &bytes);
-    }
-}
-
-/// Hands a published report or alarm to the taps.
-fn tap_message(ctx: &PublisherContext, kind: Kind, payload: &[u8]) {
-    if ctx.taps.is_empty() {
-        return;
-    }
-    match kind {
-        Kind::Alarm => {
-            if let Some(alarm) = AlarmRecord::from_payload(payload) {
-                ctx.taps.iter().for_each(|t| t.alarm(&alarm));
-            }
-        }
-        _ => {
-            if let Some(tick) = (ctx.decode_report)(payload) {
-                ctx.taps.iter().for_each(|t| t.tick(&tick));
-            }
+        if let Some(feed) = &ctx.taps {
+            feed.offer(summary.kind, &bytes);
         }
     }
 }
@@ -619,7 +611,7 @@ pub struct Node {
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     alarm_matching: Publisher<'static>,
     loop_thread: Option<JoinHandle<NodeSummary>>,
-    publisher_thread: Option<JoinHandle<()>>,
+    publisher_thread: Option<JoinHandle<u64>>,
 }
 
 impl core::fmt::Debug for Node {
@@ -746,17 +738,19 @@ impl Node {
                 .map_err(|_| NodeError::Thread("the node loop panicked".to_owned()))?,
             None => return Err(NodeError::Thread("the node was already stopped".to_owned())),
         };
-        if let Some(thread) = self.publisher_thread.take() {
-            thread
+        let tap_messages_dropped = match self.publisher_thread.take() {
+            Some(thread) => thread
                 .join()
-                .map_err(|_| NodeError::Thread("the publisher thread panicked".to_owned()))?;
-        }
+                .map_err(|_| NodeError::Thread("the publisher thread panicked".to_owned()))?,
+            None => 0,
+        };
         for subscriber in self.subscribers.drain(..) {
             let _ = subscriber.undeclare().wait();
         }
         let _ = self.session.close().wait();
         Ok(NodeSummary {
             faults: self.counters.snapshot(),
+            tap_messages_dropped,
             ..summary
         })
     }
@@ -846,8 +840,8 @@ fn start_typed<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
         outbox: outbox.clone(),
         counters: counters.clone(),
         hook: hooks.on_publish,
-        taps: hooks.taps,
-        decode_report: TickRecord::from_payload::<R>,
+        taps: TapFeed::start(hooks.taps, TickRecord::from_payload::<R>)
+            .map_err(|e| NodeError::Thread(format!("cannot start the taps' thread: {e}")))?,
         access_controlled: config.security.is_authenticated(),
     };
     let publisher_thread = std::thread::Builder::new()

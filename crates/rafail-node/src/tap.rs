@@ -2,13 +2,19 @@
 //! recorder of [`crate::record`]), and the task-independent values they are given.
 //!
 //! A tap sees each accepted observation on the thread that received it (a zenoh callback),
-//! and each report and alarm on the publisher thread after it was published; never anything on
-//! the loop thread, which stays as it is (no allocation, no lock a tap could hold). A tap must
-//! return quickly: it copies what it needs and hands it on (a slow browser or disk costs the
-//! tap's own thread, not the node's). Reports the outbox dropped (`reports_dropped`) are not
-//! tapped either.
+//! and each report and alarm after it was published, on the taps' own thread ([`TapFeed`]:
+//! the publisher thread copies the message into a bounded queue and goes on, so a tap that
+//! waits for a lock or a disk never delays a publication; a full queue drops the message for
+//! the taps, counted in [`NodeSummary::tap_messages_dropped`](crate::NodeSummary)). Never
+//! anything on the loop thread, which stays as it is (no allocation, no lock a tap could
+//! hold). A tap must return quickly: it copies what it needs and hands it on (a slow browser
+//! or disk costs the tap's own thread, not the node's). Reports the outbox dropped
+//! (`reports_dropped`) are not tapped either.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::thread::JoinHandle;
 
 use rafail::TaskTable;
 use rafail::runtime::observation::{EePose, Observation, ObservedPoint};
@@ -17,7 +23,7 @@ use rafail::runtime::report::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::wire::{self, Faults};
+use crate::wire::{self, Faults, Kind};
 
 /// One accepted observation, borrowed from the receiver's storage.
 #[derive(Clone, Copy, Debug)]
@@ -158,11 +164,93 @@ pub trait Tap: Send + Sync + core::fmt::Debug {
     fn start(&self, _task: &'static TaskTable) {}
     /// Each accepted observation (on a zenoh thread).
     fn frame(&self, _frame: &FrameTap<'_>) {}
-    /// Each published report (on the publisher thread).
+    /// Each published report (on the taps' thread).
     fn tick(&self, _tick: &TickRecord) {}
-    /// Each published alarm (on the publisher thread, before the report of its tick).
+    /// Each published alarm (on the taps' thread, before the report of its tick).
     fn alarm(&self, _alarm: &AlarmRecord) {}
 }
 
 /// The taps of a node.
 pub type Taps = Vec<Arc<dyn Tap>>;
+
+/// Published messages waiting for the taps: about 6 s of reports at 10 Hz.
+const FEED_QUEUE: usize = 64;
+
+/// A published message, copied for the taps.
+type FedMessage = (Kind, Vec<u8>);
+
+/// The taps' thread (`rafail-node-taps`) and the bounded queue the publisher feeds it through.
+#[derive(Debug)]
+pub(crate) struct TapFeed {
+    sender: Option<SyncSender<FedMessage>>,
+    dropped: Arc<AtomicU64>,
+    worker: Option<JoinHandle<()>>,
+}
+
+impl TapFeed {
+    /// Starts the thread that decodes published messages (reports with `decode_report`) and
+    /// hands them to `taps`; `None` when there are no taps.
+    pub(crate) fn start(
+        taps: Taps,
+        decode_report: fn(&[u8]) -> Option<TickRecord>,
+    ) -> std::io::Result<Option<Self>> {
+        if taps.is_empty() {
+            return Ok(None);
+        }
+        let (sender, receiver) = std::sync::mpsc::sync_channel(FEED_QUEUE);
+        let worker = std::thread::Builder::new()
+            .name("rafail-node-taps".to_owned())
+            .spawn(move || feed_taps(&taps, decode_report, &receiver))?;
+        Ok(Some(TapFeed {
+            sender: Some(sender),
+            dropped: Arc::new(AtomicU64::new(0)),
+            worker: Some(worker),
+        }))
+    }
+
+    /// Queues a copy of a published message; never waits (a full queue drops it, counted).
+    pub(crate) fn offer(&self, kind: Kind, payload: &[u8]) {
+        let Some(sender) = &self.sender else { return };
+        match sender.try_send((kind, payload.to_vec())) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Lets the taps take what is queued, waits for their thread, and says how many messages
+    /// they missed.
+    pub(crate) fn finish(mut self) -> u64 {
+        self.sender = None;
+        if let Some(worker) = self.worker.take()
+            && worker.join().is_err()
+        {
+            // A tap panicked: what it had not been given counts as missed.
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+        self.dropped.load(Ordering::Relaxed)
+    }
+}
+
+/// The taps' thread: every queued message, decoded, to every tap, until the feed closes.
+fn feed_taps(
+    taps: &Taps,
+    decode_report: fn(&[u8]) -> Option<TickRecord>,
+    messages: &Receiver<FedMessage>,
+) {
+    for (kind, payload) in messages {
+        match kind {
+            Kind::Alarm => {
+                if let Some(alarm) = AlarmRecord::from_payload(&payload) {
+                    taps.iter().for_each(|t| t.alarm(&alarm));
+                }
+            }
+            _ => {
+                if let Some(tick) = decode_report(&payload) {
+                    taps.iter().for_each(|t| t.tick(&tick));
+                }
+            }
+        }
+    }
+}

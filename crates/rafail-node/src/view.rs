@@ -5,7 +5,7 @@
 //!
 //! # Where the data comes from
 //! [`LiveView`] is a [`Tap`]: it is given accepted observations on zenoh's receiving threads
-//! and published reports and alarms on the publisher thread, copies them into its own state
+//! and published reports and alarms on the taps' thread, copies them into its own state
 //! under a mutex held for a copy, and wakes the page's connections. The detector's loop never
 //! sees it; a slow or absent browser costs the loop nothing (a connection that cannot keep up
 //! is sent a fresh snapshot, and one that stops reading is closed after [`WRITE_TIMEOUT`]).

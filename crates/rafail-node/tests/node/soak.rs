@@ -160,8 +160,10 @@ fn soak(ticks: u64, rate_hz: f64) {
         "{ticks_streamed} ticks streamed"
     );
     assert!(
-        recorded.frames > 0 && recorded.ticks + recorded.dropped >= ticks / 2,
-        "{recorded:?}"
+        recorded.frames > 0
+            && recorded.ticks + recorded.dropped + summary.tap_messages_dropped >= ticks / 2,
+        "{recorded:?}, {} missed by the taps",
+        summary.tap_messages_dropped
     );
     assert!(f.stale_ticks > 0, "some stale ticks: {f:?}");
     assert_eq!(
@@ -218,12 +220,13 @@ fn soak(ticks: u64, rate_hz: f64) {
     // One report per tick: every tick's report was published (none replaced in the outbox).
     assert_eq!(f.reports_dropped, 0, "{f:?}");
     println!(
-        "soak: {ticks} ticks at {rate_hz} Hz in {:.1} s: {} evaluated, {} episodes, {} with an alarm, worst response {:.2} ms, loop allocations 0; {f:?}",
+        "soak: {ticks} ticks at {rate_hz} Hz in {:.1} s: {} evaluated, {} episodes, {} with an alarm, worst response {:.2} ms, loop allocations 0, tap messages missed {}; {f:?}",
         started.elapsed().as_secs_f64(),
         summary.evaluated,
         f.episodes,
         episodes_with_alarm,
-        summary.deadline.worst_response_ns as f64 / 1e6
+        summary.deadline.worst_response_ns as f64 / 1e6,
+        summary.tap_messages_dropped
     );
 }
 
