@@ -18,11 +18,12 @@ use firmware_like_runtime::bundle::Bundle;
 use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_train::conformal::Calibrated;
-use rafail_train::data::{load_episode, store_hash};
+use rafail_train::data::{EpisodeData, load_episode, store_hash};
 use rafail_train::replay::{StepRecord, replay};
 use rayon::prelude::*;
 use serde::Serialize;
 
+use crate::labels::{self, LabelTally};
 use crate::method::{
     MethodEval, Rule, Scales, calibrate, describe_calibration, detector_verdict, float_list, latch,
 };
@@ -244,6 +245,9 @@ pub struct TaskEval {
     pub fresh_demos: Option<String>,
     /// False alarms on the fresh demonstrations, per calibration rule (the bundle's first).
     pub coverage: Vec<Coverage>,
+    /// The importance and progress the detector used against the stores' ground-truth labels:
+    /// the fresh demonstrations, then the rollouts per mode and all (empty without labels).
+    pub label_errors: Vec<LabelTally>,
     /// Things the report must say (rows omitted and why, fallbacks).
     pub notes: Vec<String>,
 }
@@ -403,8 +407,28 @@ fn no_scales(rows: &str) -> String {
 }
 
 /// One rollout replayed: its ground truth, the detector's records and (with an untrained-encoder
-/// bundle) the variant's.
-type Replayed = (EpisodeTruth, Vec<StepRecord>, Option<Vec<StepRecord>>);
+/// bundle) the variant's, and its labels' comparison (`None` without labels).
+type Replayed = (
+    EpisodeTruth,
+    Vec<StepRecord>,
+    Option<Vec<StepRecord>>,
+    Option<LabelTally>,
+);
+
+/// `steps` against the episode's ground-truth labels, `None` when the store has none.
+fn label_tally(
+    task: &TaskTable,
+    episode: &EpisodeData,
+    steps: &[StepRecord],
+) -> Option<LabelTally> {
+    let (progress, importance) = (
+        episode.true_progress.as_ref()?,
+        episode.true_importance.as_ref()?,
+    );
+    let mut tally = LabelTally::new("", task.relationships.len());
+    tally.add(steps, progress, importance, task.detection.theta_imp);
+    Some(tally)
+}
 
 /// Replays rollout `e` of `store` through `bundle` (and `variant`).
 fn replay_rollout(
@@ -440,7 +464,8 @@ fn replay_rollout(
                 .map_err(|err| format!("{at} episode {e} (untrained encoder): {err}"))
         })
         .transpose()?;
-    Ok((truth, steps, variant_steps))
+    let labels = label_tally(task, &episode, &steps);
+    Ok((truth, steps, variant_steps, labels))
 }
 
 /// Evaluates `bundle` on the rollouts in `rollouts` (see the module docs), with the rows and
@@ -504,6 +529,7 @@ pub fn evaluate_with(
     let mut truths = Vec::with_capacity(store.len());
     let mut records: Vec<Vec<StepRecord>> = Vec::with_capacity(store.len());
     let mut variant_records: Vec<Vec<StepRecord>> = Vec::new();
+    let mut rollout_labels = Vec::new();
     // The rollouts in parallel (each replay is independent and single-threaded), a few per core
     // at a time so that progress is reported as they finish; results kept in store order.
     let variant = extras.untrained_encoder.map(|(v, _)| v);
@@ -515,7 +541,10 @@ pub fn evaluate_with(
             .map(|e| replay_rollout(task, bundle, variant, &store, rollouts, e))
             .collect();
         for one in replayed {
-            let (truth, steps, variant_steps) = one?;
+            let (truth, steps, variant_steps, labels) = one?;
+            if let Some(labels) = labels {
+                rollout_labels.push((truth.mode.clone(), labels));
+            }
             truths.push(truth);
             records.push(steps);
             tick(1);
@@ -634,20 +663,26 @@ pub fn evaluate_with(
         )),
     }
 
+    let r = task.relationships.len();
+    let mut label_errors = Vec::new();
     let mut coverage = Vec::new();
     if let Some((path, fresh)) = &fresh {
+        let mut fresh_labels = LabelTally::new("fresh demonstrations", r);
         coverage = fresh_coverage(
             task,
             bundle,
-            path,
-            fresh,
+            (path, fresh),
             &other_name,
             &detector_name,
             other_thresholds
                 .as_ref()
                 .map(|c| (c, held.as_ref().map_or(0.0, |h| h.alpha))),
+            &mut fresh_labels,
             &mut tick,
         )?;
+        if fresh_labels.episodes > 0 {
+            label_errors.push(fresh_labels);
+        }
         if other_thresholds.is_none() {
             notes.push(format!(
                 "Fresh-demonstration coverage of the {} rule is omitted: its thresholds need the                  calibration records{}.",
@@ -656,6 +691,8 @@ pub fn evaluate_with(
             ));
         }
     }
+
+    label_errors.extend(labels::rollout_groups(rollout_labels, r));
 
     let unknown = truths.iter().filter(|t| t.mode.is_none()).count();
     if unknown > 0 {
@@ -703,6 +740,7 @@ pub fn evaluate_with(
         calibration_episodes,
         fresh_demos: fresh.as_ref().map(|(p, _)| p.display().to_string()),
         coverage,
+        label_errors,
         notes,
     })
 }
@@ -835,11 +873,11 @@ fn untrained_row(
 fn fresh_coverage(
     task: &'static TaskTable,
     bundle: &Bundle,
-    path: &Path,
-    store: &EpisodeStore,
+    (path, store): (&Path, &EpisodeStore),
     other_name: &str,
     detector_name: &str,
     other: Option<(&Calibrated, f32)>,
+    label_errors: &mut LabelTally,
     tick: &mut dyn FnMut(usize),
 ) -> Result<Vec<Coverage>, String> {
     let at = path.display();
@@ -856,6 +894,9 @@ fn fresh_coverage(
         let episode = load_episode(task, store, e)?;
         let steps = replay(task, bundle, &episode, None)
             .map_err(|err| format!("{at} episode {e}: {err}"))?;
+        if let Some(one) = label_tally(task, &episode, &steps) {
+            label_errors.merge(&one);
+        }
         own.push(detector_verdict(&steps).predicted_failure);
         if let Some((c, _)) = other {
             others.push(latch(detector, &c.thresholds, &steps).predicted_failure);
@@ -1142,6 +1183,7 @@ pub(crate) mod synthetic {
             calibration_episodes: 0,
             fresh_demos: None,
             coverage: Vec::new(),
+            label_errors: Vec::new(),
             notes: Vec::new(),
         }
     }

@@ -10,14 +10,18 @@
 //! - [`method`]: rows ([`MethodEval`], [`Verdict`]), offline decision rules with the runtime's
 //!   decide/attribute/latch, a rule's thresholds under a calibration rule (training's
 //!   `conformal::calibrate`);
+//! - [`labels`]: the importance and progress the detector used against the stores'
+//!   ground-truth labels, per group of episodes ([`labels::LabelTally`]);
 //! - [`metrics`]: TPR, FPR, balanced accuracy, delay, attribution, the rollout subsets
 //!   ([`metrics::Subsets`]) and the Clopper-Pearson interval (pure functions);
 //! - [`report`]: `episodes.csv`, `steps.csv`, `metrics.csv`, `subsets.csv`, `coverage.csv`,
+//!   `labels.csv`,
 //!   `eval.json`, `report.md`;
 //! - [`plots`]: the plots, each as SVG and PNG;
 //! - [`replicates`]: the summary of the same evaluation over several seeds.
 
 pub mod evaluate;
+pub mod labels;
 pub mod method;
 pub mod metrics;
 pub mod plots;

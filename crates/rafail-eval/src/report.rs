@@ -34,6 +34,11 @@ pub const METRICS_HEADER_V1: &str =
 pub const SUBSETS_HEADER: &str = "task,method,rate,subset,group,alarms,episodes,value";
 /// `coverage.csv` header: false alarms on fresh demonstrations per calibration rule.
 pub const COVERAGE_HEADER: &str = "task,rule,method,deployed_thresholds,false_alarms,demos,rate,ci_low,ci_high,target_alpha,achieved_alpha,claimed_bound,bound";
+/// `labels.csv` header: per task, group of episodes and relationship, the importance the
+/// detector used against the ground truth (`gate_agreement`: same side of `theta_imp`;
+/// `gated_out`: steps the truth calls important whose gate was closed) and the group's
+/// progress error.
+pub const LABELS_HEADER: &str = "task,group,relationship,episodes,steps,gate_agreement,important_steps,gated_out,gated_out_rate,spurious,importance_mae,progress_mae";
 /// The task name of the pooled rows.
 pub const OVERALL: &str = "Overall";
 
@@ -62,6 +67,9 @@ pub fn write_report(out: &Path, evals: &[TaskEval]) -> Result<Vec<PathBuf>, Stri
     let coverage = coverage_groups(evals);
     if !coverage.is_empty() {
         write("coverage.csv", coverage_csv(&coverage))?;
+    }
+    if evals.iter().any(|e| !e.label_errors.is_empty()) {
+        write("labels.csv", labels_csv(evals))?;
     }
     let json = serde_json::to_string_pretty(evals).map_err(|e| e.to_string())?;
     write("eval.json", json)?;
@@ -748,6 +756,7 @@ fn markdown(evals: &[TaskEval], tables: &Tables<'_>, plot_files: &[(String, Stri
 
     subsets_markdown(&mut md, evals, &methods, tables.subsets);
     coverage_markdown(&mut md, tables.coverage);
+    labels_markdown(&mut md, evals);
 
     let _ = writeln!(md, "\n## Checks\n");
     for eval in evals {
@@ -990,6 +999,83 @@ pub(crate) fn coverage_verdict(c: &Coverage) -> String {
         )
     } else {
         format!("under the claimed bound {bound}%, the whole 95% interval below it")
+    }
+}
+
+fn labels_csv(evals: &[TaskEval]) -> String {
+    let mut csv = format!("{LABELS_HEADER}\n");
+    for eval in evals {
+        for g in &eval.label_errors {
+            for (k, (name, t)) in eval.relationships.iter().zip(&g.relationships).enumerate() {
+                let _ = writeln!(
+                    csv,
+                    "{},{},{},{},{},{},{},{},{},{},{},{}",
+                    field(&eval.task),
+                    field(&g.group),
+                    field(name),
+                    g.episodes,
+                    g.steps,
+                    csv_value(g.agreement(k)),
+                    t.important,
+                    t.gated_out,
+                    csv_value(g.gated_out_rate(k)),
+                    t.spurious,
+                    csv_value(g.importance_mae(k)),
+                    csv_value(g.progress_mae()),
+                );
+            }
+        }
+    }
+    csv
+}
+
+fn labels_markdown(md: &mut String, evals: &[TaskEval]) {
+    if evals.iter().all(|e| e.label_errors.is_empty()) {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\n## Importance and progress against the ground truth\n"
+    );
+    let _ = writeln!(
+        md,
+        "The importance and progress the detector used (the bundle's estimator unless labels \
+         were given) against the stores' ground-truth labels, step by step. Per relationship: \
+         the share of steps on the truth's side of theta_imp, then how many of the steps the \
+         truth calls important had the gate closed (a failure there cannot fire), and the mean \
+         absolute importance error. Fresh demonstrations are the distribution the estimator was \
+         trained on; the rollout groups are what it was not shown.\n"
+    );
+    for eval in evals.iter().filter(|e| !e.label_errors.is_empty()) {
+        let _ = writeln!(md, "**{}**\n", eval.task);
+        let mut head = "| episodes | n | steps | progress MAE |".to_string();
+        let mut rule = "|---|---:|---:|---:|".to_string();
+        for name in &eval.relationships {
+            let _ = write!(head, " {name}: agree, gated out, MAE |");
+            rule.push_str("---|");
+        }
+        let _ = writeln!(md, "{head}\n{rule}");
+        for g in &eval.label_errors {
+            let mut row = format!(
+                "| {} | {} | {} | {:.3} |",
+                g.group,
+                g.episodes,
+                g.steps,
+                g.progress_mae()
+            );
+            for (k, t) in g.relationships.iter().enumerate() {
+                let _ = write!(
+                    row,
+                    " {}%, {}/{}, {:.3} |",
+                    pct(g.agreement(k)),
+                    t.gated_out,
+                    t.important,
+                    g.importance_mae(k)
+                );
+            }
+            let _ = writeln!(md, "{row}");
+        }
+        let _ = writeln!(md);
     }
 }
 

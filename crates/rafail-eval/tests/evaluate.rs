@@ -646,6 +646,50 @@ fn each_calibration_rule_has_its_row_calibrated_by_trainings_code() {
     }
 }
 
+/// The label comparison: fresh demonstrations first, the rollouts' modes, then all rollouts,
+/// whose counts are recomputed here from the replay records and the store's labels.
+fn check_label_errors(eval: &rafail_eval::TaskEval, fresh: &Path) {
+    let groups: Vec<(&str, usize)> = eval
+        .label_errors
+        .iter()
+        .map(|g| (g.group.as_str(), g.episodes))
+        .collect();
+    let fresh_store = EpisodeStore::open_for_task(fresh, task()).unwrap();
+    assert_eq!(
+        groups.first(),
+        Some(&("fresh demonstrations", fresh_store.len()))
+    );
+    assert_eq!(groups.last(), Some(&("rollouts: all", eval.episodes.len())));
+    let all = eval.label_errors.last().unwrap();
+    let store = EpisodeStore::open_for_task(&rollouts(), task()).unwrap();
+    let theta = task().detection.theta_imp;
+    let r = task().relationships.len();
+    let (mut steps, mut agree, mut important, mut gated_out) =
+        (0, vec![0; r], vec![0; r], vec![0; r]);
+    for (e, records) in records_of(eval).iter().enumerate() {
+        let episode = load_episode(task(), &store, e).unwrap();
+        let truth = episode.true_importance.unwrap();
+        steps += records.len();
+        for (f, step) in records.iter().enumerate() {
+            for k in 0..r {
+                let (used, wanted) = (step.importance[k] > theta, truth[f * r + k] > theta);
+                agree[k] += usize::from(used == wanted);
+                important[k] += usize::from(wanted);
+                gated_out[k] += usize::from(wanted && !used);
+            }
+        }
+    }
+    assert_eq!(all.steps, steps);
+    for k in 0..r {
+        let t = &all.relationships[k];
+        assert_eq!(
+            (t.agree, t.important, t.gated_out),
+            (agree[k], important[k], gated_out[k])
+        );
+    }
+    assert!(all.progress_mae().is_finite() && all.progress_mae() < 1.0);
+}
+
 #[test]
 fn fresh_demonstrations_and_the_untrained_encoder() {
     let bundle = calibrated_bundle();
@@ -731,12 +775,19 @@ fn fresh_demonstrations_and_the_untrained_encoder() {
     assert!((own.claimed_bound - (r * 0.25).min(1.0)).abs() < 1e-6);
     assert!((other.claimed_bound - 0.25).abs() < 1e-6);
 
+    check_label_errors(&eval, &fresh);
+
     let out = stores().join("report-extras");
     let _ = std::fs::remove_dir_all(&out);
     let written = write_report(&out, std::slice::from_ref(&eval)).unwrap();
     assert!(written.contains(&out.join("coverage.csv")));
+    let labels = std::fs::read_to_string(out.join("labels.csv")).unwrap();
+    let r = task().relationships.len();
+    assert_eq!(labels.lines().count(), 1 + eval.label_errors.len() * r);
+    assert!(labels.starts_with(rafail_eval::report::LABELS_HEADER));
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains(&format!("| {UNTRAINED_ENCODER} |")));
+    assert!(md.contains("## Importance and progress against the ground truth"));
     assert!(md.contains(
         "| pickplace | detector | RAFAIL (gate, detector calibration) (recalibrated) | "
     ));
