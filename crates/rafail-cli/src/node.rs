@@ -379,14 +379,7 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
                 s.alarms,
                 recorder.path().display(),
                 s.bytes as f64 / 1e6,
-                if s.dropped > 0 {
-                    format!(
-                        "; {} messages dropped: the disk could not keep up",
-                        s.dropped
-                    )
-                } else {
-                    String::new()
-                }
+                clause_if_any(s.dropped, "messages dropped: the disk could not keep up")
             ),
             Err(e) => return fail(&e.to_string()),
         }
@@ -399,18 +392,23 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
                 summary.evaluated,
                 summary.deadline.worst_response_ns as f64 / 1e6,
                 faults_line(&summary.faults),
-                if summary.tap_messages_dropped > 0 {
-                    format!(
-                        "; {} published messages missed by the live page and recorder (their queue was full)",
-                        summary.tap_messages_dropped
-                    )
-                } else {
-                    String::new()
-                }
+                clause_if_any(
+                    summary.tap_messages_dropped,
+                    "published messages missed by the live page and recorder (their queue was full)"
+                )
             );
             ExitCode::SUCCESS
         }
         Err(e) => fail(&e.to_string()),
+    }
+}
+
+/// `"; {count} {what}"` when `count` is not zero, else nothing: a clause for a closing line.
+fn clause_if_any(count: u64, what: &str) -> String {
+    if count > 0 {
+        format!("; {count} {what}")
+    } else {
+        String::new()
     }
 }
 
