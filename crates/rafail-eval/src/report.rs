@@ -1039,16 +1039,17 @@ fn labels_markdown(md: &mut String, evals: &[TaskEval]) {
     );
     let _ = writeln!(
         md,
-        "The importance and progress the detector used (the bundle's estimator unless labels \
-         were given) against the stores' ground-truth labels, step by step. Per relationship: \
-         the share of steps on the truth's side of theta_imp, then how many of the steps the \
-         truth calls important had the gate closed (a failure there cannot fire), and the mean \
-         absolute importance error. Fresh demonstrations are the distribution the estimator was \
-         trained on; the rollout groups are what it was not shown.\n"
+        "The importance and progress the detector used (the bundle's estimator) against the \
+         stores' ground-truth labels, step by step. Per relationship: the share of steps on the \
+         truth's side of theta_imp, then how many of the steps the truth calls important had \
+         the gate closed (under the gate rule a failure there cannot fire; the weight and \
+         ungated rules do not close gates), and the mean absolute importance error. Fresh \
+         demonstrations are the distribution the estimator was trained on; the rollout groups \
+         are what it was not shown.\n"
     );
     for eval in evals.iter().filter(|e| !e.label_errors.is_empty()) {
         let _ = writeln!(md, "**{}**\n", eval.task);
-        let mut head = "| episodes | n | steps | progress MAE |".to_string();
+        let mut head = "| group | episodes | steps | progress MAE |".to_string();
         let mut rule = "|---|---:|---:|---:|".to_string();
         for name in &eval.relationships {
             let _ = write!(head, " {name}: agree, gated out, MAE |");
@@ -1057,20 +1058,20 @@ fn labels_markdown(md: &mut String, evals: &[TaskEval]) {
         let _ = writeln!(md, "{head}\n{rule}");
         for g in &eval.label_errors {
             let mut row = format!(
-                "| {} | {} | {} | {:.3} |",
+                "| {} | {} | {} | {} |",
                 g.group,
                 g.episodes,
                 g.steps,
-                g.progress_mae()
+                show(g.progress_mae(), 3)
             );
             for (k, t) in g.relationships.iter().enumerate() {
                 let _ = write!(
                     row,
-                    " {}%, {}/{}, {:.3} |",
+                    " {}%, {}/{}, {} |",
                     pct(g.agreement(k)),
                     t.gated_out,
                     t.important,
-                    g.importance_mae(k)
+                    show(g.importance_mae(k), 3)
                 );
             }
             let _ = writeln!(md, "{row}");

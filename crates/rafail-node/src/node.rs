@@ -434,6 +434,16 @@ struct LoopContext<D, const N: usize, const R: usize> {
     probe: Option<LoopProbe>,
 }
 
+/// Closes the outbox when dropped: at the loop's end, and when the loop unwinds, so that the
+/// publisher thread (and with it the taps' thread) stops either way.
+struct CloseOnDrop(Arc<Outbox>);
+
+impl Drop for CloseOnDrop {
+    fn drop(&mut self) {
+        self.0.close();
+    }
+}
+
 fn run_loop<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
     mut ctx: LoopContext<D, N, R>,
 ) -> NodeSummary {
@@ -447,6 +457,7 @@ fn run_loop<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
     let mut evaluated = 0_u64;
     let mut last = TickReport::<R>::default();
     let mut runner = Runner::new(StdClock::new(), ctx.period_ns, deadline_ns);
+    let closer = CloseOnDrop(ctx.outbox.clone());
     if let Some(probe) = ctx.probe {
         (probe.started)();
     }
@@ -512,7 +523,7 @@ fn run_loop<D: EpisodeDetector<N, R>, const N: usize, const R: usize>(
     if let Some(probe) = ctx.probe {
         (probe.finished)();
     }
-    ctx.outbox.close();
+    drop(closer);
     NodeSummary {
         task: task.name,
         ticks,
@@ -591,7 +602,7 @@ fn run_publisher(mut ctx: PublisherContext) -> u64 {
         if let Some(hook) = ctx.hook.as_mut() {
             hook(&summary, &bytes);
         }
-        if let Some(feed) = &ctx.taps {
+        if let Some(feed) = ctx.taps.as_mut() {
             feed.offer(summary.kind, &bytes);
         }
     }

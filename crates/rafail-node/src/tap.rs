@@ -180,10 +180,17 @@ const FEED_QUEUE: usize = 64;
 type FedMessage = (Kind, Vec<u8>);
 
 /// The taps' thread (`rafail-node-taps`) and the bounded queue the publisher feeds it through.
+/// Dropping it (also when the publisher thread unwinds) closes the queue and waits for the
+/// thread, so the taps never outlive the node.
 #[derive(Debug)]
 pub(crate) struct TapFeed {
     sender: Option<SyncSender<FedMessage>>,
-    dropped: Arc<AtomicU64>,
+    /// Messages the queue refused (full, or the thread gone).
+    refused: u64,
+    /// Messages queued.
+    queued: u64,
+    /// Messages the thread handed to every tap.
+    delivered: Arc<AtomicU64>,
     worker: Option<JoinHandle<()>>,
 }
 
@@ -198,38 +205,49 @@ impl TapFeed {
             return Ok(None);
         }
         let (sender, receiver) = std::sync::mpsc::sync_channel(FEED_QUEUE);
+        let delivered = Arc::new(AtomicU64::new(0));
+        let counted = delivered.clone();
         let worker = std::thread::Builder::new()
             .name("rafail-node-taps".to_owned())
-            .spawn(move || feed_taps(&taps, decode_report, &receiver))?;
+            .spawn(move || feed_taps(&taps, decode_report, &receiver, &counted))?;
         Ok(Some(TapFeed {
             sender: Some(sender),
-            dropped: Arc::new(AtomicU64::new(0)),
+            refused: 0,
+            queued: 0,
+            delivered,
             worker: Some(worker),
         }))
     }
 
-    /// Queues a copy of a published message; never waits (a full queue drops it, counted).
-    pub(crate) fn offer(&self, kind: Kind, payload: &[u8]) {
+    /// Queues a copy of a published message; never waits (a full queue refuses it, counted).
+    pub(crate) fn offer(&mut self, kind: Kind, payload: &[u8]) {
         let Some(sender) = &self.sender else { return };
         match sender.try_send((kind, payload.to_vec())) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
-            }
+            Ok(()) => self.queued += 1,
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.refused += 1,
         }
     }
 
-    /// Lets the taps take what is queued, waits for their thread, and says how many messages
-    /// they missed.
+    /// Lets the taps take what is queued, waits for their thread, and says how many published
+    /// messages they missed: those the queue refused, and those queued but never delivered
+    /// (a tap that panicked loses what was still queued).
     pub(crate) fn finish(mut self) -> u64 {
+        self.close();
+        self.refused + self.queued - self.delivered.load(Ordering::Acquire).min(self.queued)
+    }
+
+    fn close(&mut self) {
         self.sender = None;
-        if let Some(worker) = self.worker.take()
-            && worker.join().is_err()
-        {
-            // A tap panicked: what it had not been given counts as missed.
-            self.dropped.fetch_add(1, Ordering::Relaxed);
+        if let Some(worker) = self.worker.take() {
+            // A panicking tap has already lost its messages; they are counted as missed.
+            let _ = worker.join();
         }
-        self.dropped.load(Ordering::Relaxed)
+    }
+}
+
+impl Drop for TapFeed {
+    fn drop(&mut self) {
+        self.close();
     }
 }
 
@@ -238,6 +256,7 @@ fn feed_taps(
     taps: &Taps,
     decode_report: fn(&[u8]) -> Option<TickRecord>,
     messages: &Receiver<FedMessage>,
+    delivered: &AtomicU64,
 ) {
     for (kind, payload) in messages {
         match kind {
@@ -252,5 +271,90 @@ fn feed_taps(
                 }
             }
         }
+        delivered.fetch_add(1, Ordering::Release);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    /// Counts ticks; panics on the `panic_at`-th one (1-based, 0 never).
+    #[derive(Debug, Default)]
+    struct Counting {
+        ticks: AtomicUsize,
+        panic_at: usize,
+    }
+
+    impl Tap for Counting {
+        fn tick(&self, _tick: &TickRecord) {
+            let n = self.ticks.fetch_add(1, Ordering::SeqCst) + 1;
+            std::thread::sleep(std::time::Duration::from_millis(1));
+            assert!(n != self.panic_at, "a tap that panics");
+        }
+    }
+
+    fn any_report(_payload: &[u8]) -> Option<TickRecord> {
+        Some(TickRecord::new(
+            None,
+            &TickReport::<1>::default(),
+            &Faults::default(),
+        ))
+    }
+
+    fn start_feed(tap: &Arc<Counting>) -> TapFeed {
+        let taps: Taps = vec![tap.clone()];
+        TapFeed::start(taps, any_report).unwrap().unwrap()
+    }
+
+    #[test]
+    fn every_queued_message_reaches_the_taps_before_finish_returns() {
+        let tap = Arc::new(Counting::default());
+        let mut feed = start_feed(&tap);
+        for _ in 0..20 {
+            feed.offer(Kind::Report, b"r");
+        }
+        assert_eq!(feed.finish(), 0);
+        assert_eq!(tap.ticks.load(Ordering::SeqCst), 20);
+        assert!(TapFeed::start(Taps::new(), any_report).unwrap().is_none());
+    }
+
+    #[test]
+    fn a_full_queue_and_a_panicking_tap_count_what_the_taps_missed() {
+        // Far more than the queue holds, faster than the 1 ms tap: some are refused.
+        let tap = Arc::new(Counting::default());
+        let mut feed = start_feed(&tap);
+        let offered = 10 * FEED_QUEUE;
+        for _ in 0..offered {
+            feed.offer(Kind::Report, b"r");
+        }
+        let missed = feed.finish() as usize;
+        assert!(missed > 0);
+        assert_eq!(tap.ticks.load(Ordering::SeqCst) + missed, offered);
+
+        // The third message panics the tap: it and everything after it are missed.
+        let tap = Arc::new(Counting {
+            panic_at: 3,
+            ..Counting::default()
+        });
+        let mut feed = start_feed(&tap);
+        for _ in 0..10 {
+            feed.offer(Kind::Report, b"r");
+        }
+        assert_eq!(feed.finish(), 8);
+    }
+
+    #[test]
+    fn dropping_the_feed_stops_its_thread() {
+        let tap = Arc::new(Counting::default());
+        let mut feed = start_feed(&tap);
+        feed.offer(Kind::Report, b"r");
+        drop(feed);
+        assert_eq!(
+            Arc::strong_count(&tap),
+            1,
+            "the taps' thread let go of the tap"
+        );
     }
 }
