@@ -35,6 +35,29 @@ fn rafail_ok(args: &[&str], cwd: &Path) -> Output {
     output
 }
 
+/// `rafail model random --task pickplace --out m.rafail` in `dir`: a bundle for node tests.
+fn random_pickplace_model(dir: &Path) {
+    rafail_ok(
+        &[
+            "model",
+            "random",
+            "--task",
+            "pickplace",
+            "--out",
+            "m.rafail",
+        ],
+        dir,
+    );
+}
+
+/// Sends SIGTERM to `child` (a graceful stop).
+#[cfg(unix)]
+fn sigterm(child: &std::process::Child) {
+    // SAFETY: kill(2) on our own child's pid with a valid signal number.
+    let rc = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+    assert_eq!(rc, 0, "kill(SIGTERM) failed");
+}
+
 #[test]
 fn tasks_lists_the_three_compiled_tasks() {
     let output = rafail(&["tasks"], &workspace());
@@ -1228,17 +1251,7 @@ fn outputs_are_not_replaced_without_force_and_unwritable_ones_fail_first() {
 #[test]
 fn node_output_into_a_closed_pipe_is_dropped_not_a_panic() {
     let dir = scratch("node-closed-stdout");
-    rafail_ok(
-        &[
-            "model",
-            "random",
-            "--task",
-            "pickplace",
-            "--out",
-            "m.rafail",
-        ],
-        &dir,
-    );
+    random_pickplace_model(&dir);
     let (reader, writer) = std::io::pipe().unwrap();
     drop(reader);
     let output = Command::new(env!("CARGO_BIN_EXE_rafail"))
@@ -1259,17 +1272,7 @@ fn node_output_into_a_closed_pipe_is_dropped_not_a_panic() {
 #[test]
 fn node_stops_gracefully_on_sigterm_with_its_summary() {
     let dir = scratch("node-sigterm");
-    rafail_ok(
-        &[
-            "model",
-            "random",
-            "--task",
-            "pickplace",
-            "--out",
-            "m.rafail",
-        ],
-        &dir,
-    );
+    random_pickplace_model(&dir);
     let mut child = Command::new(env!("CARGO_BIN_EXE_rafail"))
         .args(["node", "--model", "m.rafail", "--robot", "sigterm-test"])
         .current_dir(&dir)
@@ -1287,9 +1290,7 @@ fn node_stops_gracefully_on_sigterm_with_its_summary() {
             "the node ended before running"
         );
     }
-    // SAFETY: kill(2) on our own child's pid with a valid signal number.
-    let rc = unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
-    assert_eq!(rc, 0);
+    sigterm(&child);
     let mut rest = String::new();
     std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
     let status = child.wait().unwrap();
@@ -1671,9 +1672,7 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
     drop(stdin);
     let seen = line_with(&mut browser_out, "{", "the page driver");
     assert!(browser.wait().unwrap().success(), "the page driver failed");
-    // SAFETY: kill(2) on our own child's pid with a valid signal number.
-    let killed = unsafe { libc::kill(node.id() as libc::pid_t, libc::SIGTERM) };
-    assert_eq!(killed, 0);
+    sigterm(&node);
     assert!(node.wait().unwrap().success());
     let node_lines = node_lines.join().unwrap().unwrap();
     assert!(node_lines.contains("stopped after"), "{node_lines}");
@@ -1727,9 +1726,7 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
         replayed.contains(&verdict.replace("episode 0: ", "")),
         "the recording's verdict is rafail run's: {verdict}\n{replayed}"
     );
-    // SAFETY: kill(2) on our own child's pid with a valid signal number.
-    let killed = unsafe { libc::kill(fresh.id() as libc::pid_t, libc::SIGTERM) };
-    assert_eq!(killed, 0);
+    sigterm(&fresh);
     assert!(fresh.wait().unwrap().success());
 
     let seen: serde_json::Value = serde_json::from_str(&seen).unwrap();
@@ -1794,17 +1791,7 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
 #[test]
 fn a_node_whose_output_is_not_read_keeps_publishing() {
     let dir = scratch("node-unread-output");
-    rafail_ok(
-        &[
-            "model",
-            "random",
-            "--task",
-            "pickplace",
-            "--out",
-            "m.rafail",
-        ],
-        &dir,
-    );
+    random_pickplace_model(&dir);
     let mut child = Command::new(env!("CARGO_BIN_EXE_rafail"))
         .args([
             "node",
