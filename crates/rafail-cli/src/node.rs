@@ -394,7 +394,7 @@ pub fn run_node(args: &NodeArgs) -> ExitCode {
                 faults_line(&summary.faults),
                 clause_if_any(
                     summary.tap_messages_dropped,
-                    "published messages missed by the live page and recorder (their queue was full)"
+                    "published messages missed by the live page and recorder (their queue was full or a tap failed)"
                 )
             );
             ExitCode::SUCCESS

@@ -174,8 +174,9 @@ pub struct NodeSummary {
     pub episode: Option<u32>,
     /// The latched alarm at the end.
     pub alarm: Option<Alarm>,
-    /// Published messages the taps missed because their queue was full (the messages were
-    /// published; only the live page or the recording lacks them).
+    /// Published messages the taps missed: their queue was full, or a tap panicked with
+    /// messages still queued (the messages were published; only the live page or the
+    /// recording lacks them).
     pub tap_messages_dropped: u64,
 }
 
