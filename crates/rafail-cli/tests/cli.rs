@@ -35,19 +35,19 @@ fn rafail_ok(args: &[&str], cwd: &Path) -> Output {
     output
 }
 
+/// The arguments that write a random pickplace bundle to `m.rafail`.
+const RANDOM_PICKPLACE_MODEL: [&str; 6] = [
+    "model",
+    "random",
+    "--task",
+    "pickplace",
+    "--out",
+    "m.rafail",
+];
+
 /// `rafail model random --task pickplace --out m.rafail` in `dir`: a bundle for node tests.
 fn random_pickplace_model(dir: &Path) {
-    rafail_ok(
-        &[
-            "model",
-            "random",
-            "--task",
-            "pickplace",
-            "--out",
-            "m.rafail",
-        ],
-        dir,
-    );
+    rafail_ok(&RANDOM_PICKPLACE_MODEL, dir);
 }
 
 /// Sends SIGTERM to `child` (a graceful stop).
@@ -1176,14 +1176,7 @@ fn numeric_flags_have_upper_bounds() {
 #[test]
 fn outputs_are_not_replaced_without_force_and_unwritable_ones_fail_first() {
     let dir = scratch("outputs-force");
-    let model = [
-        "model",
-        "random",
-        "--task",
-        "pickplace",
-        "--out",
-        "m.rafail",
-    ];
+    let model = RANDOM_PICKPLACE_MODEL;
     rafail_ok(&model, &dir);
     let again = rafail(&model, &dir);
     assert!(!again.status.success());
@@ -1529,6 +1522,43 @@ fn page_driver() -> Option<PathBuf> {
     None
 }
 
+/// `rafail` with `args` started in `dir`, its stdout piped (and read line by line through the
+/// reader returned), its stderr discarded.
+fn spawn_rafail(
+    args: &[&str],
+    dir: &Path,
+) -> (
+    std::process::Child,
+    std::io::BufReader<std::process::ChildStdout>,
+) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rafail"))
+        .args(args)
+        .current_dir(dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let out = std::io::BufReader::new(child.stdout.take().unwrap());
+    (child, out)
+}
+
+/// A loopback zenoh endpoint on a port that was free a moment ago.
+fn free_endpoint() -> String {
+    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    format!("tcp/127.0.0.1:{}", free.local_addr().unwrap().port())
+}
+
+/// Runs `rafail replay` with `args` and checks that it printed `rafail run`'s `verdict` (the
+/// failure line without its episode number); `what` names the verdict in the message.
+fn replay_gives_the_verdict(dir: &Path, args: &[&str], verdict: &str, what: &str) {
+    let replay = rafail_ok(args, dir);
+    let out = String::from_utf8_lossy(&replay.stdout).into_owned();
+    assert!(
+        out.contains(&verdict.replace("episode 0: ", "")),
+        "{what} is rafail run's: {verdict}\n{out}"
+    );
+}
+
 /// Reads lines of `reader` until one contains `marker`; returns that line.
 fn line_with(reader: &mut impl std::io::BufRead, marker: &str, what: &str) -> String {
     let mut line = String::new();
@@ -1601,37 +1631,26 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
         .expect("a relationship in the verdict")
         .to_owned();
 
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let listen = format!("tcp/127.0.0.1:{port}");
+    let listen = free_endpoint();
     let zenoh = ["--robot", "live-page", "--multicast-scouting", "off"];
-    let mut node = Command::new(env!("CARGO_BIN_EXE_rafail"))
-        .args(
-            [
-                &[
-                    "node",
-                    "--model",
-                    "m.rafail",
-                    "--http",
-                    "127.0.0.1:0",
-                    "--listen",
-                    &listen,
-                    "--record",
-                    "node.mcap",
-                ][..],
-                &zenoh,
-            ]
-            .concat(),
-        )
-        .current_dir(&dir)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut node_out = std::io::BufReader::new(node.stdout.take().unwrap());
+    let (mut node, mut node_out) = spawn_rafail(
+        &[
+            &[
+                "node",
+                "--model",
+                "m.rafail",
+                "--http",
+                "127.0.0.1:0",
+                "--listen",
+                &listen,
+                "--record",
+                "node.mcap",
+            ][..],
+            &zenoh,
+        ]
+        .concat(),
+        &dir,
+    );
     let page = line_with(&mut node_out, "live page on ", "rafail node");
     let url = page.split("live page on ").nth(1).unwrap().to_owned();
     line_with(&mut node_out, "running until stopped", "rafail node");
@@ -1652,20 +1671,16 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
         .unwrap();
     let mut browser_out = std::io::BufReader::new(browser.stdout.take().unwrap());
     line_with(&mut browser_out, "ready", "the page driver");
-    let connect = format!("tcp/127.0.0.1:{port}");
-    let replay = rafail_ok(
+    replay_gives_the_verdict(
+        &dir,
         &[
-            &["replay", "--lockstep", "--connect", &connect][..],
+            &["replay", "--lockstep", "--connect", &listen][..],
             &episode,
             &zenoh,
         ]
         .concat(),
-        &dir,
-    );
-    let replay_out = String::from_utf8_lossy(&replay.stdout).into_owned();
-    assert!(
-        replay_out.contains(&verdict.replace("episode 0: ", "")),
-        "the node's verdict is rafail run's: {verdict}\n{replay_out}"
+        &verdict,
+        "the node's verdict",
     );
     let mut stdin = browser.stdin.take().unwrap();
     std::io::Write::write_all(&mut stdin, b"done\n").unwrap();
@@ -1688,25 +1703,18 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
         assert_eq!(recording.alarms[0].relationship, relationship, "{file}");
     }
     // The node's recording, replayed into a fresh node, gives the same verdict.
-    let free = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let again = format!("tcp/127.0.0.1:{}", free.local_addr().unwrap().port());
-    drop(free);
-    let mut fresh = Command::new(env!("CARGO_BIN_EXE_rafail"))
-        .args(
-            [
-                &["node", "--model", "m.rafail", "--listen", &again][..],
-                &zenoh,
-            ]
-            .concat(),
-        )
-        .current_dir(&dir)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut fresh_out = std::io::BufReader::new(fresh.stdout.take().unwrap());
+    let again = free_endpoint();
+    let (mut fresh, mut fresh_out) = spawn_rafail(
+        &[
+            &["node", "--model", "m.rafail", "--listen", &again][..],
+            &zenoh,
+        ]
+        .concat(),
+        &dir,
+    );
     line_with(&mut fresh_out, "running until stopped", "the fresh node");
-    let replayed = rafail_ok(
+    replay_gives_the_verdict(
+        &dir,
         &[
             &[
                 "replay",
@@ -1719,12 +1727,8 @@ fn live_page_in_a_browser_names_the_relationship_that_rafail_run_reports() {
             &zenoh,
         ]
         .concat(),
-        &dir,
-    );
-    let replayed = String::from_utf8_lossy(&replayed.stdout).into_owned();
-    assert!(
-        replayed.contains(&verdict.replace("episode 0: ", "")),
-        "the recording's verdict is rafail run's: {verdict}\n{replayed}"
+        &verdict,
+        "the recording's verdict",
     );
     sigterm(&fresh);
     assert!(fresh.wait().unwrap().success());
