@@ -176,9 +176,48 @@ mod pickplace_episodes {
         o
     }
 
+    /// The compiled table with `detection.monotone_progress` set as given (same hash).
+    fn with_monotone_progress(monotone_progress: bool) -> &'static TaskTable {
+        Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                monotone_progress,
+                ..t::TASK.detection
+            },
+            ..t::TASK
+        }))
+    }
+
+    #[test]
+    fn monotone_progress_scores_a_regressed_scene_at_the_highest_progress_until_reset() {
+        // One scene, told at different progress.
+        let scene = observation(1, 0.9);
+        let at = |seq: u64, progress: f32| {
+            let mut obs = obs_with_seq(&scene, seq);
+            obs.progress = Some(progress);
+            obs
+        };
+        let scores = |det: &mut t::Detector, obs: &t::Observation| {
+            let report = *det.evaluate(Some(obs), slot(obs.seq));
+            (report.progress, report.relationships.map(|r| r.score))
+        };
+        let mut plain = detector_for(with_monotone_progress(false), None);
+        let (_, at_high) = scores(&mut plain, &at(1, 0.8));
+        let (_, at_low) = scores(&mut plain, &at(2, 0.3));
+        assert_ne!(at_high, at_low, "progress conditions the scores");
+
+        let mut monotone = detector_for(with_monotone_progress(true), None);
+        assert_eq!(scores(&mut monotone, &at(1, 0.8)), (0.8, at_high));
+        // The progress input went back: the scores stay those at the highest progress.
+        assert_eq!(scores(&mut monotone, &at(2, 0.3)), (0.8, at_high));
+        // A new episode starts from its own progress again.
+        monotone.reset();
+        assert_eq!(scores(&mut monotone, &at(1, 0.3)), (0.3, at_low));
+    }
+
     #[test]
     fn bad_input_is_dropped_counted_clamped_or_estimated_and_never_panics() {
-        let mut det = detector(None);
+        // Each tick's own progress, so that every case below shows what it was given.
+        let mut det = detector_for(with_monotone_progress(false), None);
         let mut obs = observation(1, 0.9);
         obs.points[0].xyz[1] = f32::NAN;
         obs.points[1].xyz[2] = f32::INFINITY;

@@ -607,6 +607,7 @@ pub fn export(task: &'static TaskTable, bundle: &Bundle) -> Result<Exported, Exp
         theta_imp: bundle.theta_imp,
         persistence_ticks: task.detection.persistence_ticks,
         evidence_ticks: task.detection.evidence_ticks,
+        monotone_progress: task.detection.monotone_progress,
         calibration_rule: task.detection.calibration.as_str().to_string(),
         thresholds: task
             .relationships

@@ -38,6 +38,11 @@ pub struct Manifest {
     /// before it existed, which were all 1.
     #[serde(default = "one_tick")]
     pub evidence_ticks: u16,
+    /// Whether the RND is conditioned on the episode's running maximum of the progress input
+    /// instead of each tick's own (the spec's `detection.monotone_progress`). Absent in
+    /// manifests written before it existed, which were all `false`.
+    #[serde(default)]
+    pub monotone_progress: bool,
     /// The spec's `detection.calibration` rule the thresholds were calibrated under
     /// (`relationship` or `detector`). Absent in manifests written before it existed, which
     /// were all `relationship`.

@@ -30,7 +30,8 @@
 //! 2. The points are validated and grouped by entity ([`crate::pair`]); an entity below
 //!    `min_points_per_entity` is unobserved.
 //! 3. Importance and progress: the policy's (finite values clamped into `[0, 1]`), with the
-//!    auxiliary estimator ([`crate::estimator`]) filling in what is missing or non-finite.
+//!    auxiliary estimator ([`crate::estimator`]) filling in what is missing or non-finite; with
+//!    `detection.monotone_progress` the progress used is the episode's highest so far.
 //! 4. Per relationship with both entities observed: pair cloud, DGCNN latent
 //!    ([`crate::encoder`]), FiLM-RND score ([`crate::rnd`]), decision ([`crate::decision`]);
 //!    with `detection.evidence_ticks > 1` on the moving average of the gated score
@@ -130,6 +131,8 @@ struct State<const R: usize> {
     last_seq: Option<u64>,
     streaks: [Streak; R],
     evidence: [Evidence; R],
+    /// The highest progress of the episode's evaluated ticks (`detection.monotone_progress`).
+    progress_high: f32,
     latch: Latch,
     report: TickReport<R>,
     episode: EpisodeStats,
@@ -245,6 +248,7 @@ impl<
                 last_seq: None,
                 streaks: [Streak::default(); R],
                 evidence: [Evidence::default(); R],
+                progress_high: 0.0,
                 latch: Latch::default(),
                 report: TickReport::default(),
                 episode: EpisodeStats::default(),
@@ -453,6 +457,7 @@ impl<
         self.state.latch.reset();
         self.state.streaks = [Streak::default(); R];
         self.state.evidence = [Evidence::default(); R];
+        self.state.progress_high = 0.0;
         self.state.last_seq = None;
         self.state.report = TickReport::default();
         self.state.episode = EpisodeStats::default();
@@ -681,7 +686,11 @@ impl<
             }
             progress = progress.or(Some(estimate.progress));
         }
-        let progress = progress.unwrap_or(0.0);
+        let mut progress = progress.unwrap_or(0.0);
+        if task.detection.monotone_progress {
+            self.state.progress_high = self.state.progress_high.max(progress);
+            progress = self.state.progress_high;
+        }
         report.progress = progress;
 
         // Scores of the observed relationships first (on worker threads when given), then the

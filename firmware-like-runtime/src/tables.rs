@@ -188,6 +188,12 @@ pub struct Detection {
     /// statistic compared with its threshold (`decision::Evidence`; 1: the tick's own
     /// statistic, the paper's rule). Calibration uses the same average.
     pub evidence_ticks: u16,
+    /// Condition the scores on the episode's highest progress so far (the running maximum
+    /// over evaluated ticks since the last reset) instead of each tick's own: task progress
+    /// never goes back in a successful execution, so a scene that regresses (a cup that
+    /// falls back on its side, an object dropped) is scored at the stage the task had reached,
+    /// not explained away as an earlier one. Calibration replays use the same rule.
+    pub monotone_progress: bool,
     /// What the conformal thresholds bound (spec `detection.calibration`).
     pub calibration: CalibrationRule,
 }
@@ -479,6 +485,7 @@ mod tests {
             gate_mode: GateMode::Gate,
             persistence_ticks: 1,
             evidence_ticks: 1,
+            monotone_progress: false,
             calibration: CalibrationRule::Relationship,
         },
         training: Training {

@@ -86,6 +86,7 @@ static TASK: TaskTable = TaskTable {
         gate_mode: GateMode::Gate,
         persistence_ticks: 2,
         evidence_ticks: 3,
+        monotone_progress: true,
         calibration: CalibrationRule::Detector,
     },
     training: Training {

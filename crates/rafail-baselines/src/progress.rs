@@ -3,7 +3,9 @@
 //! training data loader computes with the runtime's own `estimator::features`
 //! (`EpisodeData::features`). The arithmetic is the runtime's (`(x - mean) * (1 / std)`, ReLU
 //! hidden layers, sigmoid outputs, progress last); the summation order of the dot products may
-//! differ from the engine's kernels by rounding only (the tests compare with a replay).
+//! differ from the engine's kernels by rounding only (the tests compare with a replay). With
+//! the task's `detection.monotone_progress` it is the episode's running maximum, as in the
+//! engine.
 
 use firmware_like_runtime::bundle::{Bundle, Shapes};
 use firmware_like_runtime::layout::AuxLayout;
@@ -15,6 +17,8 @@ use rafail_train::data::EpisodeData;
 pub struct ProgressEstimator {
     layout: AuxLayout,
     params: Vec<f32>,
+    /// The task's `detection.monotone_progress`: the episode's running maximum is used.
+    monotone: bool,
 }
 
 impl ProgressEstimator {
@@ -40,11 +44,26 @@ impl ProgressEstimator {
         Ok(ProgressEstimator {
             layout,
             params: bundle.estimator.clone(),
+            monotone: task.detection.monotone_progress,
         })
     }
 
-    /// Progress of every frame of `episode`.
+    /// Progress of every frame of `episode` (with `detection.monotone_progress`, the running
+    /// maximum over the episode's frames, as the runtime conditions on it).
     pub fn progress(&self, episode: &EpisodeData) -> Vec<f32> {
+        let mut progress = self.per_frame(episode);
+        if self.monotone {
+            let mut high = 0.0_f32;
+            for p in &mut progress {
+                high = high.max(*p);
+                *p = high;
+            }
+        }
+        progress
+    }
+
+    /// The estimator's progress of each frame on its own.
+    fn per_frame(&self, episode: &EpisodeData) -> Vec<f32> {
         let d = self.layout.inputs;
         let w = &self.params;
         let mut x = vec![0.0_f32; d];

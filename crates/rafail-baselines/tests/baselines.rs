@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use burn::tensor::Device;
 use firmware_like_runtime::bundle::{Bundle, Shapes};
-use firmware_like_runtime::tables::TaskTable;
+use firmware_like_runtime::tables::{Detection, TaskTable};
 use rafail_baselines::calibrate::{Band, first_alarm};
 use rafail_baselines::scorers::{FlowBank, PcaKmeans, RndBank};
 use rafail_baselines::{
@@ -446,6 +446,18 @@ fn quick_fit_and_score_give_well_formed_deterministic_rows() {
     assert!(err.contains("demonstration store"), "{err}");
 }
 
+/// The estimator's progress is the detector's, step by step (to rounding).
+fn assert_same_progress(progress: &[f32], records: &[StepRecord]) {
+    assert_eq!(progress.len(), records.len());
+    for (t, (a, r)) in progress.iter().zip(records).enumerate() {
+        assert!(
+            (a - r.progress).abs() < 1e-4,
+            "step {t}: {a} vs detector {}",
+            r.progress
+        );
+    }
+}
+
 #[test]
 fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
     let f = fixture();
@@ -455,20 +467,27 @@ fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
     let estimator = rafail_baselines::progress::ProgressEstimator::of(task(), &f.bundle).unwrap();
     let mine = estimator.progress(&episode);
     let records = replay(task(), &f.bundle, &episode, None).unwrap();
-    assert_eq!(mine.len(), records.len());
     let spread =
         mine.iter().fold(0.0_f32, |a, &b| a.max(b)) - mine.iter().fold(1.0_f32, |a, &b| a.min(b));
     assert!(
         spread > 0.2,
         "the fixture's estimator progress barely moves ({spread})"
     );
-    for (t, (a, r)) in mine.iter().zip(&records).enumerate() {
-        assert!(
-            (a - r.progress).abs() < 1e-4,
-            "step {t}: {a} vs detector {}",
-            r.progress
-        );
-    }
+    assert_same_progress(&mine, &records);
+    // With detection.monotone_progress, the running maximum the detector conditions on.
+    let monotone: &'static TaskTable = Box::leak(Box::new(TaskTable {
+        detection: Detection {
+            monotone_progress: true,
+            ..task().detection
+        },
+        ..*task()
+    }));
+    let estimator = rafail_baselines::progress::ProgressEstimator::of(monotone, &f.bundle).unwrap();
+    let high = estimator.progress(&episode);
+    let records = replay(monotone, &f.bundle, &episode, None).unwrap();
+    assert!(high.windows(2).all(|w| w[1] >= w[0]), "{high:?}");
+    assert!(high.iter().zip(&mine).all(|(h, m)| h >= m));
+    assert_same_progress(&high, &records);
 
     let folds = folds();
     let config = BaselineConfig::quick();

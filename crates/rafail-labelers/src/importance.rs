@@ -17,6 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::images::{self, ChannelStats, EpisodeImages};
+use crate::levels::ImportanceLevels;
 use crate::losses::{strict_loss, tie_loss, to_vec};
 use crate::resnet::{CnnConfig, ResNet};
 use crate::train_util::{self, FrameBank};
@@ -52,6 +53,14 @@ pub struct ImportanceConfig {
     /// Brightness jitter: each training window's intensity is scaled by `1 +- jitter`
     /// (0 disables it).
     pub brightness_jitter: f32,
+    /// Anchor each relationship's frame labels on the demonstrations' score range
+    /// ([`crate::levels`]); `false` keeps the raw sigmoid scores (the paper's labels).
+    pub anchor_levels: bool,
+    /// A relationship whose median per-demonstration score range is at most this is unranked
+    /// (its importance does not change during the task).
+    pub min_range: f32,
+    /// Importance of an unranked relationship at every frame (0: its gate stays closed).
+    pub unranked_level: f32,
 }
 
 impl Default for ImportanceConfig {
@@ -66,11 +75,22 @@ impl Default for ImportanceConfig {
             m_tie: 0.05,
             lambda_tie: 1.0,
             brightness_jitter: 0.0,
+            anchor_levels: true,
+            min_range: 0.1,
+            unranked_level: 0.0,
         }
     }
 }
 
 impl ImportanceConfig {
+    /// The anchors of `demos`' frame labels (`[frame][relationship]` each) under these
+    /// settings, or `None` when `anchor_levels` is off.
+    pub fn levels(&self, demos: &[&[f32]], relationships: usize) -> Option<ImportanceLevels> {
+        self.anchor_levels.then(|| {
+            ImportanceLevels::fit(demos, relationships, self.min_range, self.unranked_level)
+        })
+    }
+
     /// Checks every field; the message names it.
     pub fn validate(&self) -> Result<(), String> {
         const T: &str = "importance";
@@ -82,6 +102,18 @@ impl ImportanceConfig {
         train_util::positive_f(T, "tau_imp", f64::from(self.tau_imp))?;
         train_util::non_negative(T, "m_tie", f64::from(self.m_tie))?;
         train_util::non_negative(T, "lambda_tie", f64::from(self.lambda_tie))?;
+        if !(0.0..1.0).contains(&self.min_range) {
+            return Err(format!(
+                "{T}.min_range is {}; expected a value in 0..1",
+                self.min_range
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.unranked_level) {
+            return Err(format!(
+                "{T}.unranked_level is {}; expected a value in 0..=1",
+                self.unranked_level
+            ));
+        }
         if !(0.0..1.0).contains(&self.brightness_jitter) {
             return Err(format!(
                 "{T}.brightness_jitter is {}; expected a value in 0..1",

@@ -9,6 +9,8 @@
 //! - [`progress`]: `Prog(I_1:T) -> p`, a per-frame CNN, a BiLSTM over the episode and an MLP
 //!   predicting positive increments whose normalised cumulative sum is the (monotone, 0..1)
 //!   progress; trained with the rank/same/jump losses on filtered comparisons ([`filter`]).
+//! - [`levels`]: the importance scale anchored on the labelled demonstrations (the losses fix
+//!   only the order).
 //! - [`losses`]: the loss math and the progress construction as plain tensor functions.
 //! - [`resnet`]: the residual CNN both labelers use.
 //! - [`images`]: [`EpisodeImages`], resizing and per-channel normalisation.
@@ -22,6 +24,7 @@
 pub mod filter;
 pub mod images;
 pub mod importance;
+pub mod levels;
 pub mod losses;
 pub mod metrics;
 pub mod progress;
@@ -31,6 +34,7 @@ mod train_util;
 pub use burn::tensor::Device;
 pub use images::EpisodeImages;
 pub use importance::{ImportanceConfig, ImportanceLabeler, train_importance};
+pub use levels::{ImportanceLevels, RelationshipLevel};
 pub use metrics::spearman;
 pub use progress::{ProgressConfig, ProgressLabeler, train_progress};
 pub use resnet::CnnConfig;

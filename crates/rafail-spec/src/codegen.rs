@@ -290,6 +290,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
             gate_mode: GateMode::{gate},
             persistence_ticks: {persistence},
             evidence_ticks: {evidence},
+            monotone_progress: {monotone},
             calibration: CalibrationRule::{calibration},
         }},
         training: Training {{
@@ -311,6 +312,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
         gate = gate_variant(spec.detection.gate_mode),
         persistence = spec.detection.persistence_ticks,
         evidence = spec.detection.evidence_ticks,
+        monotone = spec.detection.monotone_progress,
         calibration = calibration_variant(spec.detection.calibration),
         tolerance = spec.training.progress_tolerance as f32,
     );

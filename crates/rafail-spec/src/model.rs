@@ -45,6 +45,8 @@ pub mod defaults {
     pub const PERSISTENCE_TICKS: u16 = 1;
     /// `detection.evidence_ticks`: no averaging, each tick's statistic on its own (the paper's).
     pub const EVIDENCE_TICKS: u16 = 1;
+    /// `detection.monotone_progress`: each tick's progress as given (the paper's).
+    pub const MONOTONE_PROGRESS: bool = false;
     /// `detection.calibration`: the paper's per-relationship rule.
     pub const CALIBRATION: super::CalibrationRule = super::CalibrationRule::Relationship;
     /// `training.progress_tolerance`: progress bins of width 0.1.
@@ -144,6 +146,8 @@ pub struct DetectionSpec {
     /// Time constant, in evaluated ticks, of the moving average of a relationship's gated
     /// statistic that its threshold is compared with (1: the tick's own statistic).
     pub evidence_ticks: u16,
+    /// Condition on the episode's highest progress so far instead of each tick's own.
+    pub monotone_progress: bool,
     /// What the conformal thresholds bound: each relationship, or the whole detector.
     pub calibration: CalibrationRule,
 }

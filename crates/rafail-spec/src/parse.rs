@@ -88,6 +88,7 @@ struct RawDetection {
     gate_mode: Option<Spanned<String>>,
     persistence_ticks: Option<Spanned<i64>>,
     evidence_ticks: Option<Spanned<i64>>,
+    monotone_progress: Option<Spanned<bool>>,
     calibration: Option<Spanned<String>>,
 }
 
@@ -798,6 +799,7 @@ impl Checker<'_> {
             gate_mode: None,
             persistence_ticks: None,
             evidence_ticks: None,
+            monotone_progress: None,
             calibration: None,
         });
         let theta_imp = self.unit_interval(
@@ -843,6 +845,9 @@ impl Checker<'_> {
             "1 compares each tick's gated score with the threshold (the paper's rule); \
              5 at 10 Hz averages it over about half a second",
         );
+        let monotone_progress = raw
+            .monotone_progress
+            .map_or(defaults::MONOTONE_PROGRESS, Spanned::into_inner);
         let calibration = match &raw.calibration {
             None => defaults::CALIBRATION,
             Some(rule) => CalibrationRule::from_name(rule.get_ref()).unwrap_or_else(|| {
@@ -865,6 +870,7 @@ impl Checker<'_> {
             gate_mode,
             persistence_ticks,
             evidence_ticks,
+            monotone_progress,
             calibration,
         }
     }

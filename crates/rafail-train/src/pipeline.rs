@@ -29,7 +29,10 @@ use firmware_like_runtime::bundle::{Bundle, Calibration, Shapes};
 use firmware_like_runtime::tables::{CalibrationRule, TaskTable};
 use rafail_annotate::{AnnotateOptions, Annotator, Preference};
 use rafail_data::EpisodeStore;
-use rafail_labelers::{EpisodeImages, LossCurve, TrainStep, spearman};
+use rafail_labelers::{
+    EpisodeImages, ImportanceConfig, ImportanceLevels, LossCurve, RelationshipLevel, TrainStep,
+    spearman,
+};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -128,6 +131,34 @@ pub struct LabelerQuality {
     pub estimator_importance_accuracy: Vec<f64>,
 }
 
+/// The anchors the frame importance labels were mapped with (`rafail_labelers::levels`).
+#[derive(Clone, Debug, Serialize)]
+pub struct LevelReport {
+    /// Importance of the unranked relationships.
+    pub unranked_level: f32,
+    /// Per relationship (spec order): its name and anchors.
+    pub relationships: Vec<(String, RelationshipLevel)>,
+}
+
+/// Anchors every episode's importance labels on the successful demonstrations' score range
+/// (`rafail_labelers::levels`); returns the anchors, `None` when the config turns it off.
+fn anchor_importance(
+    config: &ImportanceConfig,
+    labels: &mut [FrameLabels],
+    successes: &[usize],
+    relationships: usize,
+) -> Option<ImportanceLevels> {
+    let demos: Vec<&[f32]> = successes
+        .iter()
+        .map(|&e| labels[e].importance.as_slice())
+        .collect();
+    let levels = config.levels(&demos, relationships)?;
+    for episode in labels.iter_mut() {
+        levels.apply(&mut episode.importance);
+    }
+    Some(levels)
+}
+
 /// Per relationship calibration results.
 #[derive(Clone, Debug, Serialize)]
 pub struct RelationshipCalibration {
@@ -174,6 +205,8 @@ pub struct TrainingReport {
     pub calibration_traces: Vec<Vec<StepRecord>>,
     /// Preference pairs used.
     pub preference_pairs: usize,
+    /// The importance labeler's anchors (`importance.anchor_levels`), `None` when off.
+    pub importance_levels: Option<LevelReport>,
     /// Loss curves, one per trained model.
     #[serde(skip)]
     pub curves: Vec<LossCurve>,
@@ -421,13 +454,14 @@ pub fn train(
         config.seed,
         &mut |s| on_event(Stage::Progress, Some(s)),
     )?;
-    let labels: Vec<FrameLabels> = images
+    let mut labels: Vec<FrameLabels> = images
         .iter()
         .map(|img| FrameLabels {
             progress: prog_labeler.label_frames(img),
             importance: imp_labeler.label_frames(img).concat(),
         })
         .collect();
+    let importance_levels = anchor_importance(&config.importance, &mut labels, &successes, r);
     lap(Stage::Progress, &mut seconds);
 
     let shapes = Shapes::of(task);
@@ -685,6 +719,13 @@ pub fn train(
             folds,
             calibration_traces: records,
             preference_pairs: prefs.len(),
+            importance_levels: importance_levels.map(|levels| {
+                let names = task.relationships.iter().map(|rel| rel.name.to_string());
+                LevelReport {
+                    unranked_level: levels.unranked_level,
+                    relationships: names.zip(levels.relationships).collect(),
+                }
+            }),
             curves: vec![imp_curve, prog_curve, enc_curve, rnd_curve, est_curve],
             seconds,
             quality,

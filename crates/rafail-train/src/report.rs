@@ -10,7 +10,7 @@ use rafail_labelers::LossCurve;
 use firmware_like_runtime::tables::CalibrationRule;
 
 use crate::config::CalibrationMethod;
-use crate::pipeline::TrainingReport;
+use crate::pipeline::{LevelReport, TrainingReport};
 
 /// Writes the report into `dir` (created if missing).
 pub fn write_report(dir: &Path, report: &TrainingReport) -> Result<(), String> {
@@ -25,6 +25,26 @@ pub fn write_report(dir: &Path, report: &TrainingReport) -> Result<(), String> {
     let path = dir.join("report.md");
     std::fs::write(&path, markdown(report)).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(())
+}
+
+/// The anchors' table: which labeler scores became importance 0 and 1.
+fn importance_levels(md: &mut String, levels: &LevelReport) {
+    let _ = writeln!(
+        md,
+        "\n## Importance levels\n\nThe labeler's scores per relationship mapped to 0 at `low` and 1 at `high` \
+         (medians of the demonstrations' minima and maxima); unranked relationships get {} at every frame.\n\n\
+         | relationship | low | high | ranked |\n|---|---:|---:|---|",
+        levels.unranked_level
+    );
+    for (name, level) in &levels.relationships {
+        let _ = writeln!(
+            md,
+            "| {name} | {:.3} | {:.3} | {} |",
+            level.low,
+            level.high,
+            if level.ranked { "yes" } else { "no" }
+        );
+    }
 }
 
 /// Mean of the first and last tenth of a series (how much a loss went down).
@@ -64,6 +84,9 @@ fn markdown(report: &TrainingReport) -> String {
             curve.name,
             curve.name.replace(' ', "_")
         );
+    }
+    if let Some(levels) = &report.importance_levels {
+        importance_levels(&mut md, levels);
     }
     if let Some(q) = &report.quality {
         let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len().max(1) as f64;

@@ -174,6 +174,24 @@ fn bad_inputs_are_refused_with_the_reason() {
     };
     let err = train_importance(&dev, &eps, &prefs(), 2, &bad, 0, &mut |_| {}).unwrap_err();
     assert!(err.contains("importance.tau_imp"), "{err}");
+    for (bad, field) in [
+        (
+            ImportanceConfig {
+                min_range: 1.0,
+                ..ImportanceConfig::default()
+            },
+            "importance.min_range is 1; expected a value in 0..1",
+        ),
+        (
+            ImportanceConfig {
+                unranked_level: -0.5,
+                ..ImportanceConfig::default()
+            },
+            "importance.unranked_level is -0.5; expected a value in 0..=1",
+        ),
+    ] {
+        assert_eq!(bad.validate().unwrap_err(), field);
+    }
 }
 
 #[test]

@@ -120,6 +120,17 @@ fn small_store_trains_calibrates_and_replays() {
     // Five calibration episodes allow alpha >= 1/6 only: the largest maximum is the threshold.
     assert_eq!(report.achieved_alpha, 1.0 / 6.0);
     let r = task.relationships.len();
+    // The importance labels were anchored: one entry per relationship, in spec order, a ranked
+    // one spanning a positive range of labeler scores.
+    let levels = report
+        .importance_levels
+        .as_ref()
+        .expect("anchored by default");
+    assert_eq!(levels.relationships.len(), r);
+    for ((name, level), rel) in levels.relationships.iter().zip(task.relationships) {
+        assert_eq!(name, rel.name);
+        assert!(!level.ranked || level.high > level.low, "{name}: {level:?}");
+    }
     for (k, (c, &t)) in report
         .calibration
         .iter()
