@@ -339,6 +339,7 @@ fn the_manifest_describes_the_export_and_round_trips() {
     assert_eq!(m.theta_imp, task.detection.theta_imp);
     assert_eq!(m.persistence_ticks, task.detection.persistence_ticks);
     assert_eq!(m.evidence_ticks, task.detection.evidence_ticks);
+    assert_eq!(m.monotone_progress, task.detection.monotone_progress);
     assert_eq!(m.calibration_rule, task.detection.calibration.as_str());
     let thresholds: Vec<(&str, f32)> = m
         .thresholds

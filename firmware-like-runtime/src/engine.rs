@@ -688,8 +688,8 @@ impl<
         }
         let mut progress = progress.unwrap_or(0.0);
         if task.detection.monotone_progress {
-            self.state.progress_high = self.state.progress_high.max(progress);
-            progress = self.state.progress_high;
+            // Kept in `progress_high` only once the tick is scored, like the streaks.
+            progress = self.state.progress_high.max(progress);
         }
         report.progress = progress;
 
@@ -712,6 +712,7 @@ impl<
         if !scored {
             return self.inference_failed(input);
         }
+        self.state.progress_high = progress;
         let report = &mut self.state.report;
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
         let persistence = task.detection.persistence_ticks;

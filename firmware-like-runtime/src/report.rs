@@ -138,9 +138,11 @@ pub struct TickReport<const R: usize> {
     pub seq: u64,
     /// What happened.
     pub status: TickStatus,
-    /// Task progress used, in `[0, 1]`.
+    /// Task progress used, in `[0, 1]` (with `detection.monotone_progress`, the episode's
+    /// highest so far, which may be an earlier tick's).
     pub progress: f32,
-    /// Where the progress came from.
+    /// Where this tick's progress input came from (with `detection.monotone_progress` the value
+    /// used may be held from an earlier tick).
     pub progress_source: Source,
     /// Where the importances came from.
     pub importance_source: Source,

@@ -487,6 +487,10 @@ fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
     let records = replay(monotone, &f.bundle, &episode, None).unwrap();
     assert!(high.windows(2).all(|w| w[1] >= w[0]), "{high:?}");
     assert!(high.iter().zip(&mine).all(|(h, m)| h >= m));
+    assert_ne!(
+        high, mine,
+        "the fixture's progress never goes back: nothing was tested"
+    );
     assert_same_progress(&high, &records);
 
     let folds = folds();

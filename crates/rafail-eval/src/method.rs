@@ -66,6 +66,9 @@ pub struct Rule {
     pub persistence_ticks: u16,
     /// Time constant of the moving average of the gated statistic (1: each step on its own).
     pub evidence_ticks: u16,
+    /// The detector's `detection.monotone_progress` (the recorded scores were computed at the
+    /// episode's running maximum of progress); reported, not applied: the scores are given.
+    pub monotone_progress: bool,
 }
 
 impl Rule {
@@ -76,6 +79,7 @@ impl Rule {
             theta_imp: task.detection.theta_imp,
             persistence_ticks: task.detection.persistence_ticks,
             evidence_ticks: task.detection.evidence_ticks,
+            monotone_progress: task.detection.monotone_progress,
         }
     }
 
@@ -121,6 +125,12 @@ impl Rule {
             "persistence_ticks".to_string(),
             self.persistence_ticks.to_string(),
         ));
+        if self.monotone_progress {
+            out.push((
+                "progress".to_string(),
+                "the episode's running maximum (detection.monotone_progress)".to_string(),
+            ));
+        }
         out
     }
 }
@@ -293,6 +303,7 @@ mod tests {
         theta_imp: 0.5,
         persistence_ticks: 1,
         evidence_ticks: 1,
+        monotone_progress: false,
     };
 
     #[test]

@@ -1,5 +1,6 @@
 //! The importance labeler `Imp(X) -> r in [0,1]^R`: training from window preferences with the
-//! paper's strict and tie losses, and frame labels by a moving average of window scores.
+//! paper's strict and tie losses, and frame labels by a moving average of window scores (which
+//! training then anchors on the demonstrations, [`crate::levels`]).
 //!
 //! The 4 frames of a window are stacked as 12 input channels of one CNN (early fusion) rather
 //! than encoded one by one and concatenated: a window costs one CNN pass instead of four, and

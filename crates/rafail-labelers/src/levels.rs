@@ -7,7 +7,8 @@
 //! Every successful demonstration passes through all of a task's phases, so each one spans a
 //! relationship's least and most important moments: its lowest and highest score are the two
 //! ends of the scale. [`ImportanceLevels::fit`] takes the median over the demonstrations of those
-//! per-demonstration extremes (one mislabelled demonstration does not move them) and
+//! per-demonstration extremes (from three demonstrations on, one mislabelled demonstration does
+//! not move them) and
 //! [`ImportanceLevels::apply`] maps them to 0 and 1.
 //!
 //! A relationship whose scores barely move (their median range is at most `min_range`) was
@@ -48,6 +49,10 @@ impl ImportanceLevels {
         min_range: f32,
         unranked_level: f32,
     ) -> ImportanceLevels {
+        debug_assert!(
+            relationships == 0 || demos.iter().all(|s| s.len() % relationships == 0),
+            "score arrays of whole rows of {relationships} relationships"
+        );
         let levels = (0..relationships)
             .map(|k| {
                 let (mut lows, mut highs): (Vec<f32>, Vec<f32>) = demos
@@ -76,6 +81,7 @@ impl ImportanceLevels {
         if r == 0 {
             return;
         }
+        debug_assert_eq!(scores.len() % r, 0, "whole rows of {r} relationships");
         for row in scores.chunks_exact_mut(r) {
             for (v, level) in row.iter_mut().zip(&self.relationships) {
                 *v = if level.ranked {

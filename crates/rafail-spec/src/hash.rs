@@ -73,7 +73,8 @@ pub fn canonical_text(spec: &TaskSpec) -> String {
     if spec.detection.evidence_ticks != crate::model::defaults::EVIDENCE_TICKS {
         line("detection.evidence_ticks", &spec.detection.evidence_ticks);
     }
-    if spec.detection.monotone_progress != crate::model::defaults::MONOTONE_PROGRESS {
+    // Compared with the rule before the field existed (each tick's own progress).
+    if spec.detection.monotone_progress {
         line(
             "detection.monotone_progress",
             &spec.detection.monotone_progress,

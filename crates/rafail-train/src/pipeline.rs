@@ -2,7 +2,9 @@
 //! order (paper section III; METHOD.md section 2), from successful demonstrations only.
 //!
 //! Who sees which demonstrations: the labelers learn from preferences over every demonstration
-//! (they only produce labels). With `split.method = "cross-fit"` (the default) the encoder, the
+//! (they only produce labels), and the importance labels are anchored on every successful
+//! demonstration's range (`importance.anchor_levels`, `rafail_labelers::levels`) before anything
+//! learns from them. With `split.method = "cross-fit"` (the default) the encoder, the
 //! estimator and the deployed RND scorers learn from every successful demonstration, and the
 //! demonstrations are cut into K folds: each fold is scored by RND scorers and an estimator
 //! trained on the other folds only, so every demonstration gives one held-out episode maximum

@@ -127,9 +127,17 @@ fn small_store_trains_calibrates_and_replays() {
         .as_ref()
         .expect("anchored by default");
     assert_eq!(levels.relationships.len(), r);
-    for ((name, level), rel) in levels.relationships.iter().zip(task.relationships) {
+    for ((name, _), rel) in levels.relationships.iter().zip(task.relationships) {
         assert_eq!(name, rel.name);
-        assert!(!level.ranked || level.high > level.low, "{name}: {level:?}");
+    }
+    // The oracle ranks pickplace's gripper-cylinder and cylinder-bowl (their ground truth
+    // changes between phases), so their labeler scores span a range.
+    for k in [0, 2] {
+        let (name, level) = &levels.relationships[k];
+        assert!(
+            level.ranked && level.high > level.low + 0.1,
+            "{name}: {level:?}"
+        );
     }
     for (k, (c, &t)) in report
         .calibration
