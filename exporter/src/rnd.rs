@@ -3,16 +3,18 @@
 //!
 //! ```text
 //! u      = (latent - mean) * inv_std                 inv_std = 1 / std, in f32 here
-//! t      = target(u)                                 ReLU hidden, linear output
-//! film   = W2 ReLU(W1 progress + b1) + b2            [1, 2H]: per hidden layer gamma, beta
+//! film   = W2 ReLU(W1 progress + b1) + b2            [1, 2H]: per hidden layer gamma, beta;
+//!                                                    one FiLM for the target, one for the
+//!                                                    predictor
 //! h_l    = ReLU(gamma_l * (W_l h_{l-1} + c_l) + beta_l)
-//! q      = W_out h_n + c_out
+//! t      = W_out h_n + c_out                         target (its FiLM), linear output
+//! q      = W_out h_n + c_out                         predictor (its FiLM)
 //! score  = ReduceMean((t - q)^2, axes=[1], keepdims=0)   [1]
 //! ```
 //!
 //! `gamma_l` and `beta_l` are `Slice`s of the FiLM output at the runtime's offsets.
 
-use firmware_like_runtime::layout::RndLayout;
+use firmware_like_runtime::layout::{Dense, RndLayout};
 
 use crate::graph::{Attr, Graph};
 use crate::{RND_LATENT_INPUT, RND_OUTPUT, RND_PROGRESS_INPUT};
@@ -37,13 +39,24 @@ pub(crate) fn model(layout: &RndLayout, name: &str, params: &[f32]) -> Vec<u8> {
         &params[layout.std..layout.std + n],
     );
 
-    // Target.
-    let t = g.mlp("target", &layout.target, params, &u, None);
+    // Target, modulated by its frozen FiLM.
+    let target_film = film(
+        &mut g,
+        "target_film",
+        &progress,
+        [layout.target_film_hidden, layout.target_film_out],
+        params,
+    );
+    let t = g.mlp("target", &layout.target, params, &u, Some(&target_film));
 
-    // FiLM parameters from progress.
-    let film = g.dense("film.hidden", &progress, layout.film_hidden, params);
-    let film = g.op("Relu", "film.hidden.act", &[&film], &[]);
-    let film = g.dense("film.out", &film, layout.film_out, params);
+    // The predictor's FiLM parameters from progress.
+    let film = film(
+        &mut g,
+        "film",
+        &progress,
+        [layout.film_hidden, layout.film_out],
+        params,
+    );
 
     // Predictor and score.
     let q = g.mlp("predictor", &layout.predictor, params, &u, Some(&film));
@@ -58,4 +71,13 @@ pub(crate) fn model(layout: &RndLayout, name: &str, params: &[f32]) -> Vec<u8> {
     );
     g.output(RND_OUTPUT, &[1]);
     g.into_model(&format!("RAFAIL FiLM-RND scorer of relationship `{name}`"))
+}
+
+/// The FiLM network `hidden -> ReLU -> out` on `progress`, its nodes named `<name>.hidden`,
+/// `<name>.hidden.act` and `<name>.out`.
+fn film(g: &mut Graph, name: &str, progress: &str, layers: [Dense; 2], params: &[f32]) -> String {
+    let [hidden, out] = layers;
+    let h = g.dense(&format!("{name}.hidden"), progress, hidden, params);
+    let h = g.op("Relu", &format!("{name}.hidden.act"), &[&h], &[]);
+    g.dense(&format!("{name}.out"), &h, out, params)
 }

@@ -276,24 +276,31 @@ fn every_task_exports_models_with_the_promised_signatures_and_weights() {
                 &params[rnd.film_out.bias..rnd.film_out.end()]
             );
             assert_eq!(
+                floats(&inits["target_film.out.bias"]),
+                &params[rnd.target_film_out.bias..rnd.target_film_out.end()]
+            );
+            assert_eq!(
                 floats(&inits["predictor.0.weight"]),
                 &params[rnd.predictor.layers()[0].weight..rnd.predictor.layers()[0].bias]
             );
-            // The FiLM slices: gamma then beta per hidden layer, at the runtime's offsets.
-            let mut at = 0;
-            for (h, &width) in b.rnd_widths.iter().enumerate() {
-                let g = format!("predictor.{h}.gamma");
-                assert_eq!(ints(&inits[&format!("{g}.starts")]), [at as i64]);
-                assert_eq!(ints(&inits[&format!("{g}.ends")]), [(at + width) as i64]);
-                let bt = format!("predictor.{h}.beta");
-                assert_eq!(ints(&inits[&format!("{bt}.starts")]), [(at + width) as i64]);
-                assert_eq!(
-                    ints(&inits[&format!("{bt}.ends")]),
-                    [(at + 2 * width) as i64]
-                );
-                at += 2 * width;
+            // The FiLM slices of both networks: gamma then beta per hidden layer, at the
+            // runtime's offsets.
+            for net in ["target", "predictor"] {
+                let mut at = 0;
+                for (h, &width) in b.rnd_widths.iter().enumerate() {
+                    let g = format!("{net}.{h}.gamma");
+                    assert_eq!(ints(&inits[&format!("{g}.starts")]), [at as i64]);
+                    assert_eq!(ints(&inits[&format!("{g}.ends")]), [(at + width) as i64]);
+                    let bt = format!("{net}.{h}.beta");
+                    assert_eq!(ints(&inits[&format!("{bt}.starts")]), [(at + width) as i64]);
+                    assert_eq!(
+                        ints(&inits[&format!("{bt}.ends")]),
+                        [(at + 2 * width) as i64]
+                    );
+                    at += 2 * width;
+                }
+                assert_eq!(at, rnd.film_out.fan_out);
             }
-            assert_eq!(at, rnd.film_out.fan_out);
         }
 
         // Estimator.

@@ -175,13 +175,17 @@ fn naive_rnd(layout: &RndLayout, params: &[f32], z: &[f32], progress: f32) -> f3
     let u: Vec<f32> = (0..n)
         .map(|c| (z[c] - params[layout.mean + c]) / params[layout.std + c])
         .collect();
-    let t = mlp(params, &layout.target, &u, None);
-    let hidden: Vec<f32> = dense(params, &layout.film_hidden, &[progress])
-        .into_iter()
-        .map(relu)
-        .collect();
-    let film = dense(params, &layout.film_out, &hidden);
-    let q = mlp(params, &layout.predictor, &u, Some(&film));
+    let film = |hidden: &Dense, out: &Dense| {
+        let h: Vec<f32> = dense(params, hidden, &[progress])
+            .into_iter()
+            .map(relu)
+            .collect();
+        dense(params, out, &h)
+    };
+    let target_film = film(&layout.target_film_hidden, &layout.target_film_out);
+    let t = mlp(params, &layout.target, &u, Some(&target_film));
+    let predictor_film = film(&layout.film_hidden, &layout.film_out);
+    let q = mlp(params, &layout.predictor, &u, Some(&predictor_film));
     t.iter()
         .zip(&q)
         .map(|(t, q)| (t - q) * (t - q))

@@ -1,7 +1,7 @@
 //! Model bundles: one versioned file with everything a detector needs, checked against the
 //! compiled task before a single weight is used.
 //!
-//! # File format (version 2)
+//! # File format (version 3)
 //!
 //! | offset | size | content |
 //! |---|---|---|
@@ -22,7 +22,8 @@
 //! achieved `alpha` `f32`, calibration episodes `u32`, method `u8`: 0 split, 1 cross-fit, and the
 //! `u64` hash of the demonstration store the model was trained and calibrated on: tools use it
 //! to refuse evaluating on the same episodes; the detector reads and ignores it). Version 2
-//! added the calibration record. Parameter order within each block: see [`crate::layout`]. The header is fixed-size so that a reader rejects another version before
+//! added the calibration record; version 3 the target's FiLM network in every RND block (a
+//! version 2 bundle is refused: retrain it). Parameter order within each block: see [`crate::layout`]. The header is fixed-size so that a reader rejects another version before
 //! interpreting any payload.
 //!
 //! # Loading
@@ -44,7 +45,7 @@ use crate::tables::GateMode;
 /// File magic.
 pub const MAGIC: [u8; 8] = *b"RAFAILMB";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u16 = 2;
+pub const FORMAT_VERSION: u16 = 3;
 /// Bytes before the payload.
 pub const HEADER_LEN: usize = 20;
 
@@ -733,7 +734,12 @@ mod owned {
                     .layers()
                     .iter()
                     .chain(rnd.predictor.layers())
-                    .chain([&rnd.film_hidden, &rnd.film_out])
+                    .chain([
+                        &rnd.film_hidden,
+                        &rnd.film_out,
+                        &rnd.target_film_hidden,
+                        &rnd.target_film_out,
+                    ])
                 {
                     fill.dense(
                         &mut block.params[dense.weight..dense.end()],
@@ -741,14 +747,15 @@ mod owned {
                         dense.fan_out,
                     );
                 }
-                // FiLM near identity: gamma around 1.
-                let out = rnd.film_out;
-                let mut at = out.bias;
-                for &width in bundle.shapes.rnd_widths.iter() {
-                    for v in &mut block.params[at..at + width as usize] {
-                        *v += 1.0;
+                // Both FiLM networks near identity: gamma around 1.
+                for out in [rnd.film_out, rnd.target_film_out] {
+                    let mut at = out.bias;
+                    for &width in bundle.shapes.rnd_widths.iter() {
+                        for v in &mut block.params[at..at + width as usize] {
+                            *v += 1.0;
+                        }
+                        at += 2 * width as usize;
                     }
-                    at += 2 * width as usize;
                 }
             }
             let aux = bundle.shapes.aux_layout().expect("valid task table");

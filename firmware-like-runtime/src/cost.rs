@@ -156,9 +156,10 @@ fn rnd_flop(b: &CostShape<'_>) -> u64 {
     let normalise = 2 * b.latent_dim as u64;
     let film = mlp(1, &[b.film_width], 2 * hidden as usize);
     let target = mlp(b.latent_dim, b.rnd_widths, b.rnd_output_dim);
-    let modulation = 2 * hidden; // gamma * h + beta on the predictor's hidden units
+    let modulation = 2 * hidden; // gamma * h + beta on one network's hidden units
     let distance = 3 * b.rnd_output_dim as u64;
-    normalise + film + 2 * target + modulation + distance
+    // Target and predictor are both FiLM-modulated.
+    normalise + 2 * (film + target + modulation) + distance
 }
 
 /// The estimator: normalised entity and state features through its MLP.
@@ -216,10 +217,10 @@ mod tests {
     }
 
     #[test]
-    fn rnd_count_is_two_mlps_plus_film() {
+    fn rnd_count_is_two_film_modulated_mlps() {
         let b = budget(128, &[64, 64, 128]);
         let target = 128 * 129 + 128 + 128 * 257 + 128 + 64 * 257;
         let film = 32 * 3 + 32 + 512 * 65;
-        assert_eq!(rnd_flop(&b), 128 + film + 2 * target + 512 + 192);
+        assert_eq!(rnd_flop(&b), 128 + 2 * (film + target + 512) + 192);
     }
 }

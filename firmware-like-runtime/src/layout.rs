@@ -23,9 +23,11 @@
 //!
 //! # RND of one relationship
 //! Latent normalisation `mean[latent]`, `std[latent]`; the target MLP
-//! `latent -> rnd_widths.. -> rnd_output`; the predictor MLP of the same shape; the FiLM
-//! network `1 -> film_width -> 2 H` (H = sum of `rnd_widths`) whose output is, per hidden layer
-//! `l` in order, `gamma_l[h_l]` then `beta_l[h_l]`. Each MLP layer is weight then bias.
+//! `latent -> rnd_widths.. -> rnd_output`; the predictor MLP of the same shape; the predictor's
+//! FiLM network `1 -> film_width -> 2 H` (H = sum of `rnd_widths`) whose output is, per hidden
+//! layer `l` in order, `gamma_l[h_l]` then `beta_l[h_l]`; then the target's FiLM network of the
+//! same shape (frozen and random like the target; bundle format 3). Each MLP layer is weight
+//! then bias.
 //!
 //! # Auxiliary estimator
 //! Feature normalisation `mean[D]`, `std[D]` with `D = 7 E + 8` (see [`crate::estimator`]),
@@ -96,7 +98,7 @@ pub const fn encoder_params(widths: &[usize], shared: usize, latent: usize) -> u
     total + sum(widths) * shared + shared + 2 * shared * latent + latent
 }
 
-/// Parameters of the FiLM network of one RND predictor.
+/// Parameters of one FiLM network of an RND (the predictor's or the target's).
 pub const fn film_params(film: usize, rnd_widths: &[usize]) -> usize {
     let outputs = 2 * sum(rnd_widths);
     film + film + film * outputs + outputs
@@ -104,7 +106,7 @@ pub const fn film_params(film: usize, rnd_widths: &[usize]) -> usize {
 
 /// Parameters (normalisation included) of one relationship's RND.
 pub const fn rnd_params(latent: usize, widths: &[usize], output: usize, film: usize) -> usize {
-    2 * latent + 2 * mlp_params(latent, widths, output) + film_params(film, widths)
+    2 * latent + 2 * mlp_params(latent, widths, output) + 2 * film_params(film, widths)
 }
 
 /// Inputs of the auxiliary estimator for a task with `entities` entities.
@@ -325,10 +327,14 @@ pub struct RndLayout {
     pub target: Mlp,
     /// The trained predictor network (hidden layers FiLM-modulated).
     pub predictor: Mlp,
-    /// FiLM hidden layer `1 -> film_width`.
+    /// The predictor's FiLM hidden layer `1 -> film_width`.
     pub film_hidden: Dense,
-    /// FiLM output layer `film_width -> 2 H`.
+    /// The predictor's FiLM output layer `film_width -> 2 H`.
     pub film_out: Dense,
+    /// The target's FiLM hidden layer `1 -> film_width` (frozen).
+    pub target_film_hidden: Dense,
+    /// The target's FiLM output layer `film_width -> 2 H` (frozen).
+    pub target_film_out: Dense,
     /// Total parameters.
     pub total: usize,
 }
@@ -347,6 +353,8 @@ impl RndLayout {
             i += 1;
         }
         let film_out = Dense::at(film_hidden.end(), film, 2 * hidden);
+        let target_film_hidden = Dense::at(film_out.end(), 1, film);
+        let target_film_out = Dense::at(target_film_hidden.end(), film, 2 * hidden);
         RndLayout {
             latent,
             mean: 0,
@@ -355,7 +363,9 @@ impl RndLayout {
             predictor,
             film_hidden,
             film_out,
-            total: film_out.end(),
+            target_film_hidden,
+            target_film_out,
+            total: target_film_out.end(),
         }
     }
 }
@@ -464,6 +474,8 @@ mod tests {
         assert_eq!(rnd.total, rnd_params(64, &[128, 128], 64, 32));
         assert_eq!(rnd.target.count, 3);
         assert_eq!(rnd.film_out.fan_out, 512);
+        assert_eq!(rnd.target_film_hidden.weight, rnd.film_out.end());
+        assert_eq!(rnd.target_film_out.fan_out, 512);
         let aux = AuxLayout::new(3, 3, &Widths::new(&[64]).unwrap());
         assert_eq!(aux.inputs, 29);
         assert_eq!(aux.total, aux_params(3, 3, &[64]));

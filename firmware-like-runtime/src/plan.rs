@@ -183,6 +183,8 @@ impl Plan {
         plan.mlp(&layout.predictor);
         plan.dense(layout.film_hidden);
         plan.dense(layout.film_out);
+        plan.dense(layout.target_film_hidden);
+        plan.dense(layout.target_film_out);
         plan
     }
 

@@ -1,25 +1,28 @@
-//! The per-relationship out-of-distribution scorer: random network distillation with a
-//! progress-conditioned (FiLM) predictor (METHOD.md 1.3).
+//! The per-relationship out-of-distribution scorer: random network distillation conditioned
+//! on progress by FiLM (METHOD.md 1.3).
 //!
 //! For relationship `k`, latent `z` (from [`crate::encoder`]) and progress `p`:
 //!
 //! ```text
 //! u      = (z - mean_k) / std_k                        latent normalisation
-//! t      = T_k(u)                                      frozen random target MLP
-//! (g, b) = F_k(p) = W2 ReLU(W1 p + b1) + b2            FiLM network, per hidden layer l:
+//! (g, b) = F(p) = W2 ReLU(W1 p + b1) + b2              a FiLM network, per hidden layer l:
 //!                                                      gamma_l, beta_l
 //! h_0    = u,  h_l = ReLU(gamma_l * (W_l h_{l-1} + c_l) + beta_l)
-//! q      = W_out h_n + c_out                           trained predictor
+//! t      = T_k(u; F_T(p))                              frozen random target, frozen random FiLM
+//! q      = P_k(u; F_P(p))                              trained predictor, trained FiLM
 //! score  = mean over the outputs of (t - q)^2
 //! ```
 //!
-//! Hidden layers use ReLU, output layers are linear. FiLM modulates the predictor's hidden
-//! pre-activations only: the target is a fixed random function of the latent, and the predictor
-//! learns it per task phase, so a latent that is normal for another phase still scores high.
-//! The parameter order in a bundle is in [`crate::layout`].
+//! Hidden layers use ReLU, output layers are linear. Both networks are FiLM-modulated: the
+//! target is a fixed random function of the latent *and* of progress, so what is normal is a
+//! latent at its stage of the task. With a target that ignored progress the predictor could
+//! meet it everywhere by ignoring progress too, and a latent that is normal at another stage
+//! (a fallen cup looks like the start of uprighting) would not score high. A target FiLM of
+//! identity modulation (output weights 0, gamma biases 1, beta biases 0) is the unconditioned
+//! target. The parameter order in a bundle is in [`crate::layout`].
 
 use crate::kernels::{affine, relu};
-use crate::layout::{MAX_FILM_OUTPUTS, Mlp, RndLayout};
+use crate::layout::{Dense, MAX_FILM_OUTPUTS, Mlp, RndLayout};
 use crate::limits::{MAX_LATENT, MAX_WIDTH};
 
 /// Buffers of one RND evaluation (sized by the engine limits; about 26 KiB).
@@ -72,28 +75,34 @@ pub fn score(
         *u = (z - mean) * inv_std;
     }
 
-    // Target.
-    let out = mlp(&layout.target, w, &s.input[..n], &mut s.a, &mut s.b, None);
+    // Target, modulated by its frozen FiLM.
+    let fo = film(
+        layout.target_film_hidden,
+        layout.target_film_out,
+        w,
+        progress,
+        &mut s.film_hidden,
+        &mut s.film,
+    );
+    let out = mlp(
+        &layout.target,
+        w,
+        &s.input[..n],
+        &mut s.a,
+        &mut s.b,
+        Some(&s.film[..fo]),
+    );
     let outputs = out.len();
     s.target[..outputs].copy_from_slice(out);
 
-    // FiLM parameters from progress.
-    let fh = layout.film_hidden;
-    affine(
-        &[progress],
-        &w[fh.weight..fh.bias],
-        &w[fh.bias..fh.end()],
-        &mut s.film_hidden[..fh.fan_out],
-    );
-    for v in &mut s.film_hidden[..fh.fan_out] {
-        *v = relu(*v);
-    }
-    let fo = layout.film_out;
-    affine(
-        &s.film_hidden[..fh.fan_out],
-        &w[fo.weight..fo.bias],
-        &w[fo.bias..fo.end()],
-        &mut s.film[..fo.fan_out],
+    // The predictor's FiLM parameters.
+    let fo = film(
+        layout.film_hidden,
+        layout.film_out,
+        w,
+        progress,
+        &mut s.film_hidden,
+        &mut s.film,
     );
 
     // Predictor.
@@ -103,7 +112,7 @@ pub fn score(
         &s.input[..n],
         &mut s.a,
         &mut s.b,
-        Some(&s.film[..fo.fan_out]),
+        Some(&s.film[..fo]),
     );
     let mut sum = 0.0_f32;
     for (&t, &q) in s.target[..outputs].iter().zip(q) {
@@ -111,6 +120,34 @@ pub fn score(
         sum += d * d;
     }
     sum / outputs as f32
+}
+
+/// Evaluates the FiLM network `hidden -> ReLU -> out` at `progress` into `film` and returns the
+/// number of outputs (`gamma_l, beta_l` per hidden layer).
+fn film(
+    hidden: Dense,
+    out: Dense,
+    w: &[f32],
+    progress: f32,
+    film_hidden: &mut [f32; MAX_WIDTH],
+    film: &mut [f32; MAX_FILM_OUTPUTS],
+) -> usize {
+    affine(
+        &[progress],
+        &w[hidden.weight..hidden.bias],
+        &w[hidden.bias..hidden.end()],
+        &mut film_hidden[..hidden.fan_out],
+    );
+    for v in &mut film_hidden[..hidden.fan_out] {
+        *v = relu(*v);
+    }
+    affine(
+        &film_hidden[..hidden.fan_out],
+        &w[out.weight..out.bias],
+        &w[out.bias..out.end()],
+        &mut film[..out.fan_out],
+    );
+    out.fan_out
 }
 
 /// Runs `mlp` on `input` ping-ponging between `a` and `b`; hidden layers ReLU (FiLM-modulated
@@ -167,9 +204,11 @@ mod tests {
     use crate::prng::SplitMix64;
     use std::vec::Vec;
 
-    /// Bundle-order parameters: random target, predictor = target, FiLM output weights zero
-    /// with gamma bias 1 and beta bias 0 (identity modulation), unless `film_weights`.
-    fn params(layout: &RndLayout, film_weights: bool) -> Vec<f32> {
+    /// Bundle-order parameters: random target, predictor = target, both FiLM networks with
+    /// positive hidden weights (every unit active, varying with p), output weights zero, gamma
+    /// bias 1 and beta bias 0 (identity modulation), unless `film_weights` (random predictor
+    /// FiLM output weights) or `target_film_weights` (random target FiLM output weights).
+    fn params(layout: &RndLayout, film_weights: bool, target_film_weights: bool) -> Vec<f32> {
         let mut rng = SplitMix64::new(4);
         let mut p = std::vec![0.0; layout.total];
         p[layout.std..layout.std + layout.latent].fill(1.0);
@@ -181,46 +220,78 @@ mod tests {
         let (t0, t1) = (layout.target.layers()[0].weight, layout.target.end());
         let p0 = layout.predictor.layers()[0].weight;
         p.copy_within(t0..t1, p0);
-        // Positive FiLM hidden weights and biases: every hidden unit active, varying with p.
-        let fh = layout.film_hidden;
-        for v in &mut p[fh.weight..fh.end()] {
-            *v = 0.5 + 0.5 * rng.next_f32();
-        }
-        let fo = layout.film_out;
-        if film_weights {
-            for v in &mut p[fo.weight..fo.bias] {
-                *v = 0.5 * rng.next_signed();
+        for (hidden, out, random) in [
+            (layout.film_hidden, layout.film_out, film_weights),
+            (
+                layout.target_film_hidden,
+                layout.target_film_out,
+                target_film_weights,
+            ),
+        ] {
+            for v in &mut p[hidden.weight..hidden.end()] {
+                *v = 0.5 + 0.5 * rng.next_f32();
             }
-        }
-        let mut at = fo.bias;
-        for &width in [16usize, 8].iter() {
-            p[at..at + width].fill(1.0); // gamma bias
-            at += 2 * width;
+            if random {
+                for v in &mut p[out.weight..out.bias] {
+                    *v = 0.5 * rng.next_signed();
+                }
+            }
+            let mut at = out.bias;
+            for &width in [16usize, 8].iter() {
+                p[at..at + width].fill(1.0); // gamma bias
+                at += 2 * width;
+            }
         }
         p
     }
 
+    fn layout() -> RndLayout {
+        RndLayout::new(6, &Widths::new(&[16, 8]).unwrap(), 5, 4)
+    }
+
+    fn placed(layout: &RndLayout, params: &[f32]) -> Vec<f32> {
+        let mut storage = std::vec![0.0; layout.total];
+        Plan::rnd(layout).place_all(&mut storage, params).unwrap();
+        storage
+    }
+
+    const Z: [f32; 6] = [0.3, -0.2, 0.5, 0.1, -0.4, 0.2];
+
     #[test]
     fn score_is_zero_when_the_predictor_matches_and_film_is_the_identity() {
-        let layout = RndLayout::new(6, &Widths::new(&[16, 8]).unwrap(), 5, 4);
-        let mut storage = std::vec![0.0; layout.total];
+        let layout = layout();
         let mut s = RndScratch::new();
-        let z = [0.3, -0.2, 0.5, 0.1, -0.4, 0.2];
-        Plan::rnd(&layout)
-            .place_all(&mut storage, &params(&layout, false))
-            .unwrap();
+        let mut storage = placed(&layout, &params(&layout, false, false));
         for p in [0.0, 0.5, 1.0] {
-            assert_eq!(score(&layout, &storage, &z, p, &mut s), 0.0);
+            assert_eq!(score(&layout, &storage, &Z, p, &mut s), 0.0);
         }
         // A progress-dependent modulation makes the score depend on progress.
-        Plan::rnd(&layout)
-            .place_all(&mut storage, &params(&layout, true))
-            .unwrap();
-        let a = score(&layout, &storage, &z, 0.1, &mut s);
-        let b = score(&layout, &storage, &z, 0.9, &mut s);
+        storage = placed(&layout, &params(&layout, true, false));
+        let a = score(&layout, &storage, &Z, 0.1, &mut s);
+        let b = score(&layout, &storage, &Z, 0.9, &mut s);
         assert!(a > 0.0 && b > 0.0 && a != b, "{a} {b}");
         // Normalisation: a shifted mean moves the input, so the score changes.
         storage[layout.mean] = 0.7;
-        assert_ne!(score(&layout, &storage, &z, 0.9, &mut s), b);
+        assert_ne!(score(&layout, &storage, &Z, 0.9, &mut s), b);
+    }
+
+    /// The target is conditioned on progress: a predictor with the target's weights but
+    /// identity modulation scores above zero, differently at two progress values, once the
+    /// target's FiLM varies with progress; one that copies the target's FiLM too scores zero.
+    #[test]
+    fn the_target_depends_on_progress_through_its_film() {
+        let layout = layout();
+        let mut s = RndScratch::new();
+        let mut p = params(&layout, false, true);
+        let storage = placed(&layout, &p);
+        let a = score(&layout, &storage, &Z, 0.1, &mut s);
+        let b = score(&layout, &storage, &Z, 0.9, &mut s);
+        assert!(a > 0.0 && b > 0.0 && a != b, "{a} {b}");
+        let (src, dst) = (layout.target_film_hidden.weight, layout.film_hidden.weight);
+        p.copy_within(src..layout.target_film_out.end(), dst);
+        let storage = placed(&layout, &p);
+        for progress in [0.0, 0.3, 1.0] {
+            assert_eq!(score(&layout, &storage, &Z, progress, &mut s), 0.0);
+        }
     }
 }

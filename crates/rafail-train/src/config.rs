@@ -239,6 +239,14 @@ impl TrainConfig {
                  units"
             ));
         }
+        let strength = self.rnd.target_progress_strength;
+        if !(0.0..=4.0).contains(&strength) {
+            return Err(format!(
+                "rnd.target_progress_strength must lie in [0, 4] (got {strength}): the standard \
+                 deviation of the target's FiLM scale and shift over progress; 0 is an \
+                 unconditioned target"
+            ));
+        }
         if !(self.encoder.jitter_m >= 0.0 && self.encoder.yaw_deg >= 0.0) {
             return Err("encoder.jitter_m and encoder.yaw_deg must be >= 0".into());
         }

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::EpisodeData;
 use crate::encoder::{PairEncoder, cloud_batch, floats, triplet_loss};
-use crate::rnd::{Estimator, FilmPredictor, Mlp, Rnd, column_stats};
+use crate::rnd::{Estimator, FilmMlp, Mlp, Rnd, column_stats};
 
 /// Frame-wise labels of one episode from the labelers.
 #[derive(Clone, Debug)]
@@ -81,6 +81,13 @@ pub struct RndConfig {
     /// labels, the FiLM predictor can resolve progress more finely than the estimator delivers
     /// it, and every estimation error then raises the score of a successful episode.
     pub progress_jitter: f32,
+    /// How strongly the frozen random target depends on progress: the standard deviation, over
+    /// progress uniform in [0, 1], of each FiLM scale (mean 1) and shift (mean 0) of the target's
+    /// hidden units (`rnd::FilmMlp::random_target`). 0 is the unconditioned target of plain RND,
+    /// which the predictor can match everywhere by ignoring progress; then a latent normal at
+    /// another stage of the task scores low. The scale is relative to the target's
+    /// pre-activations (about 0.6 standard deviations on normalised latents).
+    pub target_progress_strength: f32,
 }
 
 impl Default for RndConfig {
@@ -91,6 +98,7 @@ impl Default for RndConfig {
             learning_rate: 1e-3,
             std_floor: 1e-3,
             progress_jitter: 0.0,
+            target_progress_strength: 0.0,
         }
     }
 }
@@ -255,6 +263,11 @@ impl BinIndex {
 }
 
 /// Rows `batch` of the row-major `src` (`width` values per row) as a `[batch, width]` tensor.
+/// `x` as a tensor on `device` (without autodiff history).
+fn on_device(x: Tensor<2>, device: &Device) -> Tensor<2> {
+    Tensor::<2>::from_data(x.into_data(), device)
+}
+
 fn batch_rows(src: &[f32], width: usize, batch: &[usize], device: &Device) -> Tensor<2> {
     let rows: Vec<f32> = batch
         .iter()
@@ -473,7 +486,7 @@ pub fn embed(encoder: &PairEncoder, demo: &EpisodeData, device: &Device) -> Vec<
 /// them one after the other at a fraction of the per-step overhead).
 #[derive(Module, Debug)]
 struct Predictors {
-    nets: Vec<FilmPredictor>,
+    nets: Vec<FilmMlp>,
 }
 
 /// Trains one FiLM-RND per relationship on the training latents and their progress labels.
@@ -502,7 +515,8 @@ pub fn train_rnds(
         components: Vec::new(),
     };
     // Per relationship: the scaffold (normalisation, frozen target), normalised latents, the
-    // target's outputs on them (fixed, computed once without autodiff) and the progress labels.
+    // target's outputs on them at their progress labels (fixed, computed once without autodiff;
+    // with progress jitter the target runs on each minibatch instead) and the labels.
     let mut scaffolds = Vec::with_capacity(r);
     let mut data = Vec::with_capacity(r);
     for k in 0..r {
@@ -516,36 +530,47 @@ pub fn train_rnds(
         let (mean, std) = column_stats(&z, latent, config.std_floor);
         // The scaffold's predictor is a placeholder (replaced by the trained one, never drawn).
         let target_seed = seed ^ 0x52_4e44 ^ ((k as u64) << 32);
+        let mut film_rng = ChaCha8Rng::seed_from_u64(target_seed ^ 0xf1_1a00);
         let scaffold = Rnd {
             mean,
             std,
             target: seeded_init(device, target_seed, || {
-                Mlp::new(latent, &widths, output, device)
+                FilmMlp::random_target(
+                    latent,
+                    &widths,
+                    output,
+                    film,
+                    config.target_progress_strength,
+                    &mut film_rng,
+                    device,
+                )
             }),
-            predictor: FilmPredictor::new(latent, &widths, output, film, device),
+            predictor: FilmMlp::new(latent, &widths, output, film, device),
         };
         let all_z = Tensor::<2>::from_data(TensorData::new(z, [n, latent]), device);
         let u = scaffold.normalise(all_z);
-        let t = floats(scaffold.target.forward(u.clone()));
+        let labels = Tensor::<2>::from_data(TensorData::new(p.clone(), [n, 1]), device);
+        let t = floats(scaffold.target.forward(u.clone(), labels));
         data.push((floats(u), t, p));
         scaffolds.push(scaffold);
     }
     let mut predictors = seeded_init(&ad, seed ^ 0x52_4e45, || Predictors {
         nets: (0..r)
-            .map(|_| FilmPredictor::new(latent, &widths, output, film, &ad))
+            .map(|_| FilmMlp::new(latent, &widths, output, film, &ad))
             .collect(),
     });
     let mut optim = AdamConfig::new().init();
     for step in 0..config.steps {
         let mut loss: Option<Tensor<1>> = None;
-        for (net, (u_all, t_all, p)) in predictors.nets.iter().zip(&data) {
+        for ((net, (u_all, t_all, p)), scaffold) in
+            predictors.nets.iter().zip(&data).zip(&scaffolds)
+        {
             let n = p.len();
             let batch: Vec<usize> = (0..config.batch.min(n))
                 .map(|_| rng.random_range(0..n))
                 .collect();
             let u = batch_rows(u_all, latent, &batch, &ad);
-            let t = batch_rows(t_all, output, &batch, &ad);
-            let prog = if config.progress_jitter > 0.0 {
+            let (t, prog) = if config.progress_jitter > 0.0 {
                 let jittered: Vec<f32> = batch
                     .iter()
                     .map(|&i| {
@@ -553,9 +578,17 @@ pub fn train_rnds(
                         (p[i] + offset).clamp(0.0, 1.0)
                     })
                     .collect();
-                Tensor::<2>::from_data(TensorData::new(jittered, [batch.len(), 1]), &ad)
+                let prog =
+                    Tensor::<2>::from_data(TensorData::new(jittered, [batch.len(), 1]), device);
+                let t = scaffold
+                    .target
+                    .forward(batch_rows(u_all, latent, &batch, device), prog.clone());
+                (on_device(t, &ad), on_device(prog, &ad))
             } else {
-                batch_rows(p, 1, &batch, &ad)
+                (
+                    batch_rows(t_all, output, &batch, &ad),
+                    batch_rows(p, 1, &batch, &ad),
+                )
             };
             let l = crate::rnd::rnd_score(t, net.forward(u, prog)).mean();
             loss = Some(match loss {

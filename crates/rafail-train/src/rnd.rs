@@ -2,14 +2,17 @@
 //! runtime's, see `firmware_like_runtime::rnd`) and the auxiliary estimator's MLP, with their
 //! exports in bundle order.
 //!
-//! The target MLP is a frozen random function: it is never part of a module the optimiser
-//! sees; its outputs on the training latents are computed once.
+//! The target is a frozen random function of the latent and of progress (a FiLM-modulated MLP
+//! whose FiLM is drawn by [`FilmMlp::random_target`]): it is never part of a module the
+//! optimiser sees.
 
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, sigmoid};
-use burn::tensor::{Device, Tensor};
-use firmware_like_runtime::layout::{Mlp as MlpLayout, RndLayout};
+use burn::tensor::{Device, Tensor, TensorData};
+use firmware_like_runtime::layout::{Dense, Mlp as MlpLayout, RndLayout};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
 
 use crate::encoder::fold;
 
@@ -55,9 +58,10 @@ impl Mlp {
     }
 }
 
-/// The trained part of one relationship's RND: the FiLM-modulated predictor.
+/// An MLP whose hidden layers are FiLM-modulated by progress: one relationship's trained
+/// predictor, or its frozen random target.
 #[derive(Module, Debug)]
-pub struct FilmPredictor {
+pub struct FilmMlp {
     /// Hidden layers then the output layer.
     pub layers: Vec<Linear>,
     /// FiLM `1 -> film_width`.
@@ -66,7 +70,7 @@ pub struct FilmPredictor {
     pub film_out: Linear,
 }
 
-impl FilmPredictor {
+impl FilmMlp {
     /// A predictor for `latent -> widths.. -> output` with FiLM width `film`. The FiLM output
     /// starts at `gamma = 1, beta = 0` (output weights zero, gamma biases one) so training
     /// begins from the unmodulated predictor.
@@ -76,7 +80,7 @@ impl FilmPredictor {
         output: usize,
         film: usize,
         device: &Device,
-    ) -> FilmPredictor {
+    ) -> FilmMlp {
         let mlp = Mlp::new(latent, widths, output, device);
         let hidden: usize = widths.iter().sum();
         let mut film_out = LinearConfig::new(film, 2 * hidden).init(device);
@@ -94,10 +98,60 @@ impl FilmPredictor {
             bias.as_slice(),
             device,
         )));
-        FilmPredictor {
+        FilmMlp {
             layers: mlp.layers,
             film_hidden: LinearConfig::new(1, film).init(device),
             film_out,
+        }
+    }
+
+    /// A frozen random target: the MLP at burn's default initialisation (as drawn by the
+    /// caller's seeded generator), then a FiLM whose every modulation is a random
+    /// piecewise-linear function of progress with mean 1 (gamma) or 0 (beta) and standard
+    /// deviation `strength` over progress uniform in [0, 1]. Its hidden units are ramps
+    /// `max(0, p - j / film)` with knots spread evenly over [0, 1]; the output weights are
+    /// Gaussian, rescaled per modulation. `strength = 0` is the identity modulation: the
+    /// unconditioned target of plain RND.
+    pub fn random_target(
+        latent: usize,
+        widths: &[usize],
+        output: usize,
+        film: usize,
+        strength: f32,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> FilmMlp {
+        let mut net = FilmMlp::new(latent, widths, output, film, device);
+        let knots: Vec<f32> = (0..film).map(|j| j as f32 / film as f32).collect();
+        net.film_hidden.weight = Param::from_tensor(Tensor::<2>::ones([1, film], device));
+        net.film_hidden.bias = Some(Param::from_tensor(Tensor::<1>::from_floats(
+            knots.iter().map(|&c| -c).collect::<Vec<f32>>().as_slice(),
+            device,
+        )));
+        let outputs = 2 * widths.iter().sum::<usize>();
+        let (weight, bias) =
+            random_modulations(&knots, outputs, &widths_gamma(widths), strength, rng);
+        net.film_out.weight = Param::from_tensor(Tensor::<2>::from_data(
+            TensorData::new(weight, [film, outputs]),
+            device,
+        ));
+        net.film_out.bias = Some(Param::from_tensor(Tensor::<1>::from_floats(
+            bias.as_slice(),
+            device,
+        )));
+        net.no_grad()
+    }
+
+    /// Writes the MLP at `mlp` and the FiLM network's two layers at `film` in `out`.
+    pub fn export_into(&self, mlp: &MlpLayout, film: [Dense; 2], out: &mut [f32]) {
+        Mlp {
+            layers: self.layers.clone(),
+        }
+        .export_into(mlp, out);
+        for (layer, place) in [&self.film_hidden, &self.film_out].into_iter().zip(film) {
+            let (w, b) = fold(layer, None);
+            out[place.weight..place.bias].copy_from_slice(&w);
+            out[place.bias..place.end()].copy_from_slice(&b);
         }
     }
 
@@ -123,6 +177,60 @@ impl FilmPredictor {
     }
 }
 
+/// Per FiLM output, whether it is a gamma (`true`) or a beta: per hidden layer `gamma[h_l]`
+/// then `beta[h_l]`.
+fn widths_gamma(widths: &[usize]) -> Vec<bool> {
+    widths
+        .iter()
+        .flat_map(|&w| std::iter::repeat_n(true, w).chain(std::iter::repeat_n(false, w)))
+        .collect()
+}
+
+/// Progress values the modulations are standardised over (uniform on [0, 1]).
+const PROGRESS_GRID: usize = 101;
+
+/// The FiLM output layer of a random target: weights `[film][outputs]` (burn's `[in][out]`)
+/// and biases such that each output, as a function of progress through the ramps at `knots`,
+/// has mean 1 (`gamma[o]`) or 0 and standard deviation `strength` over [`PROGRESS_GRID`] even
+/// progress values.
+fn random_modulations(
+    knots: &[f32],
+    outputs: usize,
+    gamma: &[bool],
+    strength: f32,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<f32>, Vec<f32>) {
+    let film = knots.len();
+    let mut weight = vec![0.0_f32; film * outputs];
+    let mut bias: Vec<f32> = gamma.iter().map(|&g| if g { 1.0 } else { 0.0 }).collect();
+    if strength == 0.0 {
+        return (weight, bias);
+    }
+    let ramps: Vec<Vec<f64>> = (0..PROGRESS_GRID)
+        .map(|i| {
+            let p = i as f64 / (PROGRESS_GRID - 1) as f64;
+            knots.iter().map(|&c| (p - f64::from(c)).max(0.0)).collect()
+        })
+        .collect();
+    for o in 0..outputs {
+        let a: Vec<f64> = (0..film)
+            .map(|_| Distribution::<f64>::sample(&StandardNormal, rng))
+            .collect();
+        let values: Vec<f64> = ramps
+            .iter()
+            .map(|h| h.iter().zip(&a).map(|(h, a)| h * a).sum())
+            .collect();
+        let mean = values.iter().sum::<f64>() / values.len() as f64;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / values.len() as f64;
+        let scale = f64::from(strength) / var.sqrt().max(1e-12);
+        for (j, &aj) in a.iter().enumerate() {
+            weight[j * outputs + o] = (aj * scale) as f32;
+        }
+        bias[o] -= (mean * scale) as f32;
+    }
+    (weight, bias)
+}
+
 /// Per-sample RND scores `[B]`: the mean squared difference of target and prediction.
 pub fn rnd_score(target: Tensor<2>, prediction: Tensor<2>) -> Tensor<1> {
     let [batch, _] = target.dims();
@@ -136,10 +244,10 @@ pub struct Rnd {
     pub mean: Vec<f32>,
     /// Latent standard deviation (floored, positive).
     pub std: Vec<f32>,
-    /// The frozen random target.
-    pub target: Mlp,
+    /// The frozen random target, FiLM-modulated by progress.
+    pub target: FilmMlp,
     /// The trained predictor.
-    pub predictor: FilmPredictor,
+    pub predictor: FilmMlp,
 }
 
 impl Rnd {
@@ -156,7 +264,7 @@ impl Rnd {
     pub fn score(&self, z: Tensor<2>, progress: Tensor<2>) -> Tensor<1> {
         let u = self.normalise(z);
         rnd_score(
-            self.target.forward(u.clone()),
+            self.target.forward(u.clone(), progress.clone()),
             self.predictor.forward(u, progress),
         )
     }
@@ -166,19 +274,16 @@ impl Rnd {
         let mut out = vec![0.0_f32; layout.total];
         out[layout.mean..layout.mean + layout.latent].copy_from_slice(&self.mean);
         out[layout.std..layout.std + layout.latent].copy_from_slice(&self.std);
-        self.target.export_into(&layout.target, &mut out);
-        let predictor = Mlp {
-            layers: self.predictor.layers.clone(),
-        };
-        predictor.export_into(&layout.predictor, &mut out);
-        for (layer, place) in [
-            (&self.predictor.film_hidden, layout.film_hidden),
-            (&self.predictor.film_out, layout.film_out),
-        ] {
-            let (w, b) = fold(layer, None);
-            out[place.weight..place.bias].copy_from_slice(&w);
-            out[place.bias..place.end()].copy_from_slice(&b);
-        }
+        self.target.export_into(
+            &layout.target,
+            [layout.target_film_hidden, layout.target_film_out],
+            &mut out,
+        );
+        self.predictor.export_into(
+            &layout.predictor,
+            [layout.film_hidden, layout.film_out],
+            &mut out,
+        );
         out
     }
 }
@@ -232,8 +337,6 @@ pub fn column_stats(rows: &[f32], width: usize, floor: f32) -> (Vec<f32>, Vec<f3
 
 #[cfg(test)]
 mod tests {
-    use burn::tensor::TensorData;
-
     use super::*;
 
     #[test]
@@ -255,7 +358,7 @@ mod tests {
     #[test]
     fn film_starts_as_identity_modulation() {
         let device = Device::flex();
-        let predictor = FilmPredictor::new(4, &[3, 2], 2, 5, &device);
+        let predictor = FilmMlp::new(4, &[3, 2], 2, 5, &device);
         let p = Tensor::<2>::from_data(TensorData::new(vec![0.3_f32], [1, 1]), &device);
         let film = crate::encoder::floats(
             predictor
@@ -274,9 +377,8 @@ mod tests {
         // Seeded (burn's generator is shared with the tests running beside this one) and 32
         // FiLM units, the shipped width: with a handful, every unit's ReLU can be off at both
         // training progress values, and then no gradient reaches the FiLM output weight.
-        let mut predictor = rafail_labelers::seeded_init(&device, 11, || {
-            FilmPredictor::new(4, &[3, 2], 2, 32, &device)
-        });
+        let mut predictor =
+            rafail_labelers::seeded_init(&device, 11, || FilmMlp::new(4, &[3, 2], 2, 32, &device));
         let u = Tensor::<2>::from_data(
             TensorData::new(vec![0.5_f32, -1.0, 0.25, 2.0, 1.0, 0.0, -0.5, 0.75], [2, 4]),
             &device,
@@ -302,6 +404,60 @@ mod tests {
             crate::encoder::floats(predictor.forward(u.clone().narrow(0, 0, 1), p))
         };
         assert_ne!(at(0.0), at(1.0), "the prediction ignores progress");
+    }
+
+    /// The random target's FiLM: at strength 0 the identity modulation (the unconditioned
+    /// target); otherwise every gamma has mean 1 and every beta mean 0 over progress, each with
+    /// standard deviation `strength`, and the target's output depends on progress.
+    #[test]
+    fn random_target_film_has_the_stated_mean_and_spread_over_progress() {
+        use rand::SeedableRng;
+        let device = Device::flex();
+        let widths = [6, 4];
+        let grid: Vec<f32> = (0..PROGRESS_GRID)
+            .map(|i| i as f32 / (PROGRESS_GRID - 1) as f32)
+            .collect();
+        let modulations = |net: &FilmMlp| {
+            let p = Tensor::<2>::from_data(TensorData::new(grid.clone(), [grid.len(), 1]), &device);
+            let film = net.film_out.forward(relu(net.film_hidden.forward(p)));
+            (
+                crate::encoder::floats(film),
+                2 * widths.iter().sum::<usize>(),
+            )
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let identity = FilmMlp::random_target(5, &widths, 3, 8, 0.0, &mut rng, &device);
+        let (film, outputs) = modulations(&identity);
+        let gamma = widths_gamma(&widths);
+        for row in film.chunks_exact(outputs) {
+            for (&v, &g) in row.iter().zip(&gamma) {
+                assert_eq!(v, if g { 1.0 } else { 0.0 });
+            }
+        }
+        let target = FilmMlp::random_target(5, &widths, 3, 8, 0.5, &mut rng, &device);
+        let (film, outputs) = modulations(&target);
+        for (o, &g) in gamma.iter().enumerate() {
+            let column: Vec<f64> = film
+                .chunks_exact(outputs)
+                .map(|row| f64::from(row[o]))
+                .collect();
+            let mean = column.iter().sum::<f64>() / column.len() as f64;
+            let std = (column.iter().map(|v| (v - mean).powi(2)).sum::<f64>()
+                / column.len() as f64)
+                .sqrt();
+            let expected = if g { 1.0 } else { 0.0 };
+            assert!((mean - expected).abs() < 1e-4, "output {o}: mean {mean}");
+            assert!((std - 0.5).abs() < 1e-4, "output {o}: std {std}");
+        }
+        let u = Tensor::<2>::from_data(
+            TensorData::new(vec![0.5_f32, -1.0, 0.25, 2.0, 1.0], [1, 5]),
+            &device,
+        );
+        let at = |progress: f32| {
+            let p = Tensor::<2>::from_data(TensorData::new(vec![progress], [1, 1]), &device);
+            crate::encoder::floats(target.forward(u.clone(), p))
+        };
+        assert_ne!(at(0.1), at(0.9), "the target ignores progress");
     }
 
     #[test]
