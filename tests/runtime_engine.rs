@@ -214,6 +214,73 @@ mod pickplace_episodes {
         assert_eq!(scores(&mut monotone, &at(1, 0.3)), (0.3, at_low));
     }
 
+    /// The compiled table with `detection.progress_regression` set as given (same hash).
+    fn with_progress_regression(progress_regression: bool) -> &'static TaskTable {
+        Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                progress_regression,
+                monotone_progress: false,
+                ..t::TASK.detection
+            },
+            ..t::TASK
+        }))
+    }
+
+    /// Progress told 0.8, then 0.1: the relationships never fire (their thresholds are out of
+    /// reach), the progress regression does once the 5-tick average has fallen by more than its
+    /// threshold 0.2 (on the second low tick: 0.7 * (1 - 0.8^2) = 0.252), on the most important
+    /// observed relationship, and not before; a new episode starts from its own peak.
+    #[test]
+    fn a_progress_regression_fires_on_the_most_important_relationship() {
+        let table = with_progress_regression(true);
+        assert_eq!(table.detection.evidence_ticks, 5, "the shipped average");
+        let mut bundle = Bundle::random(&t::TASK, 11);
+        bundle.thresholds = vec![1e30; t::RELATIONSHIPS];
+        bundle.progress_threshold = Some(0.2);
+        let mut det = t::Detector::boxed(table).unwrap();
+        det.load_bundle(&bundle).unwrap();
+        let mut seq = 0;
+        let mut tell = |det: &mut t::Detector, progress: f32| {
+            seq += 1;
+            let mut obs = observation(seq, 0.9);
+            obs.importance = Some([0.2, 0.9, 0.4]);
+            obs.progress = Some(progress);
+            *det.evaluate(Some(&obs), slot(seq))
+        };
+        for _ in 0..6 {
+            assert_eq!(tell(&mut det, 0.8).fired, None);
+        }
+        assert_eq!(tell(&mut det, 0.1).fired, None, "0.7 * 0.2 = 0.14: not yet");
+        let report = tell(&mut det, 0.1);
+        assert_eq!(report.fired, Some(1), "the most important relationship");
+        assert!((report.relationships[1].ratio - 0.252 / 0.2).abs() < 1e-4);
+        assert_eq!(report.alarm.map(|a| a.relationship), Some(1));
+        det.reset();
+        assert_eq!(
+            tell(&mut det, 0.1).fired,
+            None,
+            "the new episode's peak is its own"
+        );
+
+        // Without the rule nothing fires, and a bundle must match the spec either way.
+        let plain = with_progress_regression(false);
+        let mut det = t::Detector::boxed(plain).unwrap();
+        assert_eq!(
+            det.load_bundle(&bundle),
+            Err(rafail::runtime::bundle::BundleError::DetectionMismatch)
+        );
+        bundle.progress_threshold = None;
+        det.load_bundle(&bundle).unwrap();
+        for progress in [0.8, 0.8, 0.8, 0.1, 0.1, 0.1] {
+            assert_eq!(tell(&mut det, progress).fired, None);
+        }
+        let mut det = t::Detector::boxed(table).unwrap();
+        assert_eq!(
+            det.load_bundle(&bundle),
+            Err(rafail::runtime::bundle::BundleError::DetectionMismatch)
+        );
+    }
+
     #[test]
     fn bad_input_is_dropped_counted_clamped_or_estimated_and_never_panics() {
         // Each tick's own progress, so that every case below shows what it was given.

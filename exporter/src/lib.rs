@@ -608,6 +608,8 @@ pub fn export(task: &'static TaskTable, bundle: &Bundle) -> Result<Exported, Exp
         persistence_ticks: task.detection.persistence_ticks,
         evidence_ticks: task.detection.evidence_ticks,
         monotone_progress: task.detection.monotone_progress,
+        progress_regression: task.detection.progress_regression,
+        progress_threshold: bundle.progress_threshold,
         calibration_rule: task.detection.calibration.as_str().to_string(),
         thresholds: task
             .relationships

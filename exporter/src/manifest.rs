@@ -43,6 +43,17 @@ pub struct Manifest {
     /// manifests written before it existed, which were all `false`.
     #[serde(default)]
     pub monotone_progress: bool,
+    /// Whether the detector also alarms when the averaged progress falls below the episode's
+    /// running maximum by more than a calibrated threshold (the spec's
+    /// `detection.progress_regression`). Absent in manifests written before it existed, which
+    /// were all `false`.
+    #[serde(default)]
+    pub progress_regression: bool,
+    /// The progress regression's threshold on the drop of the `evidence_ticks`-tick average of
+    /// progress below the episode's peak (present exactly when `progress_regression`). An
+    /// alarm it raises goes to the most important observed relationship of the tick.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub progress_threshold: Option<f32>,
     /// The spec's `detection.calibration` rule the thresholds were calibrated under
     /// (`relationship` or `detector`). Absent in manifests written before it existed, which
     /// were all `relationship`.

@@ -347,6 +347,9 @@ fn the_manifest_describes_the_export_and_round_trips() {
     assert_eq!(m.persistence_ticks, task.detection.persistence_ticks);
     assert_eq!(m.evidence_ticks, task.detection.evidence_ticks);
     assert_eq!(m.monotone_progress, task.detection.monotone_progress);
+    assert_eq!(m.progress_regression, task.detection.progress_regression);
+    assert_eq!(m.progress_threshold, bundle.progress_threshold);
+    assert_eq!(m.progress_threshold.is_some(), m.progress_regression);
     assert_eq!(m.calibration_rule, task.detection.calibration.as_str());
     let thresholds: Vec<(&str, f32)> = m
         .thresholds

@@ -16,14 +16,15 @@
 //! sequence of `u32` (entities, relationships, points per pair, k, EdgeConv widths, shared
 //! width, latent size, RND hidden widths, RND outputs, FiLM width, estimator hidden widths);
 //! gate mode (`u8`: 0 gate, 1 weight, 2 none); `theta_imp` (`f32`); the thresholds (sequence of
-//! `R` `f32`); the encoder parameters (sequence of `f32`); per relationship its RND parameters,
+//! `R` `f32`); the progress regression's threshold (`Option<f32>`: present exactly when the
+//! spec's `detection.progress_regression` is on); the encoder parameters (sequence of `f32`); per relationship its RND parameters,
 //! normalisation included (a sequence of `R` sequences of `f32`); the estimator's parameters,
 //! normalisation included (sequence of `f32`); the calibration record (target `alpha` `f32`,
 //! achieved `alpha` `f32`, calibration episodes `u32`, method `u8`: 0 split, 1 cross-fit, and the
 //! `u64` hash of the demonstration store the model was trained and calibrated on: tools use it
 //! to refuse evaluating on the same episodes; the detector reads and ignores it). Version 2
-//! added the calibration record; version 3 the target's FiLM network in every RND block (a
-//! version 2 bundle is refused: retrain it). Parameter order within each block: see [`crate::layout`]. The header is fixed-size so that a reader rejects another version before
+//! added the calibration record; version 3 the target's FiLM network in every RND block and the
+//! progress regression's threshold (a version 2 bundle is refused: retrain it). Parameter order within each block: see [`crate::layout`]. The header is fixed-size so that a reader rejects another version before
 //! interpreting any payload.
 //!
 //! # Loading
@@ -318,7 +319,8 @@ pub enum BundleError {
         /// The bundle's.
         found: u64,
     },
-    /// The gate mode or `theta_imp` differs from the spec the thresholds must be used with.
+    /// The gate mode, `theta_imp` or the presence of the progress regression threshold differs
+    /// from the spec the thresholds must be used with.
     DetectionMismatch,
     /// A value is not usable: NaN or infinite, or a standard deviation, threshold or
     /// `theta_imp` out of range.
@@ -373,7 +375,7 @@ impl fmt::Display for BundleError {
                 "model bundle {shape} is {found}, the compiled task has {expected}; retrain for this spec"
             ),
             BundleError::DetectionMismatch => f.write_str(
-                "model bundle gate mode or theta_imp differs from the spec its thresholds must be used with; recalibrate",
+                "model bundle gate mode, theta_imp or progress regression differs from the spec its thresholds must be used with; recalibrate",
             ),
             BundleError::BadValue { section, index } => write!(
                 f,
@@ -627,6 +629,9 @@ mod owned {
         pub theta_imp: f32,
         /// Conformal threshold per relationship.
         pub thresholds: Vec<f32>,
+        /// Conformal threshold of the progress regression (`detection.progress_regression`):
+        /// `Some` exactly when the spec turns the rule on.
+        pub progress_threshold: Option<f32>,
         /// Encoder parameters in bundle order.
         pub encoder: Vec<f32>,
         /// Per relationship, its RND block.
@@ -691,6 +696,7 @@ mod owned {
                 gate_mode: gate_mode_code(task.detection.gate_mode),
                 theta_imp: task.detection.theta_imp,
                 thresholds: std::vec![1.0; relationships],
+                progress_threshold: task.detection.progress_regression.then_some(1.0),
                 encoder: std::vec![0.0; encoder.total],
                 rnd: std::vec![RndBlock { params: block }; relationships],
                 estimator,
@@ -797,6 +803,7 @@ mod owned {
                 gate_mode: r.take("gate mode")?,
                 theta_imp: r.take("theta imp")?,
                 thresholds: r.take("thresholds")?,
+                progress_threshold: r.take("progress threshold")?,
                 encoder: r.take("encoder")?,
                 rnd: r.take("rnd")?,
                 estimator: r.take("estimator")?,

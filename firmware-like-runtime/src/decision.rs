@@ -107,6 +107,72 @@ pub fn decide_on_evidence(
     (average > threshold, average / threshold)
 }
 
+/// How far the task's progress has fallen back in the episode (`detection.progress_regression`):
+/// the moving average of progress (the [`Evidence`] recursion with `evidence_ticks`) below its
+/// running maximum over the episode's evaluated ticks.
+///
+/// Why: progress never goes back in a successful execution (the labels are monotone by
+/// construction, METHOD.md 2.C), while a fallen cup or a dropped object sends the scene back to
+/// an earlier stage, where the relationship scores find it normal. The estimator's progress is
+/// noisy from tick to tick; averaging it first keeps one noisy tick from reading as a regression.
+/// Calibration runs the same recursion on the held-out demonstrations
+/// (`rafail_train::conformal::progress_drop`) and sets the threshold at their largest drops.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ProgressRegression {
+    average: Evidence,
+    peak: Option<f32>,
+}
+
+impl ProgressRegression {
+    /// Adds one evaluated tick's progress; returns the drop below the episode's peak (0 while
+    /// progress rises; NaN progress changes nothing and returns the current drop).
+    pub fn update(&mut self, progress: f32, evidence_ticks: u16) -> f32 {
+        if progress.is_nan() {
+            return self.drop();
+        }
+        let average = if self.peak.is_none() {
+            // The first tick starts the average at its own value, not at 0.
+            self.average = Evidence { average: progress };
+            progress
+        } else {
+            self.average.update(progress, evidence_ticks)
+        };
+        self.peak = Some(self.peak.map_or(average, |p| p.max(average)));
+        self.drop()
+    }
+
+    /// The current drop below the peak.
+    pub fn drop(&self) -> f32 {
+        self.peak.map_or(0.0, |p| p - self.average.value())
+    }
+}
+
+/// The relationship a progress regression is attributed to: the observed one with the highest
+/// importance (the lowest index on a tie), `None` when none is observed.
+pub fn most_important(relationships: &[RelationshipReport]) -> Option<usize> {
+    let mut best: Option<(usize, f32)> = None;
+    for (k, rel) in relationships.iter().enumerate() {
+        if rel.observed && best.is_none_or(|(_, imp)| rel.importance > imp) {
+            best = Some((k, rel.importance));
+        }
+    }
+    best.map(|(k, _)| k)
+}
+
+/// Fires the progress regression rule on a tick whose `drop` exceeds `threshold`: the
+/// [`most_important`] observed relationship fires, its ratio at least `drop / threshold`.
+/// Nothing when no relationship is observed.
+pub fn fire_regression(relationships: &mut [RelationshipReport], drop: f32, threshold: f32) {
+    if drop <= threshold {
+        return;
+    }
+    if let Some(k) = most_important(relationships) {
+        let rel = &mut relationships[k];
+        rel.fired = true;
+        rel.ratio = rel.ratio.max(drop / threshold);
+    }
+}
+
 /// Consecutive evaluated ticks on which one relationship's rule ([`decide`]) held.
 ///
 /// A relationship fires once its rule held on `persistence_ticks` consecutive evaluated ticks
@@ -189,6 +255,41 @@ impl Latch {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn progress_regression_is_the_averaged_drop_below_the_peak() {
+        let mut r = ProgressRegression::default();
+        assert_eq!(r.drop(), 0.0);
+        // Rising progress: no drop; the average starts at the first value.
+        assert_eq!(r.update(0.2, 1), 0.0);
+        assert_eq!(r.update(0.6, 1), 0.0);
+        // Each tick on its own: the drop is the fall from the peak.
+        assert!((r.update(0.1, 1) - 0.5).abs() < 1e-6);
+        assert!(
+            (r.update(f32::NAN, 1) - 0.5).abs() < 1e-6,
+            "NaN changes nothing"
+        );
+        // Averaged over 4 ticks, one low tick moves the average a quarter of the way.
+        let mut a = ProgressRegression::default();
+        a.update(0.8, 4);
+        assert!((a.update(0.0, 4) - 0.2).abs() < 1e-6);
+        assert!((a.update(0.8, 4) - 0.05).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_regression_goes_to_the_most_important_observed_relationship() {
+        let rel = |observed: bool, importance: f32| RelationshipReport {
+            observed,
+            importance,
+            ..RelationshipReport::default()
+        };
+        assert_eq!(
+            most_important(&[rel(true, 0.2), rel(false, 0.9), rel(true, 0.7)]),
+            Some(2)
+        );
+        assert_eq!(most_important(&[rel(true, 0.5), rel(true, 0.5)]), Some(0));
+        assert_eq!(most_important(&[rel(false, 0.5)]), None);
+    }
 
     #[test]
     fn modes_follow_method_1_4() {

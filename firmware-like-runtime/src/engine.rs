@@ -48,7 +48,7 @@ use core::mem::MaybeUninit;
 use core::sync::atomic::{AtomicU32, Ordering};
 
 use crate::bundle::{self, BundleError, Name, Reader, Section, Shape};
-use crate::decision::{self, Evidence, Latch, Streak};
+use crate::decision::{self, Evidence, Latch, ProgressRegression, Streak};
 use crate::encoder::Encoder;
 use crate::estimator::{self, AuxScratch};
 use crate::kernels::SimdLevel;
@@ -133,6 +133,10 @@ struct State<const R: usize> {
     evidence: [Evidence; R],
     /// The highest progress of the episode's evaluated ticks (`detection.monotone_progress`).
     progress_high: f32,
+    /// The episode's progress regression (`detection.progress_regression`).
+    regression: ProgressRegression,
+    /// Its threshold from the bundle (`Some` exactly when the spec turns the rule on).
+    progress_threshold: Option<f32>,
     latch: Latch,
     report: TickReport<R>,
     episode: EpisodeStats,
@@ -249,6 +253,8 @@ impl<
                 streaks: [Streak::default(); R],
                 evidence: [Evidence::default(); R],
                 progress_high: 0.0,
+                regression: ProgressRegression::default(),
+                progress_threshold: None,
                 latch: Latch::default(),
                 report: TickReport::default(),
                 episode: EpisodeStats::default(),
@@ -414,6 +420,21 @@ impl<
             Section::Thresholds,
         )?;
 
+        let progress_threshold: Option<f32> = r.take("progress threshold")?;
+        match progress_threshold {
+            Some(v) if !(v.is_finite() && v > 0.0) => {
+                // The value after the R relationship thresholds.
+                return Err(BundleError::BadValue {
+                    section: Section::Thresholds,
+                    index: R as u32,
+                });
+            }
+            _ if progress_threshold.is_some() != task.detection.progress_regression => {
+                return Err(BundleError::DetectionMismatch);
+            }
+            _ => {}
+        }
+
         let encoder_plan = Plan::encoder(self.encoder.layout());
         count(&mut r, Shape::EncoderParams, encoder_plan.len())?;
         stream(
@@ -448,6 +469,7 @@ impl<
         }
         self.state.gate_mode = task.detection.gate_mode;
         self.state.theta_imp = theta_imp;
+        self.state.progress_threshold = progress_threshold;
         Ok(())
     }
 
@@ -458,6 +480,7 @@ impl<
         self.state.streaks = [Streak::default(); R];
         self.state.evidence = [Evidence::default(); R];
         self.state.progress_high = 0.0;
+        self.state.regression = ProgressRegression::default();
         self.state.last_seq = None;
         self.state.report = TickReport::default();
         self.state.episode = EpisodeStats::default();
@@ -739,6 +762,12 @@ impl<
             );
             out.fired = self.state.streaks[k].update(rule_held, persistence);
             out.ratio = ratio;
+        }
+        if let Some(threshold) = self.state.progress_threshold {
+            // The progress the tick used, as the records calibration reads hold it (with
+            // `monotone_progress` it never falls: the spec refuses the two together).
+            let drop = self.state.regression.update(progress, evidence_ticks);
+            decision::fire_regression(&mut report.relationships, drop, threshold);
         }
         self.state.episode.unobserved_relationships += u64::from(input.unobserved_relationships);
         report.input = input;

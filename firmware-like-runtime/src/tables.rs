@@ -194,6 +194,15 @@ pub struct Detection {
     /// falls back on its side, an object dropped) is scored at the stage the task had reached,
     /// not explained away as an earlier one. Calibration replays use the same rule.
     pub monotone_progress: bool,
+    /// Also raise an alarm when the task's estimated progress falls back: the moving average
+    /// of progress (the same recursion and time constant as `evidence_ticks`) drops below its
+    /// running maximum in the episode (since the last reset) by more than a conformal
+    /// threshold calibrated on the held-out demonstrations (the largest drop they show, at
+    /// `alpha`; the bundle carries it). Progress never goes back in a successful execution,
+    /// and a scene sent back to an earlier stage (a fallen cup, a dropped object) looks normal
+    /// to the relationship scores at that stage. The alarm is attributed to the most important
+    /// observed relationship at that tick. `false`: the paper's detector.
+    pub progress_regression: bool,
     /// What the conformal thresholds bound (spec `detection.calibration`).
     pub calibration: CalibrationRule,
 }
@@ -486,6 +495,7 @@ mod tests {
             persistence_ticks: 1,
             evidence_ticks: 1,
             monotone_progress: false,
+            progress_regression: false,
             calibration: CalibrationRule::Relationship,
         },
         training: Training {

@@ -87,6 +87,7 @@ static TASK: TaskTable = TaskTable {
         persistence_ticks: 2,
         evidence_ticks: 3,
         monotone_progress: true,
+        progress_regression: false,
         calibration: CalibrationRule::Detector,
     },
     training: Training {

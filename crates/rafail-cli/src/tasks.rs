@@ -126,7 +126,7 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
     let _ = writeln!(
         out,
         "  detection: {} (theta_imp {}) averaged over {} tick(s), fires after {} consecutive \
-         tick(s), alpha {}, calibration {}; progress {}; triplet progress tolerance {}",
+         tick(s), alpha {}, calibration {}; progress {}{}; triplet progress tolerance {}",
         d.gate_mode.as_str(),
         d.theta_imp,
         d.evidence_ticks,
@@ -137,6 +137,11 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
             "the episode's running maximum"
         } else {
             "each tick's own"
+        },
+        if d.progress_regression {
+            "; progress regression on"
+        } else {
+            ""
         },
         task.training.progress_tolerance
     );

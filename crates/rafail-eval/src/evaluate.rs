@@ -43,6 +43,11 @@ pub const UNTRAINED_ENCODER: &str = "RAFAIL (gate, untrained encoder)";
 pub const WEIGHT: &str = "RAFAIL (weight)";
 /// Ablation: the gate with `theta_imp = 0`.
 pub const THETA_IMP_ZERO: &str = "RAFAIL (theta_imp = 0)";
+/// Ablation of the progress regression when the spec sets it: the detector's rule without it.
+pub const NO_REGRESSION: &str = "RAFAIL (gate, no progress regression)";
+/// Ablation of the progress regression when the spec does not set it: the detector's rule with
+/// it (`detection.progress_regression`).
+pub const WITH_REGRESSION: &str = "RAFAIL (gate, progress regression)";
 /// Ablation of the persistence when the spec sets one (`persistence_ticks > 1`): the detector's
 /// rule firing on the first step over the threshold, the paper's instantaneous rule.
 pub const NO_PERSISTENCE: &str = "RAFAIL (gate, persistence 1)";
@@ -378,7 +383,7 @@ impl HeldOut {
             hyperparameters,
             verdicts: records
                 .iter()
-                .map(|s| latch(rule, &c.thresholds, s))
+                .map(|s| latch(rule, &c.thresholds, c.progress_threshold, s))
                 .collect(),
         };
         Ok((row, c))
@@ -592,7 +597,14 @@ pub fn evaluate_with(
         .iter()
         .zip(&methods[0].verdicts)
         .enumerate()
-        .filter(|(_, (steps, v))| latch(detector, &bundle.thresholds, steps) != **v)
+        .filter(|(_, (steps, v))| {
+            latch(
+                detector,
+                &bundle.thresholds,
+                bundle.progress_threshold,
+                steps,
+            ) != **v
+        })
         .map(|(e, _)| e)
         .collect();
 
@@ -640,7 +652,7 @@ pub fn evaluate_with(
                 let confusion = Confusion::count(records.iter().zip(&truths).map(|(s, truth)| {
                     (
                         truth.success,
-                        latch(detector, &c.thresholds, s).predicted_failure,
+                        latch(detector, &c.thresholds, c.progress_threshold, s).predicted_failure,
                     )
                 }));
                 alpha_sweep.push(SweepPoint {
@@ -791,6 +803,17 @@ fn ablations(detector: Rule) -> Vec<(&'static str, Rule)> {
             ..detector
         },
     ));
+    out.push((
+        if detector.progress_regression {
+            NO_REGRESSION
+        } else {
+            WITH_REGRESSION
+        },
+        Rule {
+            progress_regression: !detector.progress_regression,
+            ..detector
+        },
+    ));
     out
 }
 
@@ -899,7 +922,9 @@ fn fresh_coverage(
         }
         own.push(detector_verdict(&steps).predicted_failure);
         if let Some((c, _)) = other {
-            others.push(latch(detector, &c.thresholds, &steps).predicted_failure);
+            others.push(
+                latch(detector, &c.thresholds, c.progress_threshold, &steps).predicted_failure,
+            );
         }
         tick(1);
     }

@@ -9,7 +9,7 @@
 //! A [`MethodEval`] is only a name, its hyperparameters and one [`Verdict`] per execution, so
 //! methods computed elsewhere (baselines with their own scores) are added as more rows.
 
-use firmware_like_runtime::decision::{self, Evidence, Latch, Streak};
+use firmware_like_runtime::decision::{self, Evidence, Latch, ProgressRegression, Streak};
 use firmware_like_runtime::report::RelationshipReport;
 use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
 use rafail_train::conformal::{self, Calibrated, Temporal};
@@ -69,6 +69,9 @@ pub struct Rule {
     /// The detector's `detection.monotone_progress` (the recorded scores were computed at the
     /// episode's running maximum of progress); reported, not applied: the scores are given.
     pub monotone_progress: bool,
+    /// Whether the rule also alarms on a progress regression (`detection.progress_regression`;
+    /// its threshold is calibrated with the relationship thresholds).
+    pub progress_regression: bool,
 }
 
 impl Rule {
@@ -80,6 +83,7 @@ impl Rule {
             persistence_ticks: task.detection.persistence_ticks,
             evidence_ticks: task.detection.evidence_ticks,
             monotone_progress: task.detection.monotone_progress,
+            progress_regression: task.detection.progress_regression,
         }
     }
 
@@ -88,6 +92,7 @@ impl Rule {
         Temporal {
             persistence_ticks: self.persistence_ticks,
             evidence_ticks: self.evidence_ticks,
+            progress_regression: self.progress_regression,
         }
     }
 
@@ -131,6 +136,16 @@ impl Rule {
                 "the episode's running maximum (detection.monotone_progress)".to_string(),
             ));
         }
+        if self.progress_regression {
+            out.push((
+                "progress regression".to_string(),
+                format!(
+                    "alarm when the {}-tick average of progress falls below its peak by more than \
+                     its threshold (detection.progress_regression)",
+                    self.evidence_ticks
+                ),
+            ));
+        }
         out
     }
 }
@@ -140,11 +155,19 @@ impl Rule {
 /// average, a relationship
 /// fires once the rule held on `persistence_ticks` consecutive steps, a step's alarm goes to
 /// the fired relationship with the highest ratio (lowest index on a tie) and the first alarm
-/// latches.
-pub fn latch(rule: Rule, thresholds: &[f32], steps: &[StepRecord]) -> Verdict {
+/// latches. With `progress_threshold` (the detector's `progress_regression`) a step whose
+/// averaged progress fell further below the episode's peak also fires, on the most important
+/// observed relationship, as the runtime decides it.
+pub fn latch(
+    rule: Rule,
+    thresholds: &[f32],
+    progress_threshold: Option<f32>,
+    steps: &[StepRecord],
+) -> Verdict {
     let mut relationships = vec![RelationshipReport::default(); thresholds.len()];
     let mut streaks = vec![Streak::default(); thresholds.len()];
     let mut evidence = vec![Evidence::default(); thresholds.len()];
+    let mut regression = ProgressRegression::default();
     let mut latch = Latch::default();
     for (t, step) in steps.iter().enumerate() {
         for (k, rel) in relationships.iter_mut().enumerate() {
@@ -163,6 +186,10 @@ pub fn latch(rule: Rule, thresholds: &[f32], steps: &[StepRecord]) -> Verdict {
                 evidence[k].update(0.0, rule.evidence_ticks);
             }
             rel.fired = streaks[k].update(held, rule.persistence_ticks);
+        }
+        if let Some(threshold) = progress_threshold {
+            let drop = regression.update(step.progress, rule.evidence_ticks);
+            decision::fire_regression(&mut relationships, drop, threshold);
         }
         let fired = decision::attribute(&relationships);
         if latch
@@ -304,7 +331,30 @@ mod tests {
         persistence_ticks: 1,
         evidence_ticks: 1,
         monotone_progress: false,
+        progress_regression: false,
     };
+
+    /// A progress regression fires on the most important observed relationship, as the
+    /// runtime's; without its threshold the same steps never alarm.
+    #[test]
+    fn latch_fires_a_progress_regression_on_the_most_important_relationship() {
+        let th = [10.0, 10.0];
+        let steps: Vec<StepRecord> = [0.3, 0.7, 0.6, 0.35]
+            .iter()
+            .map(|&p| StepRecord {
+                progress: p,
+                ..step(&[true, true], &[1.0, 1.0], &[0.6, 0.8])
+            })
+            .collect();
+        let v = latch(GATE, &th, Some(0.3), &steps);
+        assert_eq!(
+            v,
+            Verdict::from_alarm(Some((3, 1))),
+            "drop 0.35 > 0.3 at step 3"
+        );
+        assert_eq!(latch(GATE, &th, None, &steps), Verdict::default());
+        assert_eq!(latch(GATE, &th, Some(0.4), &steps), Verdict::default());
+    }
 
     #[test]
     fn latch_keeps_the_first_step_and_the_highest_ratio() {
@@ -319,7 +369,7 @@ mod tests {
             // Later firing of relationship 0 does not replace the latched alarm.
             step(&[true, true], &[9.0, 0.0], &[0.9, 0.9]),
         ];
-        let v = latch(GATE, &th, &steps);
+        let v = latch(GATE, &th, None, &steps);
         assert_eq!(
             v,
             Verdict {
@@ -330,20 +380,23 @@ mod tests {
         );
         // Equal ratios go to the lower index.
         let tie = vec![step(&[true, true], &[2.0, 4.0], &[0.9, 0.9])];
-        assert_eq!(latch(GATE, &th, &tie).firing_relationship, Some(0));
+        assert_eq!(latch(GATE, &th, None, &tie).firing_relationship, Some(0));
         // Weight: 0.4 * 3.0 = 1.2 > 1.0 fires at step 0.
         let weight = Rule {
             mode: GateMode::Weight,
             ..GATE
         };
-        assert_eq!(latch(weight, &th, &steps).first_alarm_step, Some(0));
+        assert_eq!(latch(weight, &th, None, &steps).first_alarm_step, Some(0));
         // theta_imp = 0: importance 0.4 passes.
         let open = Rule {
             theta_imp: 0.0,
             ..GATE
         };
-        assert_eq!(latch(open, &th, &steps), Verdict::from_alarm(Some((0, 0))));
-        assert_eq!(latch(GATE, &th, &steps[..2]), Verdict::default());
+        assert_eq!(
+            latch(open, &th, None, &steps),
+            Verdict::from_alarm(Some((0, 0)))
+        );
+        assert_eq!(latch(GATE, &th, None, &steps[..2]), Verdict::default());
     }
 
     #[test]
@@ -362,19 +415,19 @@ mod tests {
             ..GATE
         };
         assert_eq!(
-            latch(rule(1), &th, &steps),
+            latch(rule(1), &th, None, &steps),
             Verdict::from_alarm(Some((0, 0)))
         );
         assert_eq!(
-            latch(rule(2), &th, &steps),
+            latch(rule(2), &th, None, &steps),
             Verdict::from_alarm(Some((1, 0)))
         );
         // Relationship 0 breaks at step 2; relationship 1 holds on steps 2-4.
         assert_eq!(
-            latch(rule(3), &th, &steps),
+            latch(rule(3), &th, None, &steps),
             Verdict::from_alarm(Some((4, 1)))
         );
-        assert_eq!(latch(rule(4), &th, &steps), Verdict::default());
+        assert_eq!(latch(rule(4), &th, None, &steps), Verdict::default());
         // The calibration statistic agrees: relationship 1's best 3-window minimum is 2.0.
         let stat =
             |k| conformal::episode_statistics(GateMode::Gate, 0.5, rule(3).temporal(), &steps, k).0;

@@ -292,7 +292,10 @@ fn recomputation_case(task: &'static TaskTable) {
             }
         }
         let detector = detector_verdict(&steps);
-        assert_eq!(latch(rule, &bundle.thresholds, &steps), detector);
+        assert_eq!(
+            latch(rule, &bundle.thresholds, bundle.progress_threshold, &steps),
+            detector
+        );
         alarms += usize::from(detector.predicted_failure);
     }
     assert!(
@@ -590,7 +593,7 @@ fn each_calibration_rule_has_its_row_calibrated_by_trainings_code() {
         );
         let verdicts: Vec<_> = records_of(&eval)
             .iter()
-            .map(|s| latch(detector, &want.thresholds, s))
+            .map(|s| latch(detector, &want.thresholds, want.progress_threshold, s))
             .collect();
         assert_eq!(eval.methods[1].verdicts, verdicts);
         let shown = rafail_eval::method::float_list(&want.thresholds);
@@ -726,7 +729,7 @@ fn fresh_demonstrations_and_the_untrained_encoder() {
     let detector = Rule::detector(task());
     let want: Vec<_> = records_of(&eval)
         .iter()
-        .map(|s| latch(detector, &variant.thresholds, s))
+        .map(|s| latch(detector, &variant.thresholds, variant.progress_threshold, s))
         .collect();
     assert_eq!(row.verdicts, want);
     assert_ne!(
@@ -756,15 +759,21 @@ fn fresh_demonstrations_and_the_untrained_encoder() {
         stand_in_scales(),
         ALPHA,
     )
-    .unwrap()
-    .thresholds;
+    .unwrap();
     let (mut own_alarms, mut other_alarms) = (0, 0);
     for e in 0..fresh_store.len() {
         let episode = load_episode(task(), &fresh_store, e).unwrap();
         let steps = replay(task(), &bundle, &episode, None).unwrap();
         own_alarms += usize::from(detector_verdict(&steps).predicted_failure);
-        other_alarms +=
-            usize::from(latch(Rule::detector(task()), &other_thresholds, &steps).predicted_failure);
+        other_alarms += usize::from(
+            latch(
+                Rule::detector(task()),
+                &other_thresholds.thresholds,
+                other_thresholds.progress_threshold,
+                &steps,
+            )
+            .predicted_failure,
+        );
     }
     assert_eq!((own.false_alarms, own.demos), (own_alarms, 3));
     assert_eq!((other.false_alarms, other.demos), (other_alarms, 3));

@@ -291,6 +291,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
             persistence_ticks: {persistence},
             evidence_ticks: {evidence},
             monotone_progress: {monotone},
+            progress_regression: {regression},
             calibration: CalibrationRule::{calibration},
         }},
         training: Training {{
@@ -313,6 +314,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
         persistence = spec.detection.persistence_ticks,
         evidence = spec.detection.evidence_ticks,
         monotone = spec.detection.monotone_progress,
+        regression = spec.detection.progress_regression,
         calibration = calibration_variant(spec.detection.calibration),
         tolerance = spec.training.progress_tolerance as f32,
     );

@@ -80,6 +80,13 @@ pub fn canonical_text(spec: &TaskSpec) -> String {
             &spec.detection.monotone_progress,
         );
     }
+    // Compared with the rule before the field existed (no alarm on progress falling back).
+    if spec.detection.progress_regression {
+        line(
+            "detection.progress_regression",
+            &spec.detection.progress_regression,
+        );
+    }
     // Added later in the same way. Compared with the rule every spec had before the field
     // existed (not with the current default), so a hash always says which rule calibrated.
     if spec.detection.calibration != CalibrationRule::Relationship {
@@ -133,7 +140,7 @@ kind = "movable_object"
     fn formatting_defaults_and_description_do_not_change_the_hash() {
         let base = parse_spec("a.toml", SPEC).unwrap().spec_hash();
         let explicit = format!(
-            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\npersistence_ticks = 1\nevidence_ticks = 1\nmonotone_progress = false\ncalibration = \"relationship\"\n",
+            "# comment\n{}\n[[relationships]]\na = \"gripper\"\nb = \"cup\"\n[budget]\nknn_k = 16\n[detection]\ngate_mode = \"gate\"\npersistence_ticks = 1\nevidence_ticks = 1\nmonotone_progress = false\nprogress_regression = false\ncalibration = \"relationship\"\n",
             SPEC.replace("Move the cup.", "Move the red cup.")
         );
         assert_eq!(parse_spec("b.toml", &explicit).unwrap().spec_hash(), base);
@@ -158,6 +165,7 @@ kind = "movable_object"
             format!("{SPEC}[detection]\npersistence_ticks = 3\n"),
             format!("{SPEC}[detection]\nevidence_ticks = 5\n"),
             format!("{SPEC}[detection]\nmonotone_progress = true\n"),
+            format!("{SPEC}[detection]\nprogress_regression = true\n"),
             format!("{SPEC}[detection]\ncalibration = \"detector\"\n"),
             format!("{SPEC}[training]\nprogress_tolerance = 0.2\n"),
             SPEC.replace("name = \"demo\"", "name = \"demo2\""),

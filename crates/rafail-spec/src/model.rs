@@ -47,6 +47,8 @@ pub mod defaults {
     pub const EVIDENCE_TICKS: u16 = 1;
     /// `detection.monotone_progress`: each tick's progress as given (the paper's).
     pub const MONOTONE_PROGRESS: bool = false;
+    /// `detection.progress_regression`: no alarm on progress falling back (the paper's).
+    pub const PROGRESS_REGRESSION: bool = false;
     /// `detection.calibration`: the paper's per-relationship rule.
     pub const CALIBRATION: super::CalibrationRule = super::CalibrationRule::Relationship;
     /// `training.progress_tolerance`: progress bins of width 0.1.
@@ -148,6 +150,9 @@ pub struct DetectionSpec {
     pub evidence_ticks: u16,
     /// Condition on the episode's highest progress so far instead of each tick's own.
     pub monotone_progress: bool,
+    /// Also alarm when the averaged progress falls below the episode's highest by more than a
+    /// threshold calibrated on the demonstrations.
+    pub progress_regression: bool,
     /// What the conformal thresholds bound: each relationship, or the whole detector.
     pub calibration: CalibrationRule,
 }

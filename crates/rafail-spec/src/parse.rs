@@ -89,6 +89,7 @@ struct RawDetection {
     persistence_ticks: Option<Spanned<i64>>,
     evidence_ticks: Option<Spanned<i64>>,
     monotone_progress: Option<Spanned<bool>>,
+    progress_regression: Option<Spanned<bool>>,
     calibration: Option<Spanned<String>>,
 }
 
@@ -800,6 +801,7 @@ impl Checker<'_> {
             persistence_ticks: None,
             evidence_ticks: None,
             monotone_progress: None,
+            progress_regression: None,
             calibration: None,
         });
         let theta_imp = self.unit_interval(
@@ -848,6 +850,22 @@ impl Checker<'_> {
         let monotone_progress = raw
             .monotone_progress
             .map_or(defaults::MONOTONE_PROGRESS, Spanned::into_inner);
+        let progress_regression = raw
+            .progress_regression
+            .as_ref()
+            .map_or(defaults::PROGRESS_REGRESSION, |v| *v.get_ref());
+        if let (Some(regression), true) = (&raw.progress_regression, monotone_progress)
+            && *regression.get_ref()
+        {
+            self.error(
+                &regression.span(),
+                "detection.progress_regression",
+                "progress_regression needs each tick's own progress, and monotone_progress = true \
+                 holds it at its running maximum (it never falls)"
+                    .into(),
+                "set one of them to false".into(),
+            );
+        }
         let calibration = match &raw.calibration {
             None => defaults::CALIBRATION,
             Some(rule) => CalibrationRule::from_name(rule.get_ref()).unwrap_or_else(|| {
@@ -871,6 +889,7 @@ impl Checker<'_> {
             persistence_ticks,
             evidence_ticks,
             monotone_progress,
+            progress_regression,
             calibration,
         }
     }

@@ -239,6 +239,15 @@ impl TrainConfig {
                  units"
             ));
         }
+        if self.rnd.train_progress == crate::fit::TrainProgress::Estimator
+            && self.split.method != CalibrationMethod::CrossFit
+        {
+            return Err(
+                "rnd.train_progress = \"estimator\" needs split.method = \"cross-fit\": each \
+                 demonstration's progress is predicted by the estimator trained on the other folds"
+                    .into(),
+            );
+        }
         let strength = self.rnd.target_progress_strength;
         if !(0.0..=4.0).contains(&strength) {
             return Err(format!(
@@ -272,5 +281,26 @@ mod tests {
         let config = TrainConfig::from_toml("[variants]\nuntrained_encoder = false\n").unwrap();
         assert!(!config.variants.untrained_encoder);
         assert!(TrainConfig::default().variants.untrained_encoder);
+    }
+
+    #[test]
+    fn rnd_progress_options_are_checked() {
+        let err = TrainConfig::from_toml("[rnd]\ntarget_progress_strength = -0.1\n").unwrap_err();
+        assert!(err.contains("rnd.target_progress_strength"), "{err}");
+        let config = TrainConfig::from_toml("[rnd]\ntrain_progress = \"estimator\"\n").unwrap();
+        assert_eq!(
+            config.rnd.train_progress,
+            crate::fit::TrainProgress::Estimator
+        );
+        let err = TrainConfig::from_toml(
+            "[rnd]\ntrain_progress = \"estimator\"\n[split]\nmethod = \"split\"\n",
+        )
+        .unwrap_err();
+        assert!(
+            err.contains("rnd.train_progress = \"estimator\" needs split.method = \"cross-fit\""),
+            "{err}"
+        );
+        let err = TrainConfig::from_toml("[rnd]\ntrain_progress = \"oracle\"\n").unwrap_err();
+        assert!(err.contains("unknown variant `oracle`"), "{err}");
     }
 }

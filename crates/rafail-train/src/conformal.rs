@@ -13,7 +13,7 @@
 //!   episode exactly when `S > theta` (up to one float rounding at a tie), so alpha bounds the
 //!   whole detector, and the runtime needs no other rule.
 
-use firmware_like_runtime::decision::{Evidence, gated_statistic};
+use firmware_like_runtime::decision::{Evidence, ProgressRegression, gated_statistic};
 use firmware_like_runtime::tables::{CalibrationRule, Detection, GateMode};
 use serde::Serialize;
 
@@ -87,13 +87,17 @@ pub fn persistent_max(values: &[f32], ticks: usize) -> f32 {
 }
 
 /// How a relationship's per-tick statistics become the one its threshold is compared with
-/// (`detection.persistence_ticks` and `detection.evidence_ticks`).
+/// (`detection.persistence_ticks` and `detection.evidence_ticks`), and whether the detector
+/// also alarms on a progress regression (`detection.progress_regression`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Temporal {
     /// Consecutive ticks the rule must hold (1: instantaneous).
     pub persistence_ticks: u16,
-    /// Time constant of the moving average of the gated statistic (1: none).
+    /// Time constant of the moving average of the gated statistic, and of the progress the
+    /// regression rule reads (1: none).
     pub evidence_ticks: u16,
+    /// Whether the progress regression rule is part of the detector.
+    pub progress_regression: bool,
 }
 
 impl Temporal {
@@ -101,6 +105,7 @@ impl Temporal {
     pub const INSTANT: Temporal = Temporal {
         persistence_ticks: 1,
         evidence_ticks: 1,
+        progress_regression: false,
     };
 
     /// The spec's (`detection.persistence_ticks`, `detection.evidence_ticks`).
@@ -108,8 +113,19 @@ impl Temporal {
         Temporal {
             persistence_ticks: detection.persistence_ticks,
             evidence_ticks: detection.evidence_ticks,
+            progress_regression: detection.progress_regression,
         }
     }
+}
+
+/// One calibration episode's progress regression statistic: the largest drop of its averaged
+/// progress below the running peak over its steps (the runtime's [`ProgressRegression`]).
+pub fn progress_drop(steps: &[StepRecord], evidence_ticks: u16) -> f32 {
+    let mut regression = ProgressRegression::default();
+    steps
+        .iter()
+        .map(|s| regression.update(s.progress, evidence_ticks))
+        .fold(0.0, f32::max)
 }
 
 /// One calibration episode's statistics for relationship `k`, `(gated, ungated)`: the
@@ -260,6 +276,9 @@ pub struct Calibrated {
     /// The episode statistic `S` of each calibration episode that `theta` was taken of
     /// (detector rule; gated, or ungated on the fallback), else empty.
     pub episode_statistics: Vec<f32>,
+    /// The progress regression's threshold (with `Temporal::progress_regression`): the
+    /// split-CP quantile of the calibration episodes' [`progress_drop`]s.
+    pub progress_threshold: Option<f32>,
 }
 
 /// Per-relationship thresholds for a decision rule (`mode`, `theta_imp`, its `temporal` statistic)
@@ -271,8 +290,64 @@ pub struct Calibrated {
 /// Detector rule: `theta` = the split-CP quantile of `S_i = max_k stat_k(i) / fold_scales[i][k]`,
 /// thresholds `theta * deployed_scales[k]`; when `theta` is 0 (nothing passed the gate) the
 /// ungated statistic's quantile, as the per-relationship rule falls back per relationship.
+///
+/// With `temporal.progress_regression` the detector alarms when either rule fires, so each gets
+/// half of `alpha` (the union bound keeps the detector's false alarms within `alpha`): the
+/// relationship thresholds as above at `alpha / 2`, the progress threshold the split-CP
+/// quantile of the episodes' [`progress_drop`]s at `alpha / 2`; the achieved alpha is the sum.
 #[allow(clippy::too_many_arguments)]
 pub fn calibrate(
+    rule: CalibrationRule,
+    mode: GateMode,
+    theta_imp: f32,
+    temporal: Temporal,
+    traces: &[Vec<StepRecord>],
+    fold_scales: &[Vec<f32>],
+    deployed_scales: &[f32],
+    alpha: f32,
+) -> Result<Calibrated, String> {
+    if !temporal.progress_regression {
+        return calibrate_relationships(
+            rule,
+            mode,
+            theta_imp,
+            temporal,
+            traces,
+            fold_scales,
+            deployed_scales,
+            alpha,
+        );
+    }
+    let half = alpha / 2.0;
+    let mut calibrated = calibrate_relationships(
+        rule,
+        mode,
+        theta_imp,
+        temporal,
+        traces,
+        fold_scales,
+        deployed_scales,
+        half,
+    )?;
+    let drops: Vec<f32> = traces
+        .iter()
+        .map(|steps| progress_drop(steps, temporal.evidence_ticks))
+        .collect();
+    let q = split_quantile(&drops, half).ok_or_else(|| {
+        format!(
+            "no progress regression quantile at alpha {half} (no episodes, non-finite progress \
+             or alpha outside (0, 1))"
+        )
+    })?;
+    calibrated.achieved_alpha = (calibrated.achieved_alpha + q.achieved_alpha).min(1.0);
+    calibrated.clamped |= q.clamped;
+    calibrated.progress_threshold = Some(q.threshold.max(f32::MIN_POSITIVE));
+    Ok(calibrated)
+}
+
+/// [`calibrate`]'s relationship thresholds.
+#[allow(clippy::too_many_arguments)]
+fn calibrate_relationships(
     rule: CalibrationRule,
     mode: GateMode,
     theta_imp: f32,
@@ -301,6 +376,7 @@ pub fn calibrate(
                 ungated_fallback: per_k.iter().map(|q| q.ungated_fallback).collect(),
                 detector_threshold: None,
                 episode_statistics: Vec::new(),
+                progress_threshold: None,
             })
         }
         CalibrationRule::Detector => {
@@ -337,6 +413,7 @@ pub fn calibrate(
                 ungated_fallback: vec![fallback; r],
                 detector_threshold: Some(q.threshold),
                 episode_statistics: statistics,
+                progress_threshold: None,
             })
         }
     }
@@ -813,7 +890,66 @@ mod tests {
         Temporal {
             persistence_ticks,
             evidence_ticks,
+            progress_regression: false,
         }
+    }
+
+    /// The progress statistic is the runtime's averaged drop below the peak; with the rule on,
+    /// each rule is calibrated at half of alpha and the achieved alphas add up.
+    #[test]
+    fn progress_regression_takes_half_of_alpha_on_the_episodes_largest_drops() {
+        let with_progress = |values: &[f32]| -> Vec<StepRecord> {
+            let mut steps = blank(1, values.len());
+            for (s, &p) in steps.iter_mut().zip(values) {
+                s.progress = p;
+                s.observed[0] = true;
+                s.score[0] = 1.0;
+                s.importance[0] = 0.9;
+            }
+            steps
+        };
+        // Each tick on its own: peak 0.6, then 0.2: drop 0.4; with a 2-tick average it runs
+        // 0.2, 0.4 (the peak), 0.3 (drop 0.1), 0.45.
+        let dip = with_progress(&[0.2, 0.6, 0.2, 0.6]);
+        assert!((progress_drop(&dip, 1) - 0.4).abs() < 1e-6);
+        assert!((progress_drop(&dip, 2) - 0.1).abs() < 1e-6);
+        assert_eq!(progress_drop(&with_progress(&[0.1, 0.5, 0.9]), 1), 0.0);
+
+        // 19 episodes, drops 0.01..0.19: at alpha 0.2 each rule gets 0.1, rank
+        // ceil(20 * 0.9) = 18.
+        let traces: Vec<Vec<StepRecord>> = (1..=19)
+            .map(|i| with_progress(&[0.5, 0.5 - i as f32 / 100.0]))
+            .collect();
+        let on = Temporal {
+            progress_regression: true,
+            ..Temporal::INSTANT
+        };
+        let c = calibrate(
+            CalibrationRule::Relationship,
+            GateMode::Gate,
+            0.5,
+            on,
+            &traces,
+            &[],
+            &[],
+            0.2,
+        )
+        .unwrap();
+        assert!((c.progress_threshold.unwrap() - 0.18).abs() < 1e-6, "{c:?}");
+        assert!((c.achieved_alpha - 0.2).abs() < 1e-6);
+        let off = calibrate(
+            CalibrationRule::Relationship,
+            GateMode::Gate,
+            0.5,
+            Temporal::INSTANT,
+            &traces,
+            &[],
+            &[],
+            0.2,
+        )
+        .unwrap();
+        assert_eq!(off.progress_threshold, None);
+        assert!((off.achieved_alpha - 0.2).abs() < 1e-6);
     }
 
     #[test]

@@ -88,6 +88,25 @@ pub struct RndConfig {
     /// another stage of the task scores low. The scale is relative to the target's
     /// pre-activations (about 0.6 standard deviations on normalised latents).
     pub target_progress_strength: f32,
+    /// Which progress the scorers train on: the labeler's frame labels (`labels`, the paper's),
+    /// or the auxiliary estimator's cross-fitted prediction (`estimator`: each demonstration's
+    /// frames predicted by the estimator trained on the other calibration folds, as the
+    /// detector will see progress on a new episode; needs `split.method = "cross-fit"`). The
+    /// FiLM conditioning then learns the progress it is given at run time, estimation error
+    /// included. The folds' estimators are then trained before the scorers (their time counts
+    /// in the `rnd` stage) and reused by the calibration.
+    pub train_progress: TrainProgress,
+}
+
+/// The progress the RND scorers train on (`rnd.train_progress`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainProgress {
+    /// The progress labeler's frame labels.
+    #[default]
+    Labels,
+    /// The auxiliary estimator's cross-fitted prediction.
+    Estimator,
 }
 
 impl Default for RndConfig {
@@ -99,6 +118,7 @@ impl Default for RndConfig {
             std_floor: 1e-3,
             progress_jitter: 0.0,
             target_progress_strength: 0.0,
+            train_progress: TrainProgress::Labels,
         }
     }
 }
@@ -701,6 +721,35 @@ pub fn embed_native(
     }, _ => Err(format!("task `{}` is not compiled into this build", task.name)))
 }
 
+/// The progress `estimator` predicts on every frame of `demo`, held at its running maximum when
+/// `monotone` (the detector's `monotone_progress`).
+pub fn estimated_progress(
+    device: &Device,
+    estimator: &Estimator,
+    demo: &EpisodeData,
+    r: usize,
+    monotone: bool,
+) -> Vec<f32> {
+    let d = estimator.mean.len();
+    let x = Tensor::<2>::from_data(
+        TensorData::new(demo.features.clone(), [demo.frames, d]),
+        device,
+    );
+    let out = floats(estimator.forward(x));
+    let mut highest = f32::NEG_INFINITY;
+    out.chunks_exact(r + 1)
+        .map(|row| {
+            let p = row[r];
+            if monotone {
+                highest = highest.max(p);
+                highest
+            } else {
+                p
+            }
+        })
+        .collect()
+}
+
 /// Trains the auxiliary estimator with MSE on the labelers' frame-wise outputs.
 pub fn train_estimator(
     device: &Device,
@@ -755,4 +804,61 @@ pub fn train_estimator(
     }
     net.mlp = net.mlp.valid();
     Ok((net, curve))
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::Param;
+
+    use super::*;
+
+    /// An estimator of one feature whose progress output is `sigmoid(feature)` (importance 0.5).
+    fn identity_progress_estimator(device: &Device) -> Estimator {
+        let mut mlp = Mlp::new(1, &[], 2, device);
+        let layer = &mut mlp.layers[0];
+        layer.weight = Param::from_tensor(Tensor::<2>::from_data(
+            TensorData::new(vec![0.0_f32, 1.0], [1, 2]),
+            device,
+        ));
+        layer.bias = Some(Param::from_tensor(Tensor::<1>::zeros([2], device)));
+        Estimator {
+            mean: vec![0.0],
+            std: vec![1.0],
+            mlp,
+        }
+    }
+
+    fn episode(features: Vec<f32>) -> EpisodeData {
+        EpisodeData {
+            episode: 0,
+            frames: features.len(),
+            relationships: 1,
+            points: 0,
+            clouds: Vec::new(),
+            observed: Vec::new(),
+            features,
+            raw_points: Vec::new(),
+            raw_entities: Vec::new(),
+            states: Vec::new(),
+            images: None,
+            true_progress: None,
+            true_importance: None,
+        }
+    }
+
+    #[test]
+    fn estimated_progress_is_the_estimators_and_holds_its_maximum_when_monotone() {
+        let device = Device::flex();
+        let estimator = identity_progress_estimator(&device);
+        let demo = episode(vec![0.0, 2.0, -1.0, 3.0]);
+        let sigmoid = |x: f32| 1.0 / (1.0 + (-x).exp());
+        let raw = estimated_progress(&device, &estimator, &demo, 1, false);
+        let expected = [sigmoid(0.0), sigmoid(2.0), sigmoid(-1.0), sigmoid(3.0)];
+        for (got, want) in raw.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-6, "{raw:?}");
+        }
+        let held = estimated_progress(&device, &estimator, &demo, 1, true);
+        assert_eq!(held[2], raw[1], "the running maximum holds through the dip");
+        assert_eq!([held[0], held[1], held[3]], [raw[0], raw[1], raw[3]]);
+    }
 }

@@ -47,8 +47,8 @@ use crate::conformal::{
 use crate::data::{EpisodeData, load_episode, store_hash};
 use crate::encoder::PairEncoder;
 use crate::fit::{
-    FrameLabels, embed_native, train_encoder, train_estimator, train_rnds, training_scores,
-    untrained_encoder,
+    FrameLabels, TrainProgress, embed_native, estimated_progress, train_encoder, train_estimator,
+    train_rnds, training_scores, untrained_encoder,
 };
 use crate::replay::{StepRecord, replay};
 use crate::rnd::{Estimator, Rnd};
@@ -236,6 +236,10 @@ pub struct TrainingReport {
     pub fold_scales: Vec<Vec<f32>>,
     /// `theta`, the detector rule's quantile of the episode statistic (detector rule only).
     pub detector_threshold: Option<f32>,
+    /// The progress regression's threshold (`detection.progress_regression`): the quantile of
+    /// the calibration episodes' largest drops of averaged progress, at half of alpha.
+    #[serde(default)]
+    pub progress_threshold: Option<f32>,
     /// The untrained-encoder variant (`variants.untrained_encoder`).
     pub untrained_encoder: Option<VariantReport>,
     /// The configuration used.
@@ -248,6 +252,9 @@ pub struct TrainingReport {
 pub struct VariantReport {
     /// Its bundle's thresholds, under the spec's calibration rule.
     pub thresholds: Vec<f32>,
+    /// Its bundle's progress regression threshold (`detection.progress_regression`).
+    #[serde(default)]
+    pub progress_threshold: Option<f32>,
     /// Its deployed scorers' scales.
     pub scales: Vec<f32>,
     /// Per calibration episode, the scales of its fold's scorers.
@@ -487,6 +494,29 @@ pub fn train(
     )?;
     lap(Stage::Encoder, &mut seconds);
 
+    // The folds' estimators, trained before the scorers when these train on the estimator's
+    // cross-fitted progress (and reused by the calibration below), else trained there.
+    let mut early_estimators = Vec::new();
+    let rnd_labels = match config.rnd.train_progress {
+        TrainProgress::Labels => train_labels.clone(),
+        TrainProgress::Estimator => {
+            on_event(Stage::Estimator, None);
+            let (labels, estimators) = cross_fitted_progress(
+                device,
+                &shapes,
+                task,
+                config,
+                &train_idx,
+                &folds,
+                &train_demos,
+                &train_labels,
+            )?;
+            early_estimators = estimators;
+            labels
+        }
+    };
+    let mut early_estimators = early_estimators.into_iter();
+
     on_event(Stage::Rnd, None);
     let latents = latents_of(task, &shapes, &encoder, &train_demos)?;
     let (rnds, rnd_curve) = train_rnds(
@@ -494,7 +524,7 @@ pub fn train(
         &shapes,
         &train_demos,
         &latents,
-        &train_labels,
+        &rnd_labels,
         &config.rnd,
         config.seed,
         &mut |s| on_event(Stage::Rnd, Some(s)),
@@ -532,7 +562,7 @@ pub fn train(
         episodes: &episodes,
         train_idx: &train_idx,
         train_demos: &train_demos,
-        train_labels: &train_labels,
+        rnd_labels: &rnd_labels,
         cal_idx: &cal_idx,
         folds: &folds,
         provisional: Calibration {
@@ -545,7 +575,7 @@ pub fn train(
     };
     let r = task.relationships.len();
     // The deployed scorers' scales, from the frames they were trained on.
-    let scales = setup.scales(&networks.rnds, &train_demos, &latents, &train_labels)?;
+    let scales = setup.scales(&networks.rnds, &train_demos, &latents, &rnd_labels)?;
     let mut held_out = HeldOut::new(cal_idx.len());
     let mut fold_estimators = Vec::new();
     let mut replayed = 0;
@@ -578,6 +608,8 @@ pub fn train(
                     keep.iter().map(|&i| train_demos[i].clone()).collect();
                 let keep_labels: Vec<FrameLabels> =
                     keep.iter().map(|&i| train_labels[i].clone()).collect();
+                let keep_rnd_labels: Vec<FrameLabels> =
+                    keep.iter().map(|&i| rnd_labels[i].clone()).collect();
                 let before = f * fold_steps + replayed;
                 let mut progress = |s: TrainStep, offset: usize| {
                     on_event(
@@ -614,22 +646,28 @@ pub fn train(
                     &shapes,
                     &keep_demos,
                     &fold_latents,
-                    &keep_labels,
+                    &keep_rnd_labels,
                     &config.rnd,
                     config.seed,
                     &mut |s| progress(s, encoder_steps),
                 )?;
-                let (fold_estimator, _) = train_estimator(
-                    device,
-                    &shapes,
-                    &keep_demos,
-                    &keep_labels,
-                    &config.estimator,
-                    config.seed,
-                    &mut |s| progress(s, encoder_steps + config.rnd.steps),
-                )?;
+                let fold_estimator = match early_estimators.next() {
+                    Some(estimator) => estimator,
+                    None => {
+                        train_estimator(
+                            device,
+                            &shapes,
+                            &keep_demos,
+                            &keep_labels,
+                            &config.estimator,
+                            config.seed,
+                            &mut |s| progress(s, encoder_steps + config.rnd.steps),
+                        )?
+                        .0
+                    }
+                };
                 let fold_scales =
-                    setup.scales(&fold_rnds, &keep_demos, &fold_latents, &keep_labels)?;
+                    setup.scales(&fold_rnds, &keep_demos, &fold_latents, &keep_rnd_labels)?;
                 let fold_bundle = networks.bundle_with(
                     task,
                     fold_encoder.as_ref().unwrap_or(&networks.encoder),
@@ -678,7 +716,7 @@ pub fn train(
     }
     let calibrated = setup.calibrate(&records, &fold_scales, &scales)?;
     let calibration = relationship_report(task, &records, &calibrated)?;
-    let bundle = networks.bundle(
+    let mut bundle = networks.bundle(
         task,
         calibrated.thresholds.clone(),
         Calibration {
@@ -686,6 +724,7 @@ pub fn train(
             ..setup.provisional
         },
     );
+    bundle.progress_threshold = calibrated.progress_threshold;
     lap(Stage::Calibrate, &mut seconds);
 
     let untrained = if config.variants.untrained_encoder && config.encoder.steps > 0 {
@@ -738,6 +777,7 @@ pub fn train(
             scales,
             fold_scales,
             detector_threshold: calibrated.detector_threshold,
+            progress_threshold: calibrated.progress_threshold,
             untrained_encoder: untrained_report,
             config: config.clone(),
         },
@@ -754,10 +794,63 @@ struct CalibrationSetup<'a> {
     episodes: &'a [EpisodeData],
     train_idx: &'a [usize],
     train_demos: &'a [EpisodeData],
-    train_labels: &'a [FrameLabels],
+    /// The labels the RND scorers train on (progress per `rnd.train_progress`).
+    rnd_labels: &'a [FrameLabels],
     cal_idx: &'a [usize],
     folds: &'a [Vec<usize>],
     provisional: Calibration,
+}
+
+/// The training labels with each demonstration's progress replaced by the one the estimator
+/// trained on the other folds predicts for it (the detector's `monotone_progress` applied), and
+/// those fold estimators in fold order. Needs cross-fitting's folds.
+#[allow(clippy::too_many_arguments)]
+fn cross_fitted_progress(
+    device: &Device,
+    shapes: &Shapes,
+    task: &TaskTable,
+    config: &TrainConfig,
+    train_idx: &[usize],
+    folds: &[Vec<usize>],
+    train_demos: &[EpisodeData],
+    train_labels: &[FrameLabels],
+) -> Result<(Vec<FrameLabels>, Vec<Estimator>), String> {
+    if folds.is_empty() {
+        return Err(
+            "rnd.train_progress = \"estimator\" needs split.method = \"cross-fit\" (the folds \
+             that predict each demonstration's progress)"
+                .into(),
+        );
+    }
+    let r = task.relationships.len();
+    let mut labels = train_labels.to_vec();
+    let mut estimators = Vec::with_capacity(folds.len());
+    for fold in folds {
+        let (keep, held): (Vec<usize>, Vec<usize>) =
+            (0..train_idx.len()).partition(|&i| !fold.contains(&train_idx[i]));
+        let keep_demos: Vec<EpisodeData> = keep.iter().map(|&i| train_demos[i].clone()).collect();
+        let keep_labels: Vec<FrameLabels> = keep.iter().map(|&i| train_labels[i].clone()).collect();
+        let (estimator, _) = train_estimator(
+            device,
+            shapes,
+            &keep_demos,
+            &keep_labels,
+            &config.estimator,
+            config.seed,
+            &mut |_| {},
+        )?;
+        for i in held {
+            labels[i].progress = estimated_progress(
+                device,
+                &estimator,
+                &train_demos[i],
+                r,
+                task.detection.monotone_progress,
+            );
+        }
+        estimators.push(estimator);
+    }
+    Ok((labels, estimators))
 }
 
 impl CalibrationSetup<'_> {
@@ -936,18 +1029,16 @@ fn untrained_variant(
         total: trainings * config.rnd.steps + setup.cal_idx.len(),
         on_step,
     };
-    let rnds = progress.train_rnds(setup, setup.train_demos, &latents, setup.train_labels)?;
-    let scales = setup.scales(&rnds, setup.train_demos, &latents, setup.train_labels)?;
+    let rnds = progress.train_rnds(setup, setup.train_demos, &latents, setup.rnd_labels)?;
+    let scales = setup.scales(&rnds, setup.train_demos, &latents, setup.rnd_labels)?;
     let mut held_out = HeldOut::new(setup.cal_idx.len());
     if cross_fit {
         for (fold, estimator) in setup.folds.iter().zip(fold_estimators) {
             let keep = setup.kept(fold);
             let keep_demos: Vec<EpisodeData> =
                 keep.iter().map(|&i| setup.train_demos[i].clone()).collect();
-            let keep_labels: Vec<FrameLabels> = keep
-                .iter()
-                .map(|&i| setup.train_labels[i].clone())
-                .collect();
+            let keep_labels: Vec<FrameLabels> =
+                keep.iter().map(|&i| setup.rnd_labels[i].clone()).collect();
             let keep_latents: Vec<Vec<f32>> = keep.iter().map(|&i| latents[i].clone()).collect();
             let fold_rnds = progress.train_rnds(setup, &keep_demos, &keep_latents, &keep_labels)?;
             let fold_scales = setup.scales(&fold_rnds, &keep_demos, &keep_latents, &keep_labels)?;
@@ -978,7 +1069,7 @@ fn untrained_variant(
     }
     let (records, fold_scales) = held_out.finish();
     let calibrated = setup.calibrate(&records, &fold_scales, &scales)?;
-    let bundle = networks.bundle_with(
+    let mut bundle = networks.bundle_with(
         task,
         &encoder,
         &rnds,
@@ -989,9 +1080,11 @@ fn untrained_variant(
             ..setup.provisional
         },
     );
+    bundle.progress_threshold = calibrated.progress_threshold;
     Ok((
         bundle,
         VariantReport {
+            progress_threshold: calibrated.progress_threshold,
             thresholds: calibrated.thresholds,
             scales,
             fold_scales,

@@ -166,6 +166,15 @@ fn markdown(report: &TrainingReport) -> String {
             report.config.calibration.scale_quantile, report.scales, report.fold_scales
         );
     }
+    if let Some(threshold) = report.progress_threshold {
+        let _ = writeln!(
+            md,
+            "Progress regression: the detector also alarms when its moving average of progress \
+             falls more than {threshold:.4} below the episode's peak (the quantile, at half of \
+             alpha, of the calibration episodes' largest drops; the relationship thresholds \
+             take the other half).\n"
+        );
+    }
     let _ = writeln!(
         md,
         "| relationship | threshold | rank | episode maxima | note |\n|---|---:|---:|---|---|"
