@@ -306,19 +306,8 @@ pub fn calibrate(
     deployed_scales: &[f32],
     alpha: f32,
 ) -> Result<Calibrated, String> {
-    if !temporal.progress_regression {
-        return calibrate_relationships(
-            rule,
-            mode,
-            theta_imp,
-            temporal,
-            traces,
-            fold_scales,
-            deployed_scales,
-            alpha,
-        );
-    }
-    let half = alpha / 2.0;
+    let regression = temporal.progress_regression;
+    let relationship_alpha = if regression { alpha / 2.0 } else { alpha };
     let mut calibrated = calibrate_relationships(
         rule,
         mode,
@@ -327,8 +316,12 @@ pub fn calibrate(
         traces,
         fold_scales,
         deployed_scales,
-        half,
+        relationship_alpha,
     )?;
+    if !regression {
+        return Ok(calibrated);
+    }
+    let half = alpha / 2.0;
     let drops: Vec<f32> = traces
         .iter()
         .map(|steps| progress_drop(steps, temporal.evidence_ticks))
