@@ -12,7 +12,7 @@ use firmware_like_runtime::decision::Evidence;
 use firmware_like_runtime::tables::{CalibrationRule, Detection, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_eval::evaluate::{
-    CROSS_FIT, CalibrationData, DETECTOR_CALIBRATION, Extras, GATE, NO_EVIDENCE,
+    CROSS_FIT, CalibrationData, DETECTOR_CALIBRATION, Extras, GATE, NO_EVIDENCE, NO_REGRESSION,
     RELATIONSHIP_CALIBRATION, THETA_IMP_ZERO, UNTRAINED_ENCODER, WEIGHT, WITH_PERSISTENCE,
     calibration_records, evaluate, evaluate_with, replay_calibration,
 };
@@ -328,7 +328,8 @@ fn evaluate_and_write_report_end_to_end() {
             WITH_PERSISTENCE,
             NO_EVIDENCE,
             WEIGHT,
-            THETA_IMP_ZERO
+            THETA_IMP_ZERO,
+            NO_REGRESSION
         ]
     );
     assert_eq!(eval.episodes.len(), 4);
@@ -437,12 +438,12 @@ fn evaluate_and_write_report_end_to_end() {
             "episode,task,success,method,predicted_failure,first_alarm_step,failure_step,firing_relationship,annotated_relationship,mode,perturbation,distractors"
         )
     );
-    assert_eq!(episodes_csv.lines().count(), 1 + 6 * 4);
+    assert_eq!(episodes_csv.lines().count(), 1 + 7 * 4);
     check_steps_csv(&out.join("steps.csv"), &eval);
     let from_metrics = read_metrics_csv(&out.join("metrics.csv")).unwrap();
     let recomputed = recompute_from_episodes_csv(&out.join("episodes.csv")).unwrap();
-    // Six methods on pickplace, and their Overall rows.
-    assert_eq!(from_metrics.len(), 12);
+    // Seven methods on pickplace, and their Overall rows.
+    assert_eq!(from_metrics.len(), 14);
     assert_eq!(recomputed.len(), from_metrics.len());
     for (a, b) in from_metrics.iter().zip(&recomputed) {
         assert_eq!((&a.0, &a.1), (&b.0, &b.1));
@@ -462,6 +463,7 @@ fn evaluate_and_write_report_end_to_end() {
         NO_EVIDENCE,
         WEIGHT,
         THETA_IMP_ZERO,
+        NO_REGRESSION,
     ] {
         assert!(md.contains(&format!("| {name} |")), "{name} row missing");
     }
@@ -779,10 +781,15 @@ fn fresh_demonstrations_and_the_untrained_encoder() {
     assert_eq!((other.false_alarms, other.demos), (other_alarms, 3));
     let (lo, hi) = clopper_pearson(own_alarms, 3, 0.95).unwrap();
     assert_eq!(own.interval, [lo, hi]);
-    // Relationship rule: the union bound R x alpha; detector rule: alpha.
+    // Relationship rule: the union bound R x alpha; detector rule: alpha. With the progress
+    // regression each rule gets alpha / 2; with 3 demonstrations both quantiles clamp to the
+    // largest statistic (1/4 each), and the achieved alpha is their sum.
+    assert!(task().detection.progress_regression, "the shipped rule");
     let r = task().relationships.len() as f64;
-    assert!((own.claimed_bound - (r * 0.25).min(1.0)).abs() < 1e-6);
-    assert!((other.claimed_bound - 0.25).abs() < 1e-6);
+    assert!((f64::from(own.achieved_alpha) - 0.5).abs() < 1e-6);
+    assert!((own.claimed_bound - (r * 0.5).min(1.0)).abs() < 1e-6);
+    assert!((f64::from(other.achieved_alpha) - 0.5).abs() < 1e-6);
+    assert!((other.claimed_bound - 0.5).abs() < 1e-6);
 
     check_label_errors(&eval, &fresh);
 
