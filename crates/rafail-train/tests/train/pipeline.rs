@@ -117,8 +117,21 @@ fn small_store_trains_calibrates_and_replays() {
     in_folds.sort_unstable();
     assert_eq!(in_folds, report.calibration_episodes);
     assert_eq!(report.calibration_traces.len(), 5);
-    // Five calibration episodes allow alpha >= 1/6 only: the largest maximum is the threshold.
-    assert_eq!(report.achieved_alpha, 1.0 / 6.0);
+    // Five calibration episodes allow alpha >= 1/6 only: the largest maximum is the threshold,
+    // of the relationship scores and (the shipped progress regression, alpha / 2 each) of the
+    // progress drops; the achieved alpha is the sum of the two.
+    assert!(task.detection.progress_regression, "the shipped rule");
+    assert_eq!(report.achieved_alpha, 2.0 / 6.0);
+    let largest_drop = report
+        .calibration_traces
+        .iter()
+        .map(|steps| rafail_train::conformal::progress_drop(steps, task.detection.evidence_ticks))
+        .fold(0.0, f32::max);
+    assert_eq!(
+        report.progress_threshold,
+        Some(largest_drop.max(f32::MIN_POSITIVE))
+    );
+    assert_eq!(trained.bundle.progress_threshold, report.progress_threshold);
     let r = task.relationships.len();
     // The importance labels were anchored: one entry per relationship, in spec order, a ranked
     // one spanning a positive range of labeler scores.
