@@ -273,7 +273,10 @@ mod tests {
         let mut a = ProgressRegression::default();
         a.update(0.8, 4);
         assert!((a.update(0.0, 4) - 0.2).abs() < 1e-6);
-        assert!((a.update(0.8, 4) - 0.05).abs() < 1e-6);
+        assert!(
+            (a.update(0.8, 4) - 0.15).abs() < 1e-6,
+            "0.6 + 0.2 / 4 = 0.65"
+        );
     }
 
     #[test]
