@@ -26,22 +26,28 @@ fn run_verdict(reports: &[TickReport<R>]) -> String {
 }
 
 /// Checks every report of `episode` the node evaluated against the reference of its step;
-/// returns how many there were.
+/// returns how many there were. Once the node has skipped an observation (a paced replay's
+/// slot may drop one when the machine stalls a whole period), its moving averages, streaks
+/// and progress peak have seen a different history from the reference's: from then on only
+/// what each observation gives on its own (scores, observations, importances, progress, input)
+/// is compared, not the decisions.
 fn compare(outcome: &ReplayOutcome, episode: u32, reference: &[TickReport<R>]) -> usize {
     let mut evaluated = 0;
+    let mut next_seq = 1;
+    let mut skipped = false;
     for payload in &outcome.reports {
         let message = wire::decode_report::<R>(payload).expect("a valid report");
         if message.episode != Some(episode) || message.report.status != TickStatus::Evaluated {
             continue;
         }
         let node = &message.report;
+        skipped |= node.seq != next_seq;
+        next_seq = node.seq + 1;
         let step = usize::try_from(node.seq - 1).unwrap();
         let want = &reference[step];
         assert_eq!(node.seq, want.seq, "step {step}");
-        assert_eq!(
-            node.relationships, want.relationships,
-            "step {step}: relationships"
-        );
+        let own = |r: &TickReport<R>| r.relationships.map(|x| (x.observed, x.score, x.importance));
+        assert_eq!(own(node), own(want), "step {step}: relationships");
         assert_eq!(
             node.progress.to_bits(),
             want.progress.to_bits(),
@@ -52,15 +58,21 @@ fn compare(outcome: &ReplayOutcome, episode: u32, reference: &[TickReport<R>]) -
             (want.progress_source, want.importance_source),
             "step {step}: sources"
         );
-        assert_eq!(node.fired, want.fired, "step {step}: fired");
         assert_eq!(node.input, want.input, "step {step}: input");
-        assert_eq!(
-            node.alarm
-                .map(|a| (a.seq, a.relationship, a.ratio.to_bits())),
-            want.alarm
-                .map(|a| (a.seq, a.relationship, a.ratio.to_bits())),
-            "step {step}: latched alarm"
-        );
+        if !skipped {
+            assert_eq!(
+                node.relationships, want.relationships,
+                "step {step}: decisions"
+            );
+            assert_eq!(node.fired, want.fired, "step {step}: fired");
+            assert_eq!(
+                node.alarm
+                    .map(|a| (a.seq, a.relationship, a.ratio.to_bits())),
+                want.alarm
+                    .map(|a| (a.seq, a.relationship, a.ratio.to_bits())),
+                "step {step}: latched alarm"
+            );
+        }
         evaluated += 1;
     }
     evaluated
