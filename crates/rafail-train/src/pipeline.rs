@@ -496,12 +496,11 @@ pub fn train(
 
     // The folds' estimators, trained before the scorers when these train on the estimator's
     // cross-fitted progress (and reused by the calibration below), else trained there.
-    let mut early_estimators = Vec::new();
-    let rnd_labels = match config.rnd.train_progress {
-        TrainProgress::Labels => train_labels.clone(),
+    let (rnd_labels, early_estimators) = match config.rnd.train_progress {
+        TrainProgress::Labels => (train_labels.clone(), Vec::new()),
         TrainProgress::Estimator => {
             on_event(Stage::Estimator, None);
-            let (labels, estimators) = cross_fitted_progress(
+            cross_fitted_progress(
                 device,
                 &shapes,
                 task,
@@ -510,9 +509,7 @@ pub fn train(
                 &folds,
                 &train_demos,
                 &train_labels,
-            )?;
-            early_estimators = estimators;
-            labels
+            )?
         }
     };
     let mut early_estimators = early_estimators.into_iter();
@@ -801,6 +798,13 @@ struct CalibrationSetup<'a> {
     provisional: Calibration,
 }
 
+/// Positions in the training split `train_idx` of the demonstrations outside `fold`.
+fn kept(train_idx: &[usize], fold: &[usize]) -> Vec<usize> {
+    (0..train_idx.len())
+        .filter(|&i| !fold.contains(&train_idx[i]))
+        .collect()
+}
+
 /// The training labels with each demonstration's progress replaced by the one the estimator
 /// trained on the other folds predicts for it (the detector's `monotone_progress` applied), and
 /// those fold estimators in fold order. Needs cross-fitting's folds.
@@ -826,8 +830,8 @@ fn cross_fitted_progress(
     let mut labels = train_labels.to_vec();
     let mut estimators = Vec::with_capacity(folds.len());
     for fold in folds {
-        let (keep, held): (Vec<usize>, Vec<usize>) =
-            (0..train_idx.len()).partition(|&i| !fold.contains(&train_idx[i]));
+        let keep = kept(train_idx, fold);
+        let held = (0..train_idx.len()).filter(|i| !keep.contains(i));
         let keep_demos: Vec<EpisodeData> = keep.iter().map(|&i| train_demos[i].clone()).collect();
         let keep_labels: Vec<FrameLabels> = keep.iter().map(|&i| train_labels[i].clone()).collect();
         let (estimator, _) = train_estimator(
@@ -856,9 +860,7 @@ fn cross_fitted_progress(
 impl CalibrationSetup<'_> {
     /// Positions in the training split of the demonstrations outside `fold`.
     fn kept(&self, fold: &[usize]) -> Vec<usize> {
-        (0..self.train_idx.len())
-            .filter(|&i| !fold.contains(&self.train_idx[i]))
-            .collect()
+        kept(self.train_idx, fold)
     }
 
     /// The detector rule's scales of `rnds` from the demonstrations they were trained on.
