@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use rafail_policy::{Demonstrations, Frame, Policy, PolicyConfig, chunk_rmse, file};
+use rafail_policy::{Demonstrations, Executor, Frame, PolicyConfig, chunk_rmse, file};
 use rafail_sim::episode::ChunkPolicy;
 use rafail_sim::generate::{PolicyRollouts, StoreStats};
 
@@ -199,10 +199,11 @@ fn say_line(text: &str) {
     println!("{text}");
 }
 
-/// A policy driving one simulated rollout: one sampled chunk per decision, the noise seeded by
-/// the rollout's seed and the step.
+/// A policy driving one simulated rollout ([`Executor`]: the mean of the policy's
+/// `act_samples` sampled chunks per decision, blended with the previous chunk's plan), the
+/// point draw and noise seeded by the rollout's seed and the step.
 struct Driver {
-    policy: Policy,
+    executor: Executor,
     seed: u64,
 }
 
@@ -226,8 +227,8 @@ impl ChunkPolicy for Driver {
             entities,
             state,
         };
-        let mut decision = self.policy.decide(frame, 1, self.seed(step));
-        decision.chunks.swap_remove(0)
+        let seed = self.seed(step);
+        self.executor.next_chunk(frame, seed).0
     }
 
     /// The heads on the frame's observation with the frame's seed: at a decision frame what
@@ -244,7 +245,7 @@ impl ChunkPolicy for Driver {
             entities,
             state,
         };
-        let observed = self.policy.observe(frame, self.seed(step));
+        let observed = self.executor.policy.observe(frame, self.seed(step));
         Some((observed.importance, observed.progress))
     }
 }
@@ -291,7 +292,7 @@ pub fn simulate(sim: &PolicySim<'_>, progress: &(dyn Fn() + Sync)) -> Result<Sto
     let make = |episode: u64| -> Box<dyn ChunkPolicy> {
         let policy = file::from_bytes(&bytes, &name, &device).expect("decoded once already");
         Box::new(Driver {
-            policy,
+            executor: Executor::new(policy),
             seed: episode,
         })
     };

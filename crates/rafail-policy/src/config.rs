@@ -17,6 +17,16 @@ pub struct PolicyConfig {
     pub execute: usize,
     /// Euler steps integrating the learned velocity field from noise to a chunk.
     pub integration_steps: usize,
+    /// Chunks sampled at each decision in the loop; their mean is executed. Trained on 12
+    /// demonstrations the flow has not concentrated: at one observation the samples spread
+    /// 2-3 cm around a mean within 1 cm of the demonstration, wider than the 1-1.5 cm a grasp
+    /// of the cylinder tolerates. The batch is also what ACE's entropy reads.
+    pub act_samples: usize,
+    /// Whether each new chunk's first steps are blended with the steps the previous chunk had
+    /// planned for the same instants (weights moving linearly from the old plan to the new,
+    /// as ACT's temporal ensembling): without it the path jumps where one chunk hands over to
+    /// the next, and so does the load on a grasped object.
+    pub blend_chunks: bool,
     /// Points at or below this height (metres, robot base frame) are left out before the
     /// draw, as DP3 crops its cloud to the workspace: the table's points say nothing about where
     /// the objects are and would be most of the draw. `None`: every point.
@@ -33,6 +43,12 @@ pub struct PolicyConfig {
     pub steps: usize,
     /// Frames per batch.
     pub batch: usize,
+    /// Noise draws and flow times per frame of a batch: the observation embedding (the point
+    /// encoder, nearly all of a step's cost) is computed once per frame and the flow loss is
+    /// taken at this many `(x0, t)` pairs on it. One pair per frame leaves the velocity field
+    /// seen at a few hundred thousand points over a training run, where diffusion policies
+    /// train for thousands of epochs.
+    pub flow_draws: usize,
     /// Adam learning rate (cosine-decayed to a tenth).
     pub learning_rate: f64,
     /// Weight of the importance and progress heads' MSE beside the flow loss.
@@ -42,6 +58,14 @@ pub struct PolicyConfig {
     /// when the whole scene moves on the table, and without the shift 12 demonstrations show
     /// 12 object positions, too few to learn where to grasp from the cloud. 0: no shift.
     pub translation_augmentation: f32,
+    /// Half-width (metres) of a random displacement of the gripper against the scene applied
+    /// at training to half of the frames in which the gripper is open (the gripper's own points
+    /// move with it, the rest of the scene stays), with the chunk steered back onto the
+    /// demonstration over `execute` steps: the demonstrations only ever show the gripper on
+    /// their own path, so a policy a few centimetres off it in the loop sees what it was never
+    /// shown and does not correct (DART's argument for noise injected into demonstrations).
+    /// 0: no displacement.
+    pub recovery_shift: f32,
     /// Points and action positions relative to the TCP's position (the gripper's frame,
     /// unrotated) instead of the robot base: what the gripper must do next is where the object
     /// is relative to it, the same wherever the scene stands. The robot state stays absolute.
@@ -64,10 +88,14 @@ pub struct PolicyConfig {
 impl Default for PolicyConfig {
     fn default() -> Self {
         PolicyConfig {
-            points: 512,
+            // 256 of the cropped cloud locate the objects as well as 512 did (open-loop error
+            // 2.3 against 3.1 cm, with 10000 steps instead of 4000) at half the encoder's cost.
+            points: 256,
             horizon: 16,
             execute: 8,
             integration_steps: 10,
+            act_samples: 16,
+            blend_chunks: true,
             crop_below_z: Some(0.005),
             // Sized for training on one CPU core within minutes (about 60 ms a step here):
             // widths 64-128-256 and 64 frames a batch took 280 ms a step (14 min for 3000).
@@ -75,13 +103,16 @@ impl Default for PolicyConfig {
             state_widths: vec![64],
             embedding: 128,
             velocity_widths: vec![256, 256],
-            steps: 4000,
+            steps: 10_000,
             batch: 32,
+            flow_draws: 8,
             learning_rate: 1e-3,
             head_weight: 1.0,
             // In the TCP frame without the absolute position a shift of the whole scene
             // changes nothing the policy reads; the shift is for base-frame policies.
             translation_augmentation: 0.0,
+            // The policy's own errors in the loop are 1-4 cm.
+            recovery_shift: 0.03,
             tcp_frame: true,
             state_position: false,
             entity_channels: false,
@@ -92,6 +123,8 @@ impl Default for PolicyConfig {
 
 /// The most of any size a configuration may ask for (a file is outside input).
 const MAX_SIZE: usize = 1 << 16;
+/// The most chunks a decision may sample (each is a full integration of the flow).
+const MAX_ACT_SAMPLES: usize = 256;
 
 impl PolicyConfig {
     /// Reads a `policy.toml`; missing fields take the defaults, unknown ones are errors.
@@ -118,8 +151,15 @@ impl PolicyConfig {
         positive("points", self.points)?;
         positive("horizon", self.horizon)?;
         positive("integration_steps", self.integration_steps)?;
+        if self.act_samples == 0 || self.act_samples > MAX_ACT_SAMPLES {
+            return Err(format!(
+                "policy.act_samples is {}; expected 1..={MAX_ACT_SAMPLES}",
+                self.act_samples
+            ));
+        }
         positive("embedding", self.embedding)?;
         positive("batch", self.batch)?;
+        positive("flow_draws", self.flow_draws)?;
         if self.steps > 10_000_000 {
             return Err(format!("policy.steps is {}; at most 10000000", self.steps));
         }
@@ -162,6 +202,12 @@ impl PolicyConfig {
             return Err(format!(
                 "policy.translation_augmentation is {}; expected 0..=1 metres",
                 self.translation_augmentation
+            ));
+        }
+        if !(self.recovery_shift.is_finite() && (0.0..=0.2).contains(&self.recovery_shift)) {
+            return Err(format!(
+                "policy.recovery_shift is {}; expected 0..=0.2 metres",
+                self.recovery_shift
             ));
         }
         if !self.state_position && !self.tcp_frame {

@@ -105,6 +105,10 @@ pub struct Demonstrations {
     pub entity_classes: usize,
     /// Normalisation of points and states.
     pub stats: Stats,
+    /// The segmentation label of the gripper's points (the entity named `gripper`), which move
+    /// with the TCP when `recovery_shift` displaces it; `None` when the store has no such
+    /// entity.
+    pub gripper_entity: Option<u8>,
     /// Episodes read.
     pub episodes: usize,
 }
@@ -194,8 +198,20 @@ impl Demonstrations {
         } else {
             0
         };
+        let gripper_entity = store
+            .layout()
+            .entities
+            .iter()
+            .position(|name| name == GRIPPER_ENTITY)
+            .and_then(|i| u8::try_from(i).ok());
+        if config.recovery_shift > 0.0 && gripper_entity.is_none() {
+            return Err(format!(
+                "{name}: policy.recovery_shift moves the gripper's points, but the store has no entity named `{GRIPPER_ENTITY}`"
+            ));
+        }
         Ok(Demonstrations {
             relationships: relationships.unwrap_or(0),
+            gripper_entity,
             entity_classes,
             samples,
             stats,
@@ -302,6 +318,9 @@ pub fn crop(
         kept.iter().map(|&i| label(i)).collect(),
     )
 }
+
+/// The name of the robot's gripper among a task's entities.
+pub const GRIPPER_ENTITY: &str = "gripper";
 
 /// The segmentation label of a background point.
 pub const BACKGROUND: u8 = 255;

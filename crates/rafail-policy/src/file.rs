@@ -16,7 +16,7 @@ use crate::policy::Policy;
 
 const MAGIC: &[u8; 8] = b"RFPOLICY";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u8 = 3;
+pub const FORMAT_VERSION: u8 = 4;
 /// The largest file read (a policy of the default size is about 5 MB).
 pub const MAX_FILE_LEN: u64 = 256 << 20;
 const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);

@@ -28,5 +28,7 @@ pub mod train;
 
 pub use config::PolicyConfig;
 pub use dataset::Demonstrations;
-pub use policy::{Decision, Frame, Observed, Policy, chunk_rmse};
+pub use policy::{
+    Decision, Executor, Frame, Observed, Policy, blend_with_plan, chunk_rmse, mean_chunk,
+};
 pub use train::{Step, TrainingReport, train};

@@ -149,6 +149,95 @@ impl Policy {
     }
 }
 
+/// The element-wise mean of sampled chunks: positions averaged, quaternions averaged on one
+/// hemisphere and normalised, the gripper command of the first (the gripper head's, the same
+/// in every sample).
+pub fn mean_chunk(chunks: &[Vec<[f32; STATE_DIM]>]) -> Vec<[f32; STATE_DIM]> {
+    let Some(first) = chunks.first() else {
+        return Vec::new();
+    };
+    let n = chunks.len() as f32;
+    (0..first.len())
+        .map(|k| {
+            let mut step = [0.0; STATE_DIM];
+            for chunk in chunks {
+                let aligned = on_hemisphere(chunk[k], &first[k]);
+                for (sum, v) in step.iter_mut().zip(aligned) {
+                    *sum += v / n;
+                }
+            }
+            normalise_quaternion(&mut step);
+            step[STATE_DIM - 1] = first[k][STATE_DIM - 1];
+            step
+        })
+        .collect()
+}
+
+/// `step` with its quaternion negated when that brings it nearer `reference`'s.
+fn on_hemisphere(mut step: [f32; STATE_DIM], reference: &[f32; STATE_DIM]) -> [f32; STATE_DIM] {
+    if (3..7).map(|i| step[i] * reference[i]).sum::<f32>() < 0.0 {
+        step[3..7].iter_mut().for_each(|v| *v = -*v);
+    }
+    step
+}
+
+fn normalise_quaternion(step: &mut [f32; STATE_DIM]) {
+    let norm = step[3..7].iter().map(|v| v * v).sum::<f32>().sqrt();
+    if norm > 1e-6 {
+        step[3..7].iter_mut().for_each(|v| *v /= norm);
+    }
+}
+
+/// `chunk`'s first steps blended with `planned`, what the previous chunk had for the same
+/// instants: step k takes `(k + 1) / (n + 1)` of the new chunk and the rest of the old plan
+/// (n = the overlap), so the hand-over from one chunk to the next is continuous. The gripper
+/// command stays the new chunk's.
+pub fn blend_with_plan(planned: &[[f32; STATE_DIM]], chunk: &mut [[f32; STATE_DIM]]) {
+    let n = planned.len().min(chunk.len());
+    for k in 0..n {
+        let w = (k + 1) as f32 / (n + 1) as f32;
+        let old = on_hemisphere(planned[k], &chunk[k]);
+        for i in 0..STATE_DIM - 1 {
+            chunk[k][i] = (1.0 - w) * old[i] + w * chunk[k][i];
+        }
+        normalise_quaternion(&mut chunk[k]);
+    }
+}
+
+/// A policy in the loop for one episode: at each decision the mean of `act_samples` sampled
+/// chunks, blended with the previous chunk's plan (`blend_chunks`), of which the caller
+/// executes `execute` steps before asking again.
+#[derive(Debug)]
+pub struct Executor {
+    /// The policy.
+    pub policy: Policy,
+    /// The steps of the last chunk not executed (what it planned beyond `execute`).
+    planned: Vec<[f32; STATE_DIM]>,
+}
+
+impl Executor {
+    /// An executor at the start of an episode (nothing planned yet).
+    pub fn new(policy: Policy) -> Executor {
+        Executor {
+            policy,
+            planned: Vec::new(),
+        }
+    }
+
+    /// The chunk to execute at this observation, and the decision it came from (its sampled
+    /// chunks, heads and embedding). `seed` as for [`Policy::decide`].
+    pub fn next_chunk(&mut self, frame: Frame<'_>, seed: u64) -> (Vec<[f32; STATE_DIM]>, Decision) {
+        let c = &self.policy.config;
+        let decision = self.policy.decide(frame, c.act_samples, seed);
+        let mut chunk = mean_chunk(&decision.chunks);
+        if c.blend_chunks {
+            blend_with_plan(&self.planned, &mut chunk);
+        }
+        self.planned = chunk.get(c.execute..).unwrap_or_default().to_vec();
+        (chunk, decision)
+    }
+}
+
 /// The heads' outputs and the embedding of one observation ([`Policy::observe`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Observed {
@@ -178,4 +267,46 @@ pub fn chunk_rmse(policy: &Policy, demos: &Demonstrations, every: usize) -> f32 
         }
     }
     (total / n.max(1) as f64).sqrt() as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(x: f32, q: [f32; 4], gripper: f32) -> [f32; STATE_DIM] {
+        [x, 0.0, 0.0, q[0], q[1], q[2], q[3], gripper]
+    }
+
+    #[test]
+    fn the_mean_chunk_averages_positions_and_rotations_on_one_hemisphere() {
+        let q = [0.0, 0.0, 0.6, 0.8];
+        let a = vec![step(0.0, q, 1.0), step(1.0, q, 1.0)];
+        assert_eq!(mean_chunk(&[a.clone(), a.clone()]), a);
+        // The same rotation written with the opposite sign does not cancel out.
+        let b = vec![step(2.0, q.map(|v| -v), 0.0), step(3.0, q.map(|v| -v), 0.0)];
+        let mean = mean_chunk(&[a, b]);
+        for (k, m) in mean.iter().enumerate() {
+            assert!((m[0] - (1.0 + k as f32)).abs() < 1e-6);
+            assert!(
+                (m[5] - 0.6).abs() < 1e-6 && (m[6] - 0.8).abs() < 1e-6,
+                "{m:?}"
+            );
+            assert_eq!(m[7], 1.0, "the first sample's gripper command");
+        }
+        assert!(mean_chunk(&[]).is_empty());
+    }
+
+    #[test]
+    fn blending_moves_from_the_old_plan_to_the_new_chunk() {
+        let q = [0.0, 0.0, 0.0, 1.0];
+        let planned = vec![step(0.0, q, 0.0); 3];
+        let mut chunk = vec![step(4.0, q, 1.0); 5];
+        blend_with_plan(&planned, &mut chunk);
+        let xs: Vec<f32> = chunk.iter().map(|s| s[0]).collect();
+        assert_eq!(xs, vec![1.0, 2.0, 3.0, 4.0, 4.0]);
+        assert!(chunk.iter().all(|s| s[7] == 1.0 && s[6] == 1.0));
+        let mut alone = vec![step(4.0, q, 1.0); 2];
+        blend_with_plan(&[], &mut alone);
+        assert_eq!(alone, vec![step(4.0, q, 1.0); 2]);
+    }
 }

@@ -13,7 +13,9 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
 
 use crate::config::PolicyConfig;
-use crate::dataset::{Demonstrations, draw_points, frame_origin, into_frame, point_width, shifted};
+use crate::dataset::{
+    Demonstrations, Sample, draw_points, frame_origin, into_frame, point_width, shifted,
+};
 use crate::model::{PolicyNet, STATE_DIM};
 use crate::policy::Policy;
 
@@ -87,7 +89,9 @@ fn batch(
     let mut importance = Vec::with_capacity(b * r);
     let mut progress = Vec::with_capacity(b);
     for _ in 0..b {
-        let s = &demos.samples[rng.random_range(0..demos.samples.len())];
+        let picked = &demos.samples[rng.random_range(0..demos.samples.len())];
+        let displaced = recovery_sample(picked, demos, config, rng);
+        let s = displaced.as_ref().unwrap_or(picked);
         let shift = table_shift(config.translation_augmentation, rng);
         let moved = shifted(s.state, shift);
         let origin = frame_origin(&moved, config.tcp_frame);
@@ -121,6 +125,37 @@ fn batch(
         importance: t2(importance, r),
         progress: t2(progress, 1),
     }
+}
+
+/// With `recovery_shift`, for half of the frames in which the gripper is open: the frame with
+/// the gripper displaced by a uniform offset in `[-shift, shift]` on each axis (its points and
+/// the TCP moved, the rest of the scene where it was) and a chunk that returns to the
+/// demonstrated one linearly over `execute` steps. `None`: the frame as demonstrated.
+fn recovery_sample(
+    s: &Sample,
+    demos: &Demonstrations,
+    config: &PolicyConfig,
+    rng: &mut ChaCha8Rng,
+) -> Option<Sample> {
+    let half = config.recovery_shift;
+    let gripper = demos.gripper_entity?;
+    if half <= 0.0 || s.state[STATE_DIM - 1] > 0.5 || rng.random::<f32>() < 0.5 {
+        return None;
+    }
+    let d: [f32; 3] = std::array::from_fn(|_| rng.random_range(-half..=half));
+    let mut out = s.clone();
+    for (p, &label) in out.points.iter_mut().zip(&s.entities) {
+        if label == gripper {
+            *p = std::array::from_fn(|i| p[i] + d[i]);
+        }
+    }
+    out.state = shifted(s.state, d);
+    let steps = config.execute.max(1) as f32;
+    for (k, step) in out.chunk.iter_mut().enumerate() {
+        let remaining = (1.0 - (k + 1) as f32 / steps).max(0.0);
+        *step = shifted(*step, d.map(|v| v * remaining));
+    }
+    Some(out)
 }
 
 /// A shift in the table plane, uniform in `[-half, half]` on x and y (none at 0).
@@ -172,17 +207,19 @@ pub fn train(
     let mut history: Vec<(f32, f32)> = Vec::with_capacity(config.steps);
     for step in 0..config.steps {
         let x = batch(demos, config, &mut rng, &ad);
-        let b = config.batch;
-        let noise: Vec<f32> = (0..b * width)
+        // Every frame's embedding and chunk, repeated for its flow draws.
+        let draws = config.batch * config.flow_draws;
+        let noise: Vec<f32> = (0..draws * width)
             .map(|_| StandardNormal.sample(&mut rng))
             .collect();
-        let times: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
-        let x0 = Tensor::<2>::from_data(TensorData::new(noise, [b, width]), &ad);
-        let t = Tensor::<2>::from_data(TensorData::new(times, [b, 1]), &ad);
-        let xt = x0.clone() * (t.clone().neg() + 1.0) + x.chunk.clone() * t.clone();
+        let times: Vec<f32> = (0..draws).map(|_| rng.random::<f32>()).collect();
+        let x0 = Tensor::<2>::from_data(TensorData::new(noise, [draws, width]), &ad);
+        let t = Tensor::<2>::from_data(TensorData::new(times, [draws, 1]), &ad);
+        let x1 = x.chunk.repeat_dim(0, config.flow_draws);
+        let xt = x0.clone() * (t.clone().neg() + 1.0) + x1.clone() * t.clone();
         let embedding = net.embed(x.points, x.state);
-        let v = net.velocity(embedding.clone(), xt, t);
-        let flow = (v - (x.chunk - x0)).square().mean();
+        let v = net.velocity(embedding.clone().repeat_dim(0, config.flow_draws), xt, t);
+        let flow = (v - (x1 - x0)).square().mean();
         let logits = net.gripper_logits(embedding.clone());
         let (importance, progress) = net.heads(embedding);
         let heads = (importance - x.importance).square().mean()
@@ -273,6 +310,74 @@ fn report(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::Stats;
+
+    fn demonstrations(sample: Sample) -> Demonstrations {
+        let unit = Stats {
+            point_mean: [0.0; 3],
+            point_std: [1.0; 3],
+            state_mean: [0.0; STATE_DIM],
+            state_std: [1.0; STATE_DIM],
+            action_mean: [0.0; STATE_DIM],
+            action_std: [1.0; STATE_DIM],
+        };
+        Demonstrations {
+            samples: vec![sample],
+            relationships: 1,
+            entity_classes: 0,
+            stats: unit,
+            gripper_entity: Some(0),
+            episodes: 1,
+        }
+    }
+
+    /// The displaced frame moves the gripper's points and the TCP together, leaves the rest of
+    /// the scene, and steers the chunk back onto the demonstration by the `execute`-th step;
+    /// a closed gripper (it may hold the object) is never displaced.
+    #[test]
+    fn a_recovery_sample_displaces_the_gripper_and_returns_to_the_demonstration() {
+        let chunk: Vec<[f32; STATE_DIM]> = (1..=6)
+            .map(|k| [0.1 * k as f32, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0, 0.0])
+            .collect();
+        let sample = Sample {
+            points: vec![[0.0, 0.0, 0.3], [0.5, 0.0, 0.05]],
+            entities: vec![0, 1],
+            state: [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0, 0.0],
+            chunk: chunk.clone(),
+            importance: vec![0.5],
+            progress: 0.1,
+        };
+        let demos = demonstrations(sample.clone());
+        let config = PolicyConfig {
+            recovery_shift: 0.03,
+            horizon: 6,
+            execute: 3,
+            ..PolicyConfig::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let displaced = (0..64)
+            .find_map(|_| recovery_sample(&sample, &demos, &config, &mut rng))
+            .expect("half of the open-gripper frames are displaced");
+        let d: [f32; 3] = std::array::from_fn(|i| displaced.state[i] - sample.state[i]);
+        assert!(d.iter().all(|v| v.abs() <= 0.03) && d.iter().any(|v| *v != 0.0));
+        for (i, di) in d.iter().enumerate() {
+            assert!((displaced.points[0][i] - sample.points[0][i] - di).abs() < 1e-6);
+        }
+        assert_eq!(displaced.points[1], sample.points[1], "the object stays");
+        for (k, (moved, demo)) in displaced.chunk.iter().zip(&chunk).enumerate() {
+            let left = (1.0 - (k + 1) as f32 / 3.0).max(0.0);
+            for (i, di) in d.iter().enumerate() {
+                assert!((moved[i] - demo[i] - di * left).abs() < 1e-6, "step {k}");
+            }
+        }
+        let mut closed = sample;
+        closed.state[STATE_DIM - 1] = 1.0;
+        assert!((0..64).all(|_| recovery_sample(&closed, &demos, &config, &mut rng).is_none()));
+        let off = PolicyConfig::default();
+        assert!(
+            (0..64).all(|_| recovery_sample(&demos.samples[0], &demos, &off, &mut rng).is_none())
+        );
+    }
 
     #[test]
     fn binary_cross_entropy_matches_its_definition_and_stays_finite() {

@@ -515,6 +515,9 @@ pub struct EpisodeRunner<'a> {
     ball: Option<usize>,
     physics_steps: usize,
     closed: bool,
+    /// The TCP velocity at the end of the last tracked waypoint (the servo's state between a
+    /// policy's actions; zero at rest).
+    servo_velocity: Vec3,
     phase: Phase,
     phase_index: usize,
     phase_elapsed: f32,
@@ -663,6 +666,7 @@ impl<'a> EpisodeRunner<'a> {
             ball,
             physics_steps: 0,
             closed: false,
+            servo_velocity: Vec3::ZERO,
             phase: Phase::Approach,
             phase_index: 0,
             phase_elapsed: 0.0,
@@ -750,19 +754,26 @@ impl<'a> EpisodeRunner<'a> {
         }
     }
 
-    /// Moves the gripper to `to` at constant velocity over `duration` (a servo tracking the
-    /// waypoints of a policy's chunk: no stop at each waypoint), the fingers going to `opening`.
-    fn track(&mut self, to: Pose, opening: f32, duration: f32) {
+    /// Moves the gripper to `to` over `duration` as a servo tracking the waypoints of a
+    /// policy's chunk does: no stop at each waypoint, and the velocity continuous across them
+    /// (a cubic Hermite segment from the velocity it arrived with to the Catmull-Rom velocity
+    /// towards `next`, the chunk's following waypoint, or the segment's mean velocity without
+    /// one). A robot's servo with lookahead filters its waypoints this way; a velocity that
+    /// jumped at every waypoint would put an acceleration of the jump over one physics step
+    /// (100 x the jump at 10 Hz x 10 substeps) on a grasped object, which no arm produces.
+    /// The fingers go to `opening`.
+    fn track(&mut self, to: Pose, next: Option<Vec3>, opening: f32, duration: f32) {
         let from = self.scene.gripper_pose();
         let start_opening = self.scene.opening;
         let dt = self.physics_dt();
         let steps = ((duration / dt).round() as usize).max(1);
+        let span = steps as f32 * dt;
+        let (x0, x1, v0) = (from.translation, to.translation, self.servo_velocity);
+        let v1 = next.map_or((x1 - x0) / span, |x2| (x2 - x0) / (2.0 * span));
         for i in 1..=steps {
             let s = i as f32 / steps as f32;
-            let pose = Pose::from_parts(
-                from.translation.lerp(to.translation, s),
-                from.rotation.slerp(to.rotation, s),
-            );
+            let position = hermite([x0, x1], [v0, v1], span, s);
+            let pose = Pose::from_parts(position, from.rotation.slerp(to.rotation, s));
             if self.scene.grasp.is_none() || opening > self.scene.opening {
                 self.scene
                     .set_opening(start_opening + (opening - start_opening) * s);
@@ -770,9 +781,11 @@ impl<'a> EpisodeRunner<'a> {
             self.physics_step(pose);
             self.phase_elapsed += dt;
         }
+        self.servo_velocity = v1;
     }
 
     fn hold(&mut self, duration: f32) {
+        self.servo_velocity = Vec3::ZERO;
         let pose = self.scene.gripper_pose();
         let opening = self.scene.opening;
         self.motion(pose, opening, duration, None);
@@ -1016,11 +1029,15 @@ impl<'a> EpisodeRunner<'a> {
                 self.hold(1.0 / self.scenario.physics.control_hz);
                 continue;
             }
-            for action in chunk.iter().take(execute.max(1)) {
+            for (i, action) in chunk.iter().take(execute.max(1)).enumerate() {
                 if self.recording.steps >= max_steps {
                     break;
                 }
-                self.act(action);
+                let next = chunk
+                    .get(i + 1)
+                    .filter(|a| a[..3].iter().all(|v| v.is_finite()))
+                    .map(|a| Vec3::new(a[0], a[1], a[2]));
+                self.act(action, next);
             }
         }
         let relationships = self.table.relationships.len();
@@ -1029,8 +1046,9 @@ impl<'a> EpisodeRunner<'a> {
         recording
     }
 
-    /// Carries out one action over one control period.
-    fn act(&mut self, action: &[f32; 8]) {
+    /// Carries out one action over one control period (`next`: the chunk's following
+    /// waypoint, the servo's lookahead).
+    fn act(&mut self, action: &[f32; 8], next: Option<Vec3>) {
         let period = 1.0 / self.scenario.physics.control_hz;
         let finite = action.iter().all(|v| v.is_finite());
         let q = Vec4Like(action[3], action[4], action[5], action[6]);
@@ -1047,16 +1065,16 @@ impl<'a> EpisodeRunner<'a> {
         let close = finite && action[7] > 0.5;
         if close && !self.closed {
             let width = self.grasp_width();
-            self.track(target, width.max(0.0), period);
+            self.track(target, next, width.max(0.0), period);
             self.complete_grasp(width);
         } else if !close && self.closed {
             // Where the policy lets go is judged by the final state, not by a scripted phase.
             self.phase = Phase::Release;
             self.release();
-            self.track(target, self.scenario.gripper.max_opening, period);
+            self.track(target, next, self.scenario.gripper.max_opening, period);
         } else {
             let opening = self.scene.opening;
-            self.track(target, opening, period);
+            self.track(target, next, opening, period);
         }
     }
 
@@ -1480,6 +1498,16 @@ fn lowest_point_of_cup(pose: &Pose, radius: f32, height: f32) -> f32 {
     base.min(mouth)
 }
 
+/// The cubic Hermite segment from `x[0]` (velocity `v[0]`) to `x[1]` (velocity `v[1]`) over
+/// `span` seconds, at the fraction `s` in [0, 1] of it.
+fn hermite(x: [Vec3; 2], v: [Vec3; 2], span: f32, s: f32) -> Vec3 {
+    let (s2, s3) = (s * s, s * s * s);
+    x[0] * (2.0 * s3 - 3.0 * s2 + 1.0)
+        + v[0] * span * (s3 - 2.0 * s2 + s)
+        + x[1] * (3.0 * s2 - 2.0 * s3)
+        + v[1] * span * (s3 - s2)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1593,6 +1621,47 @@ mod tests {
             );
             assert_eq!(run(&mut Still), still);
         }
+    }
+
+    /// The servo's segments join with the velocity they arrive with: from rest towards
+    /// waypoints 1 cm apart (0.1 m/s at 10 Hz), the largest finite-difference acceleration at
+    /// the physics rate (what `check_slip` loads a grasped object with) stays under 5 m/s²,
+    /// where a velocity that jumped to 0.1 m/s at the first waypoint would give 10 m/s² (a
+    /// held cylinder slips at about 4 m/s² upwards).
+    #[test]
+    fn the_servo_keeps_the_velocity_continuous_across_waypoints() {
+        let (period, substeps) = (0.1_f32, 10);
+        let dt = period / substeps as f32;
+        let waypoints: Vec<Vec3> = (0..=6)
+            .map(|k| Vec3::new(0.0, 0.0, 0.01 * k as f32))
+            .collect();
+        let mut path = vec![waypoints[0]; 3];
+        let mut v = Vec3::ZERO;
+        for k in 1..waypoints.len() - 1 {
+            let (x0, x1, x2) = (waypoints[k - 1], waypoints[k], waypoints[k + 1]);
+            let v1 = (x2 - x0) / (2.0 * period);
+            for i in 1..=substeps {
+                path.push(hermite(
+                    [x0, x1],
+                    [v, v1],
+                    period,
+                    i as f32 / substeps as f32,
+                ));
+            }
+            v = v1;
+            assert!(
+                (path.last().unwrap().z - x1.z).abs() < 1e-6,
+                "reaches each waypoint"
+            );
+        }
+        let largest = path
+            .windows(3)
+            .map(|w| ((w[2] - 2.0 * w[1] + w[0]) / (dt * dt)).length())
+            .fold(0.0_f32, f32::max);
+        assert!(largest < 5.0, "{largest} m/s²");
+        assert!((v.z - 0.1).abs() < 1e-6, "cruises at the waypoints' speed");
+        let jump = 0.1 / dt;
+        assert!(jump > 2.0 * largest, "{jump} against {largest}");
     }
 
     /// Holds still and says a fixed importance and progress (`value`) for every frame.
