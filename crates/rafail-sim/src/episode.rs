@@ -518,6 +518,8 @@ pub struct EpisodeRunner<'a> {
     /// The TCP velocity at the end of the last tracked waypoint (the servo's state between a
     /// policy's actions; zero at rest).
     servo_velocity: Vec3,
+    /// Its angular velocity (world frame, rad/s).
+    servo_angular_velocity: Vec3,
     phase: Phase,
     phase_index: usize,
     phase_elapsed: f32,
@@ -667,6 +669,7 @@ impl<'a> EpisodeRunner<'a> {
             physics_steps: 0,
             closed: false,
             servo_velocity: Vec3::ZERO,
+            servo_angular_velocity: Vec3::ZERO,
             phase: Phase::Approach,
             phase_index: 0,
             phase_elapsed: 0.0,
@@ -762,18 +765,31 @@ impl<'a> EpisodeRunner<'a> {
     /// jumped at every waypoint would put an acceleration of the jump over one physics step
     /// (100 x the jump at 10 Hz x 10 substeps) on a grasped object, which no arm produces.
     /// The fingers go to `opening`.
-    fn track(&mut self, to: Pose, next: Option<Vec3>, opening: f32, duration: f32) {
+    fn track(&mut self, to: Pose, next: Option<Pose>, opening: f32, duration: f32) {
         let from = self.scene.gripper_pose();
         let start_opening = self.scene.opening;
         let dt = self.physics_dt();
         let steps = ((duration / dt).round() as usize).max(1);
         let span = steps as f32 * dt;
         let (x0, x1, v0) = (from.translation, to.translation, self.servo_velocity);
-        let v1 = next.map_or((x1 - x0) / span, |x2| (x2 - x0) / (2.0 * span));
+        let v1 = next.map_or((x1 - x0) / span, |p| (p.translation - x0) / (2.0 * span));
+        // The rotation the same way, as a rotation vector from `from` (world frame).
+        let turn = |r: Rot3| {
+            let q = r * from.rotation.inverse();
+            // The short way round.
+            if q.w < 0.0 { -q } else { q }.to_scaled_axis()
+        };
+        let (r1, w0) = (turn(to.rotation), self.servo_angular_velocity);
+        let w1 = next.map_or(r1 / span, |p| turn(p.rotation) / (2.0 * span));
         for i in 1..=steps {
             let s = i as f32 / steps as f32;
             let position = hermite([x0, x1], [v0, v1], span, s);
-            let pose = Pose::from_parts(position, from.rotation.slerp(to.rotation, s));
+            let rotation = if s < 1.0 {
+                Rot3::from_scaled_axis(hermite([Vec3::ZERO, r1], [w0, w1], span, s)) * from.rotation
+            } else {
+                to.rotation
+            };
+            let pose = Pose::from_parts(position, rotation);
             if self.scene.grasp.is_none() || opening > self.scene.opening {
                 self.scene
                     .set_opening(start_opening + (opening - start_opening) * s);
@@ -782,10 +798,12 @@ impl<'a> EpisodeRunner<'a> {
             self.phase_elapsed += dt;
         }
         self.servo_velocity = v1;
+        self.servo_angular_velocity = w1;
     }
 
     fn hold(&mut self, duration: f32) {
         self.servo_velocity = Vec3::ZERO;
+        self.servo_angular_velocity = Vec3::ZERO;
         let pose = self.scene.gripper_pose();
         let opening = self.scene.opening;
         self.motion(pose, opening, duration, None);
@@ -1033,10 +1051,7 @@ impl<'a> EpisodeRunner<'a> {
                 if self.recording.steps >= max_steps {
                     break;
                 }
-                let next = chunk
-                    .get(i + 1)
-                    .filter(|a| a[..3].iter().all(|v| v.is_finite()))
-                    .map(|a| Vec3::new(a[0], a[1], a[2]));
+                let next = chunk.get(i + 1).and_then(action_pose);
                 self.act(action, next);
             }
         }
@@ -1048,20 +1063,11 @@ impl<'a> EpisodeRunner<'a> {
 
     /// Carries out one action over one control period (`next`: the chunk's following
     /// waypoint, the servo's lookahead).
-    fn act(&mut self, action: &[f32; 8], next: Option<Vec3>) {
+    fn act(&mut self, action: &[f32; 8], next: Option<Pose>) {
         let period = 1.0 / self.scenario.physics.control_hz;
         let finite = action.iter().all(|v| v.is_finite());
-        let q = Vec4Like(action[3], action[4], action[5], action[6]);
-        let target = if finite && q.norm() > 1e-3 {
-            let n = q.norm();
-            Pose::from_parts(
-                Vec3::new(action[0], action[1], action[2]),
-                Rot3::from_xyzw(action[3] / n, action[4] / n, action[5] / n, action[6] / n),
-            )
-        } else {
-            // A non-finite or degenerate action: stay where the gripper is.
-            self.scene.gripper_pose()
-        };
+        // A non-finite or degenerate action: stay where the gripper is.
+        let target = action_pose(action).unwrap_or_else(|| self.scene.gripper_pose());
         let close = finite && action[7] > 0.5;
         if close && !self.closed {
             let width = self.grasp_width();
@@ -1496,6 +1502,20 @@ fn lowest_point_of_cup(pose: &Pose, radius: f32, height: f32) -> f32 {
     let base = pose.translation.z - radial;
     let mouth = (pose.translation + axis * height).z - radial;
     base.min(mouth)
+}
+
+/// The TCP pose an action asks for (position, normalised quaternion), `None` when a value is
+/// not finite or the quaternion is degenerate.
+fn action_pose(action: &[f32; 8]) -> Option<Pose> {
+    let q = Vec4Like(action[3], action[4], action[5], action[6]);
+    if !action[..7].iter().all(|v| v.is_finite()) || q.norm() <= 1e-3 {
+        return None;
+    }
+    let n = q.norm();
+    Some(Pose::from_parts(
+        Vec3::new(action[0], action[1], action[2]),
+        Rot3::from_xyzw(action[3] / n, action[4] / n, action[5] / n, action[6] / n),
+    ))
 }
 
 /// The cubic Hermite segment from `x[0]` (velocity `v[0]`) to `x[1]` (velocity `v[1]`) over
