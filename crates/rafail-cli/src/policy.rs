@@ -49,6 +49,11 @@ pub struct TrainArgs {
     /// Compute device: `cpu` or, in a build with the `cuda` feature, `cuda` / `cuda:N`.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Closed-loop rollouts from nominal scenes (the demonstrations' placements, no
+    /// distractors) run after training, their success rate in the report (0: none). The scenes'
+    /// seeds are fixed and apart from any benchmark's.
+    #[arg(long, default_value_t = NOMINAL_CHECK_SCENES, value_parser = clap::value_parser!(u64).range(0..=1000))]
+    nominal_check: u64,
     /// Print the default configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -134,10 +139,21 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     })?;
     bar.finish_and_clear();
     let rmse = chunk_rmse(&policy, &demos, 10);
-    firmware_like_runtime::files::write_atomically(out, &file::to_bytes(&policy))
+    let bytes = file::to_bytes(&policy);
+    firmware_like_runtime::files::write_atomically(out, &bytes)
         .map_err(|e| format!("{}: {e}", out.display()))?;
+    let nominal = nominal_check(&bytes, &task, args.nominal_check as usize)?;
     let mut json = serde_json::to_value(&report).map_err(|e| e.to_string())?;
     json["chunk_rmse_m"] = serde_json::json!(rmse);
+    if let Some(check) = &nominal {
+        json["nominal_check"] = serde_json::json!({
+            "scenes": check.scenes,
+            "successes": check.successes,
+            "first_seed": check.first_seed,
+            "max_steps": check.max_steps,
+            "failures": check.failures,
+        });
+    }
     json["config"] = serde_json::to_value(&config).map_err(|e| e.to_string())?;
     let text = serde_json::to_string_pretty(&json).map_err(|e| e.to_string())?;
     firmware_like_runtime::files::write_atomically(&report_path, text.as_bytes())
@@ -151,12 +167,101 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         report.head_loss.1,
         100.0 * rmse
     ));
+    if let Some(check) = &nominal {
+        say_line(&format!(
+            "closed loop from {} nominal scenes: {} succeeded ({:.0}%)",
+            check.scenes,
+            check.successes,
+            100.0 * check.successes as f64 / check.scenes.max(1) as f64
+        ));
+    }
     say_line(&format!(
         "policy: {}\nreport: {}",
         out.display(),
         report_path.display()
     ));
     Ok(())
+}
+
+/// Frames per policy rollout, `rafail sim --policy`'s default.
+pub const DEFAULT_MAX_STEPS: usize = 200;
+/// Nominal scenes `rafail policy train` rolls its policy out in by default.
+pub const NOMINAL_CHECK_SCENES: u64 = 8;
+/// The first seed of those scenes (a constant, so the check compares policies on the same
+/// scenes; far from the small seeds benchmarks start from, and every benchmark episode's seed
+/// is hashed from its run's seed).
+const NOMINAL_CHECK_SEED: u64 = 0x6e6f_6d69_6e61_6c00;
+
+/// What the closed loop from nominal scenes gave (the training report's `nominal_check`).
+#[derive(Clone, Debug)]
+struct NominalCheck {
+    /// Scenes rolled out.
+    scenes: usize,
+    /// Rollouts the physics monitor called successful.
+    successes: usize,
+    /// Seed of the first scene (the others follow it).
+    first_seed: u64,
+    /// Frames per rollout.
+    max_steps: usize,
+    /// What the monitor said about each failed rollout: its first event.
+    failures: Vec<String>,
+}
+
+/// Rolls the policy in `bytes` out from `scenes` nominal scenes of `task` (the simulator's
+/// demonstration placements, no distractors, the default scenario), in parallel; `None` for 0.
+fn nominal_check(bytes: &[u8], task: &str, scenes: usize) -> Result<Option<NominalCheck>, String> {
+    use rayon::prelude::*;
+    if scenes == 0 {
+        return Ok(None);
+    }
+    let Some(table) = rafail::task(task) else {
+        return Err(format!(
+            "no compiled task `{task}` to roll the policy out in"
+        ));
+    };
+    let scenario = rafail_sim::scenario::Scenario::default();
+    let max_steps = DEFAULT_MAX_STEPS;
+    let outcomes: Vec<Result<(bool, Option<String>), String>> = (0..scenes)
+        .into_par_iter()
+        .map(|i| {
+            let seed = NOMINAL_CHECK_SEED + i as u64;
+            let policy = file::from_bytes(bytes, "the trained policy", &burn_cpu())?;
+            let execute = policy.config.execute;
+            let mut driver = Driver {
+                executor: Executor::new(policy),
+                seed,
+            };
+            let recording = rafail_sim::episode::EpisodeRunner::new(
+                table,
+                &scenario,
+                rafail_sim::episode::Mode::Demo,
+                seed,
+            )
+            .map_err(|e| e.to_string())?
+            .run_policy(&mut driver, execute, max_steps);
+            let first_event = recording
+                .events
+                .first()
+                .map(|(step, what)| format!("step {step}: {what}"));
+            Ok((
+                recording.success,
+                (!recording.success).then(|| first_event.unwrap_or_default()),
+            ))
+        })
+        .collect();
+    let mut check = NominalCheck {
+        scenes,
+        successes: 0,
+        first_seed: NOMINAL_CHECK_SEED,
+        max_steps,
+        failures: Vec::new(),
+    };
+    for outcome in outcomes {
+        let (success, failure) = outcome?;
+        check.successes += usize::from(success);
+        check.failures.extend(failure);
+    }
+    Ok(Some(check))
 }
 
 fn info(path: &Path) -> Result<(), String> {

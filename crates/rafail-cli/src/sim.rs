@@ -53,7 +53,7 @@ pub struct SimArgs {
     #[arg(long)]
     pub policy: Option<PathBuf>,
     /// Frames per policy rollout (with --policy; 1 to 2000).
-    #[arg(long, default_value_t = 200, allow_negative_numbers = true, value_parser = bounded_count(1, 2000))]
+    #[arg(long, default_value_t = crate::policy::DEFAULT_MAX_STEPS, allow_negative_numbers = true, value_parser = bounded_count(1, 2000))]
     pub max_steps: usize,
 }
 
