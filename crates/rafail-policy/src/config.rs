@@ -103,7 +103,9 @@ impl Default for PolicyConfig {
             state_widths: vec![64],
             embedding: 128,
             velocity_widths: vec![256, 256],
-            steps: 10_000,
+            // Uprighting's nominal scenes: 8 of 16 after 10000 steps, 15 of 16 after 20000
+            // (pickplace 12 and 14 of 15); about 5 minutes a task here.
+            steps: 20_000,
             batch: 32,
             flow_draws: 8,
             learning_rate: 1e-3,
