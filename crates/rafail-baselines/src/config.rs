@@ -1,7 +1,7 @@
-//! Every hyperparameter of the Scene ablation and the baselines, with its default
-//! ([`BaselineConfig::default`], sized for `rafail demo`'s time budget) and the short
-//! [`BaselineConfig::quick`] (for `rafail demo --quick` and tests). All of them are reported
-//! beside the rows (see [`crate::Fitted::hyperparameters`]).
+//! Every hyperparameter of the Scene ablation and the baselines (those on the learned policy
+//! too), with its default ([`BaselineConfig::default`], sized for `rafail demo`'s time
+//! budget) and the short [`BaselineConfig::quick`] (for `rafail demo --quick` and tests). All
+//! of them are reported beside the rows (see [`crate::Fitted::hyperparameters`]).
 
 use rafail_train::TrainConfig;
 use rafail_train::fit::{EncoderConfig, RndConfig};
@@ -139,6 +139,30 @@ impl Default for FlowConfig {
     }
 }
 
+/// ACE and FIPER on the learned policy ([`crate::ace`], [`crate::policy`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AceConfig {
+    /// Chunks sampled per frame for the entropy (`None`: the policy's own `act_samples`, the
+    /// batch its executor averages; 16 by default). At least 2.
+    pub samples: Option<usize>,
+    /// FIPER's window: ACE's trace is its running sum over the last `window` steps before it
+    /// is calibrated and applied ([`crate::ace::window_sum`]; 1: each step's own score).
+    /// Default 1: FIPER's code chooses the window by a search on its test rollouts, which
+    /// this evaluation does not do (nothing is tuned on rollouts), so no window is the
+    /// choice that needs no tuning.
+    pub window: usize,
+}
+
+impl Default for AceConfig {
+    fn default() -> Self {
+        AceConfig {
+            samples: None,
+            window: 1,
+        }
+    }
+}
+
 /// Which rows also get FAIL-Detect's time-varying CP band.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -199,6 +223,8 @@ pub struct BaselineConfig {
     pub std_floor: f32,
     /// The time-varying CP band rows.
     pub band: BandConfig,
+    /// ACE and FIPER on the learned policy (the rows of `rafail eval --policy`).
+    pub ace: AceConfig,
 }
 
 impl Default for BaselineConfig {
@@ -211,6 +237,7 @@ impl Default for BaselineConfig {
             flow: FlowConfig::default(),
             std_floor: 1e-3,
             band: BandConfig::default(),
+            ace: AceConfig::default(),
         }
     }
 }
@@ -299,6 +326,15 @@ impl BaselineConfig {
                  demonstrations that estimate mu(t) and s(t)",
                 self.band.first_part
             ));
+        }
+        if self.ace.samples.is_some_and(|b| b < 2) {
+            return Err(format!(
+                "ace.samples = {:?}: the entropy of fewer than 2 sampled chunks is always 0",
+                self.ace.samples
+            ));
+        }
+        if self.ace.window == 0 {
+            return Err("ace.window is 0; it must be at least 1 (1: no window)".to_string());
         }
         if !(self.std_floor > 0.0 && self.band.s_floor >= 0.0) {
             return Err("std_floor must be positive and band.s_floor non-negative".to_string());

@@ -12,6 +12,9 @@
 //!   Scene encoder's concatenated EdgeConv features of the same whole cloud (the paper pools
 //!   the policy's tokens; we pool the same encoder's per-point features), each pooling its own
 //!   row: FIPER-style RND, PCA-kmeans, logpZO and logpO ([`scorers`]).
+//! - **Policy rows** ([`policy`], `rafail eval --policy`): the same scorers on the learned
+//!   policy's observation embedding, ACE and FIPER on the chunks it samples ([`ace`]), fitted
+//!   and calibrated on the same demonstrations and folds (`FitPlan`, `calibrate_row`).
 //! - **Thresholds** ([`calibrate`]): split CP on the held-out successful demonstrations'
 //!   episode maxima at the task's alpha, with the cross-fitting folds of RAFAIL's training
 //!   report, so every row has the same calibration episodes and reaches the same alpha: each
@@ -33,6 +36,7 @@
 pub mod ace;
 pub mod calibrate;
 pub mod config;
+pub mod policy;
 pub mod progress;
 pub mod scene;
 pub mod scorers;
@@ -55,7 +59,8 @@ use rayon::prelude::*;
 
 pub use calibrate::Band;
 pub use config::{
-    BandConfig, BandRows, BaselineConfig, FlowConfig, GlobalRndConfig, PcaKmeansConfig, SceneConfig,
+    AceConfig, BandConfig, BandRows, BaselineConfig, FlowConfig, GlobalRndConfig, PcaKmeansConfig,
+    SceneConfig,
 };
 use progress::ProgressEstimator;
 use scene::{Latents, SCENE_POINTS, SceneClouds, embed, latent_widths, train_scene_encoder};
@@ -275,6 +280,156 @@ fn alpha_text(target: f32, q: &Quantile, n: usize) -> String {
     }
 }
 
+/// The FIPER-style RND scorer on `width`-dim rows, for the hyperparameters.
+pub(crate) fn rnd_scorer(c: &BaselineConfig, width: usize) -> String {
+    format!(
+        "FIPER-style RND: target {} -> {:?} -> {} (frozen), predictor {} -> \
+         {:?} -> {}, ReLU, orthogonal init gain sqrt(2), zero bias; score = L2 \
+         distance; {} steps, batch {}, AdamW {} (weight decay {})",
+        width,
+        c.rnd.target_widths,
+        c.rnd.output,
+        width,
+        c.rnd.predictor_widths,
+        c.rnd.output,
+        c.rnd.steps,
+        c.rnd.batch,
+        c.rnd.learning_rate,
+        c.rnd.weight_decay
+    )
+}
+
+/// PCA-kmeans with the deployed fit's `(components, clusters)`, for the hyperparameters.
+pub(crate) fn pca_scorer(c: &BaselineConfig, (comp, k): (usize, usize)) -> String {
+    format!(
+        "PCA {comp} components (centred, linfa) + KMeans {k} clusters (linfa, \
+         k-means++, {} runs, <= {} iterations; configured {} clusters, at \
+         least {} frames per cluster); score = distance to the nearest \
+         centroid",
+        c.pca_kmeans.runs,
+        c.pca_kmeans.max_iterations,
+        c.pca_kmeans.clusters,
+        c.pca_kmeans.min_frames_per_cluster
+    )
+}
+
+/// Flow matching with logpZO's or (`logpo`) logpO's score, for the hyperparameters.
+pub(crate) fn flow_scorer(c: &BaselineConfig, logpo: bool) -> String {
+    let score = if !logpo {
+        "FAIL-Detect's logpZO, ||x + v(x, 0)||^2".to_string()
+    } else {
+        format!(
+            "FAIL-Detect's logpO, negated: -log N(z; 0, I) - tr(dv/dx at t = 0) = \
+             0.5 ||z||^2 + 0.5 D ln(2 pi) - div v with z = x + v(x, 0), the \
+             divergence by Hutchinson's estimator with {} seeded Rademacher probes \
+             (exact reverse-mode products; FAIL-Detect: one Gaussian probe, finite \
+             difference)",
+            c.flow.probes
+        )
+    };
+    format!(
+        "flow matching x_t = x0 + t (eps - x0), target eps - x0; velocity MLP \
+         [x, t] -> {:?} -> x (ReLU); {} steps, batch {}, Adam {}; score = {score}",
+        c.flow.widths, c.flow.steps, c.flow.batch, c.flow.learning_rate
+    )
+}
+
+/// The threshold, persistence and alpha entries of a row calibrated on `heldout` traces
+/// (split CP threshold `q`), or of its band row when `band` is given.
+pub(crate) fn threshold_entries(
+    c: &BaselineConfig,
+    alpha: f32,
+    heldout: usize,
+    q: &Quantile,
+    persistence_ticks: u16,
+    band: Option<&Band>,
+) -> Vec<(String, String)> {
+    let kv = |k: &str, v: String| (k.to_string(), v);
+    let mut out = Vec::new();
+    if let Some(b) = band {
+        let share = if c.band.reach_alpha
+            && b.first.len()
+                < (c.band.first_part * (b.first.len() + b.rest.len()) as f32).round() as usize
+        {
+            format!(
+                " (fewer than FAIL-Detect's {}% so that the {} left reach alpha {})",
+                (c.band.first_part * 100.0).round(),
+                b.rest.len(),
+                alpha
+            )
+        } else {
+            String::new()
+        };
+        out.push(kv(
+            "threshold",
+            format!(
+                "FAIL-Detect time-varying CP band (fixed sign): mu(t) + h s(t), mu/s from \
+                 {} held-out demos{share}, h = {:.4e} from the other {} (rank {}{}), s floor \
+                 {} x mean s",
+                b.first.len(),
+                b.h.threshold,
+                b.rest.len(),
+                b.h.rank,
+                if b.h.clamped { ", clamped" } else { "" },
+                c.band.s_floor
+            ),
+        ));
+        out.push(kv("alpha", alpha_text(alpha, &b.h, b.rest.len())));
+    } else {
+        out.push(kv(
+            "threshold",
+            format!(
+                "{:.4e} (split CP on held-out episode maxima, rank {} of {}{})",
+                q.threshold,
+                q.rank,
+                heldout,
+                if q.clamped { ", clamped" } else { "" }
+            ),
+        ));
+        out.push(kv(
+            "persistence_ticks",
+            if persistence_ticks > 1 {
+                format!(
+                    "{} (alarm when {} consecutive steps exceed the threshold, calibrated on \
+                     each episode's maximum of the running minimum of {} steps; the task's \
+                     detection rule)",
+                    persistence_ticks, persistence_ticks, persistence_ticks
+                )
+            } else {
+                "1 (alarm on the first step over the threshold)".to_string()
+            },
+        ));
+        out.push(kv("alpha", alpha_text(alpha, q, heldout)));
+    }
+    out
+}
+
+/// The calibration episodes entry: the `calibration` demonstrations cross-fitted in `folds`
+/// folds, the rollouts scored by the fit on all `training` demonstrations.
+pub(crate) fn calibration_entry(
+    calibration: &[usize],
+    folds: usize,
+    training: usize,
+) -> (String, String) {
+    (
+        "calibration episodes".to_string(),
+        format!(
+            "{calibration:?} (cross-fitted in RAFAIL's {folds} folds: each fold scored by a fit \
+             on the other training demonstrations; rollouts scored by the fit on all {training})"
+        ),
+    )
+}
+
+/// The verdict of a row that alarms at `alarm` (no attribution: the baselines score the whole
+/// observation).
+pub(crate) fn alarm_verdict(alarm: Option<usize>) -> Verdict {
+    Verdict {
+        predicted_failure: alarm.is_some(),
+        first_alarm_step: alarm,
+        firing_relationship: None,
+    }
+}
+
 /// Where the Scene encoder's steps and anchors come from, for the hyperparameters.
 fn budget_note(encoder: &EncoderConfig) -> String {
     let d = SceneConfig::default().encoder;
@@ -293,6 +448,140 @@ fn budget_note(encoder: &EncoderConfig) -> String {
     }
 }
 
+/// The demonstrations of a fit, checked: the store (the bundle's own), which demonstrations
+/// calibrate and which each fit trains on. Shared by [`fit`] and [`policy::fit`], so every row
+/// is fitted and calibrated on the same episodes.
+pub(crate) struct FitPlan {
+    /// The demonstration store.
+    pub store: EpisodeStore,
+    /// Its fingerprint (the bundle's `data_hash`).
+    pub data_hash: u64,
+    /// Calibration demonstrations, the folds concatenated.
+    pub calibration: Vec<usize>,
+    /// Every demonstration read (training and calibration), sorted.
+    pub needed: Vec<usize>,
+    /// Training demonstrations of each fit: one per fold (training minus the fold), then the
+    /// deployed one (all training).
+    pub fit_sets: Vec<Vec<usize>>,
+}
+
+impl FitPlan {
+    /// Opens `demos` for `task` and checks it against `bundle` and `folds`.
+    pub fn of(
+        task: &'static TaskTable,
+        bundle: &Bundle,
+        demos: &Path,
+        folds: Folds<'_>,
+    ) -> Result<FitPlan, String> {
+        let at = demos.display();
+        let store = EpisodeStore::open_for_task(demos, task).map_err(|e| format!("{at}: {e}"))?;
+        let data_hash = store_hash(&store)?;
+        if data_hash != bundle.calibration.data_hash {
+            return Err(format!(
+                "{at}: these are not the demonstrations the bundle was trained on (store \
+                 fingerprint {data_hash:016x}, the bundle's data_hash {:016x}); pass the training \
+                 report's demonstration store",
+                bundle.calibration.data_hash
+            ));
+        }
+        if folds.folds.is_empty() || folds.folds.iter().any(Vec::is_empty) {
+            return Err(
+                "no calibration folds (or an empty one): pass the training report's \
+                        `folds`"
+                    .to_string(),
+            );
+        }
+        let calibration: Vec<usize> = folds.folds.concat();
+        let mut needed: Vec<usize> = folds.training.iter().chain(&calibration).copied().collect();
+        needed.sort_unstable();
+        needed.dedup();
+        for &e in &needed {
+            if e >= store.len() {
+                return Err(format!(
+                    "{at}: demonstration {e} does not exist (the store has {} episodes); is the \
+                     training report of this store?",
+                    store.len()
+                ));
+            }
+            if !store
+                .labels(e)
+                .map_err(|err| format!("{at}: {err}"))?
+                .success
+            {
+                return Err(format!(
+                    "{at}: episode {e} is not a successful demonstration"
+                ));
+            }
+        }
+        // Fits: one per fold (training minus the fold), then the deployed one (all training).
+        let mut fit_sets: Vec<Vec<usize>> = folds
+            .folds
+            .iter()
+            .map(|fold| {
+                folds
+                    .training
+                    .iter()
+                    .copied()
+                    .filter(|e| !fold.contains(e))
+                    .collect()
+            })
+            .collect();
+        fit_sets.push(folds.training.to_vec());
+        if let Some(f) = fit_sets.iter().position(|s| s.len() < 2) {
+            return Err(format!(
+                "fit {f} would have {} training demonstrations; every fold needs at least 2 \
+                 training demonstrations outside it",
+                fit_sets[f].len()
+            ));
+        }
+        Ok(FitPlan {
+            store,
+            data_hash,
+            calibration,
+            needed,
+            fit_sets,
+        })
+    }
+}
+
+/// A row's thresholds from its held-out traces at `alpha`: the split-CP threshold of the
+/// episode statistics with a persistence of `persistence_ticks` and, when `banded`, the
+/// FAIL-Detect CP band with `config.band`'s parts. `name` prefixes the errors.
+pub(crate) fn calibrate_row(
+    heldout: &[Vec<f32>],
+    name: &str,
+    persistence_ticks: u16,
+    banded: bool,
+    alpha: f32,
+    config: &BaselineConfig,
+) -> Result<(Quantile, Option<Band>), String> {
+    let threshold = calibrate::episode_threshold(heldout, alpha, persistence_ticks)
+        .map_err(|err| format!("{name}: {err}"))?;
+    let band = if banded {
+        let (first, rest) = calibrate::band_parts(
+            heldout.len(),
+            config.band.first_part,
+            alpha,
+            config.band.reach_alpha,
+            config.seed,
+        )
+        .ok_or_else(|| {
+            format!(
+                "the CP band needs at least 3 calibration demonstrations (got {}); set \
+                 band.rows = \"none\"",
+                heldout.len()
+            )
+        })?;
+        Some(
+            Band::fit(heldout, &first, &rest, alpha, config.band.s_floor)
+                .map_err(|err| format!("{name}: {err}"))?,
+        )
+    } else {
+        None
+    };
+    Ok((threshold, band))
+}
+
 /// Fits the Scene row and every baseline on the demonstrations of `demos` (the store `bundle`
 /// was trained on) with RAFAIL's `folds`. `on_progress(stage, done, total)` reports progress.
 pub fn fit(
@@ -306,68 +595,14 @@ pub fn fit(
     config.validate()?;
     let mut clock = Clock::new();
     let device = Device::flex();
-    let at = demos.display();
     let estimator = ProgressEstimator::of(task, bundle)?;
-    let store = EpisodeStore::open_for_task(demos, task).map_err(|e| format!("{at}: {e}"))?;
-    let data_hash = store_hash(&store)?;
-    if data_hash != bundle.calibration.data_hash {
-        return Err(format!(
-            "{at}: these are not the demonstrations the bundle was trained on (store \
-             fingerprint {data_hash:016x}, the bundle's data_hash {:016x}); pass the training \
-             report's demonstration store",
-            bundle.calibration.data_hash
-        ));
-    }
-    if folds.folds.is_empty() || folds.folds.iter().any(Vec::is_empty) {
-        return Err(
-            "no calibration folds (or an empty one): pass the training report's \
-                    `folds`"
-                .to_string(),
-        );
-    }
-    let calibration: Vec<usize> = folds.folds.concat();
-    let mut needed: Vec<usize> = folds.training.iter().chain(&calibration).copied().collect();
-    needed.sort_unstable();
-    needed.dedup();
-    for &e in &needed {
-        if e >= store.len() {
-            return Err(format!(
-                "{at}: demonstration {e} does not exist (the store has {} episodes); is the \
-                 training report of this store?",
-                store.len()
-            ));
-        }
-        if !store
-            .labels(e)
-            .map_err(|err| format!("{at}: {err}"))?
-            .success
-        {
-            return Err(format!(
-                "{at}: episode {e} is not a successful demonstration"
-            ));
-        }
-    }
-    // Fits: one per fold (training minus the fold), then the deployed one (all training).
-    let mut fit_sets: Vec<Vec<usize>> = folds
-        .folds
-        .iter()
-        .map(|fold| {
-            folds
-                .training
-                .iter()
-                .copied()
-                .filter(|e| !fold.contains(e))
-                .collect()
-        })
-        .collect();
-    fit_sets.push(folds.training.to_vec());
-    if let Some(f) = fit_sets.iter().position(|s| s.len() < 2) {
-        return Err(format!(
-            "fit {f} would have {} training demonstrations; every fold needs at least 2 \
-             training demonstrations outside it",
-            fit_sets[f].len()
-        ));
-    }
+    let FitPlan {
+        store,
+        data_hash,
+        calibration,
+        needed,
+        fit_sets,
+    } = FitPlan::of(task, bundle, demos, folds)?;
     let fits = fit_sets.len();
 
     let one_hot = config.scene.one_hot;
@@ -600,30 +835,14 @@ pub fn fit(
             Method::Scene => task.detection.persistence_ticks,
             _ => 1,
         };
-        let threshold = calibrate::episode_threshold(&heldout, fitted.alpha, persistence_ticks)
-            .map_err(|err| format!("{}: {err}", method.name()))?;
-        let band = if method.banded(config.band.rows) {
-            let (first, rest) = calibrate::band_parts(
-                heldout.len(),
-                config.band.first_part,
-                fitted.alpha,
-                config.band.reach_alpha,
-                config.seed,
-            )
-            .ok_or_else(|| {
-                format!(
-                    "the CP band needs at least 3 calibration demonstrations (got {}); set \
-                     band.rows = \"none\"",
-                    heldout.len()
-                )
-            })?;
-            Some(
-                Band::fit(&heldout, &first, &rest, fitted.alpha, config.band.s_floor)
-                    .map_err(|err| format!("{}: {err}", method.name()))?,
-            )
-        } else {
-            None
-        };
+        let (threshold, band) = calibrate_row(
+            &heldout,
+            &method.name(),
+            persistence_ticks,
+            method.banded(config.band.rows),
+            fitted.alpha,
+            config,
+        )?;
         rows.push(RowCalibration {
             method,
             persistence_ticks,
@@ -765,24 +984,7 @@ impl Fitted {
             }
             Method::Rnd(pool) => {
                 out.push(kv("global latent", latent(pool)));
-                out.push(kv(
-                    "scorer",
-                    format!(
-                        "FIPER-style RND: target {} -> {:?} -> {} (frozen), predictor {} -> \
-                         {:?} -> {}, ReLU, orthogonal init gain sqrt(2), zero bias; score = L2 \
-                         distance; {} steps, batch {}, AdamW {} (weight decay {})",
-                        self.concat,
-                        c.rnd.target_widths,
-                        c.rnd.output,
-                        self.concat,
-                        c.rnd.predictor_widths,
-                        c.rnd.output,
-                        c.rnd.steps,
-                        c.rnd.batch,
-                        c.rnd.learning_rate,
-                        c.rnd.weight_decay
-                    ),
-                ));
+                out.push(kv("scorer", rnd_scorer(c, self.concat)));
             }
             Method::PcaKmeans(pool) => {
                 out.push(kv(
@@ -799,111 +1001,28 @@ impl Fitted {
                     Pool::Mean => self.deployed(),
                     Pool::Max => self.fits + self.deployed(),
                 };
-                let (comp, k) = self.pca.sizes[deployed];
-                out.push(kv(
-                    "scorer",
-                    format!(
-                        "PCA {comp} components (centred, linfa) + KMeans {k} clusters (linfa, \
-                         k-means++, {} runs, <= {} iterations; configured {} clusters, at \
-                         least {} frames per cluster); score = distance to the nearest \
-                         centroid",
-                        c.pca_kmeans.runs,
-                        c.pca_kmeans.max_iterations,
-                        c.pca_kmeans.clusters,
-                        c.pca_kmeans.min_frames_per_cluster
-                    ),
-                ));
+                out.push(kv("scorer", pca_scorer(c, self.pca.sizes[deployed])));
             }
             Method::LogpZO(pool) | Method::LogpO(pool) => {
                 out.push(kv("global latent", latent(pool)));
-                let score = if matches!(row.method, Method::LogpZO(_)) {
-                    "FAIL-Detect's logpZO, ||x + v(x, 0)||^2".to_string()
-                } else {
-                    format!(
-                        "FAIL-Detect's logpO, negated: -log N(z; 0, I) - tr(dv/dx at t = 0) = \
-                         0.5 ||z||^2 + 0.5 D ln(2 pi) - div v with z = x + v(x, 0), the \
-                         divergence by Hutchinson's estimator with {} seeded Rademacher probes \
-                         (exact reverse-mode products; FAIL-Detect: one Gaussian probe, finite \
-                         difference)",
-                        c.flow.probes
-                    )
-                };
                 out.push(kv(
                     "scorer",
-                    format!(
-                        "flow matching x_t = x0 + t (eps - x0), target eps - x0; velocity MLP \
-                         [x, t] -> {:?} -> x (ReLU); {} steps, batch {}, Adam {}; score = {score}",
-                        c.flow.widths, c.flow.steps, c.flow.batch, c.flow.learning_rate
-                    ),
+                    flow_scorer(c, matches!(row.method, Method::LogpO(_))),
                 ));
             }
         }
-        let q = &row.threshold;
-        if band {
-            let b = row.band.as_ref().expect("a band row has a band");
-            let share = if self.config.band.reach_alpha
-                && b.first.len()
-                    < (c.band.first_part * (b.first.len() + b.rest.len()) as f32).round() as usize
-            {
-                format!(
-                    " (fewer than FAIL-Detect's {}% so that the {} left reach alpha {})",
-                    (c.band.first_part * 100.0).round(),
-                    b.rest.len(),
-                    self.alpha
-                )
-            } else {
-                String::new()
-            };
-            out.push(kv(
-                "threshold",
-                format!(
-                    "FAIL-Detect time-varying CP band (fixed sign): mu(t) + h s(t), mu/s from \
-                     {} held-out demos{share}, h = {:.4e} from the other {} (rank {}{}), s floor \
-                     {} x mean s",
-                    b.first.len(),
-                    b.h.threshold,
-                    b.rest.len(),
-                    b.h.rank,
-                    if b.h.clamped { ", clamped" } else { "" },
-                    c.band.s_floor
-                ),
-            ));
-            out.push(kv("alpha", alpha_text(self.alpha, &b.h, b.rest.len())));
-        } else {
-            out.push(kv(
-                "threshold",
-                format!(
-                    "{:.4e} (split CP on held-out episode maxima, rank {} of {}{})",
-                    q.threshold,
-                    q.rank,
-                    row.heldout.len(),
-                    if q.clamped { ", clamped" } else { "" }
-                ),
-            ));
-            out.push(kv(
-                "persistence_ticks",
-                if row.persistence_ticks > 1 {
-                    format!(
-                        "{} (alarm when {} consecutive steps exceed the threshold, calibrated on \
-                         each episode's maximum of the running minimum of {} steps; the task's \
-                         detection rule)",
-                        row.persistence_ticks, row.persistence_ticks, row.persistence_ticks
-                    )
-                } else {
-                    "1 (alarm on the first step over the threshold)".to_string()
-                },
-            ));
-            out.push(kv("alpha", alpha_text(self.alpha, q, row.heldout.len())));
-        }
-        out.push(kv(
-            "calibration episodes",
-            format!(
-                "{:?} (cross-fitted in RAFAIL's {} folds: each fold scored by a fit on the \
-                 other training demonstrations; rollouts scored by the fit on all {})",
-                self.calibration_episodes,
-                self.folds.len(),
-                self.training_episodes.len()
-            ),
+        out.extend(threshold_entries(
+            c,
+            self.alpha,
+            row.heldout.len(),
+            &row.threshold,
+            row.persistence_ticks,
+            if band { row.band.as_ref() } else { None },
+        ));
+        out.push(calibration_entry(
+            &self.calibration_episodes,
+            self.folds.len(),
+            self.training_episodes.len(),
         ));
         out.push(kv(
             "progress",
@@ -924,11 +1043,7 @@ impl Fitted {
     /// step of rollout `r` (a `StepRecord::progress`, or [`Fitted::progress`]).
     pub fn rows_for(&self, latents: &[Latents], progress: &[Vec<f32>]) -> Vec<MethodEval> {
         let mut out = Vec::new();
-        let verdict = |alarm: Option<usize>| Verdict {
-            predicted_failure: alarm.is_some(),
-            first_alarm_step: alarm,
-            firing_relationship: None,
-        };
+        let verdict = alarm_verdict;
         for row in &self.rows {
             let traces: Vec<Vec<f32>> = latents
                 .iter()

@@ -530,3 +530,188 @@ fn progress_is_the_detectors_and_wrong_inputs_are_refused() {
     let err = fit(task(), &other, &demos, split, &config, &mut |_, _, _| {}).unwrap_err();
     assert!(err.contains("pouring"), "{err}");
 }
+
+/// A tiny policy trained briefly on the fixture's demonstrations (its rows are well formed,
+/// not meaningful).
+fn tiny_policy(demos: &std::path::Path) -> rafail_policy::Policy {
+    let config = rafail_policy::PolicyConfig::from_toml(
+        "points = 32\nhorizon = 4\nexecute = 2\npoint_widths = [16]\nstate_widths = [8]\n\
+         embedding = 16\nvelocity_widths = [32]\nbatch = 8\nsteps = 20\n",
+    )
+    .unwrap();
+    let store = EpisodeStore::open_for_task(demos, task()).unwrap();
+    let data = rafail_policy::Demonstrations::from_store(&store, &config).unwrap();
+    rafail_policy::train(task().name, &data, &config, &Device::flex(), &mut |_| {})
+        .unwrap()
+        .0
+}
+
+#[test]
+fn policy_rows_are_calibrated_like_the_baselines_and_deterministic() {
+    use rafail_baselines::policy::{self, PolicyMethod};
+    let f = fixture();
+    let folds = folds();
+    let demos = f.dir.join("demos.zarr");
+    let rollouts = f.dir.join("rollouts.zarr");
+    let policy = tiny_policy(&demos);
+    let split = Folds {
+        training: &TRAINING,
+        folds: &folds,
+        held_out: None,
+    };
+    let config = BaselineConfig::quick();
+    let fit_with = |config: &BaselineConfig| {
+        policy::fit(
+            task(),
+            &f.bundle,
+            &policy,
+            &demos,
+            split,
+            config,
+            &mut |_, _, _| {},
+        )
+    };
+    let fitted = fit_with(&config).unwrap();
+    println!("policy fit seconds: {:?}", fitted.seconds);
+    assert_eq!(fitted.calibration_episodes, vec![0, 2, 1, 3]);
+    assert_eq!(fitted.samples, policy.config.act_samples);
+    assert!(fitted.cell.iter().all(|c| c.is_finite() && *c > 0.0));
+    let bits = (fitted.samples as f32).log2();
+    for row in &fitted.rows {
+        let name = row.method.name();
+        assert_eq!(row.heldout.len(), 4, "{name}");
+        // Four held-out episodes at alpha 0.1: the largest maximum, as every baseline row.
+        assert!(
+            row.threshold.threshold.is_finite() && row.threshold.clamped,
+            "{name}"
+        );
+        assert_eq!(row.threshold.achieved_alpha, 0.2, "{name}");
+        let banded = matches!(row.method, PolicyMethod::LogpZO | PolicyMethod::LogpO);
+        assert_eq!(row.band.is_some(), banded, "{name}");
+        for trace in &row.heldout {
+            assert!(trace.iter().all(|v| v.is_finite()), "{name}");
+            if row.method == PolicyMethod::Ace {
+                assert!(trace.iter().all(|&v| (0.0..=bits + 1e-4).contains(&v)));
+            }
+        }
+    }
+
+    let scored =
+        policy::score_store(task(), &fitted, &policy, &rollouts, &mut |_, _, _| {}).unwrap();
+    let names: Vec<&str> = scored.methods.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "RND (policy)",
+            "PCA-kmeans (policy)",
+            "logpZO (policy)",
+            "logpZO (policy) + CP band",
+            "logpO (policy)",
+            "logpO (policy) + CP band",
+            "ACE",
+            "FIPER",
+        ]
+    );
+    let store = EpisodeStore::open_for_task(&rollouts, task()).unwrap();
+    let row = |name: &str| scored.methods.iter().find(|m| m.name == name).unwrap();
+    for m in &scored.methods {
+        assert_eq!(m.verdicts.len(), store.len(), "{}", m.name);
+        for (e, v) in m.verdicts.iter().enumerate() {
+            assert_eq!(v.predicted_failure, v.first_alarm_step.is_some());
+            assert!(v.firing_relationship.is_none());
+            if let Some(step) = v.first_alarm_step {
+                assert!(step < store.episode_range(e).len());
+            }
+        }
+        for key in ["threshold", "alpha", "calibration episodes", "seed"] {
+            assert!(
+                m.hyperparameters.iter().any(|(k, _)| k == key),
+                "{} lacks {key}",
+                m.name
+            );
+        }
+    }
+    // FIPER alarms only where both of its parts do, and not before either.
+    for ((fiper, rnd), ace) in row("FIPER")
+        .verdicts
+        .iter()
+        .zip(&row("RND (policy)").verdicts)
+        .zip(&row("ACE").verdicts)
+    {
+        if let Some(step) = fiper.first_alarm_step {
+            assert!(rnd.first_alarm_step.is_some_and(|s| s <= step));
+            assert!(ace.first_alarm_step.is_some_and(|s| s <= step));
+        }
+    }
+    let in_sample = &row("ACE")
+        .hyperparameters
+        .iter()
+        .find(|(k, _)| k == "scorer")
+        .unwrap()
+        .1;
+    assert!(in_sample.contains("in-sample"), "{in_sample}");
+
+    // The same inputs give the same thresholds and rows.
+    let again = fit_with(&config).unwrap();
+    for (a, b) in fitted.rows.iter().zip(&again.rows) {
+        assert_eq!(a.heldout, b.heldout, "{}", a.method.name());
+        assert_eq!(a.threshold, b.threshold, "{}", a.method.name());
+    }
+    let rescored =
+        policy::score_store(task(), &again, &policy, &rollouts, &mut |_, _, _| {}).unwrap();
+    assert_eq!(rescored.methods, scored.methods);
+
+    // FIPER's window is a running sum of ACE before calibration; the other rows do not see it.
+    // Fewer samples: at most log2 of their count.
+    let mut windowed = config.clone();
+    windowed.ace.window = 3;
+    windowed.ace.samples = Some(4);
+    let w = fit_with(&windowed).unwrap();
+    assert_eq!(w.samples, 4);
+    let ace = |fitted: &policy::PolicyFitted| {
+        fitted
+            .rows
+            .iter()
+            .find(|r| r.method == PolicyMethod::Ace)
+            .unwrap()
+            .heldout
+            .clone()
+    };
+    for trace in ace(&w) {
+        assert!(trace.iter().all(|&v| (0.0..=3.0 * 2.0 + 1e-4).contains(&v)));
+    }
+    let mut four = config.clone();
+    four.ace.samples = Some(4);
+    let unwindowed = fit_with(&four).unwrap();
+    for (mut raw, summed) in ace(&unwindowed).into_iter().zip(ace(&w)) {
+        rafail_baselines::ace::window_sum(&mut raw, 3);
+        assert_eq!(raw, summed);
+    }
+    assert_eq!(
+        unwindowed.rows[0].heldout, w.rows[0].heldout,
+        "RND saw the window"
+    );
+
+    // Refusals: a policy of another task, a batch without entropy, the demonstrations.
+    let mut one = config.clone();
+    one.ace.samples = Some(1);
+    assert!(fit_with(&one).unwrap_err().contains("ace.samples"));
+    let err = policy::score_store(task(), &fitted, &policy, &demos, &mut |_, _, _| {}).unwrap_err();
+    assert!(err.contains("demonstration store"), "{err}");
+    let mut other = policy;
+    other.task = "pouring".to_string();
+    let err = policy::fit(
+        task(),
+        &f.bundle,
+        &other,
+        &demos,
+        split,
+        &config,
+        &mut |_, _, _| {},
+    )
+    .unwrap_err();
+    assert!(
+        err.contains("a policy for task `pouring`, not `pickplace`"),
+        "{err}"
+    );
+}

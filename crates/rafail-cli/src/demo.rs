@@ -77,6 +77,13 @@ pub struct DemoArgs {
     /// Leave out the Scene ablation and the OOD baselines (RND, PCA-kmeans, logpZO, logpO).
     #[arg(long)]
     no_baselines: bool,
+    /// The policy benchmark: each task's rollouts come from the learned point-cloud policy
+    /// trained on its demonstrations (`<task>/policy.rfp`, closed loop from varied scenes as
+    /// `rafail sim --policy`), and the evaluation adds the rows that read the policy (the OOD
+    /// baselines on its embedding, ACE, FIPER, the detector fed by its heads), as
+    /// `rafail eval --policy`. Without it the rollouts are the scripted controller's.
+    #[arg(long)]
+    policy: bool,
     /// With `--seeds`: how many seeds run at the same time (each trains its tasks in parallel;
     /// about 1.5 GB of memory per seed). A single seed leaves cores idle while its slowest task
     /// finishes; two fill them. Results do not depend on it.
@@ -174,6 +181,12 @@ struct Trained {
     report: rafail_train::TrainingReport,
     /// The Scene ablation and the baselines, fitted on the same demonstrations and folds.
     baselines: Option<rafail_baselines::Fitted>,
+    /// With `--policy`: the learned policy and its rows, fitted on the same demonstrations and
+    /// folds.
+    policy: Option<(
+        rafail_policy::Policy,
+        rafail_baselines::policy::PolicyFitted,
+    )>,
 }
 
 /// Whether `name`, an entry of the output directory, is something `rafail demo` writes: a task's
@@ -369,12 +382,20 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
         tasks.len() * (counts.demos + counts.rollouts + counts.fresh_demos),
         "simulate",
     );
+    // With --policy the rollouts are the policy's (below), not the scripted controller's.
+    let scripted = Counts {
+        rollouts: if args.policy { 0 } else { counts.rollouts },
+        ..counts
+    };
     for &task in &tasks {
         let dir = out.join(task.name);
-        generate(task, &scenario, counts, seed, &dir, &|| sim.inc(1))
+        generate(task, &scenario, scripted, seed, &dir, &|| sim.inc(1))
             .map_err(|e| format!("{}: {e}", task.name))?;
     }
     sim.finish_and_clear();
+    if args.policy {
+        policy_rollouts(args, &tasks, &scenario, counts.rollouts, seed, out)?;
+    }
     eprintln!(
         "simulated {} tasks ({} demonstrations, {} rollouts, {} fresh demonstrations each) in \
          {:.0} s",
@@ -405,6 +426,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
             .map(|&task| {
                 let (progress, config) = (&progress, &config);
                 let (baseline_config, no_baselines) = (&baseline_config, args.no_baselines);
+                let policy_rows = args.policy;
                 scope.spawn(move || -> Result<Trained, String> {
                     let dir = out.join(task.name);
                     let device = rafail_labelers::device("cpu")?;
@@ -446,6 +468,12 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
                             .map_err(|e| format!("{}: baselines: {e}", task.name))?,
                         )
                     };
+                    let policy = if policy_rows {
+                        progress.set_message(format!("{}: policy rows", task.name));
+                        Some(fit_policy_rows(task, &dir, &trained, baseline_config)?)
+                    } else {
+                        None
+                    };
                     Ok(Trained {
                         task,
                         dir,
@@ -453,6 +481,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
                         untrained_encoder: trained.untrained_encoder,
                         report: trained.report,
                         baselines,
+                        policy,
                     })
                 })
             })
@@ -578,7 +607,138 @@ fn evaluate_task(
         eval.methods.extend(scored.methods);
         eval.notes.extend(fitted.notes());
     }
+    if let Some((policy, fitted)) = &t.policy {
+        let rollouts = t.dir.join("rollouts.zarr");
+        if let Some(row) =
+            rafail_eval::evaluate::policy_heads_row(t.task, &t.bundle, &rollouts, &mut |_, _| {})
+                .map_err(|e| format!("{}: policy heads: {e}", t.task.name))?
+        {
+            eval.methods.push(row);
+        }
+        let scored = rafail_baselines::policy::score_store(
+            t.task,
+            fitted,
+            policy,
+            &rollouts,
+            &mut |_, _, _| {},
+        )
+        .map_err(|e| format!("{}: policy rows: {e}", t.task.name))?;
+        eval.methods.extend(scored.methods);
+        eval.notes.extend(fitted.notes());
+    }
     Ok(eval)
+}
+
+/// `--policy`: trains each task's policy on its demonstrations (the tasks in parallel, one core
+/// each) into `<task>/policy.rfp`, then rolls it out in `rollouts` closed-loop scenes into
+/// `<task>/rollouts.zarr` (replacing the empty scripted store).
+fn policy_rollouts(
+    args: &DemoArgs,
+    tasks: &[&'static TaskTable],
+    scenario: &Scenario,
+    rollouts: usize,
+    seed: u64,
+    out: &Path,
+) -> Result<(), String> {
+    let started = Instant::now();
+    let config = crate::policy::demo_config(args.quick, seed);
+    let progress = bar(tasks.len() * (config.steps + rollouts), "policy");
+    let results: Vec<Result<(), String>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = tasks
+            .iter()
+            .map(|&task| {
+                let (progress, config) = (&progress, &config);
+                scope.spawn(move || -> Result<(), String> {
+                    let dir = out.join(task.name);
+                    let policy = dir.join("policy.rfp");
+                    crate::policy::train_to_file(
+                        &dir.join("demos.zarr"),
+                        config,
+                        &policy,
+                        &mut |_| progress.inc(1),
+                    )
+                    .map_err(|e| format!("{}: policy training: {e}", task.name))?;
+                    let store = dir.join("rollouts.zarr");
+                    if store.exists() {
+                        std::fs::remove_dir_all(&store)
+                            .map_err(|e| format!("{}: {e}", store.display()))?;
+                    }
+                    let sim = crate::policy::PolicySim {
+                        policy: &policy,
+                        table: task,
+                        scenario,
+                        count: rollouts,
+                        max_steps: crate::policy::DEFAULT_MAX_STEPS,
+                        seed,
+                        out: &store,
+                    };
+                    let stats = crate::policy::simulate(&sim, &|| progress.inc(1))
+                        .map_err(|e| format!("{}: policy rollouts: {e}", task.name))?;
+                    say(
+                        progress,
+                        format!(
+                            "{}: policy rollouts {}",
+                            task.name,
+                            crate::sim::describe(&stats)
+                        ),
+                    );
+                    Ok(())
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err("a policy thread panicked".into()))
+            })
+            .collect()
+    });
+    progress.finish_and_clear();
+    results.into_iter().collect::<Result<(), String>>()?;
+    eprintln!(
+        "trained and rolled out {} policies in {:.0} s",
+        tasks.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The policy rows of one task (`--policy`): its policy loaded from `<task>/policy.rfp` and
+/// fitted on the demonstrations and folds the detector was trained and calibrated on.
+fn fit_policy_rows(
+    task: &'static TaskTable,
+    dir: &Path,
+    trained: &rafail_train::Trained,
+    config: &rafail_baselines::BaselineConfig,
+) -> Result<
+    (
+        rafail_policy::Policy,
+        rafail_baselines::policy::PolicyFitted,
+    ),
+    String,
+> {
+    let path = dir.join("policy.rfp");
+    let policy = rafail_policy::file::load(&path, &burn::tensor::Device::flex())?;
+    let folds = rafail_baselines::Folds {
+        training: &trained.report.training_episodes,
+        folds: &trained.report.folds,
+        held_out: Some(rafail_baselines::HeldOutProgress {
+            episodes: &trained.report.calibration_episodes,
+            traces: &trained.report.calibration_traces,
+        }),
+    };
+    let fitted = rafail_baselines::policy::fit(
+        task,
+        &trained.bundle,
+        &policy,
+        &dir.join("demos.zarr"),
+        folds,
+        config,
+        &mut |_, _, _| {},
+    )
+    .map_err(|e| format!("{}: policy rows: {e}", task.name))?;
+    Ok((policy, fitted))
 }
 
 /// The untrained-encoder variant of `t` with its own calibration data (from the training

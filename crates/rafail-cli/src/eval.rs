@@ -8,9 +8,12 @@
 //! detector-level rule's row needs the report's scales too.
 //!
 //! Optional extras: `--fresh-demos` (demonstrations never trained or calibrated on: the measured
-//! false-alarm rate of each calibration rule) and the untrained-encoder variant
+//! false-alarm rate of each calibration rule), the untrained-encoder variant
 //! (`--untrained-encoder`, by default `<model stem>.untrained-encoder.rfb` beside the model when
-//! it exists, calibrated from the report's `untrained_encoder`).
+//! it exists, calibrated from the report's `untrained_encoder`) and `--policy` (the learned
+//! policy of the rollouts: the baselines on its embedding, ACE and FIPER,
+//! `rafail_baselines::policy`, and the detector fed by its heads,
+//! `rafail_eval::evaluate::policy_heads_row`).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -53,10 +56,20 @@ pub struct EvalArgs {
     /// calibrated from the training report's `untrained_encoder`.
     #[arg(long, value_name = "BUNDLE")]
     untrained_encoder: Option<PathBuf>,
-    /// Leave out the Scene ablation and the OOD baselines (fitted here on the training report's
-    /// demonstrations and folds, about a minute per task).
+    /// Leave out the Scene ablation and the OOD baselines on the scene cloud (fitted here on the
+    /// training report's demonstrations and folds, about a minute per task); the rows of
+    /// `--policy` stay.
     #[arg(long)]
     no_baselines: bool,
+    /// The learned policy that produced the rollouts (`rafail sim --policy`): adds the rows that
+    /// read it, the OOD baselines on its observation embedding (`RND (policy)`, `PCA-kmeans
+    /// (policy)`, `logpZO (policy)`, `logpO (policy)`), `ACE` and `FIPER` on the chunks it
+    /// samples at every frame (fitted and calibrated like the baselines, on the training
+    /// report's demonstrations and folds, which should be the policy's training
+    /// demonstrations), and, when the rollout store holds the policy's heads, the detector fed
+    /// by them (`RAFAIL (gate, policy heads)`).
+    #[arg(long, value_name = "POLICY.rfp")]
+    policy: Option<PathBuf>,
 }
 
 /// Runs `rafail eval`.
@@ -202,6 +215,43 @@ fn untrained_encoder(
     read_bundle(&path).map(Some)
 }
 
+/// The policy file at `path`, refused unless it is for `task`.
+fn read_policy(
+    path: &Path,
+    task: &'static rafail::TaskTable,
+) -> Result<rafail_policy::Policy, String> {
+    let policy = rafail_policy::file::load(path, &burn::tensor::Device::flex())?;
+    rafail_baselines::policy::check_policy(task, &policy)
+        .map_err(|e| format!("{}: {e} (the bundle's task)", path.display()))?;
+    Ok(policy)
+}
+
+/// The baselines' configuration for `report`'s training: the Scene row gets its encoder and RND
+/// budget.
+fn baseline_config(report: &TrainingReport) -> rafail_baselines::BaselineConfig {
+    let config = rafail_baselines::BaselineConfig::default();
+    match &report.config {
+        Some(training) => config.with_training_budget(training),
+        None => config,
+    }
+}
+
+/// The training report's demonstrations and folds, as the baselines' fits take them.
+fn folds(report: &TrainingReport) -> Option<rafail_baselines::Folds<'_>> {
+    let (training, folds) = report.folds.as_ref()?;
+    Some(rafail_baselines::Folds {
+        training,
+        folds,
+        held_out: report
+            .heldout
+            .as_deref()
+            .map(|traces| rafail_baselines::HeldOutProgress {
+                episodes: &report.episodes,
+                traces,
+            }),
+    })
+}
+
 fn eval(args: &EvalArgs) -> Result<(), String> {
     // Before the evaluation: the report directory must be writable.
     crate::output::ensure_writable_dir(&args.out)?;
@@ -234,6 +284,23 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
         None
     };
     let variant = untrained_encoder(args, calibration.as_ref())?;
+    // Before the evaluation: a policy file that cannot be read, or of another task, or without
+    // the demonstrations and folds its rows are calibrated on, is refused.
+    let policy = match &args.policy {
+        Some(path) => {
+            let policy = read_policy(path, task)?;
+            let report = calibration.as_ref().filter(|r| r.folds.is_some());
+            if report.is_none() {
+                return Err(format!(
+                    "--policy: the policy rows are calibrated on the training report's \
+                     demonstrations and folds (`training_episodes`, `folds`), and {} has none",
+                    report_path.display()
+                ));
+            }
+            Some((path, policy))
+        }
+        None => None,
+    };
     let progress = ProgressBar::new(0);
     progress.set_style(
         ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} ({elapsed})")
@@ -262,35 +329,30 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
     )?;
     progress.finish_and_clear();
     let mut eval = eval;
-    match calibration
-        .as_ref()
-        .and_then(|r| r.folds.as_ref().map(|f| (r, f)))
-    {
+    if policy.is_some() {
+        match rafail_eval::evaluate::policy_heads_row(task, &bundle, &args.data, &mut |_, _| {})? {
+            Some(row) => eval.methods.push(row),
+            None => eval.notes.push(format!(
+                "The detector fed by the policy's heads is omitted: {} has no \
+                 data/policy_importance and data/policy_progress (rollouts of `rafail sim \
+                 --policy` have them).",
+                args.data.display()
+            )),
+        }
+    }
+    match calibration.as_ref().and_then(|r| folds(r).map(|f| (r, f))) {
         _ if args.no_baselines => {}
-        Some((report, (training, folds))) => {
+        Some((report, folds)) => {
             eprintln!(
                 "fitting the Scene ablation and the baselines on {}",
                 report.demos.display()
             );
-            let mut config = rafail_baselines::BaselineConfig::default();
-            if let Some(training) = &report.config {
-                config = config.with_training_budget(training);
-            }
             let fitted = rafail_baselines::fit(
                 task,
                 &bundle,
                 &report.demos,
-                rafail_baselines::Folds {
-                    training,
-                    folds,
-                    held_out: report.heldout.as_deref().map(|traces| {
-                        rafail_baselines::HeldOutProgress {
-                            episodes: &report.episodes,
-                            traces,
-                        }
-                    }),
-                },
-                &config,
+                folds,
+                &baseline_config(report),
                 &mut |_, _, _| {},
             )?;
             let scored =
@@ -304,6 +366,34 @@ fn eval(args: &EvalArgs) -> Result<(), String> {
              which was not given or predates them."
                 .to_string(),
         ),
+    }
+    if let Some(((path, policy), report)) = policy.as_ref().zip(calibration.as_ref()) {
+        let folds = folds(report).expect("checked before the evaluation");
+        eprintln!(
+            "fitting the policy rows of {} on {}",
+            path.display(),
+            report.demos.display()
+        );
+        let config = baseline_config(report);
+        let fitted = rafail_baselines::policy::fit(
+            task,
+            &bundle,
+            policy,
+            &report.demos,
+            folds,
+            &config,
+            &mut |_, _, _| {},
+        )
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+        let scored = rafail_baselines::policy::score_store(
+            task,
+            &fitted,
+            policy,
+            &args.data,
+            &mut |_, _, _| {},
+        )?;
+        eval.methods.extend(scored.methods);
+        eval.notes.extend(fitted.notes());
     }
     let written = rafail_eval::write_report(&args.out, std::slice::from_ref(&eval))?;
     for path in written {

@@ -143,8 +143,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
     firmware_like_runtime::files::write_atomically(out, &bytes)
         .map_err(|e| format!("{}: {e}", out.display()))?;
     let nominal = nominal_check(&bytes, &task, args.nominal_check as usize)?;
-    let mut json = serde_json::to_value(&report).map_err(|e| e.to_string())?;
-    json["chunk_rmse_m"] = serde_json::json!(rmse);
+    let mut json = report_json(&report, rmse, &config)?;
     if let Some(check) = &nominal {
         json["nominal_check"] = serde_json::json!({
             "scenes": check.scenes,
@@ -154,10 +153,7 @@ fn train(args: &TrainArgs) -> Result<(), String> {
             "failures": check.failures,
         });
     }
-    json["config"] = serde_json::to_value(&config).map_err(|e| e.to_string())?;
-    let text = serde_json::to_string_pretty(&json).map_err(|e| e.to_string())?;
-    firmware_like_runtime::files::write_atomically(&report_path, text.as_bytes())
-        .map_err(|e| format!("{}: {e}", report_path.display()))?;
+    write_json(&report_path, &json)?;
     say_line(&format!(
         "trained in {:.0} s: flow loss {:.4} -> {:.4}, head loss {:.4} -> {:.4}; open-loop chunk RMSE on the demonstrations {:.1} cm",
         report.seconds,
@@ -181,6 +177,71 @@ fn train(args: &TrainArgs) -> Result<(), String> {
         report_path.display()
     ));
     Ok(())
+}
+
+/// The policy `rafail demo --policy` trains for each task: the defaults with the run's seed,
+/// or with `quick` a network and budget small enough for tests (numbers not meaningful).
+pub fn demo_config(quick: bool, seed: u64) -> PolicyConfig {
+    let config = PolicyConfig {
+        seed,
+        ..PolicyConfig::default()
+    };
+    if !quick {
+        return config;
+    }
+    PolicyConfig {
+        points: 64,
+        point_widths: vec![16, 32],
+        state_widths: vec![16],
+        embedding: 32,
+        velocity_widths: vec![64],
+        batch: 8,
+        steps: 300,
+        act_samples: 4,
+        ..config
+    }
+}
+
+/// Trains a policy on the demonstrations of `demos` with `config` and writes it to `out` and
+/// its training report beside it (`<out>.report.json`, as `rafail policy train` does, without
+/// the nominal check: the benchmark's rollouts measure it). Returns the training seconds.
+pub fn train_to_file(
+    demos: &Path,
+    config: &PolicyConfig,
+    out: &Path,
+    on_step: &mut dyn FnMut(rafail_policy::Step),
+) -> Result<f64, String> {
+    let store = rafail_data::EpisodeStore::open(demos).map_err(|e| e.to_string())?;
+    let task = store.layout().task.clone();
+    let demonstrations = Demonstrations::from_store(&store, config)?;
+    let (policy, report) =
+        rafail_policy::train(&task, &demonstrations, config, &burn_cpu(), on_step)?;
+    let rmse = chunk_rmse(&policy, &demonstrations, 10);
+    firmware_like_runtime::files::write_atomically(out, &file::to_bytes(&policy))
+        .map_err(|e| format!("{}: {e}", out.display()))?;
+    write_json(
+        &out.with_extension("report.json"),
+        &report_json(&report, rmse, config)?,
+    )?;
+    Ok(report.seconds)
+}
+
+/// The training report as JSON, with the open-loop chunk error and the configuration.
+fn report_json(
+    report: &rafail_policy::TrainingReport,
+    rmse: f32,
+    config: &PolicyConfig,
+) -> Result<serde_json::Value, String> {
+    let mut json = serde_json::to_value(report).map_err(|e| e.to_string())?;
+    json["chunk_rmse_m"] = serde_json::json!(rmse);
+    json["config"] = serde_json::to_value(config).map_err(|e| e.to_string())?;
+    Ok(json)
+}
+
+fn write_json(path: &Path, json: &serde_json::Value) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(json).map_err(|e| e.to_string())?;
+    firmware_like_runtime::files::write_atomically(path, text.as_bytes())
+        .map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// Frames per policy rollout, `rafail sim --policy`'s default.

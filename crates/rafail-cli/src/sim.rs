@@ -142,7 +142,7 @@ fn resolve_tasks(names: &[String]) -> Result<Vec<&'static TaskTable>, String> {
         .collect()
 }
 
-fn describe(stats: &StoreStats) -> String {
+pub(crate) fn describe(stats: &StoreStats) -> String {
     let modes: Vec<String> = stats
         .modes
         .iter()

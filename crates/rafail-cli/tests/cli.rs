@@ -909,6 +909,56 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
     assert!(md.contains("| pickplace | detector | bundle |"), "{md}");
 }
 
+/// `demo --policy`: the rollouts are the learned policy's (its file and training report beside
+/// the demonstrations, the store holding its heads), and the tables carry the rows that read
+/// it.
+#[test]
+fn demo_policy_rolls_out_the_learned_policy_and_adds_its_rows() {
+    let tmp = scratch("cli-demo-policy");
+    let out = rafail(
+        &[
+            "demo",
+            "--quick",
+            "--policy",
+            "--task",
+            "pickplace",
+            "--rollouts",
+            "3",
+            "--out",
+            "demo",
+        ],
+        &tmp,
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(
+        stderr.contains("pickplace: policy rollouts 3 episodes"),
+        "{stderr}"
+    );
+    for row in [
+        "RAFAIL (gate)",
+        "RAFAIL (gate, policy heads)",
+        "RND (policy)",
+        "ACE",
+        "FIPER",
+        "logpZO (mean)",
+    ] {
+        assert!(stdout.contains(row), "{row} missing:\n{stdout}");
+    }
+    let dir = tmp.join("demo/pickplace");
+    for file in [
+        "policy.rfp",
+        "policy.report.json",
+        "rollouts.zarr/zarr.json",
+    ] {
+        assert!(dir.join(file).is_file(), "{file} missing");
+    }
+    let inspect = rafail_ok(&["data", "inspect", "demo/pickplace/rollouts.zarr"], &tmp);
+    let inspect = String::from_utf8_lossy(&inspect.stdout);
+    assert!(inspect.contains("policy heads"), "{inspect}");
+}
+
 #[test]
 fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
     let tmp = scratch("cli-demo");
@@ -1490,6 +1540,224 @@ fn policy_train_writes_a_policy_and_its_report() {
         String::from_utf8_lossy(&bad.stderr).contains("bad.rfp: checksum mismatch"),
         "{}",
         String::from_utf8_lossy(&bad.stderr)
+    );
+}
+
+/// `rafail eval --policy`: on the closed-loop rollouts of a tiny policy, the rows that read it
+/// (the OOD baselines on its embedding, ACE, FIPER, the detector fed by its heads) with
+/// well-formed metrics; every other row byte for byte what `eval` without `--policy` writes;
+/// a damaged policy file and one without the training report's folds refused before the work.
+#[test]
+fn eval_with_a_policy_adds_the_rows_that_read_it() {
+    let tmp = scratch("cli-eval-policy");
+    std::fs::write(tmp.join("small.toml"), SMALL_SCENARIO).unwrap();
+    rafail_ok(
+        &[
+            "sim",
+            "--task",
+            "pickplace",
+            "--demos",
+            "4",
+            "--rollouts",
+            "0",
+            "--seed",
+            "5",
+            "--scenario",
+            "small.toml",
+            "--out",
+            "data",
+        ],
+        &tmp,
+    );
+    // Every stage of training, briefly: two folds of two demonstrations.
+    std::fs::write(
+        tmp.join("train.toml"),
+        "[split]\nfolds = 2\n[annotation]\npairs = 40\n[importance]\nsteps = 4\n[progress]\nsteps = 4\n[rnd]\nsteps = 20\n[estimator]\nsteps = 20\n",
+    )
+    .unwrap();
+    rafail_ok(
+        &[
+            "train",
+            "--data",
+            "data/demos.zarr",
+            "--out",
+            "m.rfb",
+            "--config",
+            "train.toml",
+        ],
+        &tmp,
+    );
+    std::fs::write(
+        tmp.join("tiny.toml"),
+        "points = 32\nhorizon = 4\nexecute = 2\npoint_widths = [16]\nstate_widths = [8]\nembedding = 16\nvelocity_widths = [32]\nbatch = 8\nact_samples = 8\n",
+    )
+    .unwrap();
+    rafail_ok(
+        &[
+            "policy",
+            "train",
+            "--data",
+            "data/demos.zarr",
+            "--out",
+            "p.rfp",
+            "--config",
+            "tiny.toml",
+            "--steps",
+            "20",
+        ],
+        &tmp,
+    );
+    rafail_ok(
+        &[
+            "sim",
+            "--policy",
+            "p.rfp",
+            "--rollouts",
+            "3",
+            "--max-steps",
+            "12",
+            "--scenario",
+            "small.toml",
+            "--seed",
+            "4",
+            "--out",
+            "closed",
+        ],
+        &tmp,
+    );
+    let eval = |out: &str, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--model",
+            "m.rfb",
+            "--data",
+            "closed/rollouts.zarr",
+            "--out",
+            out,
+            "--no-baselines",
+        ];
+        args.extend_from_slice(extra);
+        rafail(&args, &tmp)
+    };
+    let with = eval("with", &["--policy", "p.rfp"]);
+    assert!(
+        with.status.success(),
+        "{}",
+        String::from_utf8_lossy(&with.stderr)
+    );
+    let without = eval("without", &[]);
+    assert!(without.status.success());
+    let read = |path: &str| std::fs::read_to_string(tmp.join(path)).unwrap();
+    const POLICY_ROWS: [&str; 9] = [
+        "RAFAIL (gate, policy heads)",
+        "RND (policy)",
+        "PCA-kmeans (policy)",
+        "logpZO (policy)",
+        "logpZO (policy) + CP band",
+        "logpO (policy)",
+        "logpO (policy) + CP band",
+        "ACE",
+        "FIPER",
+    ];
+    let rows = |path: &str| -> Vec<Vec<String>> {
+        read(path)
+            .lines()
+            .skip(1)
+            .map(rafail_eval::report::split_csv)
+            .filter(|r| r[0] == "pickplace")
+            .collect()
+    };
+    let with_rows = rows("with/metrics.csv");
+    for name in POLICY_ROWS {
+        let row = with_rows
+            .iter()
+            .find(|r| r[1] == name)
+            .unwrap_or_else(|| panic!("{name} missing: {with_rows:?}"));
+        // TP, FP, TN, FN count the 3 rollouts; TPR and FPR are rates, `n/a` where no rollout
+        // of the kind exists.
+        let counts: Vec<usize> = row[2..6].iter().map(|v| v.parse().unwrap()).collect();
+        assert_eq!(counts.iter().sum::<usize>(), 3, "{name}: {row:?}");
+        let (failures, successes) = (counts[0] + counts[3], counts[1] + counts[2]);
+        for (rate, kind) in row[6..8].iter().zip([failures, successes]) {
+            if kind == 0 {
+                assert_eq!(rate, "n/a", "{name}: {row:?}");
+            } else {
+                let rate: f64 = rate.parse().unwrap_or_else(|_| panic!("{name}: {row:?}"));
+                assert!((0.0..=1.0).contains(&rate), "{name}: {row:?}");
+            }
+        }
+    }
+    // Without --policy, the same rows as before it existed, byte for byte.
+    let others: Vec<Vec<String>> = with_rows
+        .into_iter()
+        .filter(|r| !POLICY_ROWS.contains(&r[1].as_str()))
+        .collect();
+    assert_eq!(others, rows("without/metrics.csv"));
+    // The detector fed by the policy's heads says what `rafail run --labels policy` says.
+    let run = rafail_ok(
+        &[
+            "run",
+            "--model",
+            "m.rfb",
+            "--data",
+            "closed/rollouts.zarr",
+            "--labels",
+            "policy",
+        ],
+        &tmp,
+    );
+    let run = String::from_utf8_lossy(&run.stdout).into_owned();
+    let episodes = read("with/episodes.csv");
+    let heads: Vec<Vec<String>> = episodes
+        .lines()
+        .map(rafail_eval::report::split_csv)
+        .filter(|r| r[3] == "RAFAIL (gate, policy heads)")
+        .collect();
+    assert_eq!(heads.len(), 3, "{episodes}");
+    for row in &heads {
+        let said = format!("episode {}: ", row[0]);
+        let verdict = run
+            .lines()
+            .find_map(|l| l.strip_prefix(&said))
+            .unwrap_or_else(|| panic!("{said} not in {run}"));
+        if row[5].is_empty() {
+            assert_eq!(verdict, "no alarm", "{row:?}");
+        } else {
+            assert!(
+                verdict.starts_with(&format!("FAILURE at step {} ", row[5])),
+                "{row:?}: {verdict}"
+            );
+        }
+    }
+    let report = read("with/report.md");
+    for text in ["FIPER", "in-sample", "policy heads"] {
+        assert!(report.contains(text), "{text} not in report.md");
+    }
+
+    let mut bytes = std::fs::read(tmp.join("p.rfp")).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 1;
+    std::fs::write(tmp.join("bad.rfp"), bytes).unwrap();
+    std::fs::write(
+        tmp.join("old.json"),
+        r#"{"calibration_episodes":[0,1],"alpha":0.1,"data":"data/demos.zarr"}"#,
+    )
+    .unwrap();
+    for (extra, expected) in [
+        (&["--policy", "bad.rfp"][..], "bad.rfp: checksum mismatch"),
+        (
+            &["--policy", "p.rfp", "--training-report", "old.json"][..],
+            "the policy rows are calibrated on the training report's demonstrations and folds",
+        ),
+    ] {
+        let refused = eval("refused", extra);
+        assert_eq!(refused.status.code(), Some(1));
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert!(stderr.contains(expected), "{stderr}");
+    }
+    assert!(
+        !tmp.join("refused/metrics.csv").exists(),
+        "refused before the work"
     );
 }
 

@@ -6,7 +6,8 @@
 //! with thresholds from `rafail_train::conformal::calibrate` on the held-out calibration records
 //! (the ablations under the bundle's rule, each for its own statistic). [`evaluate_with`] adds
 //! the [`Extras`]: the untrained-encoder variant's row, and the false-alarm rate on fresh
-//! demonstrations per calibration rule ([`Coverage`]).
+//! demonstrations per calibration rule ([`Coverage`]). [`policy_heads_row`] is the detector's
+//! row with a learned policy's own importance and progress heads (`rafail eval --policy`).
 //!
 //! Who sees which data: rollouts and fresh demonstrations are only scored, never used to train
 //! or calibrate; a rollout or fresh-demonstration store the bundle was calibrated on is refused,
@@ -19,13 +20,14 @@ use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_train::conformal::Calibrated;
 use rafail_train::data::{EpisodeData, load_episode, store_hash};
-use rafail_train::replay::{StepRecord, replay};
+use rafail_train::replay::{GivenLabels, StepRecord, replay};
 use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::labels::{self, LabelTally};
 use crate::method::{
-    MethodEval, Rule, Scales, calibrate, describe_calibration, detector_verdict, float_list, latch,
+    MethodEval, Rule, Scales, Verdict, calibrate, describe_calibration, detector_verdict,
+    float_list, latch,
 };
 use crate::metrics::{Confusion, clopper_pearson};
 
@@ -563,11 +565,7 @@ pub fn evaluate_with(
     let mut notes = Vec::new();
     let detector = Rule::detector(task);
     let bundle_rule = task.detection.calibration;
-    let detector_name = match detector.mode {
-        GateMode::Gate => GATE.to_string(),
-        GateMode::Weight => WEIGHT.to_string(),
-        GateMode::None => "RAFAIL (no gate)".to_string(),
-    };
+    let detector_name = detector_name(detector);
     let mut gate_hyper = detector.describe();
     gate_hyper.extend([
         (
@@ -755,6 +753,109 @@ pub fn evaluate_with(
         label_errors,
         notes,
     })
+}
+
+/// The detector's row name for its rule's gate mode.
+fn detector_name(detector: Rule) -> String {
+    match detector.mode {
+        GateMode::Gate => GATE.to_string(),
+        GateMode::Weight => WEIGHT.to_string(),
+        GateMode::None => "RAFAIL (no gate)".to_string(),
+    }
+}
+
+/// What [`POLICY_HEADS`] adds to the detector's row name.
+pub const POLICY_HEADS: &str = "policy heads";
+
+/// The detector's row with the learned policy's own heads as its importance and progress, as
+/// the paper runs it: every rollout of `rollouts` replayed with the store's
+/// `data/policy_importance` and `data/policy_progress` (what the policy's heads said at each
+/// frame of its closed-loop rollout, `rafail sim --policy`) in the observations instead of the
+/// bundle's estimator, the detector's own latched alarm with the bundle's thresholds (named
+/// `RAFAIL (gate, policy heads)` for the gate). Those thresholds were calibrated with the
+/// estimator's labels: the held-out calibration records cannot be rescored under other labels
+/// (the scorers that made them are not in the bundle, and the RND conditions on progress).
+/// `None` when the store has no policy heads. `on_episode(done, total)` reports progress.
+pub fn policy_heads_row(
+    task: &'static TaskTable,
+    bundle: &Bundle,
+    rollouts: &Path,
+    on_episode: &mut dyn FnMut(usize, usize),
+) -> Result<Option<MethodEval>, String> {
+    check_bundle(task, bundle, "bundle")?;
+    let store = open_unseen(task, bundle, rollouts)?;
+    if !store.layout().policy_heads {
+        return Ok(None);
+    }
+    let at = rollouts.display();
+    let replay_with_heads = |e: usize| -> Result<Verdict, String> {
+        let range = store.episode_range(e);
+        let missing = || format!("{at} episode {e}: no policy heads");
+        let err = |err: rafail_data::DataError| format!("{at}: {err}");
+        let progress = store
+            .policy_progress(range.clone())
+            .map_err(err)?
+            .ok_or_else(missing)?;
+        let importance = store
+            .policy_importance(range)
+            .map_err(err)?
+            .ok_or_else(missing)?;
+        let episode = load_episode(task, &store, e)?;
+        let given = GivenLabels {
+            progress: &progress,
+            importance: &importance,
+        };
+        let steps = replay(task, bundle, &episode, Some(given))
+            .map_err(|err| format!("{at} episode {e} (policy heads): {err}"))?;
+        Ok(detector_verdict(&steps))
+    };
+    let mut verdicts = Vec::with_capacity(store.len());
+    let batch = 2 * rayon::current_num_threads().max(1);
+    for start in (0..store.len()).step_by(batch) {
+        let end = (start + batch).min(store.len());
+        let replayed: Vec<Result<Verdict, String>> = (start..end)
+            .into_par_iter()
+            .map(replay_with_heads)
+            .collect();
+        for one in replayed {
+            verdicts.push(one?);
+        }
+        on_episode(end, store.len());
+    }
+    let detector = Rule::detector(task);
+    let mut hyperparameters = detector.describe();
+    hyperparameters.extend([
+        (
+            "calibration rule".to_string(),
+            task.detection.calibration.as_str().to_string(),
+        ),
+        (
+            "thresholds".to_string(),
+            format!(
+                "{} (the bundle's, calibrated with its estimator's labels on the \
+                 demonstrations: the held-out records cannot be rescored under the policy's)",
+                float_list(&bundle.thresholds)
+            ),
+        ),
+        (
+            "alpha (bundle)".to_string(),
+            format!(
+                "{} target, {} achieved",
+                bundle.calibration.alpha, bundle.calibration.achieved_alpha
+            ),
+        ),
+        (
+            "labels".to_string(),
+            "the learned policy's own heads in the closed loop (data/policy_importance, \
+             data/policy_progress of the rollout store, written by rafail sim --policy)"
+                .to_string(),
+        ),
+    ]);
+    Ok(Some(MethodEval {
+        name: variant_name(&detector_name(detector), POLICY_HEADS),
+        hyperparameters,
+        verdicts,
+    }))
 }
 
 /// Each ablation changes one thing of the detector's rule.

@@ -5,7 +5,8 @@
 //! Modules:
 //! - [`mod@evaluate`]: replaying the rollouts through the runtime detector, the rows (the
 //!   detector, the other calibration rule, the untrained encoder, the ablations), the alpha
-//!   sweep, the false alarms on fresh demonstrations ([`Coverage`]), and the refusal of data the
+//!   sweep, the false alarms on fresh demonstrations ([`Coverage`]), the detector fed by a
+//!   learned policy's heads ([`evaluate::policy_heads_row`]), and the refusal of data the
 //!   bundle was calibrated on;
 //! - [`method`]: rows ([`MethodEval`], [`Verdict`]), offline decision rules with the runtime's
 //!   decide/attribute/latch, a rule's thresholds under a calibration rule (training's
