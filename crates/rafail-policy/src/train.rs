@@ -373,7 +373,10 @@ mod tests {
         let mut closed = sample;
         closed.state[STATE_DIM - 1] = 1.0;
         assert!((0..64).all(|_| recovery_sample(&closed, &demos, &config, &mut rng).is_none()));
-        let off = PolicyConfig::default();
+        let off = PolicyConfig {
+            recovery_shift: 0.0,
+            ..PolicyConfig::default()
+        };
         assert!(
             (0..64).all(|_| recovery_sample(&demos.samples[0], &demos, &off, &mut rng).is_none())
         );

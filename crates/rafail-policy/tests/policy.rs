@@ -44,6 +44,9 @@ fn tiny() -> PolicyConfig {
         learning_rate: 3e-3,
         head_weight: 1.0,
         seed: 3,
+        // The displaced frames train chunks off the demonstrations on purpose; this test
+        // measures how well the demonstrations themselves are fitted.
+        recovery_shift: 0.0,
         ..PolicyConfig::default()
     }
 }
