@@ -448,14 +448,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
                         None
                     } else {
                         progress.set_message(format!("{}: baselines", task.name));
-                        let folds = rafail_baselines::Folds {
-                            training: &trained.report.training_episodes,
-                            folds: &trained.report.folds,
-                            held_out: Some(rafail_baselines::HeldOutProgress {
-                                episodes: &trained.report.calibration_episodes,
-                                traces: &trained.report.calibration_traces,
-                            }),
-                        };
+                        let folds = report_folds(&trained.report);
                         Some(
                             rafail_baselines::fit(
                                 task,
@@ -704,6 +697,19 @@ fn policy_rollouts(
     Ok(())
 }
 
+/// The training report's demonstrations, folds and held-out records, as the baselines and the
+/// policy rows are fitted and calibrated on them.
+fn report_folds(report: &rafail_train::TrainingReport) -> rafail_baselines::Folds<'_> {
+    rafail_baselines::Folds {
+        training: &report.training_episodes,
+        folds: &report.folds,
+        held_out: Some(rafail_baselines::HeldOutProgress {
+            episodes: &report.calibration_episodes,
+            traces: &report.calibration_traces,
+        }),
+    }
+}
+
 /// The policy rows of one task (`--policy`): its policy loaded from `<task>/policy.rfp` and
 /// fitted on the demonstrations and folds the detector was trained and calibrated on.
 fn fit_policy_rows(
@@ -720,14 +726,7 @@ fn fit_policy_rows(
 > {
     let path = dir.join("policy.rfp");
     let policy = rafail_policy::file::load(&path, &burn::tensor::Device::flex())?;
-    let folds = rafail_baselines::Folds {
-        training: &trained.report.training_episodes,
-        folds: &trained.report.folds,
-        held_out: Some(rafail_baselines::HeldOutProgress {
-            episodes: &trained.report.calibration_episodes,
-            traces: &trained.report.calibration_traces,
-        }),
-    };
+    let folds = report_folds(&trained.report);
     let fitted = rafail_baselines::policy::fit(
         task,
         &trained.bundle,
