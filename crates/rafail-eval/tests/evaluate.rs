@@ -31,14 +31,16 @@ fn shipped() -> &'static TaskTable {
     rafail::task("pickplace").expect("pickplace is compiled")
 }
 
-/// The fixture most tests share: the shipped task with the paper's per-relationship rule (same
-/// spec hash, so its bundles load); `each_calibration_rule_has_its_row_calibrated_by_trainings_code`
-/// runs both rules.
+/// The fixture most tests share: the shipped task with the paper's per-relationship rule and the
+/// progress regression rule on (off in the shipped specs; the same spec hash, so its bundles
+/// load), so the tests see both rules' calibration and the regression's ablation row;
+/// `each_calibration_rule_has_its_row_calibrated_by_trainings_code` runs both calibration rules.
 fn task() -> &'static TaskTable {
     static TASK: OnceLock<TaskTable> = OnceLock::new();
     TASK.get_or_init(|| TaskTable {
         detection: Detection {
             calibration: CalibrationRule::Relationship,
+            progress_regression: true,
             ..shipped().detection
         },
         ..*shipped()
@@ -784,7 +786,7 @@ fn fresh_demonstrations_and_the_untrained_encoder() {
     // Relationship rule: the union bound R x alpha; detector rule: alpha. With the progress
     // regression each rule gets alpha / 2; with 3 demonstrations both quantiles clamp to the
     // largest statistic (1/4 each), and the achieved alpha is their sum.
-    assert!(task().detection.progress_regression, "the shipped rule");
+    assert!(task().detection.progress_regression, "the fixture's rule");
     let r = task().relationships.len() as f64;
     assert!((f64::from(own.achieved_alpha) - 0.5).abs() < 1e-6);
     assert!((own.claimed_bound - (r * 0.5).min(1.0)).abs() < 1e-6);

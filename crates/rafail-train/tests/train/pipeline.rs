@@ -55,16 +55,21 @@ fn fold_of(report: &TrainingReport) -> Vec<usize> {
 fn small_store_trains_calibrates_and_replays() {
     // The shipped spec calibrates the whole detector. The first training takes the paper's
     // per-relationship rule (a table like the compiled one but for `detection.calibration`;
-    // same hash, so its bundles load), the second the shipped rule.
+    // same hash, so its bundles load), the second the shipped rule. Both also take the progress
+    // regression rule (off in the shipped specs), so its calibration is checked too.
     let shipped = rafail::task("pickplace").unwrap();
     assert_eq!(shipped.detection.calibration, CalibrationRule::Detector);
-    let task: &'static TaskTable = Box::leak(Box::new(TaskTable {
-        detection: Detection {
-            calibration: CalibrationRule::Relationship,
-            ..shipped.detection
-        },
-        ..*shipped
-    }));
+    let with_regression = |calibration| -> &'static TaskTable {
+        Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                calibration,
+                progress_regression: true,
+                ..shipped.detection
+            },
+            ..*shipped
+        }))
+    };
+    let task = with_regression(CalibrationRule::Relationship);
     let dir = std::env::temp_dir().join(format!("rafail-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     rafail_sim::generate::generate(
@@ -118,9 +123,8 @@ fn small_store_trains_calibrates_and_replays() {
     assert_eq!(in_folds, report.calibration_episodes);
     assert_eq!(report.calibration_traces.len(), 5);
     // Five calibration episodes allow alpha >= 1/6 only: the largest maximum is the threshold,
-    // of the relationship scores and (the shipped progress regression, alpha / 2 each) of the
-    // progress drops; the achieved alpha is the sum of the two.
-    assert!(task.detection.progress_regression, "the shipped rule");
+    // of the relationship scores and (the progress regression, alpha / 2 each) of the progress
+    // drops; the achieved alpha is the sum of the two.
     assert_eq!(report.achieved_alpha, 2.0 / 6.0);
     let largest_drop = report
         .calibration_traces
@@ -257,13 +261,17 @@ fn small_store_trains_calibrates_and_replays() {
             "variant scores equal the trained encoder's"
         );
     }
-    let mut detector = rafail::pickplace::Detector::boxed(&rafail::pickplace::TASK).unwrap();
+    // The compiled detector with this test's rule (the progress regression on).
+    let mut detector = rafail::pickplace::Detector::boxed(task).unwrap();
     detector.load(&untrained.to_bytes()).unwrap();
-    // The bundle file round-trips and loads into the compiled detector.
+    // The bundle file round-trips and loads into the detector.
     let bytes = trained.bundle.to_bytes();
     assert_eq!(Bundle::from_bytes(&bytes).unwrap(), trained.bundle);
-    let mut detector = rafail::pickplace::Detector::boxed(&rafail::pickplace::TASK).unwrap();
+    let mut detector = rafail::pickplace::Detector::boxed(task).unwrap();
     detector.load(&bytes).unwrap();
+    // The shipped table (no progress regression) refuses a bundle that carries its threshold.
+    let mut shipped_detector = rafail::pickplace::Detector::boxed(shipped).unwrap();
+    assert!(shipped_detector.load(&bytes).is_err());
     assert_eq!(trained.bundle.calibration.episodes, 5);
     assert_eq!(trained.bundle.calibration.method, 1);
     assert_ne!(trained.bundle.calibration.data_hash, 0);
@@ -306,7 +314,7 @@ fn small_store_trains_calibrates_and_replays() {
     let mut with_encoders = config.clone();
     with_encoders.split.cross_fit_encoder = true;
     with_encoders.variants.untrained_encoder = false;
-    let detector_task = shipped;
+    let detector_task = with_regression(CalibrationRule::Detector);
     let refit = train(
         detector_task,
         &data,
