@@ -8,7 +8,9 @@
 //! `<task>/model.rfb`, `<task>/model.untrained-encoder.rfb` (the random-encoder row's bundle),
 //! `<task>/training-report/`, `<task>/onnx/`, and `report/` (the evaluation). With `--seeds`,
 //! that layout once per seed under `seed-<N>/`, and the summary over the seeds in
-//! `replicates.csv` and `replicates.md` (see `rafail_eval::replicates`).
+//! `replicates.csv` and `replicates.md` (see `rafail_eval::replicates`). A finished seed also
+//! leaves `seed-<N>/finished.json` and `seed-<N>/evals.postcard`, which `--resume` keeps
+//! (`crate::finished`).
 //!
 //! Seeds: `--seeds frozen` is the evaluation set ([`FROZEN_SEEDS`], [`FROZEN_ROLLOUTS`] rollouts
 //! per task): for reporting only. Designs, defaults and hyperparameters are chosen on the
@@ -89,6 +91,12 @@ pub struct DemoArgs {
     /// finishes; two fill them. Results do not depend on it.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=16))]
     parallel_seeds: u16,
+    /// With `--seeds`: continue an interrupted run in the same `--out`. A seed that finished
+    /// under the same settings (`seed-<N>/finished.json`: seed, counts, tasks and their spec
+    /// hashes, training and policy configuration, version) is kept, every other seed is run
+    /// again from scratch; the tables are those of an uninterrupted run.
+    #[arg(long, requires = "seeds", conflicts_with = "force")]
+    resume: bool,
 }
 
 /// The frozen evaluation seeds (`--seeds frozen`): for reporting only.
@@ -221,10 +229,12 @@ fn remove_own_outputs(out: &Path) -> Result<(), String> {
 
 fn demo(args: &DemoArgs) -> Result<(), String> {
     let started = Instant::now();
-    crate::output::refuse_existing(&args.out, args.force)?;
+    if !args.resume {
+        crate::output::refuse_existing(&args.out, args.force)?;
+    }
     // An argument mistake must not cost the earlier run's outputs.
     check_args(args)?;
-    if args.out.exists() {
+    if args.out.exists() && !args.resume {
         remove_own_outputs(&args.out)?;
     }
     crate::output::ensure_writable_dir(&args.out)?;
@@ -284,14 +294,11 @@ fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<SeedResult> {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(&seed) = seeds.get(i) else { break };
                     eprintln!("== seed {seed} ({}/{})", i + 1, seeds.len());
-                    let out = args.out.join(format!("seed-{seed}"));
-                    let result = run_once(args, seed, &out).map(|mut evals| {
+                    let result = run_seed(args, seed).inspect(|evals| {
                         let _whole = std::io::stdout().lock();
                         println!("== seed {seed}");
-                        print_overall(&evals);
-                        print_coverage(&evals);
-                        evals.iter_mut().for_each(|e| e.traces = Vec::new());
-                        evals
+                        print_overall(evals);
+                        print_coverage(evals);
                     });
                     failed.fetch_or(result.is_err(), Ordering::Relaxed);
                     *slots[i].lock().unwrap_or_else(PoisonError::into_inner) = Some(result);
@@ -312,6 +319,73 @@ fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<SeedResult> {
 
 /// One seed's evaluations, or why it failed.
 type SeedResult = Result<Vec<rafail_eval::TaskEval>, String>;
+
+/// One seed of `--seeds` into `OUT/seed-<N>/`, without the per-step traces (the summary needs
+/// the verdicts only; they are in the seed's report). With `--resume` a seed finished under the
+/// same settings is read back instead; a finished seed is recorded for a later `--resume`.
+fn run_seed(args: &DemoArgs, seed: u64) -> SeedResult {
+    let out = args.out.join(format!("seed-{seed}"));
+    let settings = seed_settings(args, seed)?;
+    if args.resume {
+        match crate::finished::load(&out, &settings) {
+            Ok(Some(evals)) => {
+                eprintln!("== seed {seed}: finished earlier with these settings, kept");
+                return Ok(evals);
+            }
+            Ok(None) => {}
+            Err(e) => eprintln!("== seed {seed}: {e}; running it again"),
+        }
+        if out.exists() {
+            std::fs::remove_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+        }
+    }
+    let mut evals = run_once(args, seed, &out)?;
+    evals.iter_mut().for_each(|e| e.traces = Vec::new());
+    crate::finished::record(&out, &settings, &evals)?;
+    Ok(evals)
+}
+
+/// What a seed's tables depend on beyond the code: `--resume` keeps a seed only if these are
+/// equal.
+fn seed_settings(args: &DemoArgs, seed: u64) -> Result<serde_json::Value, String> {
+    let tasks: Vec<serde_json::Value> = tasks(args)?
+        .iter()
+        .map(
+            |t| serde_json::json!({ "name": t.name, "spec_hash": format!("{:016x}", t.spec_hash) }),
+        )
+        .collect();
+    let counts = counts(args);
+    Ok(serde_json::json!({
+        "format": 1,
+        "rafail": env!("CARGO_PKG_VERSION"),
+        "seed": seed,
+        "demos": counts.demos,
+        "rollouts": counts.rollouts,
+        "fresh_demos": counts.fresh_demos,
+        "quick": args.quick,
+        "baselines": !args.no_baselines,
+        "tasks": tasks,
+        "training": serde_json::to_value(train_config(args, seed)).map_err(|e| e.to_string())?,
+        "policy": if args.policy {
+            serde_json::to_value(crate::policy::demo_config(args.quick, seed))
+                .map_err(|e| e.to_string())?
+        } else {
+            serde_json::Value::Null
+        },
+    }))
+}
+
+/// The detector's training configuration of a run with `seed`.
+fn train_config(args: &DemoArgs, seed: u64) -> TrainConfig {
+    if args.quick {
+        TrainConfig::quick(seed)
+    } else {
+        TrainConfig {
+            seed,
+            ..TrainConfig::default()
+        }
+    }
+}
 
 /// Episodes per task: the flags, else the frozen set's, the quick run's or the defaults.
 fn counts(args: &DemoArgs) -> Counts {
@@ -366,14 +440,7 @@ fn check_args(args: &DemoArgs) -> Result<(), String> {
 fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::TaskEval>, String> {
     let started = Instant::now();
     let counts = counts(args);
-    let config = if args.quick {
-        TrainConfig::quick(seed)
-    } else {
-        TrainConfig {
-            seed,
-            ..TrainConfig::default()
-        }
-    };
+    let config = train_config(args, seed);
     let tasks = tasks(args)?;
 
     // 1. The benchmark.

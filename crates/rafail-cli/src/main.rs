@@ -19,6 +19,7 @@ mod bench;
 mod demo;
 mod eval;
 mod export;
+mod finished;
 mod input;
 mod memory;
 mod node;

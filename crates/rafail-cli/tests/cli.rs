@@ -907,6 +907,46 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
         "{md}"
     );
     assert!(md.contains("| pickplace | detector | bundle |"), "{md}");
+
+    // An interrupted run resumed: seed 1 finished (kept, not run again), seed 2 did not (its
+    // marker gone: run again from scratch). The tables equal the uninterrupted run's.
+    std::fs::remove_file(tmp.join("reps/seed-2/finished.json")).unwrap();
+    let resumed = rafail_ok(
+        &[
+            "demo",
+            "--quick",
+            "--no-baselines",
+            "--task",
+            "pickplace",
+            "--rollouts",
+            "4",
+            "--seeds",
+            "1,2",
+            "--out",
+            "reps",
+            "--resume",
+        ],
+        &tmp,
+    );
+    let stderr = String::from_utf8_lossy(&resumed.stderr).to_string();
+    assert!(
+        stderr.contains("== seed 1: finished earlier with these settings, kept"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("== seed 2: finished earlier"), "{stderr}");
+    assert!(tmp.join("reps/seed-2/finished.json").exists());
+    let resumed_csv = std::fs::read_to_string(tmp.join("reps/replicates.csv")).unwrap();
+    assert_eq!(
+        resumed_csv, csv,
+        "a resumed run's tables are an uninterrupted run's"
+    );
+    // (Other settings run a seed again: finished.rs's tests.) --resume needs --seeds.
+    let refused = rafail(&["demo", "--quick", "--resume", "--out", "reps"], &tmp);
+    let stderr = String::from_utf8_lossy(&refused.stderr).to_string();
+    assert!(
+        !refused.status.success() && stderr.contains("--seeds"),
+        "{stderr}"
+    );
 }
 
 /// `demo --policy`: the rollouts are the learned policy's (its file and training report beside

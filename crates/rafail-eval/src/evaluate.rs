@@ -22,7 +22,7 @@ use rafail_train::conformal::Calibrated;
 use rafail_train::data::{EpisodeData, load_episode, store_hash};
 use rafail_train::replay::{GivenLabels, StepRecord, replay};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::labels::{self, LabelTally};
 use crate::method::{
@@ -125,7 +125,7 @@ impl std::fmt::Debug for Extras<'_> {
 }
 
 /// Ground truth of one rollout.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeTruth {
     /// Episode index in the rollout store.
     pub episode: usize,
@@ -146,7 +146,7 @@ pub struct EpisodeTruth {
 }
 
 /// One relationship at one step of a replay.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct TracePoint {
     /// Both entities were observed (otherwise the score is 0 and nothing could fire).
     pub observed: bool,
@@ -161,7 +161,7 @@ pub struct TracePoint {
 }
 
 /// A replayed rollout, for the trace plots: `steps[step][relationship]`.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeTrace {
     /// Episode index in the rollout store.
     pub episode: usize,
@@ -172,7 +172,7 @@ pub struct EpisodeTrace {
 }
 
 /// TPR and FPR of the detector's rule with thresholds recalibrated at one alpha.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SweepPoint {
     /// Target alpha.
     pub alpha: f32,
@@ -186,7 +186,7 @@ pub struct SweepPoint {
 
 /// The false-alarm rate of one calibration rule's thresholds on fresh demonstrations: the
 /// direct check of the conformal claim.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Coverage {
     /// The calibration rule (`detector` or `relationship`).
     pub rule: String,
@@ -214,7 +214,7 @@ pub struct Coverage {
 }
 
 /// The evaluation of one task.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TaskEval {
     /// Task name.
     pub task: String,

@@ -8,10 +8,10 @@
 //! phase) add nothing.
 
 use rafail_train::replay::StepRecord;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// One relationship's comparison over a group's labelled steps.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RelationshipTally {
     /// Steps where the used importance and the truth are on the same side of `theta_imp`.
     pub agree: usize,
@@ -26,7 +26,7 @@ pub struct RelationshipTally {
 }
 
 /// The comparison over one group of episodes.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LabelTally {
     /// What the episodes are (`fresh demonstrations`, `rollouts: <mode>`, `rollouts: all`).
     pub group: String,

@@ -14,10 +14,10 @@ use firmware_like_runtime::report::RelationshipReport;
 use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
 use rafail_train::conformal::{self, Calibrated, Temporal};
 use rafail_train::replay::StepRecord;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What one method said about one execution.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Verdict {
     /// The method alarmed during the execution.
     pub predicted_failure: bool,
@@ -43,7 +43,7 @@ impl Verdict {
 }
 
 /// One row of the tables: a method and its verdict on every execution of a task.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MethodEval {
     /// Row name, e.g. `RAFAIL (gate)`.
     pub name: String,

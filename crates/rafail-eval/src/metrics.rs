@@ -13,7 +13,7 @@
 //! annotated failing relationship. [`clopper_pearson`] gives the exact binomial interval of a
 //! rate.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::evaluate::{EpisodeTruth, TaskEval};
 
@@ -37,7 +37,7 @@ pub struct Outcome<'a> {
 }
 
 /// Confusion counts.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Confusion {
     /// Failed executions with an alarm.
     pub tp: usize,
@@ -119,7 +119,7 @@ pub fn delay(
 }
 
 /// Everything section 4 reports for one method over a set of executions.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     /// Confusion counts.
     pub confusion: Confusion,
@@ -261,7 +261,7 @@ pub fn best_balanced_accuracy(rows: &[(String, Metrics)]) -> f64 {
 }
 
 /// Alarms on a subset of executions.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Count {
     /// Executions of the subset the method alarmed on.
     pub alarms: usize,
@@ -325,7 +325,7 @@ impl SuccessClass {
 }
 
 /// A method's alarms on the subsets of a set of executions.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Subsets {
     /// Successful executions of mode `harmless` (FPR on harmless successes).
     pub harmless: Count,
