@@ -582,6 +582,45 @@ pub(crate) fn calibrate_row(
     Ok((threshold, band))
 }
 
+/// The three whole-observation scorers (RND, PCA-kmeans, flow matching) fitted on `fits` (one
+/// row set per fit, `width` values per frame), each reported and timed under its `stages` name:
+/// the pooled scene latents and the policy's embeddings are fitted alike.
+pub(crate) fn fit_global_scorers(
+    device: &Device,
+    fits: &[Vec<f32>],
+    width: usize,
+    config: &BaselineConfig,
+    stages: [&str; 3],
+    on_progress: &mut dyn FnMut(&str, usize, usize),
+    clock: &mut Clock,
+) -> Result<(RndBank, PcaKmeans, FlowBank), String> {
+    let [rnd_stage, pca_stage, flow_stage] = stages;
+    on_progress(rnd_stage, 0, 1);
+    let rnd = RndBank::fit(
+        device,
+        fits,
+        width,
+        &config.rnd,
+        config.std_floor,
+        config.seed,
+    )?;
+    clock.lap(rnd_stage);
+    on_progress(pca_stage, 0, 1);
+    let pca = PcaKmeans::fit(fits, width, &config.pca_kmeans)?;
+    clock.lap(pca_stage);
+    on_progress(flow_stage, 0, 1);
+    let flow = FlowBank::fit(
+        device,
+        fits,
+        width,
+        &config.flow,
+        config.std_floor,
+        config.seed,
+    )?;
+    clock.lap(flow_stage);
+    Ok((rnd, pca, flow))
+}
+
 /// Fits the Scene row and every baseline on the demonstrations of `demos` (the store `bundle`
 /// was trained on) with RAFAIL's `folds`. `on_progress(stage, done, total)` reports progress.
 pub fn fit(
@@ -767,30 +806,16 @@ pub fn fit(
     drop((fake, fake_latents, fake_labels));
     clock.lap("scene RND");
 
-    on_progress("global RND", 0, 1);
-    let rnd = RndBank::fit(
+    let (rnd, pca, flow) = fit_global_scorers(
         &device,
         &pooled_fits,
         concat,
-        &config.rnd,
-        config.std_floor,
-        config.seed,
-    )?;
-    clock.lap("global RND");
-    on_progress("PCA-kmeans", 0, 1);
-    let pca = PcaKmeans::fit(&pooled_fits, concat, &config.pca_kmeans)?;
-    clock.lap("PCA-kmeans");
-    on_progress("flow matching", 0, 1);
-    let flow = FlowBank::fit(
-        &device,
-        &pooled_fits,
-        concat,
-        &config.flow,
-        config.std_floor,
-        config.seed,
+        config,
+        ["global RND", "PCA-kmeans", "flow matching"],
+        on_progress,
+        &mut clock,
     )?;
     drop(pooled_fits);
-    clock.lap("flow matching");
 
     let mut fitted = Fitted {
         task: task.name.to_string(),

@@ -48,7 +48,7 @@ use crate::config::{BandRows, BaselineConfig};
 use crate::scorers::{FlowBank, PcaKmeans, RndBank};
 use crate::{
     Band, Clock, FitPlan, Folds, Scored, ace, alarm_verdict, alpha_text, calibrate, calibrate_row,
-    calibration_entry, flow_scorer, pca_scorer, rnd_scorer, threshold_entries,
+    calibration_entry, fit_global_scorers, flow_scorer, pca_scorer, rnd_scorer, threshold_entries,
 };
 
 /// The row combining `RND (policy)` and `ACE` (FIPER's "and").
@@ -373,30 +373,16 @@ pub fn fit(
                 .collect()
         })
         .collect();
-    on_progress("policy RND", 0, 1);
-    let rnd = RndBank::fit(
+    let (rnd, pca, flow) = fit_global_scorers(
         &device,
         &fit_rows,
         width,
-        &config.rnd,
-        config.std_floor,
-        config.seed,
-    )?;
-    clock.lap("policy RND");
-    on_progress("policy PCA-kmeans", 0, 1);
-    let pca = PcaKmeans::fit(&fit_rows, width, &config.pca_kmeans)?;
-    clock.lap("policy PCA-kmeans");
-    on_progress("policy flow matching", 0, 1);
-    let flow = FlowBank::fit(
-        &device,
-        &fit_rows,
-        width,
-        &config.flow,
-        config.std_floor,
-        config.seed,
+        config,
+        ["policy RND", "policy PCA-kmeans", "policy flow matching"],
+        on_progress,
+        &mut clock,
     )?;
     drop(fit_rows);
-    clock.lap("policy flow matching");
 
     let mut fitted = PolicyFitted {
         task: task.name.to_string(),
