@@ -2112,7 +2112,7 @@ fn a_node_whose_output_is_not_read_keeps_publishing() {
             "--robot",
             "unread",
             "--rate-hz",
-            "1000",
+            "400",
             "--max-ticks",
             "4000",
             "--verbose",
@@ -2122,8 +2122,11 @@ fn a_node_whose_output_is_not_read_keeps_publishing() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    // A line per tick: far more than a pipe holds before the node stops.
-    std::thread::sleep(std::time::Duration::from_secs(6));
+    // A line per tick (about 39 bytes): 4000 are 1300 more than a 64 KiB pipe and the node's
+    // 1024-line console queue hold. At 400 Hz the publisher's sixteen queued reports are 40 ms of slack, which a loaded
+    // machine's scheduler does not take away (at 1000 Hz, 16 ms, it did once with four busy
+    // processes on two cores: 6 reports dropped).
+    std::thread::sleep(std::time::Duration::from_secs(10));
     let mut out = String::new();
     std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut out).unwrap();
     assert!(child.wait().unwrap().success());
