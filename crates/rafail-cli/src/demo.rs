@@ -92,9 +92,11 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=16))]
     parallel_seeds: u16,
     /// With `--seeds`: continue an interrupted run in the same `--out`. A seed that finished
-    /// under the same settings (`seed-<N>/finished.json`: seed, counts, tasks and their spec
-    /// hashes, training and policy configuration, version) is kept, every other seed is run
-    /// again from scratch; the tables are those of an uninterrupted run.
+    /// with the same settings (`seed-<N>/finished.json`: seed, counts, tasks and their spec
+    /// hashes, scenario, training, baseline and policy configuration, and a hash of this binary)
+    /// is kept, a seed without a usable record is run again from scratch, and a seed finished
+    /// with other settings stops the run before any work; the tables are those of an
+    /// uninterrupted run.
     #[arg(long, requires = "seeds", conflicts_with = "force")]
     resume: bool,
 }
@@ -250,6 +252,9 @@ fn demo(args: &DemoArgs) -> Result<(), String> {
         return Ok(());
     };
     let seeds = seed_set.seeds();
+    if args.resume {
+        check_resumable(args, &seeds)?;
+    }
     let mut runs = Vec::with_capacity(seeds.len());
     for (&seed, evals) in seeds.iter().zip(run_seeds(args, &seeds)) {
         runs.push((seed, evals?));
@@ -320,20 +325,48 @@ fn run_seeds(args: &DemoArgs, seeds: &[u64]) -> Vec<SeedResult> {
 /// One seed's evaluations, or why it failed.
 type SeedResult = Result<Vec<rafail_eval::TaskEval>, String>;
 
+/// Before a resumed run does any work: no seed finished with other settings (a mistyped flag
+/// must not cost finished seeds; `--force` starts over), and the previous summary is removed
+/// (it is written again at the end).
+fn check_resumable(args: &DemoArgs, seeds: &[u64]) -> Result<(), String> {
+    let tasks = task_names(args)?;
+    for &seed in seeds {
+        let dir = args.out.join(format!("seed-{seed}"));
+        if let crate::finished::Record::OtherSettings(why) =
+            crate::finished::load(&dir, &seed_settings(args, seed)?, &tasks)
+        {
+            return Err(format!(
+                "{why}: resume with the flags and the build that started the run, or pass \
+                 --force instead of --resume to start over"
+            ));
+        }
+    }
+    for name in ["replicates.csv", "replicates.md"] {
+        let path = args.out.join(name);
+        if path.exists() {
+            std::fs::remove_file(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        }
+    }
+    Ok(())
+}
+
 /// One seed of `--seeds` into `OUT/seed-<N>/`, without the per-step traces (the summary needs
-/// the verdicts only; they are in the seed's report). With `--resume` a seed finished under the
+/// the verdicts only; they are in the seed's report). With `--resume` a seed finished with the
 /// same settings is read back instead; a finished seed is recorded for a later `--resume`.
 fn run_seed(args: &DemoArgs, seed: u64) -> SeedResult {
+    use crate::finished::Record;
     let out = args.out.join(format!("seed-{seed}"));
     let settings = seed_settings(args, seed)?;
     if args.resume {
-        match crate::finished::load(&out, &settings) {
-            Ok(Some(evals)) => {
+        match crate::finished::load(&out, &settings, &task_names(args)?) {
+            Record::Kept(evals) => {
                 eprintln!("== seed {seed}: finished earlier with these settings, kept");
                 return Ok(evals);
             }
-            Ok(None) => {}
-            Err(e) => eprintln!("== seed {seed}: {e}; running it again"),
+            Record::Absent => {}
+            // `check_resumable` stopped the run before any work.
+            Record::OtherSettings(why) => return Err(why),
+            Record::Unusable(why) => eprintln!("== seed {seed}: {why}; running it again"),
         }
         if out.exists() {
             std::fs::remove_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
@@ -343,6 +376,11 @@ fn run_seed(args: &DemoArgs, seed: u64) -> SeedResult {
     evals.iter_mut().for_each(|e| e.traces = Vec::new());
     crate::finished::record(&out, &settings, &evals)?;
     Ok(evals)
+}
+
+/// The names of the tasks a run evaluates, in order.
+fn task_names(args: &DemoArgs) -> Result<Vec<&'static str>, String> {
+    Ok(tasks(args)?.iter().map(|t| t.name).collect())
 }
 
 /// What a seed's tables depend on beyond the code: `--resume` keeps a seed only if these are
@@ -355,9 +393,12 @@ fn seed_settings(args: &DemoArgs, seed: u64) -> Result<serde_json::Value, String
         )
         .collect();
     let counts = counts(args);
+    let to_value = |v: Result<serde_json::Value, serde_json::Error>| v.map_err(|e| e.to_string());
+    let config = train_config(args, seed);
     Ok(serde_json::json!({
         "format": 1,
         "rafail": env!("CARGO_PKG_VERSION"),
+        "build": crate::finished::build_hash()?,
         "seed": seed,
         "demos": counts.demos,
         "rollouts": counts.rollouts,
@@ -365,14 +406,32 @@ fn seed_settings(args: &DemoArgs, seed: u64) -> Result<serde_json::Value, String
         "quick": args.quick,
         "baselines": !args.no_baselines,
         "tasks": tasks,
-        "training": serde_json::to_value(train_config(args, seed)).map_err(|e| e.to_string())?,
+        "scenario": to_value(serde_json::to_value(Scenario::default()))?,
+        "training": to_value(serde_json::to_value(&config))?,
+        "baseline_config": to_value(serde_json::to_value(baseline_config(args, seed, &config)))?,
         "policy": if args.policy {
-            serde_json::to_value(crate::policy::demo_config(args.quick, seed))
-                .map_err(|e| e.to_string())?
+            to_value(serde_json::to_value(crate::policy::demo_config(args.quick, seed)))?
         } else {
             serde_json::Value::Null
         },
     }))
+}
+
+/// The baselines' configuration of a run with `seed` (the Scene row on `config`'s budget).
+fn baseline_config(
+    args: &DemoArgs,
+    seed: u64,
+    config: &TrainConfig,
+) -> rafail_baselines::BaselineConfig {
+    if args.quick {
+        rafail_baselines::BaselineConfig::quick()
+    } else {
+        rafail_baselines::BaselineConfig {
+            seed,
+            ..Default::default()
+        }
+    }
+    .with_training_budget(config)
 }
 
 /// The detector's training configuration of a run with `seed`.
@@ -475,15 +534,7 @@ fn run_once(args: &DemoArgs, seed: u64, out: &Path) -> Result<Vec<rafail_eval::T
 
     // 2. Training, the tasks in parallel (burn's CPU backend uses one core per task).
     // The Scene row trains with RAFAIL's encoder and RND budget: the rows differ in input only.
-    let baseline_config = if args.quick {
-        rafail_baselines::BaselineConfig::quick()
-    } else {
-        rafail_baselines::BaselineConfig {
-            seed,
-            ..Default::default()
-        }
-    }
-    .with_training_budget(&config);
+    let baseline_config = baseline_config(args, seed, &config);
     let train_started = Instant::now();
     let total_stages = tasks.len() * rafail_train::Stage::ALL.len();
     let progress = bar(total_stages, "train");

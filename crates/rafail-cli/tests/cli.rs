@@ -940,7 +940,34 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
         resumed_csv, csv,
         "a resumed run's tables are an uninterrupted run's"
     );
-    // (Other settings run a seed again: finished.rs's tests.) --resume needs --seeds.
+    let resumed_md = std::fs::read_to_string(tmp.join("reps/replicates.md")).unwrap();
+    assert_eq!(resumed_md, md, "and so are the pooled tables");
+    // Other flags stop a resumed run before any work, and keep what was finished.
+    let other = rafail(
+        &[
+            "demo",
+            "--quick",
+            "--no-baselines",
+            "--task",
+            "pickplace",
+            "--rollouts",
+            "3",
+            "--seeds",
+            "1,2",
+            "--out",
+            "reps",
+            "--resume",
+        ],
+        &tmp,
+    );
+    let stderr = String::from_utf8_lossy(&other.stderr).to_string();
+    assert!(!other.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("finished with other settings (`rollouts` differs)"),
+        "{stderr}"
+    );
+    assert!(tmp.join("reps/seed-1/finished.json").exists());
+    // --resume needs --seeds.
     let refused = rafail(&["demo", "--quick", "--resume", "--out", "reps"], &tmp);
     let stderr = String::from_utf8_lossy(&refused.stderr).to_string();
     assert!(
@@ -2114,7 +2141,7 @@ fn a_node_whose_output_is_not_read_keeps_publishing() {
             "--rate-hz",
             "400",
             "--max-ticks",
-            "4000",
+            "6000",
             "--verbose",
         ])
         .current_dir(&dir)
@@ -2122,16 +2149,17 @@ fn a_node_whose_output_is_not_read_keeps_publishing() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    // A line per tick (about 39 bytes): 4000 are 1300 more than a 64 KiB pipe and the node's
-    // 1024-line console queue hold. At 400 Hz the publisher's sixteen queued reports are 40 ms of slack, which a loaded
-    // machine's scheduler does not take away (at 1000 Hz, 16 ms, it did once with four busy
-    // processes on two cores: 6 reports dropped).
-    std::thread::sleep(std::time::Duration::from_secs(10));
+    // A line per tick (about 39 bytes): 6000 are 3300 more than a 64 KiB pipe and the node's
+    // 1024-line console queue hold (lines drop from about 6.8 s on; read at 12 s, the node
+    // stops at 15 s). At 400 Hz the publisher's sixteen queued reports are 40 ms of slack,
+    // which a loaded machine's scheduler does not take away (at 1000 Hz, 16 ms, it did once
+    // with four busy processes on two cores: 6 reports dropped).
+    std::thread::sleep(std::time::Duration::from_secs(12));
     let mut out = String::new();
     std::io::Read::read_to_string(&mut child.stdout.take().unwrap(), &mut out).unwrap();
     assert!(child.wait().unwrap().success());
     let last = out.lines().last().unwrap_or_default();
-    assert!(last.starts_with("stopped after 4000 ticks"), "{last}");
+    assert!(last.starts_with("stopped after 6000 ticks"), "{last}");
     assert!(!last.contains("reports_dropped"), "{last}");
     assert!(
         out.contains(" lines dropped: the output was not read)"),
