@@ -130,14 +130,18 @@ fn first_difference(recorded: &serde_json::Value, wanted: &serde_json::Value) ->
 }
 
 /// A hash of the running binary: a seed finished by another build (other code, the same
-/// flags) is not kept.
+/// flags) is not kept. Read and hashed once per process (every seed's settings carry it).
 pub fn build_hash() -> Result<String, String> {
-    let exe = std::env::current_exe().map_err(|e| format!("the running binary: {e}"))?;
-    let bytes = std::fs::read(&exe).map_err(|e| format!("{}: {e}", exe.display()))?;
-    Ok(format!(
-        "{:016x}",
-        firmware_like_runtime::hash::fnv1a64(&bytes)
-    ))
+    static HASH: std::sync::OnceLock<Result<String, String>> = std::sync::OnceLock::new();
+    HASH.get_or_init(|| {
+        let exe = std::env::current_exe().map_err(|e| format!("the running binary: {e}"))?;
+        let bytes = std::fs::read(&exe).map_err(|e| format!("{}: {e}", exe.display()))?;
+        Ok(format!(
+            "{:016x}",
+            firmware_like_runtime::hash::fnv1a64(&bytes)
+        ))
+    })
+    .clone()
 }
 
 #[cfg(test)]

@@ -827,22 +827,15 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
         "{}",
         String::from_utf8_lossy(&both.stderr)
     );
+    // One pickplace task, quick, into `reps`: what every run of this test shares.
+    let demo_args = |rollouts: &'static str, rest: &[&'static str]| -> Vec<&'static str> {
+        let mut args = vec!["demo", "--quick", "--no-baselines", "--task", "pickplace"];
+        args.extend(["--rollouts", rollouts, "--out", "reps"]);
+        args.extend(rest);
+        args
+    };
     let out = rafail_ok(
-        &[
-            "demo",
-            "--quick",
-            "--no-baselines",
-            "--task",
-            "pickplace",
-            "--rollouts",
-            "4",
-            "--seeds",
-            "1,2,1",
-            "--parallel-seeds",
-            "2",
-            "--out",
-            "reps",
-        ],
+        &demo_args("4", &["--seeds", "1,2,1", "--parallel-seeds", "2"]),
         &tmp,
     );
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
@@ -911,23 +904,7 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
     // An interrupted run resumed: seed 1 finished (kept, not run again), seed 2 did not (its
     // marker gone: run again from scratch). The tables equal the uninterrupted run's.
     std::fs::remove_file(tmp.join("reps/seed-2/finished.json")).unwrap();
-    let resumed = rafail_ok(
-        &[
-            "demo",
-            "--quick",
-            "--no-baselines",
-            "--task",
-            "pickplace",
-            "--rollouts",
-            "4",
-            "--seeds",
-            "1,2",
-            "--out",
-            "reps",
-            "--resume",
-        ],
-        &tmp,
-    );
+    let resumed = rafail_ok(&demo_args("4", &["--seeds", "1,2", "--resume"]), &tmp);
     let stderr = String::from_utf8_lossy(&resumed.stderr).to_string();
     assert!(
         stderr.contains("== seed 1: finished earlier with these settings, kept"),
@@ -943,23 +920,7 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
     let resumed_md = std::fs::read_to_string(tmp.join("reps/replicates.md")).unwrap();
     assert_eq!(resumed_md, md, "and so are the pooled tables");
     // Other flags stop a resumed run before any work, and keep what was finished.
-    let other = rafail(
-        &[
-            "demo",
-            "--quick",
-            "--no-baselines",
-            "--task",
-            "pickplace",
-            "--rollouts",
-            "3",
-            "--seeds",
-            "1,2",
-            "--out",
-            "reps",
-            "--resume",
-        ],
-        &tmp,
-    );
+    let other = rafail(&demo_args("3", &["--seeds", "1,2", "--resume"]), &tmp);
     let stderr = String::from_utf8_lossy(&other.stderr).to_string();
     assert!(!other.status.success(), "{stderr}");
     assert!(
