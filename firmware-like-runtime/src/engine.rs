@@ -798,13 +798,20 @@ impl<
         }
         let results: [AtomicU32; R] = core::array::from_fn(|_| AtomicU32::new(0));
         let (scene, rnd, layout) = (&self.scene, &self.rnd, &self.state.rnd_layout);
-        let relationships = self.state.task.relationships;
+        let task = self.state.task;
+        let relationships = task.relationships;
         let job = |encoder: &mut Encoder<P, K, WMAX, CAT, S, L, ENC>,
                    scratch: &mut RndScratch,
                    i: usize| {
             let k = items[i];
             let rel = &relationships[k];
-            scene.pair_cloud(usize::from(rel.a), usize::from(rel.b), encoder.cloud_mut());
+            let sampling = task.pair_sampling(rel);
+            scene.pair_cloud(
+                usize::from(rel.a),
+                usize::from(rel.b),
+                sampling,
+                encoder.cloud_mut(),
+            );
             let z = encoder.forward();
             let score = rnd::score(layout, &rnd[k], z, progress, scratch);
             results[k].store(score.to_bits(), Ordering::Relaxed);
@@ -832,7 +839,9 @@ impl<
                 continue;
             }
             let (a, b) = (usize::from(rel.a), usize::from(rel.b));
-            self.scene.pair_cloud(a, b, self.encoder.cloud_mut());
+            let sampling = self.state.task.pair_sampling(rel);
+            self.scene
+                .pair_cloud(a, b, sampling, self.encoder.cloud_mut());
             let mut z = [0.0_f32; L];
             let latent = &mut z[..self.state.rnd_layout.latent];
             let score = networks

@@ -18,6 +18,16 @@
 //!
 //! Sampling happens once per entity per tick, not per relationship: every pair containing an
 //! entity sees the same sample of it.
+//!
+//! # Environment entities: the part near the partner
+//! An environment entity (a table top) spans the camera's view, so a uniform sample of it spreads
+//! over the whole frame and the pair cloud encodes where the partner stands on it and the
+//! sample's noise, not the contact between them. With [`EntitySampling::NearPartner`] the pair
+//! takes the `P / 2` points of that entity nearest to the partner's centroid instead (ties by
+//! point index; fewer points are repeated in order of distance), so the relationship sees the
+//! patch the partner stands on or hovers over, and moving both along the table changes nothing.
+
+use heapless::binary_heap::{BinaryHeap, Max};
 
 use crate::layout::PAIR_FEATURES;
 use crate::limits::BACKGROUND_ENTITY;
@@ -27,6 +37,16 @@ use crate::report::InputReport;
 
 /// Seed of the per-entity sampling permutation (entity `e` uses `SAMPLE_SEED ^ e`).
 pub const SAMPLE_SEED: u64 = 0x5241_4641_494c_0001;
+
+/// Which points of an entity a pair cloud takes (see the module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum EntitySampling {
+    /// The entity's fixed-seed sample, the same in every pair.
+    #[default]
+    Sample,
+    /// The `P / 2` points of the entity nearest to the partner entity's centroid.
+    NearPartner,
+}
 
 /// Summary of one entity's accepted points, the auxiliary estimator's input.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -184,13 +204,28 @@ impl<const N: usize, const E: usize, const P: usize> Scene<N, E, P> {
         }
     }
 
-    /// Writes the pair cloud of entities `a` and `b` (both observed) into `cloud`.
-    pub fn pair_cloud(&self, a: usize, b: usize, cloud: &mut [[f32; PAIR_FEATURES]; P]) {
+    /// Writes the pair cloud of entities `a` and `b` (both observed) into `cloud`, each side's
+    /// points chosen by its `sampling`.
+    pub fn pair_cloud(
+        &self,
+        a: usize,
+        b: usize,
+        sampling: [EntitySampling; 2],
+        cloud: &mut [[f32; PAIR_FEATURES]; P],
+    ) {
         let m = P / 2;
+        let mut near = [0_u16; P];
         let mut sum = [0.0_f64; 3];
-        for (k, &e) in [a, b].iter().enumerate() {
-            for s in 0..m {
-                let p = self.xyz[usize::from(self.samples[e][s])];
+        for (k, (&e, partner)) in [a, b].iter().zip([b, a]).enumerate() {
+            let chosen: &[u16] = match sampling[k] {
+                EntitySampling::Sample => &self.samples[e][..m],
+                EntitySampling::NearPartner => {
+                    self.nearest(e, self.summary[partner].centroid, &mut near[..m]);
+                    &near[..m]
+                }
+            };
+            for (s, &index) in chosen.iter().enumerate() {
+                let p = self.xyz[usize::from(index)];
                 let row = &mut cloud[k * m + s];
                 row[..3].copy_from_slice(&p);
                 row[3] = if k == 0 { 1.0 } else { 0.0 };
@@ -207,6 +242,45 @@ impl<const N: usize, const E: usize, const P: usize> Scene<N, E, P> {
             }
         }
     }
+
+    /// Fills `out` with the indices of entity `e`'s points nearest to `to`, nearest first (ties
+    /// by point index), repeating them in that order when the entity has fewer points than `out`
+    /// holds. A bounded max-heap of `(distance, index)` keys: `O(n log P)`, no allocation.
+    fn nearest(&self, e: usize, to: [f32; 3], out: &mut [u16]) {
+        let mut heap: BinaryHeap<u64, Max, P> = BinaryHeap::new();
+        for &index in self.group(e) {
+            let key = nearness_key(self.xyz[usize::from(index)], to, index);
+            if heap.len() < out.len() {
+                // Cannot fail: the heap holds at most `out.len() <= P` keys.
+                let _ = heap.push(key);
+            } else if heap.peek().is_some_and(|&worst| key < worst) {
+                let _ = heap.pop();
+                let _ = heap.push(key);
+            }
+        }
+        let found = heap.len();
+        if found == 0 {
+            return;
+        }
+        // Popped farthest first: fill from the back so that `out` runs nearest first.
+        for slot in (0..found).rev() {
+            out[slot] = heap.pop().map_or(0, |key| key as u16);
+        }
+        for s in found..out.len() {
+            out[s] = out[s % found];
+        }
+    }
+}
+
+/// Orders points by their squared distance to `to`, then by index: the distance's bits (a
+/// non-negative float's bits order like its value; NaN, impossible for finite points, last)
+/// above the point index.
+fn nearness_key(p: [f32; 3], to: [f32; 3], index: u16) -> u64 {
+    let d2: f32 = (0..3)
+        .map(|axis| (p[axis] - to[axis]) * (p[axis] - to[axis]))
+        .sum();
+    let bits = if d2.is_nan() { u32::MAX } else { d2.to_bits() };
+    (u64::from(bits) << 16) | u64::from(index)
 }
 
 #[cfg(test)]
@@ -214,12 +288,17 @@ mod tests {
     extern crate std;
     use super::*;
     use std::boxed::Box;
+    use std::vec;
     use std::vec::Vec;
 
     type TestScene = Scene<64, 3, 8>;
 
     fn scene() -> Box<TestScene> {
-        let mut slot = Box::<TestScene>::new_uninit();
+        zeroed_scene()
+    }
+
+    fn zeroed_scene<const N: usize, const E: usize, const P: usize>() -> Box<Scene<N, E, P>> {
+        let mut slot = Box::<Scene<N, E, P>>::new_uninit();
         // SAFETY: a Scene is valid when all-zero (integers and floats only).
         unsafe {
             slot.as_mut_ptr().write_bytes(0, 1);
@@ -266,7 +345,7 @@ mod tests {
         assert!(e0.iter().all(|&i| i < 10));
 
         let mut cloud = [[0.0; PAIR_FEATURES]; 8];
-        s.pair_cloud(0, 1, &mut cloud);
+        s.pair_cloud(0, 1, [EntitySampling::Sample; 2], &mut cloud);
         for axis in 0..3 {
             let mean: f32 = cloud.iter().map(|r| r[axis]).sum::<f32>() / 8.0;
             assert!(mean.abs() < 1e-6);
@@ -275,6 +354,94 @@ mod tests {
         assert!(cloud[4..].iter().all(|r| r[3] == 0.0 && r[4] == 1.0));
         assert_eq!(s.summary(1).count, 2);
         assert_eq!(s.summary(1).extent, [1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn near_partner_takes_the_nearest_points_nearest_first_ties_by_index_and_repeats() {
+        let mut s = scene();
+        // Entity 0: one point at x = 2.5; entity 1 (the environment): 6 points on the x axis,
+        // two of them equally near.
+        let mut pts = vec![ObservedPoint {
+            xyz: [2.5, 0.0, 0.0],
+            entity: 0,
+        }];
+        for x in [9.0, 2.0, 3.0, 0.0, 2.4, 7.0] {
+            pts.push(ObservedPoint {
+                xyz: [x, 0.0, 0.0],
+                entity: 1,
+            });
+        }
+        s.ingest(&pts, 1, &mut InputReport::default());
+        let mut near = [0_u16; 4];
+        s.nearest(1, s.summary(0).centroid, &mut near);
+        // Distances 0.1 (index 5), 0.5 (2 and 3, by index), then 2.5 (index 4).
+        assert_eq!(near, [5, 2, 3, 4]);
+        let mut cloud = [[0.0; PAIR_FEATURES]; 8];
+        let sampling = [EntitySampling::Sample, EntitySampling::NearPartner];
+        s.pair_cloud(0, 1, sampling, &mut cloud);
+        let xs: Vec<f32> = cloud[4..].iter().map(|r| r[0]).collect();
+        let shift = cloud[0][0] - 2.5;
+        assert_eq!(xs, [2.4 + shift, 2.0 + shift, 3.0 + shift, 0.0 + shift]);
+        // Fewer points than the pair's half: all of them, repeated nearest first.
+        let mut few = scene();
+        few.ingest(&pts[..3], 1, &mut InputReport::default());
+        let mut near = [0_u16; 4];
+        few.nearest(1, few.summary(0).centroid, &mut near);
+        assert_eq!(near, [2, 1, 2, 1]);
+    }
+
+    #[test]
+    fn near_partner_clouds_do_not_change_when_the_partner_moves_over_a_uniform_environment() {
+        // A 40 x 40 grid of 1/64 m (the table) and a small object over it; the object moved by
+        // whole grid steps sees the same patch; the whole-table sample does not. Binary
+        // fractions keep every distance exact, so ties fall the same way at both places.
+        type Big = Scene<2048, 2, 64>;
+        let step = 1.0 / 64.0;
+        let cloud_at = |offset: [f32; 2], sampling: [EntitySampling; 2]| {
+            let mut pts = Vec::new();
+            for i in 0..40 {
+                for j in 0..40 {
+                    pts.push(ObservedPoint {
+                        xyz: [i as f32 * step, j as f32 * step, 0.0],
+                        entity: 1,
+                    });
+                }
+            }
+            for k in 0..32 {
+                let (dx, dz) = ((k % 4) as f32 / 128.0, (k / 4) as f32 / 64.0);
+                pts.push(ObservedPoint {
+                    xyz: [
+                        0.125 + offset[0] + dx,
+                        0.25 + 1.0 / 256.0 + offset[1],
+                        0.03125 + dz,
+                    ],
+                    entity: 0,
+                });
+            }
+            let mut s: Box<Big> = zeroed_scene();
+            s.ingest(&pts, 1, &mut InputReport::default());
+            let mut cloud = [[0.0; PAIR_FEATURES]; 64];
+            s.pair_cloud(0, 1, sampling, &mut cloud);
+            cloud
+        };
+        let moved_by = [8.0 * step, 6.0 * step];
+        let near = [EntitySampling::Sample, EntitySampling::NearPartner];
+        let (here, there) = (cloud_at([0.0; 2], near), cloud_at(moved_by, near));
+        for (a, b) in here.iter().zip(&there) {
+            for axis in 0..3 {
+                assert!((a[axis] - b[axis]).abs() < 1e-5, "{a:?} against {b:?}");
+            }
+        }
+        let whole = [EntitySampling::Sample; 2];
+        let (here, there) = (cloud_at([0.0; 2], whole), cloud_at(moved_by, whole));
+        let moved = here
+            .iter()
+            .zip(&there)
+            .any(|(a, b)| (a[0] - b[0]).abs() > 0.01);
+        assert!(
+            moved,
+            "the whole-view sample encodes where the object stands"
+        );
     }
 
     #[test]

@@ -6,6 +6,7 @@
 //! can never reach a robot as a malformed table.
 
 use crate::limits;
+use crate::pair::EntitySampling;
 
 /// What an entity is in the scene; decides nothing at run time, documents the spec and lets
 /// tools (the simulator, the labelers) treat robot parts differently.
@@ -326,6 +327,15 @@ const fn progress_tolerance_ok(value: f32) -> bool {
 }
 
 impl TaskTable {
+    /// How relationship `rel`'s pair cloud takes each of its entities' points (`pair` module
+    /// docs): an environment entity contributes its part near the partner, any other its sample.
+    pub fn pair_sampling(&self, rel: &RelationshipInfo) -> [EntitySampling; 2] {
+        [rel.a, rel.b].map(|e| match self.entities[usize::from(e)].kind {
+            EntityKind::Environment => EntitySampling::NearPartner,
+            EntityKind::RobotPart | EntityKind::MovableObject => EntitySampling::Sample,
+        })
+    }
+
     /// Checks every invariant the runtime relies on. `const`, so generated tables are checked
     /// by the compiler.
     pub const fn validate(&self) -> Result<(), TableDefect> {

@@ -13,7 +13,7 @@
 
 use std::fmt::Write;
 
-use firmware_like_runtime::tables::CalibrationRule;
+use firmware_like_runtime::tables::{CalibrationRule, EntityKind};
 
 use crate::model::TaskSpec;
 
@@ -99,6 +99,16 @@ pub fn canonical_text(spec: &TaskSpec) -> String {
         "training.progress_tolerance",
         &float(spec.training.progress_tolerance),
     );
+    // Added later: an environment entity's pair-cloud points are its part near the partner
+    // (runtime `pair` module), no longer its whole-view sample. Written only for specs with an
+    // environment entity, whose models the change invalidates; the others' hashes stay.
+    for entity in spec
+        .entities
+        .iter()
+        .filter(|entity| entity.kind == EntityKind::Environment)
+    {
+        line("pairs.near_partner", &entity.name);
+    }
     out
 }
 
@@ -153,6 +163,14 @@ kind = "movable_object"
         let spec = parse_spec("a.toml", SPEC).unwrap();
         assert_eq!(spec.spec_hash(), 0xe87a_6ac5_42b0_5504);
         assert!(!canonical_text(&spec).contains("calibration"));
+        assert!(!canonical_text(&spec).contains("pairs."));
+    }
+
+    #[test]
+    fn an_environment_entity_is_marked_as_sampled_near_its_partner() {
+        let spec = SPEC.replace("kind = \"movable_object\"", "kind = \"environment\"");
+        let text = canonical_text(&parse_spec("a.toml", &spec).unwrap());
+        assert!(text.ends_with("pairs.near_partner=cup\n"), "{text}");
     }
 
     #[test]
@@ -168,6 +186,7 @@ kind = "movable_object"
             format!("{SPEC}[detection]\nprogress_regression = true\n"),
             format!("{SPEC}[detection]\ncalibration = \"detector\"\n"),
             format!("{SPEC}[training]\nprogress_tolerance = 0.2\n"),
+            SPEC.replace("kind = \"movable_object\"", "kind = \"environment\""),
             SPEC.replace("name = \"demo\"", "name = \"demo2\""),
         ] {
             assert_ne!(
