@@ -388,6 +388,20 @@ mod tests {
         let mut near = [0_u16; 4];
         few.nearest(1, few.summary(0).centroid, &mut near);
         assert_eq!(near, [2, 1, 2, 1]);
+        // Hostile coordinates: squared distances overflow to infinity and fall back on the
+        // index order, never on NaN.
+        let mut far = scene();
+        let huge: Vec<ObservedPoint> = [(0, 0.0), (1, 3e38), (1, -3e38), (1, 2e38), (1, 1.0)]
+            .iter()
+            .map(|&(entity, x)| ObservedPoint {
+                xyz: [x, x, x],
+                entity,
+            })
+            .collect();
+        far.ingest(&huge, 1, &mut InputReport::default());
+        let mut near = [0_u16; 4];
+        far.nearest(1, far.summary(0).centroid, &mut near);
+        assert_eq!(near, [4, 1, 2, 3]);
     }
 
     #[test]
