@@ -799,19 +799,11 @@ impl<
         let results: [AtomicU32; R] = core::array::from_fn(|_| AtomicU32::new(0));
         let (scene, rnd, layout) = (&self.scene, &self.rnd, &self.state.rnd_layout);
         let task = self.state.task;
-        let relationships = task.relationships;
         let job = |encoder: &mut Encoder<P, K, WMAX, CAT, S, L, ENC>,
                    scratch: &mut RndScratch,
                    i: usize| {
             let k = items[i];
-            let rel = &relationships[k];
-            let sampling = task.pair_sampling(rel);
-            scene.pair_cloud(
-                usize::from(rel.a),
-                usize::from(rel.b),
-                sampling,
-                encoder.cloud_mut(),
-            );
+            scene.relationship_cloud(task, &task.relationships[k], encoder.cloud_mut());
             let z = encoder.forward();
             let score = rnd::score(layout, &rnd[k], z, progress, scratch);
             results[k].store(score.to_bits(), Ordering::Relaxed);
@@ -838,10 +830,8 @@ impl<
             if !observed[k] {
                 continue;
             }
-            let (a, b) = (usize::from(rel.a), usize::from(rel.b));
-            let sampling = self.state.task.pair_sampling(rel);
             self.scene
-                .pair_cloud(a, b, sampling, self.encoder.cloud_mut());
+                .relationship_cloud(self.state.task, rel, self.encoder.cloud_mut());
             let mut z = [0.0_f32; L];
             let latent = &mut z[..self.state.rnd_layout.latent];
             let score = networks

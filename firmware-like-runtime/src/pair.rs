@@ -34,6 +34,7 @@ use crate::limits::BACKGROUND_ENTITY;
 use crate::observation::ObservedPoint;
 use crate::prng::SplitMix64;
 use crate::report::InputReport;
+use crate::tables::{RelationshipInfo, TaskTable};
 
 /// Seed of the per-entity sampling permutation (entity `e` uses `SAMPLE_SEED ^ e`).
 pub const SAMPLE_SEED: u64 = 0x5241_4641_494c_0001;
@@ -241,6 +242,19 @@ impl<const N: usize, const E: usize, const P: usize> Scene<N, E, P> {
                 row[axis] -= centroid[axis];
             }
         }
+    }
+
+    /// Writes the pair cloud of `task`'s relationship `rel` (both entities observed) into
+    /// `cloud`, each entity's points chosen as the task's table says
+    /// ([`TaskTable::pair_sampling`]): what the engine and the training tools encode.
+    pub fn relationship_cloud(
+        &self,
+        task: &TaskTable,
+        rel: &RelationshipInfo,
+        cloud: &mut [[f32; PAIR_FEATURES]; P],
+    ) {
+        let (a, b) = (usize::from(rel.a), usize::from(rel.b));
+        self.pair_cloud(a, b, task.pair_sampling(rel), cloud);
     }
 
     /// Fills `out` with the indices of entity `e`'s points nearest to `to`, nearest first (ties

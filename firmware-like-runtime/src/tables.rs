@@ -8,8 +8,9 @@
 use crate::limits;
 use crate::pair::EntitySampling;
 
-/// What an entity is in the scene; decides nothing at run time, documents the spec and lets
-/// tools (the simulator, the labelers) treat robot parts differently.
+/// What an entity is in the scene: documents the spec, lets tools (the simulator, the labelers)
+/// treat robot parts differently, and decides one thing at run time: an environment entity's
+/// points in a pair cloud are its part near the partner ([`TaskTable::pair_sampling`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum EntityKind {
     /// A part of the robot, for example the gripper.

@@ -119,7 +119,7 @@ fn load_with<const N: usize, const E: usize, const P: usize>(
         for (k, rel) in task.relationships.iter().enumerate() {
             let (a, b) = (usize::from(rel.a), usize::from(rel.b));
             if scene.observed(a) && scene.observed(b) {
-                scene.pair_cloud(a, b, task.pair_sampling(rel), &mut cloud);
+                scene.relationship_cloud(task, rel, &mut cloud);
                 let at = (f * r + k) * P * PAIR_FEATURES;
                 clouds[at..at + P * PAIR_FEATURES].copy_from_slice(cloud.as_flattened());
                 observed[f * r + k] = true;
