@@ -494,6 +494,32 @@ mod tests {
     }
 
     #[test]
+    fn the_documented_shifted_sensor_changes_only_camera_noise_and_object_sizes() {
+        let text = include_str!("../../../docs/scenarios/shifted-sensor.toml");
+        let shifted = Scenario::from_toml(text).unwrap();
+        let default = Scenario::default();
+        assert_eq!(shifted.camera.position, [1.05, -0.45, 0.9]);
+        assert_eq!(shifted.noise.depth_sigma_at_1m, 0.0045);
+        assert_eq!(shifted.objects.cup_radius, 0.04);
+        // Everything else is the default benchmark.
+        let restored = Scenario {
+            camera: CameraConfig {
+                position: default.camera.position,
+                ..shifted.camera.clone()
+            },
+            noise: default.noise.clone(),
+            objects: ObjectConfig {
+                cylinder_radius: default.objects.cylinder_radius,
+                cup_radius: default.objects.cup_radius,
+                bowl_radius: default.objects.bowl_radius,
+                ..shifted.objects.clone()
+            },
+            ..shifted
+        };
+        assert_eq!(restored, default);
+    }
+
+    #[test]
     fn partial_files_take_defaults_and_typos_are_errors() {
         let scenario = Scenario::from_toml("[camera]\nwidth = 160\nheight = 144\n").unwrap();
         assert_eq!(scenario.camera.width, 160);
