@@ -611,6 +611,7 @@ pub fn export(task: &'static TaskTable, bundle: &Bundle) -> Result<Exported, Exp
         progress_regression: task.detection.progress_regression,
         progress_threshold: bundle.progress_threshold,
         calibration_rule: task.detection.calibration.as_str().to_string(),
+        combine: task.detection.combine.as_str().to_string(),
         thresholds: task
             .relationships
             .iter()

@@ -59,6 +59,12 @@ pub struct Manifest {
     /// were all `relationship`.
     #[serde(default = "relationship_rule")]
     pub calibration_rule: String,
+    /// The spec's `detection.combine`: `max` (a relationship fires over its own threshold) or
+    /// `sum` (the detector fires when the relationships' shares of their thresholds add up to
+    /// more than 1, attributed to the largest). Absent in manifests written before it
+    /// existed, which were all `max`.
+    #[serde(default = "max_combine")]
+    pub combine: String,
     /// Conformal threshold per relationship, in spec order.
     pub thresholds: Vec<Threshold>,
     /// How the thresholds were calibrated.
@@ -171,6 +177,10 @@ pub(crate) fn method_name(code: u8) -> String {
         1 => "cross-fit".to_string(),
         other => format!("unknown-{other}"),
     }
+}
+
+fn max_combine() -> String {
+    "max".to_string()
 }
 
 fn relationship_rule() -> String {

@@ -351,6 +351,7 @@ fn the_manifest_describes_the_export_and_round_trips() {
     assert_eq!(m.progress_threshold, bundle.progress_threshold);
     assert_eq!(m.progress_threshold.is_some(), m.progress_regression);
     assert_eq!(m.calibration_rule, task.detection.calibration.as_str());
+    assert_eq!(m.combine, task.detection.combine.as_str());
     let thresholds: Vec<(&str, f32)> = m
         .thresholds
         .iter()

@@ -1,6 +1,7 @@
 //! The alarm decision (METHOD.md 1.4-1.5): per relationship a gate, weight or no-gate rule
 //! against its conformal threshold, optionally on the moving average of its gated statistic
 //! ([`Evidence`]), the persistence that rule must show before the relationship fires, the
+//! summed rule across relationships (`detection.combine = "sum"`, [`fire_summed`]), the
 //! attribution of the tick's firing, and the episode latch.
 
 use crate::report::{Alarm, RelationshipReport};
@@ -105,6 +106,62 @@ pub fn decide_on_evidence(
         evidence_ticks,
     );
     (average > threshold, average / threshold)
+}
+
+/// Relationship `k`'s share of the summed rule at one tick (`detection.combine = "sum"`): the
+/// statistic its own rule compares ([`gated_statistic`], or its moving average with
+/// `evidence_ticks > 1`) over its threshold, 0 for a NaN (a failed score decides nothing).
+/// `ratio` is what [`decide_on_evidence`] returned for the tick; call it after that, once per
+/// observed relationship. An unobserved relationship's share is 0.
+pub fn summed_share(
+    mode: GateMode,
+    theta_imp: f32,
+    importance: f32,
+    score: f32,
+    threshold: f32,
+    ratio: f32,
+    evidence_ticks: u16,
+) -> f32 {
+    let share = if evidence_ticks <= 1 {
+        // `decide`'s ratio is the raw score's under a closed gate; the sum takes what the
+        // rule compares.
+        gated_statistic(mode, theta_imp, importance, score) / threshold
+    } else {
+        ratio
+    };
+    if share.is_nan() { 0.0 } else { share }
+}
+
+/// The summed rule on one tick (`detection.combine = "sum"`): the detector's rule holds when
+/// the relationships' `shares` ([`summed_share`]) add up to more than 1, i.e. when
+/// `sum_k e_k / c_k > theta` for thresholds `theta * c_k`; it fires once it held on
+/// `persistence_ticks` consecutive ticks (`streak`, one for the detector). A firing tick is
+/// attributed to the relationship with the largest share (the lowest index on a tie), which
+/// gets `fired` and the summed ratio; every other relationship's `fired` is cleared (their
+/// ratios stay their own shares). Calibration takes the same sum
+/// (`rafail_train::conformal::detector_statistics`).
+pub fn fire_summed(
+    relationships: &mut [RelationshipReport],
+    shares: &[f32],
+    streak: &mut Streak,
+    persistence_ticks: u16,
+) {
+    let total: f32 = shares.iter().sum();
+    let mut largest: Option<(usize, f32)> = None;
+    for (k, &share) in shares.iter().enumerate() {
+        if share > 0.0 && largest.is_none_or(|(_, s)| share > s) {
+            largest = Some((k, share));
+        }
+    }
+    for rel in relationships.iter_mut() {
+        rel.fired = false;
+    }
+    if streak.update(total > 1.0, persistence_ticks)
+        && let Some((k, _)) = largest
+    {
+        relationships[k].fired = true;
+        relationships[k].ratio = total;
+    }
 }
 
 /// How far the task's progress has fallen back in the episode (`detection.progress_regression`):
@@ -333,6 +390,59 @@ mod tests {
             |e: &mut Evidence, imp| decide_on_evidence(GateMode::Gate, 0.5, imp, 4.0, 1.5, e, 2);
         assert_eq!(d(&mut e, 0.9), (true, 2.0 / 1.5));
         assert_eq!(d(&mut e, 0.1), (false, 1.0 / 1.5));
+    }
+
+    #[test]
+    fn the_summed_rule_fires_on_shares_over_one_and_names_the_largest() {
+        let rel = |observed| RelationshipReport {
+            observed,
+            ..RelationshipReport::default()
+        };
+        // Two relationships each under their threshold, together over it.
+        let mut tick = [rel(true), rel(true), rel(false)];
+        let mut streak = Streak::default();
+        fire_summed(&mut tick, &[0.4, 0.7, 0.0], &mut streak, 1);
+        assert!(!tick[0].fired && tick[1].fired && !tick[2].fired);
+        assert!((tick[1].ratio - 1.1).abs() < 1e-6);
+        assert_eq!(attribute(&tick), Some(1));
+        // Under 1 in all: nothing fires, the streak restarts.
+        fire_summed(&mut tick, &[0.4, 0.5, 0.0], &mut streak, 1);
+        assert_eq!(attribute(&tick), None);
+        assert_eq!(streak.ticks(), 0);
+        // With persistence the sum must hold on consecutive ticks.
+        let mut streak = Streak::default();
+        let fired = [1.2_f32, 1.5, 1.3].map(|share| {
+            fire_summed(&mut tick, &[share, 0.0, 0.0], &mut streak, 2);
+            attribute(&tick)
+        });
+        assert_eq!(fired, [None, Some(0), Some(0)]);
+        // A tie goes to the lowest index.
+        fire_summed(&mut tick, &[0.6, 0.6, 0.0], &mut streak, 1);
+        assert_eq!(attribute(&tick), Some(0));
+    }
+
+    #[test]
+    fn a_share_is_what_the_rule_compares_and_nan_adds_nothing() {
+        // Per tick: a closed gate contributes nothing although `decide`'s ratio is 2.
+        let (_, ratio) = decide(GateMode::Gate, 0.5, 0.2, 2.0, 1.0);
+        assert_eq!(ratio, 2.0);
+        assert_eq!(
+            summed_share(GateMode::Gate, 0.5, 0.2, 2.0, 1.0, ratio, 1),
+            0.0
+        );
+        assert_eq!(
+            summed_share(GateMode::Weight, 0.5, 0.25, 2.0, 1.0, 0.5, 1),
+            0.5
+        );
+        // Averaged: the average over the threshold, as `decide_on_evidence` returned it.
+        assert_eq!(
+            summed_share(GateMode::Gate, 0.5, 0.9, 2.0, 1.0, 0.75, 4),
+            0.75
+        );
+        assert_eq!(
+            summed_share(GateMode::None, 0.5, 0.9, f32::NAN, 1.0, f32::NAN, 4),
+            0.0
+        );
     }
 
     #[test]

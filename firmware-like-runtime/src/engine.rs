@@ -37,7 +37,9 @@
 //!    with `detection.evidence_ticks > 1` on the moving average of the gated score
 //!    ([`decision::Evidence`], which decays while the relationship is unobserved).
 //! 5. The persistence: a relationship fires once its rule held on `persistence_ticks`
-//!    consecutive evaluated ticks ([`decision::Streak`]).
+//!    consecutive evaluated ticks ([`decision::Streak`]). With `detection.combine = "sum"` the
+//!    detector's rule is instead the relationships' summed share of their thresholds over 1,
+//!    with one streak, and the largest share fires ([`decision::fire_summed`]).
 //! 6. The firing relationship (highest ratio) and the episode latch.
 //!
 //! Relationships in spec order, a fixed operation order: the same observations give the same
@@ -63,7 +65,7 @@ use crate::plan::Plan;
 use crate::report::{InputReport, RelationshipReport, Source, TickReport, TickStatus, TickTiming};
 use crate::rnd::{self, RndScratch};
 use crate::schedule::{Engine, Slot};
-use crate::tables::{GateMode, TaskTable};
+use crate::tables::{Combine, GateMode, TaskTable};
 #[cfg(feature = "std")]
 use crate::workers::{Workers, WorkersError};
 
@@ -131,6 +133,8 @@ struct State<const R: usize> {
     last_seq: Option<u64>,
     streaks: [Streak; R],
     evidence: [Evidence; R],
+    /// The detector's streak under `detection.combine = "sum"`.
+    summed_streak: Streak,
     /// The highest progress of the episode's evaluated ticks (`detection.monotone_progress`).
     progress_high: f32,
     /// The episode's progress regression (`detection.progress_regression`).
@@ -252,6 +256,7 @@ impl<
                 last_seq: None,
                 streaks: [Streak::default(); R],
                 evidence: [Evidence::default(); R],
+                summed_streak: Streak::default(),
                 progress_high: 0.0,
                 regression: ProgressRegression::default(),
                 progress_threshold: None,
@@ -479,6 +484,7 @@ impl<
         self.state.latch.reset();
         self.state.streaks = [Streak::default(); R];
         self.state.evidence = [Evidence::default(); R];
+        self.state.summed_streak = Streak::default();
         self.state.progress_high = 0.0;
         self.state.regression = ProgressRegression::default();
         self.state.last_seq = None;
@@ -740,6 +746,7 @@ impl<
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
         let persistence = task.detection.persistence_ticks;
         let evidence_ticks = task.detection.evidence_ticks;
+        let mut shares = [0.0_f32; R];
         for k in 0..R {
             let out: &mut RelationshipReport = &mut report.relationships[k];
             out.importance = importance[k];
@@ -762,6 +769,23 @@ impl<
             );
             out.fired = self.state.streaks[k].update(rule_held, persistence);
             out.ratio = ratio;
+            shares[k] = decision::summed_share(
+                mode,
+                theta_imp,
+                out.importance,
+                out.score,
+                out.threshold,
+                ratio,
+                evidence_ticks,
+            );
+        }
+        if task.detection.combine == Combine::Sum {
+            decision::fire_summed(
+                &mut report.relationships,
+                &shares,
+                &mut self.state.summed_streak,
+                persistence,
+            );
         }
         if let Some(threshold) = self.state.progress_threshold {
             // The progress the tick used, as the records calibration reads hold it (with

@@ -110,6 +110,49 @@ impl CalibrationRule {
     }
 }
 
+/// How the relationships' evidence becomes the detector's decision at a tick (spec
+/// `detection.combine`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Combine {
+    /// Each relationship on its own: the detector fires when one relationship's statistic
+    /// exceeds its threshold (the paper's rule).
+    Max,
+    /// The detector fires when the sum over the observed relationships of statistic over
+    /// threshold exceeds 1, and names the relationship with the largest share. A failure
+    /// usually moves several relationships at once (a dropped cup leaves the gripper and
+    /// approaches nothing it should); harmless noise in one rarely coincides with noise in
+    /// another. Needs `calibration = "detector"`: the thresholds share one `theta` on the
+    /// episode statistic `max_t sum_k e_k(t) / c_k`.
+    Sum,
+}
+
+impl Combine {
+    /// Every rule, in spec order.
+    pub const ALL: [Combine; 2] = [Combine::Max, Combine::Sum];
+
+    /// The spelling used in task spec files.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Combine::Max => "max",
+            Combine::Sum => "sum",
+        }
+    }
+
+    /// Parses the spec spelling.
+    pub fn from_name(name: &str) -> Option<Combine> {
+        Combine::ALL.into_iter().find(|c| c.as_str() == name)
+    }
+}
+
+/// The summed rule's thresholds share one detector-level `theta`; the per-relationship rule
+/// gives none.
+const fn combine_calibrated(combine: Combine, calibration: CalibrationRule) -> bool {
+    !matches!(
+        (combine, calibration),
+        (Combine::Sum, CalibrationRule::Relationship)
+    )
+}
+
 /// One entity of a task: a segmented point set in every observation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct EntityInfo {
@@ -207,6 +250,8 @@ pub struct Detection {
     pub progress_regression: bool,
     /// What the conformal thresholds bound (spec `detection.calibration`).
     pub calibration: CalibrationRule,
+    /// How the relationships' evidence combines into the decision (spec `detection.combine`).
+    pub combine: Combine,
 }
 
 /// Settings of the offline training that the spec fixes because the model depends on them.
@@ -280,7 +325,8 @@ impl TableDefect {
             TableDefect::BudgetOutOfRange => "budget size zero or over its limit",
             TableDefect::Deadline => "deadline zero or longer than the period",
             TableDefect::DetectionSetting => {
-                "theta_imp, alpha, persistence or evidence ticks or progress tolerance out of range"
+                "theta_imp, alpha, persistence or evidence ticks or progress tolerance out of \
+                 range, or summed evidence without detector-level calibration"
             }
         }
     }
@@ -407,6 +453,7 @@ impl TaskTable {
             || self.detection.evidence_ticks == 0
             || self.detection.evidence_ticks > limits::MAX_EVIDENCE_TICKS
             || !progress_tolerance_ok(training.progress_tolerance)
+            || !combine_calibrated(self.detection.combine, self.detection.calibration)
         {
             return Err(TableDefect::DetectionSetting);
         }
@@ -508,6 +555,7 @@ mod tests {
             monotone_progress: false,
             progress_regression: false,
             calibration: CalibrationRule::Relationship,
+            combine: Combine::Max,
         },
         training: Training {
             progress_tolerance: 0.1,
@@ -575,6 +623,11 @@ mod tests {
             assert_eq!(table.validate(), Err(TableDefect::DetectionSetting));
         }
         let mut table = TABLE;
+        table.detection.combine = Combine::Sum;
+        assert_eq!(table.validate(), Err(TableDefect::DetectionSetting));
+        table.detection.calibration = CalibrationRule::Detector;
+        assert_eq!(table.validate(), Ok(()));
+        let mut table = TABLE;
         table.entities = &ENTITIES[..1];
         assert_eq!(table.validate(), Err(TableDefect::EntityCount));
     }
@@ -592,5 +645,9 @@ mod tests {
             assert_eq!(CalibrationRule::from_name(rule.as_str()), Some(rule));
         }
         assert_eq!(CalibrationRule::from_name("episode"), None);
+        for combine in Combine::ALL {
+            assert_eq!(Combine::from_name(combine.as_str()), Some(combine));
+        }
+        assert_eq!(Combine::from_name("mean"), None);
     }
 }

@@ -13,8 +13,8 @@ use firmware_like_runtime::layout;
 use firmware_like_runtime::observation::Observation;
 use firmware_like_runtime::synthetic::{self, SceneSpec};
 use firmware_like_runtime::tables::{
-    Budget, CalibrationRule, Detection, EntityInfo, EntityKind, GateMode, RelationshipInfo,
-    TaskTable, Training,
+    Budget, CalibrationRule, Combine, Detection, EntityInfo, EntityKind, GateMode,
+    RelationshipInfo, TaskTable, Training,
 };
 use firmware_like_runtime::{SimdLevel, Slot};
 
@@ -89,6 +89,7 @@ static TASK: TaskTable = TaskTable {
         monotone_progress: true,
         progress_regression: false,
         calibration: CalibrationRule::Detector,
+        combine: Combine::Max,
     },
     training: Training {
         progress_tolerance: 0.1,

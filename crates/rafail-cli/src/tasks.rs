@@ -126,13 +126,15 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
     let _ = writeln!(
         out,
         "  detection: {} (theta_imp {}) averaged over {} tick(s), fires after {} consecutive \
-         tick(s), alpha {}, calibration {}; progress {}{}; triplet progress tolerance {}",
+         tick(s), alpha {}, calibration {}, relationships combined by {}; progress {}{}; triplet \
+         progress tolerance {}",
         d.gate_mode.as_str(),
         d.theta_imp,
         d.evidence_ticks,
         d.persistence_ticks,
         d.alpha,
         d.calibration.as_str(),
+        d.combine.as_str(),
         if d.monotone_progress {
             "the episode's running maximum"
         } else {

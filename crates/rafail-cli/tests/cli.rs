@@ -86,10 +86,19 @@ fn tasks_lists_the_three_compiled_tasks() {
     let rules = stdout
         .lines()
         .filter(|l| {
-            l.contains(", calibration relationship;") || l.contains(", calibration detector;")
+            l.contains(", calibration relationship,") || l.contains(", calibration detector,")
         })
         .count();
     assert_eq!(rules, 3, "{stdout}");
+    // And how the relationships' evidence combines into the alarm.
+    let combined = stdout
+        .lines()
+        .filter(|l| {
+            l.contains("relationships combined by max;")
+                || l.contains("relationships combined by sum;")
+        })
+        .count();
+    assert_eq!(combined, 3, "{stdout}");
 }
 
 #[test]

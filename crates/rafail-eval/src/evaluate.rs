@@ -1,6 +1,7 @@
 //! [`evaluate`]: a trained bundle on a labelled rollout store. Every rollout is replayed through
 //! the runtime detector (native engine, logical 10 Hz clock, importance and progress from the
-//! bundle's estimator); the detector's own latched alarm is the `RAFAIL (gate)` row (its
+//! bundle's estimator); the detector's own latched alarm is the first row, `RAFAIL (gate)` or
+//! `RAFAIL (weight)` after the spec's gate mode (its
 //! thresholds calibrated under the bundle's rule, the spec's `detection.calibration`). The other
 //! calibration rule's row and the ablations are recomputed offline from the same recorded scores
 //! with thresholds from `rafail_train::conformal::calibrate` on the held-out calibration records
@@ -16,7 +17,7 @@
 use std::path::Path;
 
 use firmware_like_runtime::bundle::Bundle;
-use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, GateMode, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_train::conformal::Calibrated;
 use rafail_train::data::{EpisodeData, load_episode, store_hash};
@@ -31,7 +32,8 @@ use crate::method::{
 };
 use crate::metrics::{Confusion, clopper_pearson};
 
-/// The detector's row.
+/// The gate detector's row (the detector's when the spec's `gate_mode` is `gate`, else its
+/// ablation).
 pub const GATE: &str = "RAFAIL (gate)";
 /// The detector's rule with per-relationship thresholds (the paper's calibration), when the
 /// bundle is detector-calibrated.
@@ -41,7 +43,8 @@ pub const RELATIONSHIP_CALIBRATION: &str = "RAFAIL (gate, relationship calibrati
 pub const DETECTOR_CALIBRATION: &str = "RAFAIL (gate, detector calibration)";
 /// The same pipeline with the relationship encoder left at its seeded initialisation.
 pub const UNTRAINED_ENCODER: &str = "RAFAIL (gate, untrained encoder)";
-/// Ablation: `f = [r * s > theta]`.
+/// The weight detector's row, `f = [r * s > theta]` (the detector's when the spec's `gate_mode`
+/// is `weight`, else its ablation).
 pub const WEIGHT: &str = "RAFAIL (weight)";
 /// Ablation: the gate with `theta_imp = 0`.
 pub const THETA_IMP_ZERO: &str = "RAFAIL (theta_imp = 0)";
@@ -66,6 +69,12 @@ pub const NO_EVIDENCE: &str = "RAFAIL (gate, per-tick score)";
 pub const WITH_EVIDENCE: &str = "RAFAIL (gate, averaged over 5 ticks)";
 /// The time constant of the [`WITH_EVIDENCE`] row (0.5 s at 10 Hz).
 pub const STUDIED_EVIDENCE: u16 = 5;
+/// What the combination ablation adds to the detector's name when the detector sums the
+/// relationships' evidence (`detection.combine = "sum"`): each relationship on its own.
+pub const MAX_OVER_RELATIONSHIPS: &str = "max over relationships";
+/// What the combination ablation adds when the detector takes each relationship on its own:
+/// the relationships' shares of their thresholds summed.
+pub const SUMMED_EVIDENCE: &str = "summed evidence";
 /// Confidence of the fresh-demonstration false-alarm intervals.
 pub const COVERAGE_CONFIDENCE: f64 = 0.95;
 
@@ -612,7 +621,8 @@ pub fn evaluate_with(
     let mut other_thresholds: Option<Calibrated> = None;
     if let Some(held) = &held {
         if held.supports(other) {
-            let (row, c) = held.row(&other_name, other, detector, &records, &calibration)?;
+            let rule = detector.under(other);
+            let (row, c) = held.row(&other_name, other, rule, &records, &calibration)?;
             methods.push(row);
             other_thresholds = Some(c);
         } else {
@@ -639,8 +649,8 @@ pub fn evaluate_with(
         Some(held) if held.supports(bundle_rule) => {
             calibration_episodes = held.records.len();
             demo_max_len = held.records.iter().map(Vec::len).max().unwrap_or(0);
-            for (name, rule) in ablations(detector) {
-                let (row, _) = held.row(name, bundle_rule, rule, &records, &calibration)?;
+            for (name, rule) in ablations(detector, bundle_rule) {
+                let (row, _) = held.row(&name, bundle_rule, rule, &records, &calibration)?;
                 methods.push(row);
             }
             let recomputed = held.calibrate(bundle_rule, detector, bundle.calibration.alpha)?;
@@ -858,58 +868,71 @@ pub fn policy_heads_row(
     }))
 }
 
-/// Each ablation changes one thing of the detector's rule.
-fn ablations(detector: Rule) -> Vec<(&'static str, Rule)> {
+/// Each ablation changes one thing of the detector's rule; a row is named after the detector's
+/// (`RAFAIL (gate, persistence 3)` for the gate detector, the constants above). The summed
+/// rule's ablation (`detection.combine`) needs the detector-level calibration it is calibrated
+/// under (`calibration`).
+fn ablations(detector: Rule, calibration: CalibrationRule) -> Vec<(String, Rule)> {
+    let base = detector_name(detector);
     let mut out = Vec::new();
-    if detector.mode == GateMode::Gate {
-        let (name, persistence_ticks) = other_ticks(
-            detector.persistence_ticks,
-            (NO_PERSISTENCE, WITH_PERSISTENCE),
-            STUDIED_PERSISTENCE,
-        );
-        out.push((
-            name,
-            Rule {
-                persistence_ticks,
-                ..detector
-            },
-        ));
-        let (name, evidence_ticks) = other_ticks(
-            detector.evidence_ticks,
-            (NO_EVIDENCE, WITH_EVIDENCE),
-            STUDIED_EVIDENCE,
-        );
-        out.push((
-            name,
-            Rule {
-                evidence_ticks,
-                ..detector
-            },
-        ));
-    }
-    if detector.mode != GateMode::Weight {
-        out.push((
-            WEIGHT,
-            Rule {
-                mode: GateMode::Weight,
-                ..detector
-            },
-        ));
+    let (what, persistence_ticks) = other_ticks(
+        detector.persistence_ticks,
+        ("persistence 1", "persistence 3"),
+        STUDIED_PERSISTENCE,
+    );
+    out.push((
+        variant_name(&base, what),
+        Rule {
+            persistence_ticks,
+            ..detector
+        },
+    ));
+    let (what, evidence_ticks) = other_ticks(
+        detector.evidence_ticks,
+        ("per-tick score", "averaged over 5 ticks"),
+        STUDIED_EVIDENCE,
+    );
+    out.push((
+        variant_name(&base, what),
+        Rule {
+            evidence_ticks,
+            ..detector
+        },
+    ));
+    for mode in [GateMode::Gate, GateMode::Weight] {
+        if detector.mode != mode {
+            let rule = Rule { mode, ..detector };
+            out.push((detector_name(rule), rule));
+        }
     }
     out.push((
-        THETA_IMP_ZERO,
+        THETA_IMP_ZERO.to_string(),
         Rule {
             mode: GateMode::Gate,
             theta_imp: 0.0,
             ..detector
         },
     ));
+    if calibration == CalibrationRule::Detector {
+        let (what, combine) = match detector.combine {
+            Combine::Sum => (MAX_OVER_RELATIONSHIPS, Combine::Max),
+            Combine::Max => (SUMMED_EVIDENCE, Combine::Sum),
+        };
+        out.push((
+            variant_name(&base, what),
+            Rule {
+                combine,
+                ..detector
+            },
+        ));
+    }
+    let what = if detector.progress_regression {
+        "no progress regression"
+    } else {
+        "progress regression"
+    };
     out.push((
-        if detector.progress_regression {
-            NO_REGRESSION
-        } else {
-            WITH_REGRESSION
-        },
+        variant_name(&base, what),
         Rule {
             progress_regression: !detector.progress_regression,
             ..detector
@@ -1023,9 +1046,8 @@ fn fresh_coverage(
         }
         own.push(detector_verdict(&steps).predicted_failure);
         if let Some((c, _)) = other {
-            others.push(
-                latch(detector, &c.thresholds, c.progress_threshold, &steps).predicted_failure,
-            );
+            let rule = detector.under(other_rule(task.detection.calibration));
+            others.push(latch(rule, &c.thresholds, c.progress_threshold, &steps).predicted_failure);
         }
         tick(1);
     }

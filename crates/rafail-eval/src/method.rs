@@ -11,7 +11,7 @@
 
 use firmware_like_runtime::decision::{self, Evidence, Latch, ProgressRegression, Streak};
 use firmware_like_runtime::report::RelationshipReport;
-use firmware_like_runtime::tables::{CalibrationRule, GateMode, TaskTable};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, GateMode, TaskTable};
 use rafail_train::conformal::{self, Calibrated, Temporal};
 use rafail_train::replay::StepRecord;
 use serde::{Deserialize, Serialize};
@@ -72,6 +72,9 @@ pub struct Rule {
     /// Whether the rule also alarms on a progress regression (`detection.progress_regression`;
     /// its threshold is calibrated with the relationship thresholds).
     pub progress_regression: bool,
+    /// Each relationship on its own, or their shares of the thresholds summed
+    /// (`detection.combine`; the sum needs detector-level calibration).
+    pub combine: Combine,
 }
 
 impl Rule {
@@ -84,6 +87,19 @@ impl Rule {
             evidence_ticks: task.detection.evidence_ticks,
             monotone_progress: task.detection.monotone_progress,
             progress_regression: task.detection.progress_regression,
+            combine: task.detection.combine,
+        }
+    }
+
+    /// The rule as `calibration` can calibrate it: the per-relationship rule gives no shared
+    /// `theta` to sum against, so under it the relationships are taken each on its own.
+    pub fn under(self, calibration: CalibrationRule) -> Rule {
+        match calibration {
+            CalibrationRule::Relationship => Rule {
+                combine: Combine::Max,
+                ..self
+            },
+            CalibrationRule::Detector => self,
         }
     }
 
@@ -93,6 +109,7 @@ impl Rule {
             persistence_ticks: self.persistence_ticks,
             evidence_ticks: self.evidence_ticks,
             progress_regression: self.progress_regression,
+            combine: self.combine,
         }
     }
 
@@ -130,6 +147,14 @@ impl Rule {
             "persistence_ticks".to_string(),
             self.persistence_ticks.to_string(),
         ));
+        if self.combine == Combine::Sum {
+            out.push((
+                "combine".to_string(),
+                "sum: alarm when the relationships' shares of their thresholds add up to more \
+                 than 1 (detection.combine)"
+                    .to_string(),
+            ));
+        }
         if self.monotone_progress {
             out.push((
                 "progress".to_string(),
@@ -155,7 +180,8 @@ impl Rule {
 /// average, a relationship
 /// fires once the rule held on `persistence_ticks` consecutive steps, a step's alarm goes to
 /// the fired relationship with the highest ratio (lowest index on a tie) and the first alarm
-/// latches. With `progress_threshold` (the detector's `progress_regression`) a step whose
+/// latches. With `rule.combine = Sum` the step's shares are summed instead
+/// (`decision::fire_summed`, one streak for the detector). With `progress_threshold` (the detector's `progress_regression`) a step whose
 /// averaged progress fell further below the episode's peak also fires, on the most important
 /// observed relationship, as the runtime decides it.
 pub fn latch(
@@ -169,7 +195,10 @@ pub fn latch(
     let mut evidence = vec![Evidence::default(); thresholds.len()];
     let mut regression = ProgressRegression::default();
     let mut latch = Latch::default();
+    let mut shares = vec![0.0_f32; thresholds.len()];
+    let mut summed_streak = Streak::default();
     for (t, step) in steps.iter().enumerate() {
+        shares.fill(0.0);
         for (k, rel) in relationships.iter_mut().enumerate() {
             *rel = RelationshipReport {
                 observed: step.observed[k],
@@ -182,10 +211,27 @@ pub fn latch(
             if rel.observed {
                 (held, rel.ratio) =
                     rule.decide(rel.importance, rel.score, rel.threshold, &mut evidence[k]);
+                shares[k] = decision::summed_share(
+                    rule.mode,
+                    rule.theta_imp,
+                    rel.importance,
+                    rel.score,
+                    rel.threshold,
+                    rel.ratio,
+                    rule.evidence_ticks,
+                );
             } else {
                 evidence[k].update(0.0, rule.evidence_ticks);
             }
             rel.fired = streaks[k].update(held, rule.persistence_ticks);
+        }
+        if rule.combine == Combine::Sum {
+            decision::fire_summed(
+                &mut relationships,
+                &shares,
+                &mut summed_streak,
+                rule.persistence_ticks,
+            );
         }
         if let Some(threshold) = progress_threshold {
             let drop = regression.update(step.progress, rule.evidence_ticks);
@@ -275,7 +321,7 @@ pub fn describe_calibration(
     ];
     if let Some(theta) = c.detector_threshold {
         out.push((
-            "theta (on max_k s_k / c_k)".to_string(),
+            "theta (detector level, on e_k / c_k)".to_string(),
             format!("{theta:.4e}"),
         ));
     }
@@ -332,7 +378,34 @@ mod tests {
         evidence_ticks: 1,
         monotone_progress: false,
         progress_regression: false,
+        combine: Combine::Max,
     };
+
+    #[test]
+    fn summed_latch_fires_on_shares_that_add_up_and_names_the_largest() {
+        let th = [1.0, 2.0, 1.0];
+        let steps = vec![
+            // Shares 0.6 + 0.5 = 1.1, but the gate closes relationship 1: 0.6, no alarm.
+            step(&[true, true, true], &[0.6, 1.0, 0.0], &[0.9, 0.2, 0.9]),
+            // Unobserved relationship 2 adds nothing, whatever its stored score.
+            step(&[true, false, false], &[0.6, 0.0, 9.0], &[0.9, 0.9, 0.9]),
+            // 0.6 + 0.7 = 1.3 > 1: attributed to relationship 1 (the larger share).
+            step(&[true, true, true], &[0.6, 1.4, 0.0], &[0.9, 0.9, 0.9]),
+        ];
+        let sum = Rule {
+            combine: Combine::Sum,
+            ..GATE
+        };
+        assert_eq!(
+            latch(sum, &th, None, &steps),
+            Verdict::from_alarm(Some((2, 1)))
+        );
+        // Each on its own, no relationship is over its threshold.
+        assert_eq!(latch(GATE, &th, None, &steps), Verdict::default());
+        // The per-relationship calibration has nothing to sum against.
+        assert_eq!(sum.under(CalibrationRule::Relationship), GATE);
+        assert_eq!(sum.under(CalibrationRule::Detector), sum);
+    }
 
     /// A progress regression fires on the most important observed relationship, as the
     /// runtime's; without its threshold the same steps never alarm.

@@ -609,26 +609,33 @@ fn markdown(evals: &[TaskEval], tables: &Tables<'_>, plot_files: &[(String, Stri
         "Every rollout was replayed through the runtime detector (native engine, logical 10 Hz \
          clock, importance and progress from the bundle's auxiliary estimator). Thresholds come \
          from successful demonstrations only; the rollouts never trained or calibrated \
-         anything. `RAFAIL (gate)` is the detector's own latched alarm; the ablations are \
+         anything. The first row (`RAFAIL (gate)` or `RAFAIL (weight)`, after the spec's \
+         `detection.gate_mode`) is the detector's own latched alarm; the ablations are \
          recomputed offline from the same recorded scores and importances with the runtime's \
          decision rule and latch, each with thresholds calibrated for its own statistic. The \
          detector's rule includes the spec's `detection.persistence_ticks` (a relationship \
          fires once its rule held on that many consecutive ticks, 1 being the paper's \
          instantaneous rule; thresholds calibrated on each demonstration's maximum over time of \
-         the running minimum of that many gated scores); the `RAFAIL (gate, persistence N)` row \
+         the running minimum of that many gated scores); the `RAFAIL (<mode>, persistence N)` row \
          is the detector's rule with the other persistence (1 when the spec sets more, else 3), \
          the other RAFAIL ablations and Scene keep the detector's persistence. It also includes \
          the spec's `detection.evidence_ticks` (the moving average of the gated score over that \
          many ticks is what meets the threshold, 1 being each tick's own score, and \
          calibration averages the demonstrations' records the same way); the \
-         `RAFAIL (gate, per-tick score)` row is the detector's rule without it \
-         (`RAFAIL (gate, averaged over 5 ticks)` with it when the spec sets none), and the \
+         `RAFAIL (<mode>, per-tick score)` row is the detector's rule without it \
+         (`RAFAIL (<mode>, averaged over 5 ticks)` with it when the spec sets none), and the \
          baselines use their published rules (first step over the threshold, or the CP \
          band). The detector's thresholds follow its spec's `detection.calibration` rule \
          (`relationship`: one threshold per relationship; `detector`: one detector-level \
-         threshold); the `RAFAIL (gate, <rule> calibration)` row is the detector's rule with \
+         threshold); the `RAFAIL (<mode>, <rule> calibration)` row is the detector's rule with \
          thresholds recalibrated under the other rule from the same held-out records, and the \
-         ablations calibrate under the detector's rule. `RAFAIL (gate, untrained encoder)` is \
+         ablations calibrate under the detector's rule. With the spec's `detection.combine = \
+         "sum"` the detector alarms when the relationships' shares of their thresholds add up \
+         to more than 1 (one detector-level threshold on that sum); the \
+         `RAFAIL (<mode>, max over relationships)` row takes each relationship on its own \
+         (`..., summed evidence)` the other way round), and the relationship-calibration row, \
+         which has no shared threshold to sum against, too. `RAFAIL (<mode>, untrained \
+         encoder)` is \
          the same pipeline with the relationship encoder left at its seeded initialisation \
          (RND, estimator and calibration trained as usual), replayed through its own bundle \
          with its own thresholds.\n"

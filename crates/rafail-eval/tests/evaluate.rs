@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use firmware_like_runtime::bundle::Bundle;
 use firmware_like_runtime::decision::Evidence;
-use firmware_like_runtime::tables::{CalibrationRule, Detection, TaskTable};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, Detection, GateMode, TaskTable};
 use rafail_data::EpisodeStore;
 use rafail_eval::evaluate::{
     CROSS_FIT, CalibrationData, DETECTOR_CALIBRATION, Extras, GATE, NO_EVIDENCE, NO_REGRESSION,
@@ -31,15 +31,18 @@ fn shipped() -> &'static TaskTable {
     rafail::task("pickplace").expect("pickplace is compiled")
 }
 
-/// The fixture most tests share: the shipped task with the paper's per-relationship rule and the
-/// progress regression rule on (off in the shipped specs; the same spec hash, so its bundles
-/// load), so the tests see both rules' calibration and the regression's ablation row;
+/// The fixture most tests share: the shipped task with the paper's gate, per-relationship rule
+/// and maximum over relationships, and the progress regression rule on (off in the shipped
+/// specs; the same spec hash, so its bundles load), so the tests see both rules' calibration and
+/// the regression's ablation row;
 /// `each_calibration_rule_has_its_row_calibrated_by_trainings_code` runs both calibration rules.
 fn task() -> &'static TaskTable {
     static TASK: OnceLock<TaskTable> = OnceLock::new();
     TASK.get_or_init(|| TaskTable {
         detection: Detection {
+            gate_mode: GateMode::Gate,
             calibration: CalibrationRule::Relationship,
+            combine: Combine::Max,
             progress_regression: true,
             ..shipped().detection
         },
@@ -222,16 +225,33 @@ fn refuses_data_the_bundle_was_calibrated_on() {
     assert!(err.contains("missing.zarr"), "{err}");
 }
 
-/// The compiled pickplace table with another `detection.persistence_ticks` and
-/// `detection.evidence_ticks` (same hash, so its bundles load).
+/// The fixture with another `detection.persistence_ticks` and `detection.evidence_ticks` (same
+/// hash, so its bundles load).
 fn with_temporal(persistence_ticks: u16, evidence_ticks: u16) -> &'static TaskTable {
     Box::leak(Box::new(TaskTable {
         detection: Detection {
             persistence_ticks,
             evidence_ticks,
-            ..shipped().detection
+            progress_regression: false,
+            ..task().detection
         },
-        ..*shipped()
+        ..*task()
+    }))
+}
+
+/// The fixture summing the relationships' evidence (`detection.combine = "sum"`, detector
+/// calibration), in `mode`, with the shipped averaging and a persistence of `persistence_ticks`.
+fn summed(mode: GateMode, persistence_ticks: u16) -> &'static TaskTable {
+    Box::leak(Box::new(TaskTable {
+        detection: Detection {
+            gate_mode: mode,
+            persistence_ticks,
+            calibration: CalibrationRule::Detector,
+            combine: Combine::Sum,
+            progress_regression: false,
+            ..task().detection
+        },
+        ..*task()
     }))
 }
 
@@ -245,6 +265,9 @@ fn offline_gate_recomputation_equals_the_detector_latch() {
     recomputation_case(with_temporal(1, 1));
     recomputation_case(with_temporal(3, 1));
     recomputation_case(with_temporal(2, 3));
+    // The summed rule: one decision for the detector, the largest share named.
+    recomputation_case(summed(GateMode::Gate, 1));
+    recomputation_case(summed(GateMode::Weight, 2));
 }
 
 fn recomputation_case(task: &'static TaskTable) {
@@ -279,7 +302,7 @@ fn recomputation_case(task: &'static TaskTable) {
         // detector's relationship fired.
         let mut run = vec![0_u16; r];
         let mut evidence = vec![Evidence::default(); r];
-        for s in &steps {
+        for s in steps.iter().filter(|_| rule.combine == Combine::Max) {
             for (k, run) in run.iter_mut().enumerate() {
                 let held = if s.observed[k] {
                     let e = &mut evidence[k];
@@ -562,6 +585,7 @@ fn with_calibration(rule: CalibrationRule) -> &'static TaskTable {
     Box::leak(Box::new(TaskTable {
         detection: Detection {
             calibration: rule,
+            combine: Combine::Max,
             ..task().detection
         },
         ..*task()
@@ -651,6 +675,82 @@ fn each_calibration_rule_has_its_row_calibrated_by_trainings_code() {
             eval.notes
         );
     }
+}
+
+#[test]
+fn a_summed_detector_is_replayed_exactly_and_keeps_its_ablations() {
+    let (demos, rollouts) = (demos(), rollouts());
+    let task = summed(GateMode::Weight, 1);
+    let bundle = calibrated_bundle_for(task);
+    let eval = evaluate(
+        task,
+        &bundle,
+        &rollouts,
+        Some(with_records(&demos)),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(eval.gate_recomputation_mismatches.is_empty());
+    assert_eq!(eval.gate_threshold_deviation, Some(0.0));
+    let names: Vec<&str> = eval.methods.iter().map(|m| m.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            WEIGHT,
+            "RAFAIL (weight, relationship calibration)",
+            "RAFAIL (weight, persistence 3)",
+            "RAFAIL (weight, per-tick score)",
+            GATE,
+            THETA_IMP_ZERO,
+            "RAFAIL (weight, max over relationships)",
+            "RAFAIL (weight, progress regression)",
+        ]
+    );
+    // The maximum row is the same rule with each relationship on its own, calibrated by
+    // training's code under the detector rule; the relationship rule's row cannot sum.
+    let (replays, scales) = (demo_replays(), stand_in_scales());
+    let detector = Rule::detector(task);
+    for (row, rule, calibration) in [
+        (
+            6,
+            Rule {
+                combine: Combine::Max,
+                ..detector
+            },
+            CalibrationRule::Detector,
+        ),
+        (
+            1,
+            Rule {
+                combine: Combine::Max,
+                ..detector
+            },
+            CalibrationRule::Relationship,
+        ),
+        (
+            4,
+            Rule {
+                mode: GateMode::Gate,
+                ..detector
+            },
+            CalibrationRule::Detector,
+        ),
+    ] {
+        let c = calibrate(calibration, rule, replays, scales, ALPHA).unwrap();
+        let verdicts: Vec<_> = records_of(&eval)
+            .iter()
+            .map(|s| latch(rule, &c.thresholds, c.progress_threshold, s))
+            .collect();
+        assert_eq!(eval.methods[row].verdicts, verdicts, "{}", names[row]);
+    }
+    assert!(
+        eval.methods[0]
+            .hyperparameters
+            .iter()
+            .any(|(k, v)| k == "combine" && v.starts_with("sum")),
+        "{:?}",
+        eval.methods[0].hyperparameters
+    );
 }
 
 /// The label comparison: fresh demonstrations first, the rollouts' modes, then all rollouts,

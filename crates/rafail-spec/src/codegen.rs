@@ -12,7 +12,7 @@
 
 use std::fmt::Write;
 
-use firmware_like_runtime::tables::{CalibrationRule, EntityKind, GateMode};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, EntityKind, GateMode};
 
 use crate::error::escaped;
 use crate::model::TaskSpec;
@@ -62,7 +62,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
     );
     let _ = writeln!(
         out,
-        "    use crate::runtime::tables::{{Budget, CalibrationRule, Detection, EntityInfo, EntityKind, GateMode, RelationshipInfo, TaskTable, Training}};\n"
+        "    use crate::runtime::tables::{{Budget, CalibrationRule, Combine, Detection, EntityInfo, EntityKind, GateMode, RelationshipInfo, TaskTable, Training}};\n"
     );
     let sum: usize = b.encoder_widths.iter().sum();
     let consts: [(&str, &str, &str, String); 22] = [
@@ -293,6 +293,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
             monotone_progress: {monotone},
             progress_regression: {regression},
             calibration: CalibrationRule::{calibration},
+            combine: Combine::{combine},
         }},
         training: Training {{
             progress_tolerance: {tolerance:?}_f32,
@@ -316,6 +317,7 @@ fn render_task(out: &mut String, spec: &TaskSpec) {
         monotone = spec.detection.monotone_progress,
         regression = spec.detection.progress_regression,
         calibration = calibration_variant(spec.detection.calibration),
+        combine = combine_variant(spec.detection.combine),
         tolerance = spec.training.progress_tolerance as f32,
     );
 }
@@ -462,6 +464,13 @@ fn gate_variant(mode: GateMode) -> &'static str {
         GateMode::Gate => "Gate",
         GateMode::Weight => "Weight",
         GateMode::None => "None",
+    }
+}
+
+fn combine_variant(combine: Combine) -> &'static str {
+    match combine {
+        Combine::Max => "Max",
+        Combine::Sum => "Sum",
     }
 }
 

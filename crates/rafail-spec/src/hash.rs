@@ -13,7 +13,7 @@
 
 use std::fmt::Write;
 
-use firmware_like_runtime::tables::{CalibrationRule, EntityKind};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, EntityKind};
 
 use crate::model::TaskSpec;
 
@@ -94,6 +94,10 @@ pub fn canonical_text(spec: &TaskSpec) -> String {
             "detection.calibration",
             &spec.detection.calibration.as_str(),
         );
+    }
+    // Added later in the same way (the rule before it existed: each relationship on its own).
+    if spec.detection.combine != Combine::Max {
+        line("detection.combine", &spec.detection.combine.as_str());
     }
     line(
         "training.progress_tolerance",

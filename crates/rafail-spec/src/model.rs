@@ -2,7 +2,7 @@
 //! expanded. Only [`crate::parse_spec`] builds one, so holding a [`TaskSpec`] means every rule
 //! of `task-specs/README.md` holds.
 
-use firmware_like_runtime::tables::{CalibrationRule, EntityKind, GateMode};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, EntityKind, GateMode};
 
 /// Defaults of the optional fields (documented in `task-specs/README.md`).
 pub mod defaults {
@@ -51,6 +51,8 @@ pub mod defaults {
     pub const PROGRESS_REGRESSION: bool = false;
     /// `detection.calibration`: the paper's per-relationship rule.
     pub const CALIBRATION: super::CalibrationRule = super::CalibrationRule::Relationship;
+    /// `detection.combine`: each relationship on its own (the paper's).
+    pub const COMBINE: super::Combine = super::Combine::Max;
     /// `training.progress_tolerance`: progress bins of width 0.1.
     pub const PROGRESS_TOLERANCE: f64 = 0.1;
 }
@@ -155,6 +157,8 @@ pub struct DetectionSpec {
     pub progress_regression: bool,
     /// What the conformal thresholds bound: each relationship, or the whole detector.
     pub calibration: CalibrationRule,
+    /// How the relationships' evidence combines: each on its own, or summed.
+    pub combine: Combine,
 }
 
 /// Training settings the model depends on.

@@ -15,7 +15,7 @@ use std::collections::HashMap;
 use std::ops::Range;
 
 use firmware_like_runtime::limits;
-use firmware_like_runtime::tables::{CalibrationRule, EntityKind, GateMode};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, EntityKind, GateMode};
 use serde::Deserialize;
 use toml::Spanned;
 use toml::de::{DeTable, DeValue};
@@ -91,6 +91,7 @@ struct RawDetection {
     monotone_progress: Option<Spanned<bool>>,
     progress_regression: Option<Spanned<bool>>,
     calibration: Option<Spanned<String>>,
+    combine: Option<Spanned<String>>,
 }
 
 #[derive(Deserialize)]
@@ -803,6 +804,7 @@ impl Checker<'_> {
             monotone_progress: None,
             progress_regression: None,
             calibration: None,
+            combine: None,
         });
         let theta_imp = self.unit_interval(
             &raw.theta_imp,
@@ -882,6 +884,7 @@ impl Checker<'_> {
                 defaults::CALIBRATION
             }),
         };
+        let combine = self.combine(&raw.combine, calibration);
         DetectionSpec {
             theta_imp,
             alpha,
@@ -891,7 +894,41 @@ impl Checker<'_> {
             monotone_progress,
             progress_regression,
             calibration,
+            combine,
         }
+    }
+
+    /// `detection.combine`; the summed rule needs the detector-level calibration's shared
+    /// `theta` (the per-relationship rule has none to sum against).
+    fn combine(&mut self, raw: &Option<Spanned<String>>, calibration: CalibrationRule) -> Combine {
+        let Some(value) = raw else {
+            return defaults::COMBINE;
+        };
+        let Some(combine) = Combine::from_name(value.get_ref()) else {
+            self.error(
+                &value.span(),
+                "detection.combine",
+                format!("unknown combination `{}`", echo(value.get_ref())),
+                format!(
+                    "use one of {}: `max` fires on one relationship over its threshold (the \
+                     paper's rule), `sum` on the relationships' summed share of their thresholds",
+                    spellings(Combine::ALL.map(Combine::as_str))
+                ),
+            );
+            return defaults::COMBINE;
+        };
+        if combine == Combine::Sum && calibration == CalibrationRule::Relationship {
+            self.error(
+                &value.span(),
+                "detection.combine",
+                "`sum` adds each relationship's evidence over its threshold, which needs \
+                 thresholds on one shared scale; `calibration = \"relationship\"` gives each \
+                 relationship its own"
+                    .into(),
+                "set `calibration = \"detector\"`, or `combine = \"max\"`".into(),
+            );
+        }
+        combine
     }
 
     /// A whole number of ticks from 1 to `max` (`(default, max)`), else an error at its span.
@@ -1143,6 +1180,22 @@ kind = "movable_object"
         let input = format!("{MINIMAL}\n[detection]\ncalibration = \"detector\"\n");
         let spec = parse_spec("demo.toml", &input).unwrap();
         assert_eq!(spec.detection.calibration, CalibrationRule::Detector);
+    }
+
+    #[test]
+    fn combine_is_parsed_and_summing_needs_the_detector_rule() {
+        let spec = parse_spec("demo.toml", MINIMAL).unwrap();
+        assert_eq!(spec.detection.combine, Combine::Max);
+        let input =
+            format!("{MINIMAL}\n[detection]\ncalibration = \"detector\"\ncombine = \"sum\"\n");
+        let spec = parse_spec("demo.toml", &input).unwrap();
+        assert_eq!(spec.detection.combine, Combine::Sum);
+        let input = format!("{MINIMAL}\n[detection]\ncombine = \"sum\"\n");
+        let err = parse_spec("demo.toml", &input).unwrap_err().to_string();
+        assert!(
+            err.contains("detection.combine") && err.contains("detector"),
+            "{err}"
+        );
     }
 
     #[test]

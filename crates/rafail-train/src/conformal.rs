@@ -11,10 +11,11 @@
 //!   per-relationship statistic over a scale `c_k` fitted on training data only,
 //!   [`training_scale`]), deployed as the thresholds `theta * c_k`. The detector fires on an
 //!   episode exactly when `S > theta` (up to one float rounding at a tie), so alpha bounds the
-//!   whole detector, and the runtime needs no other rule.
+//!   whole detector, and the runtime needs no other rule. With `detection.combine = "sum"` the
+//!   episode statistic is `S = max_t sum_k e_k(t) / c_k` instead (the runtime's summed rule).
 
 use firmware_like_runtime::decision::{Evidence, ProgressRegression, gated_statistic};
-use firmware_like_runtime::tables::{CalibrationRule, Detection, GateMode};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, Detection, GateMode};
 use serde::Serialize;
 
 use crate::replay::StepRecord;
@@ -87,8 +88,9 @@ pub fn persistent_max(values: &[f32], ticks: usize) -> f32 {
 }
 
 /// How a relationship's per-tick statistics become the one its threshold is compared with
-/// (`detection.persistence_ticks` and `detection.evidence_ticks`), and whether the detector
-/// also alarms on a progress regression (`detection.progress_regression`).
+/// (`detection.persistence_ticks` and `detection.evidence_ticks`), how the relationships'
+/// combine (`detection.combine`), and whether the detector also alarms on a progress
+/// regression (`detection.progress_regression`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Temporal {
     /// Consecutive ticks the rule must hold (1: instantaneous).
@@ -98,6 +100,8 @@ pub struct Temporal {
     pub evidence_ticks: u16,
     /// Whether the progress regression rule is part of the detector.
     pub progress_regression: bool,
+    /// Each relationship on its own, or their shares summed (detector calibration only).
+    pub combine: Combine,
 }
 
 impl Temporal {
@@ -106,6 +110,7 @@ impl Temporal {
         persistence_ticks: 1,
         evidence_ticks: 1,
         progress_regression: false,
+        combine: Combine::Max,
     };
 
     /// The spec's (`detection.persistence_ticks`, `detection.evidence_ticks`).
@@ -114,6 +119,7 @@ impl Temporal {
             persistence_ticks: detection.persistence_ticks,
             evidence_ticks: detection.evidence_ticks,
             progress_regression: detection.progress_regression,
+            combine: detection.combine,
         }
     }
 }
@@ -126,6 +132,35 @@ pub fn progress_drop(steps: &[StepRecord], evidence_ticks: u16) -> f32 {
         .iter()
         .map(|s| regression.update(s.progress, evidence_ticks))
         .fold(0.0, f32::max)
+}
+
+/// Relationship `k`'s compared statistic at every step of an episode into `values`: the moving
+/// average ([`Evidence`], the runtime's recursion) of the [`gated_statistic`] (`gated`) or of
+/// the raw score, 0 where the relationship is unobserved (it adds 0 to the average, which
+/// decays, and cannot hold the rule there: the runtime's).
+fn averaged_statistics(
+    mode: GateMode,
+    theta_imp: f32,
+    evidence_ticks: u16,
+    steps: &[StepRecord],
+    k: usize,
+    gated: bool,
+    values: &mut Vec<f32>,
+) {
+    let mut evidence = Evidence::default();
+    values.clear();
+    values.extend(steps.iter().map(|s| {
+        if s.observed[k] {
+            let value = match gated {
+                true => gated_statistic(mode, theta_imp, s.importance[k], s.score[k]),
+                false => s.score[k],
+            };
+            evidence.update(value, evidence_ticks)
+        } else {
+            evidence.update(0.0, evidence_ticks);
+            0.0
+        }
+    }));
 }
 
 /// One calibration episode's statistics for relationship `k`, `(gated, ungated)`: the
@@ -141,28 +176,12 @@ pub fn episode_statistics(
     k: usize,
 ) -> (f32, f32) {
     let m = usize::from(temporal.persistence_ticks);
-    let value = |s: &StepRecord, gated: bool| match gated {
-        true => gated_statistic(mode, theta_imp, s.importance[k], s.score[k]),
-        false => s.score[k],
-    };
-    // An unobserved step adds 0 to the average and cannot hold the rule (the runtime's).
-    let averaged = |gated: bool, values: &mut Vec<f32>| {
-        let mut evidence = Evidence::default();
-        values.clear();
-        values.extend(steps.iter().map(|s| {
-            if s.observed[k] {
-                evidence.update(value(s, gated), temporal.evidence_ticks)
-            } else {
-                evidence.update(0.0, temporal.evidence_ticks);
-                0.0
-            }
-        }));
-    };
+    let ticks = temporal.evidence_ticks;
     // One buffer for both (calibration calls this per episode and relationship).
     let mut values = Vec::with_capacity(steps.len());
-    averaged(true, &mut values);
+    averaged_statistics(mode, theta_imp, ticks, steps, k, true, &mut values);
     let gated = persistent_max(&values, m);
-    averaged(false, &mut values);
+    averaged_statistics(mode, theta_imp, ticks, steps, k, false, &mut values);
     (gated, persistent_max(&values, m))
 }
 
@@ -220,7 +239,8 @@ pub fn relationship_quantile(
 }
 
 /// The detector rule's episode statistics of one episode, `(gated, ungated)`: the maximum over
-/// relationships of [`episode_statistics`] divided by the relationship's scale. Dividing after
+/// relationships of [`episode_statistics`] divided by the relationship's scale (with
+/// `temporal.combine = Sum`, [`summed_statistics`]). Dividing after
 /// the persistent maximum equals dividing every step first (division by a positive number is
 /// monotone, also in floating point), so this is the persistent maximum over time of
 /// `gated_k(t) / c_k`, maximised over `k`.
@@ -231,6 +251,9 @@ pub fn detector_statistics(
     steps: &[StepRecord],
     scales: &[f32],
 ) -> (f32, f32) {
+    if temporal.combine == Combine::Sum {
+        return summed_statistics(mode, theta_imp, temporal, steps, scales);
+    }
     scales
         .iter()
         .enumerate()
@@ -239,6 +262,43 @@ pub fn detector_statistics(
             (g / c, u / c)
         })
         .fold((0.0, 0.0), |(g, u), (gk, uk)| (g.max(gk), u.max(uk)))
+}
+
+/// The summed rule's episode statistics, `(gated, ungated)`: the [`persistent_max`] over the
+/// steps of `sum_k e_k(t) / c_k`, with `e_k(t)` relationship `k`'s averaged statistic (0 where
+/// unobserved, and a NaN adds 0: the runtime's `decision::summed_share`). Over thresholds
+/// `theta * c_k` the runtime's summed shares exceed 1 exactly when this exceeds `theta` (up to
+/// float rounding at a tie).
+pub fn summed_statistics(
+    mode: GateMode,
+    theta_imp: f32,
+    temporal: Temporal,
+    steps: &[StepRecord],
+    scales: &[f32],
+) -> (f32, f32) {
+    let m = usize::from(temporal.persistence_ticks);
+    let mut values = Vec::with_capacity(steps.len());
+    let mut sum = |gated: bool| {
+        let mut total = vec![0.0_f32; steps.len()];
+        for (k, &c) in scales.iter().enumerate() {
+            averaged_statistics(
+                mode,
+                theta_imp,
+                temporal.evidence_ticks,
+                steps,
+                k,
+                gated,
+                &mut values,
+            );
+            for (t, v) in total.iter_mut().zip(&values) {
+                if !v.is_nan() {
+                    *t += v / c;
+                }
+            }
+        }
+        persistent_max(&total, m)
+    };
+    (sum(true), sum(false))
 }
 
 /// A relationship's scale `c_k` for the detector rule: the `quantile`-th empirical quantile
@@ -352,6 +412,11 @@ fn calibrate_relationships(
 ) -> Result<Calibrated, String> {
     let r = relationship_count(traces)?;
     match rule {
+        CalibrationRule::Relationship if temporal.combine == Combine::Sum => Err(
+            "the summed rule (detection.combine = \"sum\") needs detector-level calibration: \
+             per-relationship thresholds share no scale to sum on"
+                .to_string(),
+        ),
         CalibrationRule::Relationship => {
             let per_k = (0..r)
                 .map(|k| relationship_quantile(mode, theta_imp, temporal, traces, k, alpha))
@@ -480,7 +545,9 @@ fn check_scales(
 
 #[cfg(test)]
 mod tests {
-    use firmware_like_runtime::decision::{Streak, attribute, decide_on_evidence};
+    use firmware_like_runtime::decision::{
+        Streak, attribute, decide_on_evidence, fire_summed, summed_share,
+    };
     use firmware_like_runtime::report::RelationshipReport;
 
     use super::*;
@@ -551,7 +618,9 @@ mod tests {
         let mut streaks = [Streak::default(); MAX];
         let mut evidence = [Evidence::default(); MAX];
         let mut tick = [RelationshipReport::default(); MAX];
+        let mut summed_streak = Streak::default();
         for (t, s) in steps.iter().enumerate() {
+            let mut shares = [0.0_f32; MAX];
             for k in 0..r {
                 let rel = &mut tick[k];
                 *rel = RelationshipReport::default();
@@ -568,10 +637,27 @@ mod tests {
                     rel.observed = true;
                     rel.fired = streaks[k].update(held, persistence);
                     rel.ratio = ratio;
+                    shares[k] = summed_share(
+                        mode,
+                        0.5,
+                        s.importance[k],
+                        s.score[k],
+                        thresholds[k],
+                        ratio,
+                        ticks,
+                    );
                 } else {
                     evidence[k].update(0.0, ticks);
                     streaks[k].update(false, persistence);
                 }
+            }
+            if temporal.combine == Combine::Sum {
+                fire_summed(
+                    &mut tick[..r],
+                    &shares[..r],
+                    &mut summed_streak,
+                    persistence,
+                );
             }
             if let Some(k) = attribute(&tick[..r]) {
                 return Some((t, usize::from(k)));
@@ -773,6 +859,82 @@ mod tests {
     }
 
     #[test]
+    fn summed_thresholds_fire_exactly_when_the_summed_statistic_exceeds_theta() {
+        // The summed rule's claim: with thresholds theta * c_k the runtime's shares add up to
+        // more than 1 (with the persistence) exactly when sum_k e_k / c_k does exceed theta,
+        // so the quantile of that statistic on exchangeable successes bounds the detector.
+        let mut rng = Lcg(91);
+        let scales = [0.02_f32, 3.0, 0.5, 40.0];
+        let (r, n) = (scales.len(), 12);
+        let c: Vec<f32> = scales.iter().map(|&s| 1.3 * s).collect();
+        let (mut checked, mut alarms, mut tests) = ([0usize; 2], 0usize, 0usize);
+        for mode in [GateMode::Gate, GateMode::Weight, GateMode::None] {
+            for base in [
+                Temporal::INSTANT,
+                temporal(3, 1),
+                temporal(1, 4),
+                temporal(2, 3),
+            ] {
+                let temporal = Temporal {
+                    combine: Combine::Sum,
+                    ..base
+                };
+                let mut traces: Vec<Vec<StepRecord>> = (0..n).map(|_| blank(r, 12)).collect();
+                let mut test = blank(r, 12);
+                for _ in 0..40 {
+                    for trace in &mut traces {
+                        simulate(&mut rng, &scales, trace);
+                    }
+                    let cal = calibrate(
+                        CalibrationRule::Detector,
+                        mode,
+                        0.5,
+                        temporal,
+                        &traces,
+                        &vec![c.clone(); n],
+                        &c,
+                        0.1,
+                    )
+                    .unwrap();
+                    let theta = cal.detector_threshold.unwrap();
+                    for _ in 0..10 {
+                        simulate(&mut rng, &scales, &mut test);
+                        let runtime = runtime_alarm(mode, temporal, &test, &cal.thresholds);
+                        let (stat, _) = detector_statistics(mode, 0.5, temporal, &test, &c);
+                        assert_eq!(runtime.is_some(), stat > theta, "{mode:?} {temporal:?}");
+                        checked[usize::from(runtime.is_some())] += 1;
+                        alarms += usize::from(runtime.is_some());
+                        tests += 1;
+                    }
+                }
+            }
+        }
+        assert!(checked.iter().all(|&c| c > 100), "{checked:?}");
+        // Exchangeable successes: rank 12 of 12 at alpha 0.1, so 1/13 = 0.077 in expectation;
+        // 4,800 tests, 4 binomial standard deviations (0.016) of slack.
+        let rate = alarms as f64 / tests as f64;
+        assert!(rate <= 0.1 + 0.016, "summed rule false alarms {rate}");
+        // The per-relationship rule cannot sum.
+        let traces: Vec<Vec<StepRecord>> = (0..n).map(|_| blank(r, 12)).collect();
+        let sum = Temporal {
+            combine: Combine::Sum,
+            ..Temporal::INSTANT
+        };
+        let err = calibrate(
+            CalibrationRule::Relationship,
+            GateMode::Gate,
+            0.5,
+            sum,
+            &traces,
+            &[],
+            &[],
+            0.1,
+        )
+        .unwrap_err();
+        assert!(err.contains("detector-level calibration"), "{err}");
+    }
+
+    #[test]
     fn detector_rule_falls_back_to_ungated_and_refuses_missing_scales() {
         let mut rng = Lcg(3);
         let scales = [1.0_f32, 2.0];
@@ -884,6 +1046,7 @@ mod tests {
             persistence_ticks,
             evidence_ticks,
             progress_regression: false,
+            combine: Combine::Max,
         }
     }
 
