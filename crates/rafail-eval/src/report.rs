@@ -630,7 +630,7 @@ fn markdown(evals: &[TaskEval], tables: &Tables<'_>, plot_files: &[(String, Stri
          threshold); the `RAFAIL (<mode>, <rule> calibration)` row is the detector's rule with \
          thresholds recalibrated under the other rule from the same held-out records, and the \
          ablations calibrate under the detector's rule. With the spec's `detection.combine = \
-         "sum"` the detector alarms when the relationships' shares of their thresholds add up \
+         \"sum\"` the detector alarms when the relationships' shares of their thresholds add up \
          to more than 1 (one detector-level threshold on that sum); the \
          `RAFAIL (<mode>, max over relationships)` row takes each relationship on its own \
          (`..., summed evidence)` the other way round), and the relationship-calibration row, \
