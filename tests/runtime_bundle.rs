@@ -239,7 +239,8 @@ fn unusable_values_and_other_detection_settings_are_refused() {
         }
     ));
     assert_eq!(
-        refused(&with(|b| b.gate_mode = 1)),
+        // 2 = `none`, which no shipped spec uses.
+        refused(&with(|b| b.gate_mode = 2)),
         BundleError::DetectionMismatch
     );
     assert_eq!(

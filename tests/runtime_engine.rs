@@ -49,7 +49,7 @@ fn every_compiled_task_evaluates_a_full_tick() {
 mod pickplace_episodes {
     use super::*;
     use rafail::pickplace as t;
-    use rafail::runtime::tables::{Detection, TaskTable};
+    use rafail::runtime::tables::{Combine, Detection, GateMode, TaskTable};
 
     fn detector(thresholds: Option<[f32; t::RELATIONSHIPS]>) -> Box<t::Detector> {
         detector_for(&t::TASK, thresholds)
@@ -59,7 +59,7 @@ mod pickplace_episodes {
         task: &'static TaskTable,
         thresholds: Option<[f32; t::RELATIONSHIPS]>,
     ) -> Box<t::Detector> {
-        let mut bundle = Bundle::random(&t::TASK, 11);
+        let mut bundle = Bundle::random(task, 11);
         if let Some(th) = thresholds {
             bundle.thresholds = th.to_vec();
         }
@@ -78,18 +78,77 @@ mod pickplace_episodes {
         obs
     }
 
-    /// The compiled table deciding on each tick's own score with a persistence of `ticks`
-    /// (same hash, so the compiled task's bundles load). The averaged statistic of the shipped
-    /// spec has its tick-by-tick checks in rafail-eval's recomputation test and in conformal's.
+    /// The compiled table with the paper's gate, each relationship on its own, deciding on each
+    /// tick's own score with a persistence of `ticks` (same hash, so the compiled task's bundles
+    /// load). The averaged statistic of the shipped spec has its tick-by-tick checks in
+    /// rafail-eval's recomputation test and in conformal's.
     fn per_tick_with_persistence(ticks: u16) -> &'static TaskTable {
         Box::leak(Box::new(TaskTable {
             detection: Detection {
+                gate_mode: GateMode::Gate,
+                combine: Combine::Max,
                 persistence_ticks: ticks,
                 evidence_ticks: 1,
                 ..t::TASK.detection
             },
             ..t::TASK
         }))
+    }
+
+    /// The compiled table summing the weighted relationships' shares (`combine = "sum"`) on each
+    /// tick's own statistic, with a persistence of `ticks` (same hash).
+    fn summed_per_tick(ticks: u16) -> &'static TaskTable {
+        Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                gate_mode: GateMode::Weight,
+                combine: Combine::Sum,
+                persistence_ticks: ticks,
+                evidence_ticks: 1,
+                ..t::TASK.detection
+            },
+            ..t::TASK
+        }))
+    }
+
+    #[test]
+    fn the_summed_rule_fires_on_shares_that_add_up_and_names_the_largest() {
+        for persistence in [1_u16, 2] {
+            let task = summed_per_tick(persistence);
+            let obs = observation(1, 0.9);
+            let scores = detector_for(task, None)
+                .evaluate(Some(&obs), slot(0))
+                .relationships
+                .map(|r| r.score);
+            // Thresholds giving the weighted statistic 0.9 * s_k the shares `shares`.
+            let with_shares = |shares: [f32; 3]| {
+                let th: [f32; 3] = core::array::from_fn(|k| 0.9 * scores[k] / shares[k]);
+                detector_for(task, Some(th))
+            };
+            // Every share under 1, together 1.1: the largest (relationship 0) is named.
+            let mut det = with_shares([0.5, 0.2, 0.4]);
+            for seq in 1..u64::from(persistence) {
+                let report = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(seq));
+                assert_eq!((report.fired, report.alarm), (None, None), "seq {seq}");
+            }
+            let seq = u64::from(persistence);
+            let report = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(seq));
+            assert_eq!(report.fired, Some(0), "persistence {persistence}");
+            assert!(!report.relationships[1].fired && !report.relationships[2].fired);
+            assert!((report.relationships[0].ratio - 1.1).abs() < 1e-4);
+            assert!(
+                (report.relationships[2].ratio - 0.4).abs() < 1e-4,
+                "its own share"
+            );
+            let alarm = report.alarm.expect("latched");
+            assert_eq!((alarm.seq, alarm.relationship), (seq, 0));
+            assert!((alarm.ratio - 1.1).abs() < 1e-4, "{}", alarm.ratio);
+            // Together 0.95: nothing fires, however long.
+            let mut det = with_shares([0.5, 0.2, 0.25]);
+            for seq in 1..4 {
+                let report = *det.evaluate(Some(&obs_with_seq(&obs, seq)), slot(seq));
+                assert_eq!((report.fired, report.alarm), (None, None));
+            }
+        }
     }
 
     #[test]

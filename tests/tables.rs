@@ -4,7 +4,7 @@
 #![cfg(rafail_task_pickplace)]
 
 use rafail::pickplace;
-use rafail::runtime::tables::{EntityKind, GateMode};
+use rafail::runtime::tables::{CalibrationRule, Combine, EntityKind, GateMode};
 
 #[test]
 fn pickplace_entities_and_relationships_are_in_spec_order() {
@@ -47,8 +47,10 @@ fn pickplace_capacities_come_from_the_spec() {
     assert_eq!(pickplace::PERIOD_NS, 100_000_000);
     assert_eq!(pickplace::DEADLINE_NS, 10_000_000);
     let task = &pickplace::TASK;
-    assert_eq!(task.detection.gate_mode, GateMode::Gate);
+    assert_eq!(task.detection.gate_mode, GateMode::Weight);
     assert_eq!(task.detection.theta_imp, 0.5);
+    assert_eq!(task.detection.combine, Combine::Sum);
+    assert_eq!(task.detection.calibration, CalibrationRule::Detector);
     assert_eq!(task.validate(), Ok(()));
 }
 

@@ -1191,11 +1191,10 @@ kind = "movable_object"
         let spec = parse_spec("demo.toml", &input).unwrap();
         assert_eq!(spec.detection.combine, Combine::Sum);
         let input = format!("{MINIMAL}\n[detection]\ncombine = \"sum\"\n");
-        let err = parse_spec("demo.toml", &input).unwrap_err().to_string();
-        assert!(
-            err.contains("detection.combine") && err.contains("detector"),
-            "{err}"
-        );
+        let errors = parse_spec("demo.toml", &input).unwrap_err();
+        assert_eq!(errors.len(), 1);
+        assert_eq!(errors[0].field, "detection.combine");
+        assert!(errors[0].to_string().contains("calibration = \"detector\""));
     }
 
     #[test]
