@@ -138,7 +138,8 @@ pub fn summed_share(
 /// `persistence_ticks` consecutive ticks (`streak`, one for the detector). A firing tick is
 /// attributed to the relationship with the largest share (the lowest index on a tie), which
 /// gets `fired` and the summed ratio; every other relationship's `fired` is cleared (their
-/// ratios stay their own shares). Calibration takes the same sum
+/// ratios stay what their own rule reported, [`decide_on_evidence`]'s). Calibration takes the
+/// same sum
 /// (`rafail_train::conformal::detector_statistics`).
 pub fn fire_summed(
     relationships: &mut [RelationshipReport],
@@ -230,7 +231,8 @@ pub fn fire_regression(relationships: &mut [RelationshipReport], drop: f32, thre
     }
 }
 
-/// Consecutive evaluated ticks on which one relationship's rule ([`decide`]) held.
+/// Consecutive evaluated ticks on which one relationship's rule ([`decide`]) held, or (one for
+/// the detector, `detection.combine = "sum"`) the summed rule ([`fire_summed`]).
 ///
 /// A relationship fires once its rule held on `persistence_ticks` consecutive evaluated ticks
 /// (`detection.persistence_ticks`; 1 is the paper's instantaneous rule). A tick on which the

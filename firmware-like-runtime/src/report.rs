@@ -52,10 +52,14 @@ pub struct RelationshipReport {
     /// The importance used, in `[0, 1]`.
     pub importance: f32,
     /// Decision statistic over threshold (`score / threshold`, or `importance * score /
-    /// threshold` in weight mode); above 1 means over the threshold.
+    /// threshold` in weight mode, averaged with `detection.evidence_ticks`); above 1 means over
+    /// the threshold. Under `detection.combine = "sum"` the relationship that fired carries the
+    /// tick's sum of every relationship's share instead (what crossed 1).
     pub ratio: f32,
     /// The relationship fired: its alarm condition (gate and threshold) held this tick and on
-    /// the `persistence_ticks - 1` evaluated ticks before it.
+    /// the `persistence_ticks - 1` evaluated ticks before it. Under `detection.combine = "sum"`:
+    /// the summed rule held so (`decision::fire_summed`) and this relationship had the largest
+    /// share.
     pub fired: bool,
 }
 
@@ -96,9 +100,10 @@ pub struct Alarm {
     pub tick: u64,
     /// Observation sequence number of that tick.
     pub seq: u64,
-    /// The relationship that fired (spec order); with several, the highest ratio.
+    /// The relationship that fired (spec order); with several, the highest ratio (under
+    /// `detection.combine = "sum"`, the largest share of the sum).
     pub relationship: u8,
-    /// Its ratio.
+    /// Its ratio (under `detection.combine = "sum"`, the summed ratio that crossed 1).
     pub ratio: f32,
 }
 

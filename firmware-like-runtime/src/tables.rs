@@ -77,15 +77,16 @@ impl GateMode {
 }
 
 /// How the per-relationship thresholds are calibrated (METHOD.md 2.F). The runtime runs the
-/// same per-relationship rule either way: only what the thresholds bound differs.
+/// same rule either way (the spec's `combine`): only what the thresholds bound differs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum CalibrationRule {
     /// One conformal threshold per relationship (the paper's rule): alpha bounds each
     /// relationship's false-alarm rate, the detector's only by `R * alpha` (union bound).
     Relationship,
     /// One conformal threshold `theta` on the episode statistic `max_k max_t g_k s_k / c_k`
-    /// (scales `c_k` fitted on training data only), deployed as thresholds `theta * c_k`:
-    /// alpha bounds the whole detector's false-alarm rate.
+    /// (with `Combine::Sum`, `max_t sum_k g_k s_k / c_k`; scales `c_k` fitted on training data
+    /// only), deployed as thresholds `theta * c_k`: alpha bounds the whole detector's
+    /// false-alarm rate.
     Detector,
 }
 

@@ -186,7 +186,7 @@ struct Trained {
     task: &'static TaskTable,
     dir: PathBuf,
     bundle: Bundle,
-    /// The `RAFAIL (gate, untrained encoder)` row's bundle.
+    /// The `RAFAIL (<gate mode>, untrained encoder)` row's bundle.
     untrained_encoder: Option<Bundle>,
     report: rafail_train::TrainingReport,
     /// The Scene ablation and the baselines, fitted on the same demonstrations and folds.

@@ -51,8 +51,8 @@ pub struct EvalArgs {
     /// interval, per calibration rule (the direct check of the conformal claim).
     #[arg(long, value_name = "STORE")]
     fresh_demos: Option<PathBuf>,
-    /// The untrained-encoder variant's bundle for the `RAFAIL (gate, untrained encoder)` row
-    /// (default: `<model stem>.untrained-encoder.rfb` beside the model, when it exists);
+    /// The untrained-encoder variant's bundle for the `RAFAIL (<gate mode>, untrained encoder)`
+    /// row (default: `<model stem>.untrained-encoder.rfb` beside the model, when it exists);
     /// calibrated from the training report's `untrained_encoder`.
     #[arg(long, value_name = "BUNDLE")]
     untrained_encoder: Option<PathBuf>,
@@ -67,7 +67,7 @@ pub struct EvalArgs {
     /// samples at every frame (fitted and calibrated like the baselines, on the training
     /// report's demonstrations and folds, which should be the policy's training
     /// demonstrations), and, when the rollout store holds the policy's heads, the detector fed
-    /// by them (`RAFAIL (gate, policy heads)`).
+    /// by them (`RAFAIL (<gate mode>, policy heads)`).
     #[arg(long, value_name = "POLICY.rfp")]
     policy: Option<PathBuf>,
 }

@@ -4,6 +4,18 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// The shipped detector's row name (`RAFAIL (<gate_mode>)`, the compiled specs'), with `what`
+/// added inside its parentheses unless empty.
+fn detector_row(what: &str) -> String {
+    let mode = rafail::pickplace::TASK.detection.gate_mode.as_str();
+    let base = format!("RAFAIL ({mode})");
+    if what.is_empty() {
+        base
+    } else {
+        rafail_eval::evaluate::variant_name(&base, what)
+    }
+}
+
 fn rafail(args: &[&str], cwd: &Path) -> Output {
     Command::new(env!("CARGO_BIN_EXE_rafail"))
         .args(args)
@@ -862,10 +874,10 @@ fn demo_seeds_summarises_the_replicates_from_their_own_reports() {
     let rows: Vec<Vec<String>> = lines.map(rafail_eval::report::split_csv).collect();
     // The persistence ablation's name has a comma: quoted, and read back whole.
     assert!(
-        rows.iter().any(|r| r[0] == "RAFAIL (gate, persistence 3)"),
+        rows.iter().any(|r| r[0] == detector_row("persistence 3")),
         "{csv}"
     );
-    assert!(rows.iter().any(|r| r[0] == "RAFAIL (gate)"), "{csv}");
+    assert!(rows.iter().any(|r| r[0] == detector_row("")), "{csv}");
     // Every per-seed number is that seed's own Overall row in its metrics.csv.
     for (column, seed) in [(1, 1), (2, 2)] {
         let metrics = tmp.join(format!("reps/seed-{seed}/report/metrics.csv"));
@@ -974,8 +986,8 @@ fn demo_policy_rolls_out_the_learned_policy_and_adds_its_rows() {
         "{stderr}"
     );
     for row in [
-        "RAFAIL (gate)",
-        "RAFAIL (gate, policy heads)",
+        &detector_row(""),
+        &detector_row("policy heads"),
         "RND (policy)",
         "ACE",
         "FIPER",
@@ -1017,7 +1029,7 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(
-        stdout.contains("Overall") && stdout.contains("RAFAIL (gate)"),
+        stdout.contains("Overall") && stdout.contains(&detector_row("")),
         "{stdout}"
     );
     // The Scene ablation and the baselines are rows of the same tables.
@@ -1095,7 +1107,7 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
     assert!(
         evaluated
             .iter()
-            .any(|r| r[1] == "RAFAIL (gate, untrained encoder)"),
+            .any(|r| r[1] == detector_row("untrained encoder")),
         "{evaluated:?}"
     );
     assert_eq!(evaluated, rows("demo/report/metrics.csv"));
@@ -1685,8 +1697,9 @@ fn eval_with_a_policy_adds_the_rows_that_read_it() {
     let without = eval("without", &[]);
     assert!(without.status.success());
     let read = |path: &str| std::fs::read_to_string(tmp.join(path)).unwrap();
-    const POLICY_ROWS: [&str; 9] = [
-        "RAFAIL (gate, policy heads)",
+    let heads_row = detector_row("policy heads");
+    let policy_rows: [&str; 9] = [
+        &heads_row,
         "RND (policy)",
         "PCA-kmeans (policy)",
         "logpZO (policy)",
@@ -1705,7 +1718,7 @@ fn eval_with_a_policy_adds_the_rows_that_read_it() {
             .collect()
     };
     let with_rows = rows("with/metrics.csv");
-    for name in POLICY_ROWS {
+    for name in policy_rows {
         let row = with_rows
             .iter()
             .find(|r| r[1] == name)
@@ -1727,7 +1740,7 @@ fn eval_with_a_policy_adds_the_rows_that_read_it() {
     // Without --policy, the same rows as before it existed, byte for byte.
     let others: Vec<Vec<String>> = with_rows
         .into_iter()
-        .filter(|r| !POLICY_ROWS.contains(&r[1].as_str()))
+        .filter(|r| !policy_rows.contains(&r[1].as_str()))
         .collect();
     assert_eq!(others, rows("without/metrics.csv"));
     // The detector fed by the policy's heads says what `rafail run --labels policy` says.
@@ -1748,7 +1761,7 @@ fn eval_with_a_policy_adds_the_rows_that_read_it() {
     let heads: Vec<Vec<String>> = episodes
         .lines()
         .map(rafail_eval::report::split_csv)
-        .filter(|r| r[3] == "RAFAIL (gate, policy heads)")
+        .filter(|r| r[3] == heads_row)
         .collect();
     assert_eq!(heads.len(), 3, "{episodes}");
     for row in &heads {

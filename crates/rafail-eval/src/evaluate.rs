@@ -36,7 +36,9 @@ use crate::metrics::{Confusion, clopper_pearson};
 /// ablation).
 pub const GATE: &str = "RAFAIL (gate)";
 /// The detector's rule with per-relationship thresholds (the paper's calibration), when the
-/// bundle is detector-calibrated.
+/// bundle is detector-calibrated. This and the other variant names below are a gate detector's;
+/// a weight detector's take its name instead (`RAFAIL (weight, relationship calibration)`,
+/// [`variant_name`]).
 pub const RELATIONSHIP_CALIBRATION: &str = "RAFAIL (gate, relationship calibration)";
 /// The detector's rule with one detector-level threshold, when the bundle is
 /// relationship-calibrated.
@@ -56,12 +58,12 @@ pub const WITH_REGRESSION: &str = "RAFAIL (gate, progress regression)";
 /// Ablation of the persistence when the spec sets one (`persistence_ticks > 1`): the detector's
 /// rule firing on the first step over the threshold, the paper's instantaneous rule.
 pub const NO_PERSISTENCE: &str = "RAFAIL (gate, persistence 1)";
-/// Ablation of the persistence when the spec sets none (the paper's rule, the shipped specs):
+/// Ablation of the persistence when the spec sets none (the paper's rule, the shipped specs'):
 /// the detector's rule firing once it held on [`STUDIED_PERSISTENCE`] consecutive steps.
 pub const WITH_PERSISTENCE: &str = "RAFAIL (gate, persistence 3)";
 /// The persistence of the [`WITH_PERSISTENCE`] row (0.3 s at 10 Hz).
 pub const STUDIED_PERSISTENCE: u16 = 3;
-/// Ablation of the averaging when the spec sets one (`evidence_ticks > 1`, the shipped specs):
+/// Ablation of the averaging when the spec sets one (`evidence_ticks > 1`, the shipped specs'):
 /// the detector's rule on each tick's own gated score, the paper's statistic.
 pub const NO_EVIDENCE: &str = "RAFAIL (gate, per-tick score)";
 /// Ablation of the averaging when the spec sets none: the detector's rule on the moving
@@ -243,7 +245,7 @@ pub struct TaskEval {
     pub methods: Vec<MethodEval>,
     /// Ground truth per rollout, in store order.
     pub episodes: Vec<EpisodeTruth>,
-    /// Per rollout replay records (scores, gate thresholds, importances) for plotting.
+    /// Per rollout replay records (scores, the detector's thresholds, importances) for plotting.
     #[serde(skip)]
     pub traces: Vec<EpisodeTrace>,
     /// The detector rule's TPR/FPR over [`SWEEP_ALPHAS`] under the bundle's calibration rule
@@ -332,7 +334,8 @@ fn open_unseen(
         EpisodeStore::open_for_task(path, task).map_err(|e| format!("{}: {e}", path.display()))?;
     if store_hash(&store)? == bundle.calibration.data_hash {
         return Err(format!(
-            "{}: the bundle was trained and calibrated on this very store (its fingerprint is              the bundle's data_hash {:016x}); evaluate on data the model has not seen",
+            "{}: the bundle was trained and calibrated on this very store (its fingerprint is \
+             the bundle's data_hash {:016x}); evaluate on data the model has not seen",
             path.display(),
             bundle.calibration.data_hash
         ));
@@ -418,7 +421,9 @@ impl HeldOut {
 /// Why a row needing the detector rule's scales is left out.
 fn no_scales(rows: &str) -> String {
     format!(
-        "{rows} omitted: the detector-level calibration rule needs the scales c_k of the models          that scored the calibration episodes (the training report's `scales` and          `fold_scales`), and none were given"
+        "{rows} omitted: the detector-level calibration rule needs the scales c_k of the models \
+         that scored the calibration episodes (the training report's `scales` and \
+         `fold_scales`), and none were given"
     )
 }
 
@@ -501,7 +506,8 @@ pub fn evaluate_with(
         check_bundle(task, variant, "untrained-encoder bundle")?;
         if variant.calibration.data_hash != bundle.calibration.data_hash {
             return Err(format!(
-                "the untrained-encoder bundle was trained on other demonstrations (data_hash                  {:016x}, the bundle's {:016x})",
+                "the untrained-encoder bundle was trained on other demonstrations (data_hash \
+                 {:016x}, the bundle's {:016x})",
                 variant.calibration.data_hash, bundle.calibration.data_hash
             ));
         }
@@ -654,7 +660,10 @@ pub fn evaluate_with(
                 methods.push(row);
             }
             let recomputed = held.calibrate(bundle_rule, detector, bundle.calibration.alpha)?;
-            gate_threshold_deviation = Some(relative_deviation(&recomputed.thresholds, &bundle.thresholds));
+            gate_threshold_deviation = Some(relative_deviation(
+                &recomputed.thresholds,
+                &bundle.thresholds,
+            ));
             for alpha in SWEEP_ALPHAS {
                 let c = held.calibrate(bundle_rule, detector, alpha)?;
                 let confusion = Confusion::count(records.iter().zip(&truths).map(|(s, truth)| {
@@ -675,11 +684,15 @@ pub fn evaluate_with(
             calibration_episodes = held.records.len();
             demo_max_len = held.records.iter().map(Vec::len).max().unwrap_or(0);
             notes.push(no_scales(&format!(
-                "The ablation rows ({WEIGHT}, {THETA_IMP_ZERO}, the persistence row) and the alpha                  sweep are"
+                "The ablation rows (the other gate mode, {THETA_IMP_ZERO}, the persistence, \
+                 averaging and combination rows) and the alpha sweep are"
             )));
         }
         None => notes.push(format!(
-            "The other calibration rule's row, the ablation rows ({WEIGHT}, {THETA_IMP_ZERO}) and              the alpha sweep are omitted: no calibration demonstrations were given, and their              thresholds must be calibrated for their own score on the demonstrations the bundle              was calibrated on (never on the rollouts)."
+            "The other calibration rule's row, the ablation rows (the other gate mode, \
+             {THETA_IMP_ZERO}, ...) and the alpha sweep are omitted: no calibration \
+             demonstrations were given, and their thresholds must be calibrated for their own \
+             score on the demonstrations the bundle was calibrated on (never on the rollouts)."
         )),
     }
 
@@ -705,9 +718,14 @@ pub fn evaluate_with(
         }
         if other_thresholds.is_none() {
             notes.push(format!(
-                "Fresh-demonstration coverage of the {} rule is omitted: its thresholds need the                  calibration records{}.",
+                "Fresh-demonstration coverage of the {} rule is omitted: its thresholds need the \
+                 calibration records{}.",
                 other.as_str(),
-                if held.is_some() { " and the scales" } else { "" }
+                if held.is_some() {
+                    " and the scales"
+                } else {
+                    ""
+                }
             ));
         }
     }
@@ -717,7 +735,9 @@ pub fn evaluate_with(
     let unknown = truths.iter().filter(|t| t.mode.is_none()).count();
     if unknown > 0 {
         notes.push(format!(
-            "{unknown} of {} rollouts have no rollout mode (a store without `meta/rollout_mode`):              their successes are counted as `unknown`, neither harmless nor perturbed, and their              failures under failure mode `unknown`.",
+            "{unknown} of {} rollouts have no rollout mode (a store without `meta/rollout_mode`): \
+             their successes are counted as `unknown`, neither harmless nor perturbed, and their \
+             failures under failure mode `unknown`.",
             truths.len()
         ));
     }
@@ -727,7 +747,8 @@ pub fn evaluate_with(
         Some(len) => (len, "successful rollouts".to_string()),
         None if demo_max_len > 0 => {
             notes.push(
-                "No rollout succeeded: detection delays are normalised by the longest                  calibration demonstration instead."
+                "No rollout succeeded: detection delays are normalised by the longest \
+                 calibration demonstration instead."
                     .to_string(),
             );
             (demo_max_len, "calibration demonstrations".to_string())
@@ -1035,7 +1056,8 @@ fn fresh_coverage(
         let labels = store.labels(e).map_err(|err| format!("{at}: {err}"))?;
         if !labels.success {
             return Err(format!(
-                "{at}: fresh demonstration {e} is not a successful execution (a fresh                  demonstration store holds successes only)"
+                "{at}: fresh demonstration {e} is not a successful execution (a fresh \
+                 demonstration store holds successes only)"
             ));
         }
         let episode = load_episode(task, store, e)?;
@@ -1378,5 +1400,75 @@ pub(crate) mod synthetic {
             }
         }
         evals
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GATE_DETECTOR: Rule = Rule {
+        mode: GateMode::Gate,
+        theta_imp: 0.5,
+        persistence_ticks: 1,
+        evidence_ticks: 5,
+        monotone_progress: false,
+        progress_regression: false,
+        combine: Combine::Max,
+    };
+
+    #[test]
+    fn ablation_names_follow_the_detector_and_change_one_thing_each() {
+        let names = |rule, calibration| -> Vec<String> {
+            ablations(rule, calibration)
+                .into_iter()
+                .map(|(name, _)| name)
+                .collect()
+        };
+        let gate = names(GATE_DETECTOR, CalibrationRule::Relationship);
+        assert_eq!(
+            gate,
+            [
+                WITH_PERSISTENCE,
+                NO_EVIDENCE,
+                WEIGHT,
+                THETA_IMP_ZERO,
+                WITH_REGRESSION
+            ]
+        );
+        // A weight detector that sums, under the detector rule: its own names, the gate as an
+        // ablation, and the maximum over relationships.
+        let weight = Rule {
+            mode: GateMode::Weight,
+            combine: Combine::Sum,
+            ..GATE_DETECTOR
+        };
+        let rows = ablations(weight, CalibrationRule::Detector);
+        let shown: Vec<&str> = rows.iter().map(|(name, _)| name.as_str()).collect();
+        assert_eq!(
+            shown,
+            [
+                "RAFAIL (weight, persistence 3)",
+                "RAFAIL (weight, per-tick score)",
+                GATE,
+                THETA_IMP_ZERO,
+                "RAFAIL (weight, max over relationships)",
+                "RAFAIL (weight, progress regression)",
+            ]
+        );
+        assert_eq!(
+            rows[4].1,
+            Rule {
+                combine: Combine::Max,
+                ..weight
+            }
+        );
+        assert_eq!(
+            rows[2].1,
+            Rule {
+                mode: GateMode::Gate,
+                ..weight
+            }
+        );
     }
 }

@@ -218,7 +218,7 @@ impl Figure for Delays<'_> {
     }
 }
 
-/// Per relationship, the score over the rollout (observed steps only) and its gate threshold
+/// Per relationship, the score over the rollout (observed steps only) and the detector's threshold for it
 /// (dashed); vertical lines at the annotated failure step and the detector's alarm; writes
 /// `<stem>.svg` and `<stem>.png`.
 pub fn trace(

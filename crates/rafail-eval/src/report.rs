@@ -106,7 +106,7 @@ pub fn write_report(out: &Path, evals: &[TaskEval]) -> Result<Vec<PathBuf>, Stri
             };
             plot_files.push((
                 format!(
-                    "{}: scores of rollout {} ({outcome}) with the gate thresholds",
+                    "{}: scores of rollout {} ({outcome}) with the detector's thresholds",
                     eval.task, truth.episode
                 ),
                 stem,

@@ -268,7 +268,7 @@ pub fn detector_statistics(
 /// steps of `sum_k e_k(t) / c_k`, with `e_k(t)` relationship `k`'s averaged statistic (0 where
 /// unobserved, and a NaN adds 0: the runtime's `decision::summed_share`). Over thresholds
 /// `theta * c_k` the runtime's summed shares exceed 1 exactly when this exceeds `theta` (up to
-/// float rounding at a tie).
+/// float rounding within a few ulps of `theta`).
 pub fn summed_statistics(
     mode: GateMode,
     theta_imp: f32,
@@ -347,7 +347,8 @@ pub struct Calibrated {
 /// `deployed_scales` = those of the deployed model (both used by the detector rule only: the
 /// per-relationship rule ignores them, and they may be empty).
 ///
-/// Detector rule: `theta` = the split-CP quantile of `S_i = max_k stat_k(i) / fold_scales[i][k]`,
+/// Detector rule: `theta` = the split-CP quantile of `S_i = max_k stat_k(i) / fold_scales[i][k]`
+/// (with `temporal.combine = Sum`, of [`summed_statistics`]),
 /// thresholds `theta * deployed_scales[k]`; when `theta` is 0 (nothing passed the gate) the
 /// ungated statistic's quantile, as the per-relationship rule falls back per relationship.
 ///

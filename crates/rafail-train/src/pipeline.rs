@@ -28,7 +28,7 @@ use std::time::Instant;
 
 use burn::tensor::Device;
 use firmware_like_runtime::bundle::{Bundle, Calibration, Shapes};
-use firmware_like_runtime::tables::{CalibrationRule, TaskTable};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, TaskTable};
 use rafail_annotate::{AnnotateOptions, Annotator, Preference};
 use rafail_data::EpisodeStore;
 use rafail_labelers::{
@@ -170,7 +170,8 @@ pub struct RelationshipCalibration {
     /// more than one tick its maximum over time of the running minimum of that many
     /// (`conformal::episode_statistics`; the ungated one on the fallback). Under the detector
     /// rule these are unnormalised: its quantile is of their maximum over relationships, each
-    /// divided by the fold's scale.
+    /// divided by the fold's scale (with `detection.combine = "sum"`, of the per-tick sum, which
+    /// these per-relationship maxima do not show).
     pub episode_maxima: Vec<f32>,
     /// The threshold (relationship rule: before the bundle's positive floor; detector rule:
     /// the bundle's `theta * c_k`).
@@ -226,6 +227,10 @@ pub struct TrainingReport {
     /// (`relationship` or `detector`).
     #[serde(serialize_with = "rule_name")]
     pub calibration_rule: CalibrationRule,
+    /// The spec's `detection.combine`: `max` (each relationship on its own) or `sum` (the
+    /// detector statistic is the relationships' summed normalised evidence).
+    #[serde(serialize_with = "combine_name")]
+    pub combine: Combine,
     /// The deployed scorers' per-relationship scales `c_k`
     /// (`conformal::training_scale` of their scores on every training demonstration's frames;
     /// the detector rule's thresholds are `detector_threshold * scales`).
@@ -268,6 +273,10 @@ pub struct VariantReport {
 /// `CalibrationRule` by its spec spelling.
 fn rule_name<S: Serializer>(rule: &CalibrationRule, serializer: S) -> Result<S::Ok, S::Error> {
     serializer.serialize_str(rule.as_str())
+}
+
+fn combine_name<S: Serializer>(combine: &Combine, serializer: S) -> Result<S::Ok, S::Error> {
+    serializer.serialize_str(combine.as_str())
 }
 
 /// The result of [`train`].
@@ -771,6 +780,7 @@ pub fn train(
             achieved_alpha: calibrated.achieved_alpha,
             calibration,
             calibration_rule: task.detection.calibration,
+            combine: task.detection.combine,
             scales,
             fold_scales,
             detector_threshold: calibrated.detector_threshold,

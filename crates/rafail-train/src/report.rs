@@ -7,7 +7,7 @@ use std::path::Path;
 use plotters::prelude::*;
 use rafail_labelers::LossCurve;
 
-use firmware_like_runtime::tables::CalibrationRule;
+use firmware_like_runtime::tables::{CalibrationRule, Combine};
 
 use crate::config::CalibrationMethod;
 use crate::pipeline::{LevelReport, TrainingReport};
@@ -159,11 +159,24 @@ fn markdown(report: &TrainingReport) -> String {
     if let Some(theta) = report.detector_threshold {
         let _ = writeln!(
             md,
-            "Detector threshold theta = {theta:.5} on the episode statistic S = max over \
-             relationships of the persistent maximum of gated score / c_k; deployed thresholds \
-             theta * c_k. Scales c_k (quantile {} of each scorer's RND scores on its own \
-             training frames): deployed {:?}; per calibration episode (its fold's scorers) {:?}.\n",
-            report.config.calibration.scale_quantile, report.scales, report.fold_scales
+            "Detector threshold theta = {theta:.5} on the episode statistic S = {}; deployed \
+             thresholds theta * c_k. Scales c_k (quantile {} of each scorer's RND scores on its \
+             own training frames): deployed {:?}; per calibration episode (its fold's scorers) \
+             {:?}.\n",
+            match report.combine {
+                Combine::Max => {
+                    "max over relationships of the persistent maximum of gated score / c_k \
+                     (detection.combine = max)"
+                }
+                Combine::Sum => {
+                    "the persistent maximum over time of the sum over relationships of gated \
+                     score / c_k (detection.combine = sum; the per-relationship maxima below \
+                     did not set theta)"
+                }
+            },
+            report.config.calibration.scale_quantile,
+            report.scales,
+            report.fold_scales
         );
     }
     if let Some(threshold) = report.progress_threshold {

@@ -34,9 +34,9 @@ mod scratch;
 pub use scratch::Scratch;
 
 /// A pickplace bundle (seeded random weights) whose thresholds are tiny: every observed
-/// relationship scores above its threshold, so with the spec's gate mode a relationship fires
-/// once its importance exceeded `theta_imp` (0.5) on [`persistence`] consecutive evaluated
-/// observations. The importance a test sends decides the alarm step.
+/// relationship scores above its threshold, so a relationship fires once its importance is
+/// above 0 (the spec's weight) or above `theta_imp` (0.5, a gate) on [`persistence`] consecutive
+/// evaluated observations. The importance a test sends decides the alarm step.
 pub fn bundle_bytes(seed: u64) -> Vec<u8> {
     let mut bundle = Bundle::random(&pickplace::TASK, seed);
     for t in &mut bundle.thresholds {
@@ -110,8 +110,9 @@ pub fn blind(seq: u64, importance: Option<f32>) -> Box<Obs> {
 }
 
 /// Writes a pickplace store of `episodes` (steps, alarm step): synthetic scenes with gripper
-/// and cylinder observed (as [`observation`]), importance 0.1 for every relationship before
-/// the alarm step and 0.9 from it on (`None`: never).
+/// and cylinder observed (as [`observation`]), importance 0 for every relationship before the
+/// alarm step (nothing can fire: weighted by 0, or gated out) and 0.9 from it on (`None`:
+/// never).
 pub fn write_store(path: &Path, episodes: &[(usize, Option<usize>)]) {
     let spec = small_scene(None);
     let points = spec.points_per_entity * 2 + UNOBSERVED_POINTS + spec.background;
@@ -176,7 +177,7 @@ pub fn write_store(path: &Path, episodes: &[(usize, Option<usize>)]) {
             let imp = if alarm.is_some_and(|a| step >= a) {
                 0.9
             } else {
-                0.1
+                0.0
             };
             episode.importance.as_mut().unwrap().extend([imp; R]);
         }

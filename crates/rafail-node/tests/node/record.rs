@@ -388,7 +388,7 @@ fn a_nodes_recording_reads_in_python_and_replays_to_the_same_alarm() {
     // The frames are what the replay sent: the store's labels, seq = step + 1.
     for (step, f) in recording.frames.iter().enumerate() {
         assert_eq!((f.episode, f.seq), (Some(0), step as u64 + 1));
-        let imp = if step >= 2 { 0.9 } else { 0.1 };
+        let imp = if step >= 2 { 0.9 } else { 0.0 };
         assert_eq!(f.importance.as_deref(), Some(&[imp; R][..]));
         assert_eq!(f.points.len(), 104);
     }

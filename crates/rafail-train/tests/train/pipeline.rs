@@ -5,7 +5,7 @@
 
 use burn::tensor::Device;
 use firmware_like_runtime::bundle::{Bundle, Shapes};
-use firmware_like_runtime::tables::{CalibrationRule, Detection, TaskTable};
+use firmware_like_runtime::tables::{CalibrationRule, Combine, Detection, TaskTable};
 use rafail_train::conformal::calibrate;
 use rafail_train::replay::StepRecord;
 use rafail_train::report::first_last;
@@ -63,6 +63,11 @@ fn small_store_trains_calibrates_and_replays() {
         Box::leak(Box::new(TaskTable {
             detection: Detection {
                 calibration,
+                // The per-relationship rule has no shared threshold to sum against.
+                combine: match calibration {
+                    CalibrationRule::Relationship => Combine::Max,
+                    CalibrationRule::Detector => shipped.detection.combine,
+                },
                 progress_regression: true,
                 ..shipped.detection
             },
@@ -334,7 +339,15 @@ fn small_store_trains_calibrates_and_replays() {
     assert!(theta > 0.0);
     let expected: Vec<f32> = rr.scales.iter().map(|&c| theta * c).collect();
     assert_eq!(refit.bundle.thresholds, expected);
-    assert_eq!(recalibrate(task, rr, CalibrationRule::Detector), expected);
+    assert_eq!(
+        detector_task.detection.combine,
+        Combine::Sum,
+        "the shipped rule"
+    );
+    assert_eq!(
+        recalibrate(detector_task, rr, CalibrationRule::Detector),
+        expected
+    );
     let guarantee = rafail_train::report::guarantee(rr);
     assert!(
         guarantee.contains("P(false alarm on a new demonstration exchangeable"),
