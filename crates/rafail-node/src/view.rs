@@ -182,6 +182,7 @@ fn task_json(task: Option<&'static TaskTable>) -> serde_json::Value {
         "rate_hz": task.rate_hz,
         "theta_imp": task.detection.theta_imp,
         "gate_mode": gate,
+        "combine": task.detection.combine.as_str(),
         "entities": task.entities.iter().map(|e| e.name).collect::<Vec<_>>(),
         "relationships": task.relationships.iter()
             .map(|r| json!({"name": r.name, "a": r.a, "b": r.b}))

@@ -96,7 +96,9 @@ function build(task) {
   const sceneTop = el("svg:svg", { class: "proj top", viewBox: "0 0 300 200" }, scene);
   const sceneSide = el("svg:svg", { class: "proj side", viewBox: "0 0 300 200" }, scene);
   $("task").textContent = task.name + " (" + task.rate_hz + " Hz, spec " + task.spec_hash + ")";
-  $("gate").textContent = task.gate_mode + ", theta_imp " + task.theta_imp;
+  $("gate").textContent = task.gate_mode +
+    (task.gate_mode === "gate" ? ", theta_imp " + task.theta_imp : "") +
+    (task.combine === "sum" ? ", relationships summed" : "");
   return { name: task.name, cards, sceneTop, sceneSide };
 }
 
@@ -154,7 +156,8 @@ function drawAlarm() {
   banner.setAttribute("data-relationship", a.relationship);
   banner.textContent = "ALARM: " + a.relationship + " fired at " + clock(a.t_ms) +
     " (episode " + a.episode + ", tick " + a.alarm.tick + ", seq " + a.alarm.seq +
-    ", score/threshold " + a.alarm.ratio.toFixed(2) + ")";
+    (view.task && view.task.combine === "sum" ? ", summed evidence/threshold " : ", score/threshold ") +
+    a.alarm.ratio.toFixed(2) + ")";
 }
 
 function gateOpen(r) {
@@ -169,7 +172,9 @@ function drawRelationship(c, i) {
   c.card.classList.toggle("fired", !!(t && t.alarm && t.alarm.relationship === i));
   if (r) {
     const open = gateOpen(r);
-    c.gate.textContent = open ? "gate open" : "gated out";
+    c.gate.textContent = view.task.gate_mode === "weight"
+      ? "weighted x" + r.importance.toFixed(2)
+      : open ? "gate open" : "gated out";
     c.gate.classList.toggle("open", open);
     c.fill.style.width = (100 * r.importance) + "%";
     c.numbers.textContent = r.observed
