@@ -142,6 +142,11 @@ mod pickplace_episodes {
             let alarm = report.alarm.expect("latched");
             assert_eq!((alarm.seq, alarm.relationship), (seq, 0));
             assert!((alarm.ratio - 1.1).abs() < 1e-4, "{}", alarm.ratio);
+            // A new episode restarts the detector's streak: with a persistence, its first tick
+            // does not fire again.
+            det.reset();
+            let report = *det.evaluate(Some(&obs_with_seq(&obs, 1)), slot(10));
+            assert_eq!(report.fired.is_some(), persistence == 1);
             // Together 0.95: nothing fires, however long.
             let mut det = with_shares([0.5, 0.2, 0.25]);
             for seq in 1..4 {
