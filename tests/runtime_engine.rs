@@ -78,30 +78,15 @@ mod pickplace_episodes {
         obs
     }
 
-    /// The compiled table with the paper's gate, each relationship on its own, deciding on each
-    /// tick's own score with a persistence of `ticks` (same hash, so the compiled task's bundles
-    /// load). The averaged statistic of the shipped spec has its tick-by-tick checks in
+    /// The compiled table with gate mode `mode` and combination `combine`, deciding on each
+    /// tick's own statistic with a persistence of `ticks` (same hash, so the compiled task's
+    /// bundles load). The averaged statistic of the shipped spec has its tick-by-tick checks in
     /// rafail-eval's recomputation test and in conformal's.
-    fn per_tick_with_persistence(ticks: u16) -> &'static TaskTable {
+    fn per_tick(mode: GateMode, combine: Combine, ticks: u16) -> &'static TaskTable {
         Box::leak(Box::new(TaskTable {
             detection: Detection {
-                gate_mode: GateMode::Gate,
-                combine: Combine::Max,
-                persistence_ticks: ticks,
-                evidence_ticks: 1,
-                ..t::TASK.detection
-            },
-            ..t::TASK
-        }))
-    }
-
-    /// The compiled table summing the weighted relationships' shares (`combine = "sum"`) on each
-    /// tick's own statistic, with a persistence of `ticks` (same hash).
-    fn summed_per_tick(ticks: u16) -> &'static TaskTable {
-        Box::leak(Box::new(TaskTable {
-            detection: Detection {
-                gate_mode: GateMode::Weight,
-                combine: Combine::Sum,
+                gate_mode: mode,
+                combine,
                 persistence_ticks: ticks,
                 evidence_ticks: 1,
                 ..t::TASK.detection
@@ -113,7 +98,7 @@ mod pickplace_episodes {
     #[test]
     fn the_summed_rule_fires_on_shares_that_add_up_and_names_the_largest() {
         for persistence in [1_u16, 2] {
-            let task = summed_per_tick(persistence);
+            let task = per_tick(GateMode::Weight, Combine::Sum, persistence);
             let obs = observation(1, 0.9);
             let scores = detector_for(task, None)
                 .evaluate(Some(&obs), slot(0))
@@ -159,8 +144,9 @@ mod pickplace_episodes {
     #[test]
     fn the_alarm_latches_names_the_highest_ratio_and_survives_stale_ticks() {
         // The paper's instantaneous rule, and the same with a persistence of 3 ticks.
-        latch_case(per_tick_with_persistence(1));
-        latch_case(per_tick_with_persistence(3));
+        // The paper's gate, each relationship on its own.
+        latch_case(per_tick(GateMode::Gate, Combine::Max, 1));
+        latch_case(per_tick(GateMode::Gate, Combine::Max, 3));
     }
 
     fn latch_case(task: &'static TaskTable) {

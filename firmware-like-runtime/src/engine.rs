@@ -746,6 +746,7 @@ impl<
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
         let persistence = task.detection.persistence_ticks;
         let evidence_ticks = task.detection.evidence_ticks;
+        let summed = task.detection.combine == Combine::Sum;
         let mut shares = [0.0_f32; R];
         for k in 0..R {
             let out: &mut RelationshipReport = &mut report.relationships[k];
@@ -769,17 +770,19 @@ impl<
             );
             out.fired = self.state.streaks[k].update(rule_held, persistence);
             out.ratio = ratio;
-            shares[k] = decision::summed_share(
-                mode,
-                theta_imp,
-                out.importance,
-                out.score,
-                out.threshold,
-                ratio,
-                evidence_ticks,
-            );
+            if summed {
+                shares[k] = decision::summed_share(
+                    mode,
+                    theta_imp,
+                    out.importance,
+                    out.score,
+                    out.threshold,
+                    ratio,
+                    evidence_ticks,
+                );
+            }
         }
-        if task.detection.combine == Combine::Sum {
+        if summed {
             decision::fire_summed(
                 &mut report.relationships,
                 &shares,

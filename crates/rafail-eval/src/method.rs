@@ -181,7 +181,8 @@ impl Rule {
 /// fires once the rule held on `persistence_ticks` consecutive steps, a step's alarm goes to
 /// the fired relationship with the highest ratio (lowest index on a tie) and the first alarm
 /// latches. With `rule.combine = Sum` the step's shares are summed instead
-/// (`decision::fire_summed`, one streak for the detector). With `progress_threshold` (the detector's `progress_regression`) a step whose
+/// (`decision::fire_summed`, one streak for the detector). With `progress_threshold` (the
+/// detector's `progress_regression`) a step whose
 /// averaged progress fell further below the episode's peak also fires, on the most important
 /// observed relationship, as the runtime decides it.
 pub fn latch(
@@ -195,6 +196,7 @@ pub fn latch(
     let mut evidence = vec![Evidence::default(); thresholds.len()];
     let mut regression = ProgressRegression::default();
     let mut latch = Latch::default();
+    let summed = rule.combine == Combine::Sum;
     let mut shares = vec![0.0_f32; thresholds.len()];
     let mut summed_streak = Streak::default();
     for (t, step) in steps.iter().enumerate() {
@@ -211,21 +213,23 @@ pub fn latch(
             if rel.observed {
                 (held, rel.ratio) =
                     rule.decide(rel.importance, rel.score, rel.threshold, &mut evidence[k]);
-                shares[k] = decision::summed_share(
-                    rule.mode,
-                    rule.theta_imp,
-                    rel.importance,
-                    rel.score,
-                    rel.threshold,
-                    rel.ratio,
-                    rule.evidence_ticks,
-                );
+                if summed {
+                    shares[k] = decision::summed_share(
+                        rule.mode,
+                        rule.theta_imp,
+                        rel.importance,
+                        rel.score,
+                        rel.threshold,
+                        rel.ratio,
+                        rule.evidence_ticks,
+                    );
+                }
             } else {
                 evidence[k].update(0.0, rule.evidence_ticks);
             }
             rel.fired = streaks[k].update(held, rule.persistence_ticks);
         }
-        if rule.combine == Combine::Sum {
+        if summed {
             decision::fire_summed(
                 &mut relationships,
                 &shares,
