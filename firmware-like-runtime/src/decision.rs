@@ -132,6 +132,51 @@ pub fn summed_share(
     if share.is_nan() { 0.0 } else { share }
 }
 
+/// One observed relationship's tick under the detector's rule: what its own rule says and what
+/// it adds to the summed rule.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RuleTick {
+    /// Whether its own rule held on this tick (before persistence).
+    pub held: bool,
+    /// The ratio its report carries ([`decide_on_evidence`]'s).
+    pub ratio: f32,
+    /// Its share of the summed rule ([`summed_share`]); used only with `combine = "sum"`.
+    pub share: f32,
+}
+
+/// [`decide_on_evidence`] then [`summed_share`] for one observed relationship: the one step
+/// the runtime, the evaluation's replay and calibration's equivalence tests all take per
+/// relationship and tick, so the three cannot drift apart. The share costs one division.
+pub fn rule_tick(
+    mode: GateMode,
+    theta_imp: f32,
+    importance: f32,
+    score: f32,
+    threshold: f32,
+    evidence: &mut Evidence,
+    evidence_ticks: u16,
+) -> RuleTick {
+    let (held, ratio) = decide_on_evidence(
+        mode,
+        theta_imp,
+        importance,
+        score,
+        threshold,
+        evidence,
+        evidence_ticks,
+    );
+    let share = summed_share(
+        mode,
+        theta_imp,
+        importance,
+        score,
+        threshold,
+        ratio,
+        evidence_ticks,
+    );
+    RuleTick { held, ratio, share }
+}
+
 /// The summed rule on one tick (`detection.combine = "sum"`): the detector's rule holds when
 /// the relationships' `shares` ([`summed_share`]) add up to more than 1, i.e. when
 /// `sum_k e_k / c_k > theta` for thresholds `theta * c_k`; it fires once it held on

@@ -759,7 +759,7 @@ impl<
             }
             out.observed = true;
             out.score = scores[k];
-            let (rule_held, ratio) = decision::decide_on_evidence(
+            let tick = decision::rule_tick(
                 mode,
                 theta_imp,
                 out.importance,
@@ -768,19 +768,9 @@ impl<
                 &mut self.state.evidence[k],
                 evidence_ticks,
             );
-            out.fired = self.state.streaks[k].update(rule_held, persistence);
-            out.ratio = ratio;
-            if summed {
-                shares[k] = decision::summed_share(
-                    mode,
-                    theta_imp,
-                    out.importance,
-                    out.score,
-                    out.threshold,
-                    ratio,
-                    evidence_ticks,
-                );
-            }
+            out.fired = self.state.streaks[k].update(tick.held, persistence);
+            out.ratio = tick.ratio;
+            shares[k] = tick.share;
         }
         if summed {
             decision::fire_summed(

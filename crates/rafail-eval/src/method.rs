@@ -9,7 +9,9 @@
 //! A [`MethodEval`] is only a name, its hyperparameters and one [`Verdict`] per execution, so
 //! methods computed elsewhere (baselines with their own scores) are added as more rows.
 
-use firmware_like_runtime::decision::{self, Evidence, Latch, ProgressRegression, Streak};
+use firmware_like_runtime::decision::{
+    self, Evidence, Latch, ProgressRegression, RuleTick, Streak,
+};
 use firmware_like_runtime::report::RelationshipReport;
 use firmware_like_runtime::tables::{CalibrationRule, Combine, GateMode, TaskTable};
 use rafail_train::conformal::{self, Calibrated, Temporal};
@@ -113,16 +115,16 @@ impl Rule {
         }
     }
 
-    /// `(fired, ratio)` of one relationship at one step with its running `evidence`, as the
-    /// runtime decides it.
-    pub fn decide(
+    /// One observed relationship's step with its running `evidence`, as the runtime decides
+    /// it: whether its rule held, its ratio and its share of the summed rule.
+    pub fn tick(
         &self,
         importance: f32,
         score: f32,
         threshold: f32,
         evidence: &mut Evidence,
-    ) -> (bool, f32) {
-        decision::decide_on_evidence(
+    ) -> RuleTick {
+        decision::rule_tick(
             self.mode,
             self.theta_imp,
             importance,
@@ -211,19 +213,8 @@ pub fn latch(
             };
             let mut held = false;
             if rel.observed {
-                (held, rel.ratio) =
-                    rule.decide(rel.importance, rel.score, rel.threshold, &mut evidence[k]);
-                if summed {
-                    shares[k] = decision::summed_share(
-                        rule.mode,
-                        rule.theta_imp,
-                        rel.importance,
-                        rel.score,
-                        rel.threshold,
-                        rel.ratio,
-                        rule.evidence_ticks,
-                    );
-                }
+                let tick = rule.tick(rel.importance, rel.score, rel.threshold, &mut evidence[k]);
+                (held, rel.ratio, shares[k]) = (tick.held, tick.ratio, tick.share);
             } else {
                 evidence[k].update(0.0, rule.evidence_ticks);
             }

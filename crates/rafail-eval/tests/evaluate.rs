@@ -306,8 +306,8 @@ fn recomputation_case(task: &'static TaskTable) {
             for (k, run) in run.iter_mut().enumerate() {
                 let held = if s.observed[k] {
                     let e = &mut evidence[k];
-                    rule.decide(s.importance[k], s.score[k], bundle.thresholds[k], e)
-                        .0
+                    rule.tick(s.importance[k], s.score[k], bundle.thresholds[k], e)
+                        .held
                 } else {
                     evidence[k].update(0.0, rule.evidence_ticks);
                     false

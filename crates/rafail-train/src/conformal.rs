@@ -546,9 +546,7 @@ fn check_scales(
 
 #[cfg(test)]
 mod tests {
-    use firmware_like_runtime::decision::{
-        Streak, attribute, decide_on_evidence, fire_summed, summed_share,
-    };
+    use firmware_like_runtime::decision::{Streak, attribute, fire_summed, rule_tick};
     use firmware_like_runtime::report::RelationshipReport;
 
     use super::*;
@@ -626,7 +624,7 @@ mod tests {
                 let rel = &mut tick[k];
                 *rel = RelationshipReport::default();
                 if s.observed[k] {
-                    let (held, ratio) = decide_on_evidence(
+                    let tick = rule_tick(
                         mode,
                         0.5,
                         s.importance[k],
@@ -636,17 +634,9 @@ mod tests {
                         ticks,
                     );
                     rel.observed = true;
-                    rel.fired = streaks[k].update(held, persistence);
-                    rel.ratio = ratio;
-                    shares[k] = summed_share(
-                        mode,
-                        0.5,
-                        s.importance[k],
-                        s.score[k],
-                        thresholds[k],
-                        ratio,
-                        ticks,
-                    );
+                    rel.fired = streaks[k].update(tick.held, persistence);
+                    rel.ratio = tick.ratio;
+                    shares[k] = tick.share;
                 } else {
                     evidence[k].update(0.0, ticks);
                     streaks[k].update(false, persistence);
