@@ -264,6 +264,57 @@ mod pickplace_episodes {
         assert_eq!(scores(&mut monotone, &at(1, 0.3)), (0.3, at_low));
     }
 
+    /// Per tick, weighted, the progress regression on, relationships combined by `combine`.
+    fn regression_per_tick(combine: Combine) -> &'static TaskTable {
+        Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                progress_regression: true,
+                monotone_progress: false,
+                ..per_tick(GateMode::Weight, combine, 1).detection
+            },
+            ..t::TASK
+        }))
+    }
+
+    /// Progress 0.8, then 0.66: a drop of 0.14 against a threshold of 0.2 is a share of 0.7,
+    /// relationship 0's weighted score a share of 0.4 on that tick. Under the sum the two add up
+    /// to 1.1 and the alarm goes to the most important observed relationship (the regression's
+    /// share is the larger); taken each on its own (the maximum) nothing fires.
+    #[test]
+    fn the_summed_rule_adds_the_progress_drop_to_the_relationships_shares() {
+        let at = |seq: u64, progress: f32| {
+            let mut obs = observation(seq, 0.9);
+            obs.importance = Some([0.2, 0.9, 0.4]);
+            obs.progress = Some(progress);
+            obs
+        };
+        let probe = detector_for(per_tick(GateMode::Weight, Combine::Sum, 1), None)
+            .evaluate(Some(&at(1, 0.66)), slot(1))
+            .relationships[0]
+            .score;
+        let thresholds = [0.2 * probe / 0.4, 1e30, 1e30];
+        for combine in [Combine::Sum, Combine::Max] {
+            let mut bundle = Bundle::random(&t::TASK, 11);
+            bundle.thresholds = thresholds.to_vec();
+            bundle.progress_threshold = Some(0.2);
+            let mut det = t::Detector::boxed(regression_per_tick(combine)).unwrap();
+            det.load_bundle(&bundle).unwrap();
+            for seq in 1..4 {
+                let report = *det.evaluate(Some(&at(seq, 0.8)), slot(seq));
+                assert_eq!(report.fired, None, "{combine:?} seq {seq}");
+            }
+            let report = *det.evaluate(Some(&at(4, 0.66)), slot(4));
+            assert!((report.relationships[0].ratio - 0.4).abs() < 1e-4);
+            match combine {
+                Combine::Sum => {
+                    assert_eq!(report.fired, Some(1), "the most important relationship");
+                    assert!((report.relationships[1].ratio - 1.1).abs() < 1e-4);
+                }
+                Combine::Max => assert_eq!(report.fired, None),
+            }
+        }
+    }
+
     /// The compiled table with `detection.progress_regression` set as given (same hash).
     fn with_progress_regression(progress_regression: bool) -> &'static TaskTable {
         Box::leak(Box::new(TaskTable {

@@ -178,26 +178,33 @@ pub fn rule_tick(
 }
 
 /// The summed rule on one tick (`detection.combine = "sum"`): the detector's rule holds when
-/// the relationships' `shares` ([`summed_share`]) add up to more than 1, i.e. when
-/// `sum_k e_k / c_k > theta` for thresholds `theta * c_k`; it fires once it held on
-/// `persistence_ticks` consecutive ticks (`streak`, one for the detector). A firing tick is
-/// attributed to the relationship with the largest share (the lowest index on a tie), which
-/// gets `fired` and the summed ratio; every other relationship's `fired` is cleared (their
-/// ratios stay what their own rule reported, [`decide_on_evidence`]'s). Calibration takes the
-/// same sum
+/// the relationships' `shares` ([`summed_share`]) and the progress regression's
+/// `regression_share` (the drop over its threshold, [`regression_share`]; 0 without
+/// `detection.progress_regression`) add up to more than 1, i.e. when
+/// `sum_k e_k / c_k + d / D > theta` for thresholds `theta * c_k` and `theta * D`; it fires once
+/// it held on `persistence_ticks` consecutive ticks (`streak`, one for the detector). A firing
+/// tick is attributed to the relationship with the largest share (the lowest index on a tie),
+/// or, when the regression's share is larger than every relationship's, to the
+/// [`most_important`] observed relationship (the stage the task fell back from); it gets
+/// `fired` and the summed ratio; every other relationship's `fired` is cleared (their ratios
+/// stay what their own rule reported, [`decide_on_evidence`]'s). Calibration takes the same sum
 /// (`rafail_train::conformal::detector_statistics`).
 pub fn fire_summed(
     relationships: &mut [RelationshipReport],
     shares: &[f32],
+    regression_share: f32,
     streak: &mut Streak,
     persistence_ticks: u16,
 ) {
-    let total: f32 = shares.iter().sum();
+    let total: f32 = shares.iter().sum::<f32>() + regression_share;
     let mut largest: Option<(usize, f32)> = None;
     for (k, &share) in shares.iter().enumerate() {
         if share > 0.0 && largest.is_none_or(|(_, s)| share > s) {
             largest = Some((k, share));
         }
+    }
+    if regression_share > largest.map_or(0.0, |(_, s)| s) {
+        largest = most_important(relationships).map(|k| (k, regression_share));
     }
     for rel in relationships.iter_mut() {
         rel.fired = false;
@@ -208,6 +215,14 @@ pub fn fire_summed(
         relationships[k].fired = true;
         relationships[k].ratio = total;
     }
+}
+
+/// The progress regression's share of the summed rule (`detection.combine = "sum"` with
+/// `detection.progress_regression`): the `drop` below the episode's peak over its `threshold`
+/// (`theta * D`, D the largest drop of the held-out demonstrations), 0 for a NaN.
+pub fn regression_share(drop: f32, threshold: f32) -> f32 {
+    let share = drop / threshold;
+    if share.is_nan() { 0.0 } else { share }
 }
 
 /// How far the task's progress has fallen back in the episode (`detection.progress_regression`):
@@ -448,24 +463,52 @@ mod tests {
         // Two relationships each under their threshold, together over it.
         let mut tick = [rel(true), rel(true), rel(false)];
         let mut streak = Streak::default();
-        fire_summed(&mut tick, &[0.4, 0.7, 0.0], &mut streak, 1);
+        fire_summed(&mut tick, &[0.4, 0.7, 0.0], 0.0, &mut streak, 1);
         assert!(!tick[0].fired && tick[1].fired && !tick[2].fired);
         assert!((tick[1].ratio - 1.1).abs() < 1e-6);
         assert_eq!(attribute(&tick), Some(1));
         // Under 1 in all: nothing fires, the streak restarts.
-        fire_summed(&mut tick, &[0.4, 0.5, 0.0], &mut streak, 1);
+        fire_summed(&mut tick, &[0.4, 0.5, 0.0], 0.0, &mut streak, 1);
         assert_eq!(attribute(&tick), None);
         assert_eq!(streak.ticks(), 0);
         // With persistence the sum must hold on consecutive ticks.
         let mut streak = Streak::default();
         let fired = [1.2_f32, 1.5, 1.3].map(|share| {
-            fire_summed(&mut tick, &[share, 0.0, 0.0], &mut streak, 2);
+            fire_summed(&mut tick, &[share, 0.0, 0.0], 0.0, &mut streak, 2);
             attribute(&tick)
         });
         assert_eq!(fired, [None, Some(0), Some(0)]);
         // A tie goes to the lowest index.
-        fire_summed(&mut tick, &[0.6, 0.6, 0.0], &mut streak, 1);
+        fire_summed(&mut tick, &[0.6, 0.6, 0.0], 0.0, &mut streak, 1);
         assert_eq!(attribute(&tick), Some(0));
+    }
+
+    #[test]
+    fn the_progress_regression_adds_its_share_and_names_the_most_important_relationship() {
+        let rel = |observed, importance| RelationshipReport {
+            observed,
+            importance,
+            ..RelationshipReport::default()
+        };
+        let mut tick = [rel(true, 0.3), rel(true, 0.9), rel(false, 1.0)];
+        let mut streak = Streak::default();
+        // The relationships alone stay under 1; the fall back in progress adds the rest.
+        fire_summed(&mut tick, &[0.4, 0.1, 0.0], 0.3, &mut streak, 1);
+        assert_eq!(attribute(&tick), None);
+        fire_summed(&mut tick, &[0.4, 0.1, 0.0], 0.6, &mut streak, 1);
+        // The regression's share is the largest: the most important observed relationship
+        // (not the unobserved one of importance 1) gets the alarm and the summed ratio.
+        assert_eq!(attribute(&tick), Some(1));
+        assert!((tick[1].ratio - 1.1).abs() < 1e-6);
+        // A relationship with a larger share than the regression's keeps the alarm.
+        fire_summed(&mut tick, &[0.7, 0.1, 0.0], 0.6, &mut streak, 1);
+        assert_eq!(attribute(&tick), Some(0));
+        // With nothing observed the sum cannot name a relationship and fires nothing.
+        let mut unobserved = [rel(false, 0.5); 3];
+        fire_summed(&mut unobserved, &[0.0; 3], 2.0, &mut streak, 1);
+        assert_eq!(attribute(&unobserved), None);
+        assert_eq!(regression_share(f32::NAN, 0.1), 0.0);
+        assert!((regression_share(0.05, 0.1) - 0.5).abs() < 1e-6);
     }
 
     #[test]

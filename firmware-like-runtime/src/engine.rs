@@ -772,19 +772,26 @@ impl<
             out.ratio = tick.ratio;
             shares[k] = tick.share;
         }
+        // The progress the tick used, as the records calibration reads hold it (with
+        // `monotone_progress` it never falls: the spec refuses the two together).
+        let drop = self.state.progress_threshold.map(|threshold| {
+            (
+                self.state.regression.update(progress, evidence_ticks),
+                threshold,
+            )
+        });
         if summed {
             decision::fire_summed(
                 &mut report.relationships,
                 &shares,
+                drop.map_or(0.0, |(d, threshold)| {
+                    decision::regression_share(d, threshold)
+                }),
                 &mut self.state.summed_streak,
                 persistence,
             );
-        }
-        if let Some(threshold) = self.state.progress_threshold {
-            // The progress the tick used, as the records calibration reads hold it (with
-            // `monotone_progress` it never falls: the spec refuses the two together).
-            let drop = self.state.regression.update(progress, evidence_ticks);
-            decision::fire_regression(&mut report.relationships, drop, threshold);
+        } else if let Some((d, threshold)) = drop {
+            decision::fire_regression(&mut report.relationships, d, threshold);
         }
         self.state.episode.unobserved_relationships += u64::from(input.unobserved_relationships);
         report.input = input;

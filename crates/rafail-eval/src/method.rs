@@ -166,11 +166,19 @@ impl Rule {
         if self.progress_regression {
             out.push((
                 "progress regression".to_string(),
-                format!(
-                    "alarm when the {}-tick average of progress falls below its peak by more than \
-                     its threshold (detection.progress_regression)",
-                    self.evidence_ticks
-                ),
+                if self.combine == Combine::Sum {
+                    format!(
+                        "the {}-tick average of progress below its peak, over its threshold, \
+                         added to the summed shares (detection.progress_regression)",
+                        self.evidence_ticks
+                    )
+                } else {
+                    format!(
+                        "alarm when the {}-tick average of progress falls below its peak by \
+                         more than its threshold (detection.progress_regression)",
+                        self.evidence_ticks
+                    )
+                },
             ));
         }
         out
@@ -186,7 +194,8 @@ impl Rule {
 /// (`decision::fire_summed`, one streak for the detector). With `progress_threshold` (the
 /// detector's `progress_regression`) a step whose
 /// averaged progress fell further below the episode's peak also fires, on the most important
-/// observed relationship, as the runtime decides it.
+/// observed relationship (under the sum, the drop over the threshold is one more share), as
+/// the runtime decides it.
 pub fn latch(
     rule: Rule,
     thresholds: &[f32],
@@ -220,17 +229,24 @@ pub fn latch(
             }
             rel.fired = streaks[k].update(held, rule.persistence_ticks);
         }
+        let drop = progress_threshold.map(|threshold| {
+            (
+                regression.update(step.progress, rule.evidence_ticks),
+                threshold,
+            )
+        });
         if summed {
             decision::fire_summed(
                 &mut relationships,
                 &shares,
+                drop.map_or(0.0, |(d, threshold)| {
+                    decision::regression_share(d, threshold)
+                }),
                 &mut summed_streak,
                 rule.persistence_ticks,
             );
-        }
-        if let Some(threshold) = progress_threshold {
-            let drop = regression.update(step.progress, rule.evidence_ticks);
-            decision::fire_regression(&mut relationships, drop, threshold);
+        } else if let Some((d, threshold)) = drop {
+            decision::fire_regression(&mut relationships, d, threshold);
         }
         let fired = decision::attribute(&relationships);
         if latch

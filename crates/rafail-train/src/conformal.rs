@@ -98,7 +98,8 @@ pub struct Temporal {
     /// Time constant of the moving average of the gated statistic, and of the progress the
     /// regression rule reads (1: none).
     pub evidence_ticks: u16,
-    /// Whether the progress regression rule is part of the detector.
+    /// Whether the progress regression is part of the detector: a rule of its own beside the
+    /// maximum over relationships, one more share of the sum under `Combine::Sum`.
     pub progress_regression: bool,
     /// Each relationship on its own, or their shares summed (detector calibration only).
     pub combine: Combine,
@@ -277,28 +278,50 @@ pub fn summed_statistics(
     scales: &[f32],
 ) -> (f32, f32) {
     let m = usize::from(temporal.persistence_ticks);
+    let gated = summed_series(mode, theta_imp, temporal, steps, scales, true);
+    let ungated = summed_series(mode, theta_imp, temporal, steps, scales, false);
+    (persistent_max(&gated, m), persistent_max(&ungated, m))
+}
+
+/// `sum_k e_k(t) / c_k` at every step ([`summed_statistics`] before the persistent maximum), of
+/// the gated statistic or of the raw score.
+fn summed_series(
+    mode: GateMode,
+    theta_imp: f32,
+    temporal: Temporal,
+    steps: &[StepRecord],
+    scales: &[f32],
+    gated: bool,
+) -> Vec<f32> {
     let mut values = Vec::with_capacity(steps.len());
-    let mut sum = |gated: bool| {
-        let mut total = vec![0.0_f32; steps.len()];
-        for (k, &c) in scales.iter().enumerate() {
-            averaged_statistics(
-                mode,
-                theta_imp,
-                temporal.evidence_ticks,
-                steps,
-                k,
-                gated,
-                &mut values,
-            );
-            for (t, v) in total.iter_mut().zip(&values) {
-                if !v.is_nan() {
-                    *t += v / c;
-                }
+    let mut total = vec![0.0_f32; steps.len()];
+    for (k, &c) in scales.iter().enumerate() {
+        averaged_statistics(
+            mode,
+            theta_imp,
+            temporal.evidence_ticks,
+            steps,
+            k,
+            gated,
+            &mut values,
+        );
+        for (t, v) in total.iter_mut().zip(&values) {
+            if !v.is_nan() {
+                *t += v / c;
             }
         }
-        persistent_max(&total, m)
-    };
-    (sum(true), sum(false))
+    }
+    total
+}
+
+/// The progress regression's drop at every step of an episode (the runtime's
+/// [`ProgressRegression`]); its maximum is [`progress_drop`].
+fn progress_drops(steps: &[StepRecord], evidence_ticks: u16) -> Vec<f32> {
+    let mut regression = ProgressRegression::default();
+    steps
+        .iter()
+        .map(|s| regression.update(s.progress, evidence_ticks))
+        .collect()
 }
 
 /// A relationship's scale `c_k` for the detector rule: the `quantile`-th empirical quantile
@@ -337,7 +360,8 @@ pub struct Calibrated {
     /// (detector rule; gated, or ungated on the fallback), else empty.
     pub episode_statistics: Vec<f32>,
     /// The progress regression's threshold (with `Temporal::progress_regression`): the
-    /// split-CP quantile of the calibration episodes' [`progress_drop`]s.
+    /// split-CP quantile of the calibration episodes' [`progress_drop`]s, or under the summed
+    /// rule `theta` times the largest of them (the drop's share is `drop / threshold`).
     pub progress_threshold: Option<f32>,
 }
 
@@ -352,7 +376,8 @@ pub struct Calibrated {
 /// thresholds `theta * deployed_scales[k]`; when `theta` is 0 (nothing passed the gate) the
 /// ungated statistic's quantile, as the per-relationship rule falls back per relationship.
 ///
-/// With `temporal.progress_regression` the detector alarms when either rule fires, so each gets
+/// With `temporal.progress_regression` under the summed rule the drop is one more share of the
+/// sum (`calibrate_summed_regression`). Otherwise the detector alarms when either rule fires, so each gets
 /// half of `alpha` (the union bound keeps the detector's false alarms within `alpha`): the
 /// relationship thresholds as above at `alpha / 2`, the progress threshold the split-CP
 /// quantile of the episodes' [`progress_drop`]s at `alpha / 2`; the achieved alpha is the sum.
@@ -368,6 +393,17 @@ pub fn calibrate(
     alpha: f32,
 ) -> Result<Calibrated, String> {
     let regression = temporal.progress_regression;
+    if regression && temporal.combine == Combine::Sum && rule == CalibrationRule::Detector {
+        return calibrate_summed_regression(
+            mode,
+            theta_imp,
+            temporal,
+            traces,
+            fold_scales,
+            deployed_scales,
+            alpha,
+        );
+    }
     let relationship_alpha = if regression { alpha / 2.0 } else { alpha };
     let mut calibrated = calibrate_relationships(
         rule,
@@ -397,6 +433,91 @@ pub fn calibrate(
     calibrated.clamped |= q.clamped;
     calibrated.progress_threshold = Some(q.threshold.max(f32::MIN_POSITIVE));
     Ok(calibrated)
+}
+
+/// [`calibrate`] for the summed rule with the progress regression (`combine = "sum"`,
+/// `progress_regression`): the drop joins the sum as one more share, in units of the largest
+/// drop the held-out demonstrations show, under one detector-level threshold at the full
+/// `alpha`. Calibration episode `i`'s statistic is the [`persistent_max`] over its steps of
+/// `sum_k e_k(t) / c_ik + d_i(t) / D_-i`, with `D_-i` the largest [`progress_drop`] of the other
+/// calibration episodes (leave-one-out, so episode `i`'s own drop is measured against the
+/// others'; with one episode its own); the deployed thresholds are `theta * c_k` and
+/// `progress_threshold = theta * D`, `D` the largest over all of them. `D >= D_-i`: a new
+/// episode's drop weighs at most what a calibration episode's did (conservative).
+fn calibrate_summed_regression(
+    mode: GateMode,
+    theta_imp: f32,
+    temporal: Temporal,
+    traces: &[Vec<StepRecord>],
+    fold_scales: &[Vec<f32>],
+    deployed_scales: &[f32],
+    alpha: f32,
+) -> Result<Calibrated, String> {
+    let r = relationship_count(traces)?;
+    check_scales(r, traces.len(), fold_scales, deployed_scales)?;
+    let drops: Vec<Vec<f32>> = traces
+        .iter()
+        .map(|steps| progress_drops(steps, temporal.evidence_ticks))
+        .collect();
+    let maxima: Vec<f32> = drops
+        .iter()
+        .map(|d| d.iter().copied().fold(0.0, f32::max))
+        .collect();
+    let largest = |skip: Option<usize>| {
+        let others = maxima.iter().enumerate().filter(|&(j, _)| Some(j) != skip);
+        others
+            .fold(0.0_f32, |m, (_, &d)| m.max(d))
+            .max(f32::MIN_POSITIVE)
+    };
+    let m = usize::from(temporal.persistence_ticks);
+    let statistic = |i: usize, gated: bool| {
+        let unit = if traces.len() > 1 {
+            largest(Some(i))
+        } else {
+            largest(None)
+        };
+        let mut series = summed_series(
+            mode,
+            theta_imp,
+            temporal,
+            &traces[i],
+            &fold_scales[i],
+            gated,
+        );
+        for (t, d) in series.iter_mut().zip(&drops[i]) {
+            *t += d / unit;
+        }
+        persistent_max(&series, m)
+    };
+    let gated: Vec<f32> = (0..traces.len()).map(|i| statistic(i, true)).collect();
+    let quantile = |stats: &[f32]| {
+        split_quantile(stats, alpha).ok_or_else(|| {
+            format!(
+                "no detector-level calibration quantile at alpha {alpha} (no episodes, \
+                 non-finite scores or progress, or alpha outside (0, 1))"
+            )
+        })
+    };
+    let q = quantile(&gated)?;
+    let (q, fallback, statistics) = if q.threshold > 0.0 {
+        (q, false, gated)
+    } else {
+        let ungated: Vec<f32> = (0..traces.len()).map(|i| statistic(i, false)).collect();
+        (quantile(&ungated)?, true, ungated)
+    };
+    Ok(Calibrated {
+        thresholds: deployed_scales
+            .iter()
+            .map(|&c| (q.threshold * c).max(f32::MIN_POSITIVE))
+            .collect(),
+        achieved_alpha: alpha.max(q.achieved_alpha),
+        rank: q.rank,
+        clamped: q.clamped,
+        ungated_fallback: vec![fallback; r],
+        detector_threshold: Some(q.threshold),
+        episode_statistics: statistics,
+        progress_threshold: Some((q.threshold * largest(None)).max(f32::MIN_POSITIVE)),
+    })
 }
 
 /// [`calibrate`]'s relationship thresholds.
@@ -546,7 +667,9 @@ fn check_scales(
 
 #[cfg(test)]
 mod tests {
-    use firmware_like_runtime::decision::{Streak, attribute, fire_summed, rule_tick};
+    use firmware_like_runtime::decision::{
+        Streak, attribute, fire_regression, fire_summed, regression_share, rule_tick,
+    };
     use firmware_like_runtime::report::RelationshipReport;
 
     use super::*;
@@ -609,6 +732,7 @@ mod tests {
         temporal: Temporal,
         steps: &[StepRecord],
         thresholds: &[f32],
+        progress_threshold: Option<f32>,
     ) -> Option<(usize, usize)> {
         // Arrays, not vectors: the coverage test runs this 40,000 times.
         const MAX: usize = 8;
@@ -618,6 +742,7 @@ mod tests {
         let mut evidence = [Evidence::default(); MAX];
         let mut tick = [RelationshipReport::default(); MAX];
         let mut summed_streak = Streak::default();
+        let mut regression = ProgressRegression::default();
         for (t, s) in steps.iter().enumerate() {
             let mut shares = [0.0_f32; MAX];
             for k in 0..r {
@@ -634,6 +759,7 @@ mod tests {
                         ticks,
                     );
                     rel.observed = true;
+                    rel.importance = s.importance[k];
                     rel.fired = streaks[k].update(tick.held, persistence);
                     rel.ratio = tick.ratio;
                     shares[k] = tick.share;
@@ -642,13 +768,17 @@ mod tests {
                     streaks[k].update(false, persistence);
                 }
             }
+            let drop = progress_threshold.map(|th| (regression.update(s.progress, ticks), th));
             if temporal.combine == Combine::Sum {
                 fire_summed(
                     &mut tick[..r],
                     &shares[..r],
+                    drop.map_or(0.0, |(d, th)| regression_share(d, th)),
                     &mut summed_streak,
                     persistence,
                 );
+            } else if let Some((d, th)) = drop {
+                fire_regression(&mut tick[..r], d, th);
             }
             if let Some(k) = attribute(&tick[..r]) {
                 return Some((t, usize::from(k)));
@@ -698,8 +828,14 @@ mod tests {
             };
             let alarm = |thresholds: &[f32]| {
                 usize::from(
-                    runtime_alarm(GateMode::Gate, Temporal::INSTANT, &test[0], thresholds)
-                        .is_some(),
+                    runtime_alarm(
+                        GateMode::Gate,
+                        Temporal::INSTANT,
+                        &test[0],
+                        thresholds,
+                        None,
+                    )
+                    .is_some(),
                 )
             };
             alarms[0] += alarm(&rule(CalibrationRule::Detector, &fold_scales, &c));
@@ -804,7 +940,7 @@ mod tests {
                 let mut test = blank(r, 12);
                 for _ in 0..300 {
                     simulate(&mut rng, &scales, &mut test);
-                    let runtime = runtime_alarm(mode, temporal, &test, &cal.thresholds);
+                    let runtime = runtime_alarm(mode, temporal, &test, &cal.thresholds, None);
                     // Per relationship, the averaged gated statistic over c_k, step by step (0
                     // where unobserved: no firing there, the average decays).
                     let normalised: Vec<Vec<f32>> = (0..r)
@@ -890,7 +1026,7 @@ mod tests {
                     let theta = cal.detector_threshold.unwrap();
                     for _ in 0..10 {
                         simulate(&mut rng, &scales, &mut test);
-                        let runtime = runtime_alarm(mode, temporal, &test, &cal.thresholds);
+                        let runtime = runtime_alarm(mode, temporal, &test, &cal.thresholds, None);
                         let (stat, _) = detector_statistics(mode, 0.5, temporal, &test, &c);
                         assert_eq!(runtime.is_some(), stat > theta, "{mode:?} {temporal:?}");
                         checked[usize::from(runtime.is_some())] += 1;
@@ -923,6 +1059,97 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.contains("detector-level calibration"), "{err}");
+    }
+
+    /// A progress path for `steps`: rising by up to 0.1 a step, falling back by up to 0.15 on
+    /// one step in five, within [0, 1].
+    fn wander(rng: &mut Lcg, steps: &mut [StepRecord]) {
+        let mut progress = 0.0_f32;
+        for s in steps {
+            progress += 0.1 * rng.uniform();
+            if rng.uniform() < 0.2 {
+                progress -= 0.15 * rng.uniform();
+            }
+            progress = progress.clamp(0.0, 1.0);
+            s.progress = progress;
+        }
+    }
+
+    #[test]
+    fn summed_regression_fires_exactly_when_the_sum_with_the_drop_exceeds_theta() {
+        // The summed rule with the progress regression: thresholds theta * c_k and
+        // theta * D (D the calibration episodes' largest drop) make the runtime's shares add up
+        // to more than 1 exactly when sum_k e_k / c_k + d / D exceeds theta; the leave-one-out
+        // unit of the calibration episodes keeps the detector's false alarms within alpha.
+        let mut rng = Lcg(57);
+        let scales = [0.5_f32, 2.0, 8.0];
+        let (r, n, len) = (scales.len(), 12, 16);
+        let c: Vec<f32> = scales.iter().map(|&s| 1.3 * s).collect();
+        let (mut checked, mut alarms, mut tests) = ([0usize; 2], 0usize, 0usize);
+        for mode in [GateMode::Gate, GateMode::Weight] {
+            for base in [Temporal::INSTANT, temporal(1, 4), temporal(2, 3)] {
+                let temporal = Temporal {
+                    combine: Combine::Sum,
+                    progress_regression: true,
+                    ..base
+                };
+                let mut traces: Vec<Vec<StepRecord>> = (0..n).map(|_| blank(r, len)).collect();
+                let mut test = blank(r, len);
+                for _ in 0..40 {
+                    for trace in &mut traces {
+                        simulate(&mut rng, &scales, trace);
+                        wander(&mut rng, trace);
+                    }
+                    let cal = calibrate(
+                        CalibrationRule::Detector,
+                        mode,
+                        0.5,
+                        temporal,
+                        &traces,
+                        &vec![c.clone(); n],
+                        &c,
+                        0.1,
+                    )
+                    .unwrap();
+                    let theta = cal.detector_threshold.unwrap();
+                    let unit = traces
+                        .iter()
+                        .map(|t| progress_drop(t, temporal.evidence_ticks))
+                        .fold(0.0, f32::max);
+                    let progress_threshold = cal.progress_threshold.unwrap();
+                    assert!((progress_threshold - theta * unit).abs() <= 1e-6 * progress_threshold);
+                    for _ in 0..10 {
+                        simulate(&mut rng, &scales, &mut test);
+                        wander(&mut rng, &mut test);
+                        let runtime = runtime_alarm(
+                            mode,
+                            temporal,
+                            &test,
+                            &cal.thresholds,
+                            cal.progress_threshold,
+                        );
+                        let mut series = summed_series(mode, 0.5, temporal, &test, &c, true);
+                        let drops = progress_drops(&test, temporal.evidence_ticks);
+                        for (t, d) in series.iter_mut().zip(drops) {
+                            *t += d / unit;
+                        }
+                        let stat = persistent_max(&series, usize::from(temporal.persistence_ticks));
+                        alarms += usize::from(runtime.is_some());
+                        tests += 1;
+                        // Float rounding decides within a few ulps of theta.
+                        if (stat - theta).abs() > 1e-5 * theta {
+                            assert_eq!(runtime.is_some(), stat > theta, "{mode:?} {temporal:?}");
+                            checked[usize::from(runtime.is_some())] += 1;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked.iter().all(|&c| c > 100), "{checked:?}");
+        // Exchangeable successes, rank 12 of 12: at most 1/13 = 0.077 in expectation; 2,400
+        // tests, 4 binomial standard deviations (0.022) of slack.
+        let rate = alarms as f64 / tests as f64;
+        assert!(rate <= 0.1 + 0.022, "summed regression false alarms {rate}");
     }
 
     #[test]

@@ -180,13 +180,22 @@ fn markdown(report: &TrainingReport) -> String {
         );
     }
     if let Some(threshold) = report.progress_threshold {
-        let _ = writeln!(
-            md,
-            "Progress regression: the detector also alarms when its moving average of progress \
-             falls more than {threshold:.4} below the episode's peak (the quantile, at half of \
-             alpha, of the calibration episodes' largest drops; the relationship thresholds \
-             take the other half).\n"
-        );
+        let text = if report.combine == Combine::Sum {
+            format!(
+                "Progress regression: the drop of the moving average of progress below the \
+                 episode's peak adds `drop / {threshold:.4}` to the summed shares ({threshold:.4} \
+                 = theta times the calibration episodes' largest drop; each calibration \
+                 episode's drop was measured against the other episodes' largest).\n"
+            )
+        } else {
+            format!(
+                "Progress regression: the detector also alarms when its moving average of \
+                 progress falls more than {threshold:.4} below the episode's peak (the quantile, \
+                 at half of alpha, of the calibration episodes' largest drops; the relationship \
+                 thresholds take the other half).\n"
+            )
+        };
+        let _ = writeln!(md, "{text}");
     }
     let _ = writeln!(
         md,
