@@ -242,7 +242,8 @@ pub struct TrainingReport {
     /// `theta`, the detector rule's quantile of the episode statistic (detector rule only).
     pub detector_threshold: Option<f32>,
     /// The progress regression's threshold (`detection.progress_regression`): the quantile of
-    /// the calibration episodes' largest drops of averaged progress, at half of alpha.
+    /// the calibration episodes' largest drops of averaged progress, at half of alpha; under the
+    /// summed rule `theta` times the largest of them (the drop's share is `drop / threshold`).
     #[serde(default)]
     pub progress_threshold: Option<f32>,
     /// The untrained-encoder variant (`variants.untrained_encoder`).
