@@ -5,7 +5,7 @@
 //! attribution of the tick's firing, and the episode latch.
 
 use crate::report::{Alarm, RelationshipReport};
-use crate::tables::GateMode;
+use crate::tables::{Combine, GateMode};
 
 /// Whether relationship `k` fires, and its ratio (decision statistic over threshold).
 ///
@@ -214,6 +214,33 @@ pub fn fire_summed(
     {
         relationships[k].fired = true;
         relationships[k].ratio = total;
+    }
+}
+
+/// The detector's rule on one tick, after every relationship's own ([`rule_tick`]): under
+/// `Combine::Sum` the summed rule ([`fire_summed`], the progress regression one more share);
+/// under `Combine::Max` each relationship fired on its own and the progress regression is a
+/// rule of its own ([`fire_regression`]). `regression` is the tick's `(drop, threshold)` with
+/// `detection.progress_regression`, `None` without it. The runtime and the evaluation's replay
+/// both take this step, so they decide alike.
+pub fn fire_detector(
+    relationships: &mut [RelationshipReport],
+    shares: &[f32],
+    combine: Combine,
+    regression: Option<(f32, f32)>,
+    summed_streak: &mut Streak,
+    persistence_ticks: u16,
+) {
+    match (combine, regression) {
+        (Combine::Sum, _) => fire_summed(
+            relationships,
+            shares,
+            regression.map_or(0.0, |(drop, threshold)| regression_share(drop, threshold)),
+            summed_streak,
+            persistence_ticks,
+        ),
+        (Combine::Max, Some((drop, threshold))) => fire_regression(relationships, drop, threshold),
+        (Combine::Max, None) => {}
     }
 }
 

@@ -65,7 +65,7 @@ use crate::plan::Plan;
 use crate::report::{InputReport, RelationshipReport, Source, TickReport, TickStatus, TickTiming};
 use crate::rnd::{self, RndScratch};
 use crate::schedule::{Engine, Slot};
-use crate::tables::{Combine, GateMode, TaskTable};
+use crate::tables::{GateMode, TaskTable};
 #[cfg(feature = "std")]
 use crate::workers::{Workers, WorkersError};
 
@@ -746,7 +746,6 @@ impl<
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
         let persistence = task.detection.persistence_ticks;
         let evidence_ticks = task.detection.evidence_ticks;
-        let summed = task.detection.combine == Combine::Sum;
         let mut shares = [0.0_f32; R];
         for k in 0..R {
             let out: &mut RelationshipReport = &mut report.relationships[k];
@@ -774,25 +773,20 @@ impl<
         }
         // The progress the tick used, as the records calibration reads hold it (with
         // `monotone_progress` it never falls: the spec refuses the two together).
-        let drop = self.state.progress_threshold.map(|threshold| {
+        let regression = self.state.progress_threshold.map(|threshold| {
             (
                 self.state.regression.update(progress, evidence_ticks),
                 threshold,
             )
         });
-        if summed {
-            decision::fire_summed(
-                &mut report.relationships,
-                &shares,
-                drop.map_or(0.0, |(d, threshold)| {
-                    decision::regression_share(d, threshold)
-                }),
-                &mut self.state.summed_streak,
-                persistence,
-            );
-        } else if let Some((d, threshold)) = drop {
-            decision::fire_regression(&mut report.relationships, d, threshold);
-        }
+        decision::fire_detector(
+            &mut report.relationships,
+            &shares,
+            task.detection.combine,
+            regression,
+            &mut self.state.summed_streak,
+            persistence,
+        );
         self.state.episode.unobserved_relationships += u64::from(input.unobserved_relationships);
         report.input = input;
         report.fired = decision::attribute(&report.relationships);

@@ -207,7 +207,6 @@ pub fn latch(
     let mut evidence = vec![Evidence::default(); thresholds.len()];
     let mut regression = ProgressRegression::default();
     let mut latch = Latch::default();
-    let summed = rule.combine == Combine::Sum;
     let mut shares = vec![0.0_f32; thresholds.len()];
     let mut summed_streak = Streak::default();
     for (t, step) in steps.iter().enumerate() {
@@ -229,25 +228,20 @@ pub fn latch(
             }
             rel.fired = streaks[k].update(held, rule.persistence_ticks);
         }
-        let drop = progress_threshold.map(|threshold| {
+        let regression = progress_threshold.map(|threshold| {
             (
                 regression.update(step.progress, rule.evidence_ticks),
                 threshold,
             )
         });
-        if summed {
-            decision::fire_summed(
-                &mut relationships,
-                &shares,
-                drop.map_or(0.0, |(d, threshold)| {
-                    decision::regression_share(d, threshold)
-                }),
-                &mut summed_streak,
-                rule.persistence_ticks,
-            );
-        } else if let Some((d, threshold)) = drop {
-            decision::fire_regression(&mut relationships, d, threshold);
-        }
+        decision::fire_detector(
+            &mut relationships,
+            &shares,
+            rule.combine,
+            regression,
+            &mut summed_streak,
+            rule.persistence_ticks,
+        );
         let fired = decision::attribute(&relationships);
         if latch
             .update(t as u64, t as u64 + 1, fired, &relationships)

@@ -128,10 +128,8 @@ impl Temporal {
 /// One calibration episode's progress regression statistic: the largest drop of its averaged
 /// progress below the running peak over its steps (the runtime's [`ProgressRegression`]).
 pub fn progress_drop(steps: &[StepRecord], evidence_ticks: u16) -> f32 {
-    let mut regression = ProgressRegression::default();
-    steps
-        .iter()
-        .map(|s| regression.update(s.progress, evidence_ticks))
+    progress_drops(steps, evidence_ticks)
+        .into_iter()
         .fold(0.0, f32::max)
 }
 
@@ -490,11 +488,35 @@ fn calibrate_summed_regression(
         persistent_max(&series, m)
     };
     let gated: Vec<f32> = (0..traces.len()).map(|i| statistic(i, true)).collect();
+    let ungated = || (0..traces.len()).map(|i| statistic(i, false)).collect();
+    let mut calibrated = detector_calibrated(
+        gated,
+        ungated,
+        deployed_scales,
+        alpha,
+        "non-finite scores or progress",
+    )?;
+    let theta = calibrated.detector_threshold.unwrap_or(0.0);
+    calibrated.progress_threshold = Some((theta * largest(None)).max(f32::MIN_POSITIVE));
+    Ok(calibrated)
+}
+
+/// The detector rule's thresholds from the calibration episodes' statistics: `theta` = the
+/// split-CP quantile of `gated`, or of `ungated()` when that is 0 (nothing passed the gate);
+/// thresholds `theta * deployed_scales[k]`. `non_finite` names what may have been non-finite in
+/// the error. No progress threshold.
+fn detector_calibrated(
+    gated: Vec<f32>,
+    ungated: impl FnOnce() -> Vec<f32>,
+    deployed_scales: &[f32],
+    alpha: f32,
+    non_finite: &str,
+) -> Result<Calibrated, String> {
     let quantile = |stats: &[f32]| {
         split_quantile(stats, alpha).ok_or_else(|| {
             format!(
                 "no detector-level calibration quantile at alpha {alpha} (no episodes, \
-                 non-finite scores or progress, or alpha outside (0, 1))"
+                 {non_finite} or alpha outside (0, 1))"
             )
         })
     };
@@ -502,7 +524,7 @@ fn calibrate_summed_regression(
     let (q, fallback, statistics) = if q.threshold > 0.0 {
         (q, false, gated)
     } else {
-        let ungated: Vec<f32> = (0..traces.len()).map(|i| statistic(i, false)).collect();
+        let ungated = ungated();
         (quantile(&ungated)?, true, ungated)
     };
     Ok(Calibrated {
@@ -513,10 +535,10 @@ fn calibrate_summed_regression(
         achieved_alpha: alpha.max(q.achieved_alpha),
         rank: q.rank,
         clamped: q.clamped,
-        ungated_fallback: vec![fallback; r],
+        ungated_fallback: vec![fallback; deployed_scales.len()],
         detector_threshold: Some(q.threshold),
         episode_statistics: statistics,
-        progress_threshold: Some((q.threshold * largest(None)).max(f32::MIN_POSITIVE)),
+        progress_threshold: None,
     })
 }
 
@@ -568,33 +590,13 @@ fn calibrate_relationships(
                     detector_statistics(mode, theta_imp, temporal, steps, scales)
                 })
                 .unzip();
-            let quantile = |stats: &[f32]| {
-                split_quantile(stats, alpha).ok_or_else(|| {
-                    format!(
-                        "no detector-level calibration quantile at alpha {alpha} (no episodes, \
-                         non-finite scores or alpha outside (0, 1))"
-                    )
-                })
-            };
-            let q = quantile(&gated)?;
-            let (q, fallback, statistics) = if q.threshold > 0.0 {
-                (q, false, gated)
-            } else {
-                (quantile(&ungated)?, true, ungated)
-            };
-            Ok(Calibrated {
-                thresholds: deployed_scales
-                    .iter()
-                    .map(|&c| (q.threshold * c).max(f32::MIN_POSITIVE))
-                    .collect(),
-                achieved_alpha: alpha.max(q.achieved_alpha),
-                rank: q.rank,
-                clamped: q.clamped,
-                ungated_fallback: vec![fallback; r],
-                detector_threshold: Some(q.threshold),
-                episode_statistics: statistics,
-                progress_threshold: None,
-            })
+            detector_calibrated(
+                gated,
+                || ungated,
+                deployed_scales,
+                alpha,
+                "non-finite scores",
+            )
         }
     }
 }
@@ -667,9 +669,7 @@ fn check_scales(
 
 #[cfg(test)]
 mod tests {
-    use firmware_like_runtime::decision::{
-        Streak, attribute, fire_regression, fire_summed, regression_share, rule_tick,
-    };
+    use firmware_like_runtime::decision::{Streak, attribute, fire_detector, rule_tick};
     use firmware_like_runtime::report::RelationshipReport;
 
     use super::*;
@@ -769,17 +769,14 @@ mod tests {
                 }
             }
             let drop = progress_threshold.map(|th| (regression.update(s.progress, ticks), th));
-            if temporal.combine == Combine::Sum {
-                fire_summed(
-                    &mut tick[..r],
-                    &shares[..r],
-                    drop.map_or(0.0, |(d, th)| regression_share(d, th)),
-                    &mut summed_streak,
-                    persistence,
-                );
-            } else if let Some((d, th)) = drop {
-                fire_regression(&mut tick[..r], d, th);
-            }
+            fire_detector(
+                &mut tick[..r],
+                &shares[..r],
+                temporal.combine,
+                drop,
+                &mut summed_streak,
+                persistence,
+            );
             if let Some(k) = attribute(&tick[..r]) {
                 return Some((t, usize::from(k)));
             }
