@@ -14,7 +14,8 @@ use firmware_like_runtime::decision::{
 };
 use firmware_like_runtime::report::RelationshipReport;
 use firmware_like_runtime::tables::{CalibrationRule, Combine, GateMode, TaskTable};
-use rafail_train::conformal::{self, Calibrated, Temporal};
+pub use rafail_train::conformal::Scales;
+use rafail_train::conformal::{self, Calibrated, Setting, Temporal};
 use rafail_train::replay::StepRecord;
 use serde::{Deserialize, Serialize};
 
@@ -267,15 +268,6 @@ pub fn detector_verdict(steps: &[StepRecord]) -> Verdict {
     )
 }
 
-/// The per-relationship scales `c_k` of the detector-level calibration rule.
-#[derive(Clone, Copy, Debug)]
-pub struct Scales<'a> {
-    /// Per calibration trace, the scales of the model that scored it.
-    pub folds: &'a [Vec<f32>],
-    /// The deployed model's scales (the thresholds are `theta * deployed[k]`).
-    pub deployed: &'a [f32],
-}
-
 /// Per-relationship thresholds of `rule` under `calibration` from the calibration episodes'
 /// held-out records `traces` at `alpha` (`rafail_train::conformal::calibrate`). The detector
 /// rule needs `scales`; the relationship rule ignores them.
@@ -286,9 +278,9 @@ pub fn calibrate(
     scales: Option<Scales<'_>>,
     alpha: f32,
 ) -> Result<Calibrated, String> {
-    let (folds, deployed) = match (calibration, scales) {
-        (_, Some(s)) => (s.folds, s.deployed),
-        (CalibrationRule::Relationship, None) => (&[][..], &[][..]),
+    let scales = match (calibration, scales) {
+        (_, Some(s)) => s,
+        (CalibrationRule::Relationship, None) => Scales::NONE,
         (CalibrationRule::Detector, None) => {
             return Err(
                 "detector-level calibration needs the scales c_k of the models that \
@@ -298,16 +290,14 @@ pub fn calibrate(
             );
         }
     };
-    conformal::calibrate(
-        calibration,
-        rule.mode,
-        rule.theta_imp,
-        rule.temporal(),
-        traces,
-        folds,
-        deployed,
+    let setting = Setting {
+        rule: calibration,
+        mode: rule.mode,
+        theta_imp: rule.theta_imp,
+        temporal: rule.temporal(),
         alpha,
-    )
+    };
+    conformal::calibrate(setting, traces, scales)
 }
 
 /// `(name, value)` pairs for the report of thresholds calibrated under `rule` at `alpha`.
@@ -534,17 +524,14 @@ mod tests {
             folds: &folds,
             deployed: &deployed,
         };
-        let direct = conformal::calibrate(
-            CalibrationRule::Detector,
-            GATE.mode,
-            GATE.theta_imp,
-            GATE.temporal(),
-            &demos,
-            &folds,
-            &deployed,
-            0.4,
-        )
-        .unwrap();
+        let setting = Setting {
+            rule: CalibrationRule::Detector,
+            mode: GATE.mode,
+            theta_imp: GATE.theta_imp,
+            temporal: GATE.temporal(),
+            alpha: 0.4,
+        };
+        let direct = conformal::calibrate(setting, &demos, scales).unwrap();
         let c = calibrate(CalibrationRule::Detector, GATE, &demos, Some(scales), 0.4).unwrap();
         assert_eq!(c, direct);
         // theta = the 3rd of S = (0.1, 0.2, 0.3, 0.4), deployed as theta * c_k.

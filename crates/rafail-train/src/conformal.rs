@@ -125,6 +125,53 @@ impl Temporal {
     }
 }
 
+/// What thresholds are calibrated for: the calibration rule, the decision rule whose false
+/// alarms it bounds (`mode`, `theta_imp`, its `temporal` statistic) and the target `alpha`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Setting {
+    /// Per relationship or for the whole detector (`detection.calibration`).
+    pub rule: CalibrationRule,
+    /// Gate or weight (`detection.gate_mode`).
+    pub mode: GateMode,
+    /// The gate's importance threshold (`detection.theta_imp`).
+    pub theta_imp: f32,
+    /// The temporal statistic and how the relationships combine.
+    pub temporal: Temporal,
+    /// The target false-alarm rate (`detection.alpha`).
+    pub alpha: f32,
+}
+
+impl Setting {
+    /// The spec's.
+    pub fn of(detection: &Detection) -> Setting {
+        Setting {
+            rule: detection.calibration,
+            mode: detection.gate_mode,
+            theta_imp: detection.theta_imp,
+            temporal: Temporal::of(detection),
+            alpha: detection.alpha,
+        }
+    }
+}
+
+/// The per-relationship scales `c_k` of the detector-level calibration rule (the
+/// per-relationship rule ignores them: [`Scales::NONE`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Scales<'a> {
+    /// Per calibration trace, the scales of the model that scored it.
+    pub folds: &'a [Vec<f32>],
+    /// The deployed model's scales (the thresholds are `theta * deployed[k]`).
+    pub deployed: &'a [f32],
+}
+
+impl Scales<'_> {
+    /// No scales (the per-relationship rule).
+    pub const NONE: Scales<'static> = Scales {
+        folds: &[],
+        deployed: &[],
+    };
+}
+
 /// One calibration episode's progress regression statistic: the largest drop of its averaged
 /// progress below the running peak over its steps (the runtime's [`ProgressRegression`]).
 pub fn progress_drop(steps: &[StepRecord], evidence_ticks: u16) -> f32 {
@@ -363,15 +410,15 @@ pub struct Calibrated {
     pub progress_threshold: Option<f32>,
 }
 
-/// Per-relationship thresholds for a decision rule (`mode`, `theta_imp`, its `temporal` statistic)
-/// under a calibration `rule`, from the held-out records `traces` of the calibration episodes.
-/// `fold_scales[i]` = the scales `c_k` of the model that scored `traces[i]` and
-/// `deployed_scales` = those of the deployed model (both used by the detector rule only: the
-/// per-relationship rule ignores them, and they may be empty).
+/// Per-relationship thresholds for the decision rule of `setting` under its calibration rule,
+/// from the held-out records `traces` of the calibration episodes. `scales.folds[i]` = the
+/// scales `c_k` of the model that scored `traces[i]` and `scales.deployed` = those of the
+/// deployed model (both used by the detector rule only: the per-relationship rule ignores them,
+/// and they may be [`Scales::NONE`]).
 ///
-/// Detector rule: `theta` = the split-CP quantile of `S_i = max_k stat_k(i) / fold_scales[i][k]`
+/// Detector rule: `theta` = the split-CP quantile of `S_i = max_k stat_k(i) / folds[i][k]`
 /// (with `temporal.combine = Sum`, of [`summed_statistics`]),
-/// thresholds `theta * deployed_scales[k]`; when `theta` is 0 (nothing passed the gate) the
+/// thresholds `theta * deployed[k]`; when `theta` is 0 (nothing passed the gate) the
 /// ungated statistic's quantile, as the per-relationship rule falls back per relationship.
 ///
 /// With `temporal.progress_regression` under the summed rule the drop is one more share of the
@@ -379,39 +426,29 @@ pub struct Calibrated {
 /// half of `alpha` (the union bound keeps the detector's false alarms within `alpha`): the
 /// relationship thresholds as above at `alpha / 2`, the progress threshold the split-CP
 /// quantile of the episodes' [`progress_drop`]s at `alpha / 2`; the achieved alpha is the sum.
-#[allow(clippy::too_many_arguments)]
 pub fn calibrate(
-    rule: CalibrationRule,
-    mode: GateMode,
-    theta_imp: f32,
-    temporal: Temporal,
+    setting: Setting,
     traces: &[Vec<StepRecord>],
-    fold_scales: &[Vec<f32>],
-    deployed_scales: &[f32],
-    alpha: f32,
+    scales: Scales<'_>,
 ) -> Result<Calibrated, String> {
+    let Setting {
+        rule,
+        temporal,
+        alpha,
+        ..
+    } = setting;
     let regression = temporal.progress_regression;
     if regression && temporal.combine == Combine::Sum && rule == CalibrationRule::Detector {
-        return calibrate_summed_regression(
-            mode,
-            theta_imp,
-            temporal,
-            traces,
-            fold_scales,
-            deployed_scales,
-            alpha,
-        );
+        return calibrate_summed_regression(setting, traces, scales);
     }
     let relationship_alpha = if regression { alpha / 2.0 } else { alpha };
     let mut calibrated = calibrate_relationships(
-        rule,
-        mode,
-        theta_imp,
-        temporal,
+        Setting {
+            alpha: relationship_alpha,
+            ..setting
+        },
         traces,
-        fold_scales,
-        deployed_scales,
-        relationship_alpha,
+        scales,
     )?;
     if !regression {
         return Ok(calibrated);
@@ -443,16 +480,19 @@ pub fn calibrate(
 /// `progress_threshold = theta * D`, `D` the largest over all of them. `D >= D_-i`: a new
 /// episode's drop weighs at most what a calibration episode's did (conservative).
 fn calibrate_summed_regression(
-    mode: GateMode,
-    theta_imp: f32,
-    temporal: Temporal,
+    setting: Setting,
     traces: &[Vec<StepRecord>],
-    fold_scales: &[Vec<f32>],
-    deployed_scales: &[f32],
-    alpha: f32,
+    scales: Scales<'_>,
 ) -> Result<Calibrated, String> {
+    let Setting {
+        mode,
+        theta_imp,
+        temporal,
+        alpha,
+        ..
+    } = setting;
     let r = relationship_count(traces)?;
-    check_scales(r, traces.len(), fold_scales, deployed_scales)?;
+    check_scales(r, traces.len(), scales)?;
     let drops: Vec<Vec<f32>> = traces
         .iter()
         .map(|steps| progress_drops(steps, temporal.evidence_ticks))
@@ -479,7 +519,7 @@ fn calibrate_summed_regression(
             theta_imp,
             temporal,
             &traces[i],
-            &fold_scales[i],
+            &scales.folds[i],
             gated,
         );
         for (t, d) in series.iter_mut().zip(&drops[i]) {
@@ -492,7 +532,7 @@ fn calibrate_summed_regression(
     let mut calibrated = detector_calibrated(
         gated,
         ungated,
-        deployed_scales,
+        scales.deployed,
         alpha,
         "non-finite scores or progress",
     )?;
@@ -543,17 +583,18 @@ fn detector_calibrated(
 }
 
 /// [`calibrate`]'s relationship thresholds.
-#[allow(clippy::too_many_arguments)]
 fn calibrate_relationships(
-    rule: CalibrationRule,
-    mode: GateMode,
-    theta_imp: f32,
-    temporal: Temporal,
+    setting: Setting,
     traces: &[Vec<StepRecord>],
-    fold_scales: &[Vec<f32>],
-    deployed_scales: &[f32],
-    alpha: f32,
+    scales: Scales<'_>,
 ) -> Result<Calibrated, String> {
+    let Setting {
+        rule,
+        mode,
+        theta_imp,
+        temporal,
+        alpha,
+    } = setting;
     let r = relationship_count(traces)?;
     match rule {
         CalibrationRule::Relationship if temporal.combine == Combine::Sum => Err(
@@ -582,10 +623,10 @@ fn calibrate_relationships(
             })
         }
         CalibrationRule::Detector => {
-            check_scales(r, traces.len(), fold_scales, deployed_scales)?;
+            check_scales(r, traces.len(), scales)?;
             let (gated, ungated): (Vec<f32>, Vec<f32>) = traces
                 .iter()
-                .zip(fold_scales)
+                .zip(scales.folds)
                 .map(|(steps, scales)| {
                     detector_statistics(mode, theta_imp, temporal, steps, scales)
                 })
@@ -593,7 +634,7 @@ fn calibrate_relationships(
             detector_calibrated(
                 gated,
                 || ungated,
-                deployed_scales,
+                scales.deployed,
                 alpha,
                 "non-finite scores",
             )
@@ -627,12 +668,11 @@ fn relationship_count(traces: &[Vec<StepRecord>]) -> Result<usize, String> {
 
 /// The detector rule's scales: one set per calibration trace and the deployed set, each with
 /// `r` finite positive values.
-fn check_scales(
-    r: usize,
-    episodes: usize,
-    fold_scales: &[Vec<f32>],
-    deployed_scales: &[f32],
-) -> Result<(), String> {
+fn check_scales(r: usize, episodes: usize, scales: Scales<'_>) -> Result<(), String> {
+    let Scales {
+        folds: fold_scales,
+        deployed: deployed_scales,
+    } = scales;
     if fold_scales.len() != episodes {
         return Err(format!(
             "detector calibration needs the scales of the model behind each of the {episodes} \
@@ -673,6 +713,17 @@ mod tests {
     use firmware_like_runtime::report::RelationshipReport;
 
     use super::*;
+
+    /// A setting of the tests' rules (theta_imp 0.5).
+    fn setting(rule: CalibrationRule, mode: GateMode, temporal: Temporal, alpha: f32) -> Setting {
+        Setting {
+            rule,
+            mode,
+            theta_imp: 0.5,
+            temporal,
+            alpha,
+        }
+    }
 
     /// A 64-bit LCG: deterministic draws without a dependency on the rand crate's streams.
     struct Lcg(u64);
@@ -811,14 +862,12 @@ mod tests {
             let (calibration, test) = traces.split_at(n);
             let rule = |rule, fold: &[Vec<f32>], deployed: &[f32]| {
                 calibrate(
-                    rule,
-                    GateMode::Gate,
-                    0.5,
-                    Temporal::INSTANT,
+                    setting(rule, GateMode::Gate, Temporal::INSTANT, alpha),
                     calibration,
-                    fold,
-                    deployed,
-                    alpha,
+                    Scales {
+                        folds: fold,
+                        deployed,
+                    },
                 )
                 .unwrap()
                 .thresholds
@@ -920,14 +969,12 @@ mod tests {
                     simulate(&mut rng, &scales, trace);
                 }
                 let cal = calibrate(
-                    CalibrationRule::Detector,
-                    mode,
-                    0.5,
-                    temporal,
+                    setting(CalibrationRule::Detector, mode, temporal, 0.2),
                     &traces,
-                    &vec![c.clone(); n],
-                    &c,
-                    0.2,
+                    Scales {
+                        folds: &vec![c.clone(); n],
+                        deployed: &c,
+                    },
                 )
                 .unwrap();
                 let theta = cal.detector_threshold.unwrap();
@@ -1010,14 +1057,12 @@ mod tests {
                         simulate(&mut rng, &scales, trace);
                     }
                     let cal = calibrate(
-                        CalibrationRule::Detector,
-                        mode,
-                        0.5,
-                        temporal,
+                        setting(CalibrationRule::Detector, mode, temporal, 0.1),
                         &traces,
-                        &vec![c.clone(); n],
-                        &c,
-                        0.1,
+                        Scales {
+                            folds: &vec![c.clone(); n],
+                            deployed: &c,
+                        },
                     )
                     .unwrap();
                     let theta = cal.detector_threshold.unwrap();
@@ -1045,14 +1090,9 @@ mod tests {
             ..Temporal::INSTANT
         };
         let err = calibrate(
-            CalibrationRule::Relationship,
-            GateMode::Gate,
-            0.5,
-            sum,
+            setting(CalibrationRule::Relationship, GateMode::Gate, sum, 0.1),
             &traces,
-            &[],
-            &[],
-            0.1,
+            Scales::NONE,
         )
         .unwrap_err();
         assert!(err.contains("detector-level calibration"), "{err}");
@@ -1098,14 +1138,12 @@ mod tests {
                         wander(&mut rng, trace);
                     }
                     let cal = calibrate(
-                        CalibrationRule::Detector,
-                        mode,
-                        0.5,
-                        temporal,
+                        setting(CalibrationRule::Detector, mode, temporal, 0.1),
                         &traces,
-                        &vec![c.clone(); n],
-                        &c,
-                        0.1,
+                        Scales {
+                            folds: &vec![c.clone(); n],
+                            deployed: &c,
+                        },
                     )
                     .unwrap();
                     let theta = cal.detector_threshold.unwrap();
@@ -1159,17 +1197,17 @@ mod tests {
             trace.iter_mut().for_each(|s| s.importance.fill(0.1)); // never gated in
         }
         let c = vec![vec![1.0, 4.0]; 5];
-        let cal = calibrate(
+        let detector = setting(
             CalibrationRule::Detector,
             GateMode::Gate,
-            0.5,
             Temporal::INSTANT,
-            &traces,
-            &c,
-            &[2.0, 8.0],
             0.1,
-        )
-        .unwrap();
+        );
+        let scales = Scales {
+            folds: &c,
+            deployed: &[2.0, 8.0],
+        };
+        let cal = calibrate(detector, &traces, scales).unwrap();
         assert_eq!(cal.ungated_fallback, vec![true, true]);
         let ungated: Vec<f32> = traces
             .iter()
@@ -1182,14 +1220,12 @@ mod tests {
         assert!(cal.clamped && cal.rank == 6 && cal.achieved_alpha == 1.0 / 6.0);
         let err = |fold: &[Vec<f32>], deployed: &[f32]| {
             calibrate(
-                CalibrationRule::Detector,
-                GateMode::Gate,
-                0.5,
-                Temporal::INSTANT,
+                detector,
                 &traces,
-                fold,
-                deployed,
-                0.1,
+                Scales {
+                    folds: fold,
+                    deployed,
+                },
             )
             .unwrap_err()
         };
@@ -1198,14 +1234,14 @@ mod tests {
         assert!(err(&c, &[1.0, 0.0]).contains("not a finite positive"));
         // The relationship rule needs no scales and falls back per relationship.
         let cal = calibrate(
-            CalibrationRule::Relationship,
-            GateMode::Gate,
-            0.5,
-            Temporal::INSTANT,
+            setting(
+                CalibrationRule::Relationship,
+                GateMode::Gate,
+                Temporal::INSTANT,
+                0.1,
+            ),
             &traces,
-            &[],
-            &[],
-            0.1,
+            Scales::NONE,
         )
         .unwrap();
         assert_eq!(cal.ungated_fallback, vec![true, true]);
@@ -1296,27 +1332,22 @@ mod tests {
             ..Temporal::INSTANT
         };
         let c = calibrate(
-            CalibrationRule::Relationship,
-            GateMode::Gate,
-            0.5,
-            on,
+            setting(CalibrationRule::Relationship, GateMode::Gate, on, 0.2),
             &traces,
-            &[],
-            &[],
-            0.2,
+            Scales::NONE,
         )
         .unwrap();
         assert!((c.progress_threshold.unwrap() - 0.18).abs() < 1e-6, "{c:?}");
         assert!((c.achieved_alpha - 0.2).abs() < 1e-6);
         let off = calibrate(
-            CalibrationRule::Relationship,
-            GateMode::Gate,
-            0.5,
-            Temporal::INSTANT,
+            setting(
+                CalibrationRule::Relationship,
+                GateMode::Gate,
+                Temporal::INSTANT,
+                0.2,
+            ),
             &traces,
-            &[],
-            &[],
-            0.2,
+            Scales::NONE,
         )
         .unwrap();
         assert_eq!(off.progress_threshold, None);

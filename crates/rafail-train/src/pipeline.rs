@@ -42,7 +42,8 @@ use serde::{Deserialize, Serialize, Serializer};
 
 use crate::config::{CalibrationMethod, SplitConfig, TrainConfig};
 use crate::conformal::{
-    Calibrated, Temporal, calibrate, episode_statistics, relationship_quantile, training_scale,
+    Calibrated, Scales, Setting, Temporal, calibrate, episode_statistics, relationship_quantile,
+    training_scale,
 };
 use crate::data::{EpisodeData, load_episode, store_hash};
 use crate::encoder::PairEncoder;
@@ -928,17 +929,11 @@ impl CalibrationSetup<'_> {
         fold_scales: &[Vec<f32>],
         scales: &[f32],
     ) -> Result<Calibrated, String> {
-        let d = &self.task.detection;
-        calibrate(
-            d.calibration,
-            d.gate_mode,
-            d.theta_imp,
-            Temporal::of(d),
-            records,
-            fold_scales,
-            scales,
-            d.alpha,
-        )
+        let scales = Scales {
+            folds: fold_scales,
+            deployed: scales,
+        };
+        calibrate(Setting::of(&self.task.detection), records, scales)
     }
 }
 
