@@ -140,10 +140,11 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
         } else {
             "each tick's own"
         },
-        if d.progress_regression {
-            "; progress regression on"
-        } else {
-            ""
+        match (d.progress_regression, d.combine) {
+            (false, _) => "",
+            (true, rafail::runtime::tables::Combine::Sum) =>
+                "; the progress drop is one more share of the sum",
+            (true, rafail::runtime::tables::Combine::Max) => "; progress regression rule on",
         },
         task.training.progress_tolerance
     );

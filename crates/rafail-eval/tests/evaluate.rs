@@ -32,7 +32,7 @@ fn shipped() -> &'static TaskTable {
 }
 
 /// The fixture most tests share: the shipped task with the paper's gate, per-relationship rule
-/// and maximum over relationships, and the progress regression rule on (off in the shipped
+/// and maximum over relationships, and the progress regression rule on (as in the shipped
 /// specs; the same spec hash, so its bundles load), so the tests see both rules' calibration and
 /// the regression's ablation row;
 /// `each_calibration_rule_has_its_row_calibrated_by_trainings_code` runs both calibration rules.

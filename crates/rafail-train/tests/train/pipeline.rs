@@ -6,7 +6,7 @@
 use burn::tensor::Device;
 use firmware_like_runtime::bundle::{Bundle, Shapes};
 use firmware_like_runtime::tables::{CalibrationRule, Combine, Detection, TaskTable};
-use rafail_train::conformal::calibrate;
+use rafail_train::conformal::{Scales, Setting, calibrate};
 use rafail_train::replay::StepRecord;
 use rafail_train::report::first_last;
 use rafail_train::{Preferences, TrainConfig, TrainingReport, train, write_report};
@@ -27,19 +27,17 @@ fn quick_config() -> TrainConfig {
 /// The thresholds `conformal::calibrate` gives under `rule` from a report's traces and scales
 /// (what `rafail eval` recomputes either rule from).
 fn recalibrate(task: &TaskTable, report: &TrainingReport, rule: CalibrationRule) -> Vec<f32> {
-    let d = &task.detection;
-    calibrate(
+    let setting = Setting {
         rule,
-        d.gate_mode,
-        d.theta_imp,
-        rafail_train::conformal::Temporal::of(d),
-        &report.calibration_traces,
-        &report.fold_scales,
-        &report.scales,
-        d.alpha,
-    )
-    .unwrap()
-    .thresholds
+        ..Setting::of(&task.detection)
+    };
+    let scales = Scales {
+        folds: &report.fold_scales,
+        deployed: &report.scales,
+    };
+    calibrate(setting, &report.calibration_traces, scales)
+        .unwrap()
+        .thresholds
 }
 
 /// Per calibration episode, its fold's index (`report.folds`).
@@ -56,7 +54,7 @@ fn small_store_trains_calibrates_and_replays() {
     // The shipped spec calibrates the whole detector. The first training takes the paper's
     // per-relationship rule (a table like the compiled one but for `detection.calibration`;
     // same hash, so its bundles load), the second the shipped rule. Both also take the progress
-    // regression rule (off in the shipped specs), so its calibration is checked too.
+    // regression (on in the shipped specs), so both of its calibrations are checked.
     let shipped = rafail::task("pickplace").unwrap();
     assert_eq!(shipped.detection.calibration, CalibrationRule::Detector);
     let with_regression = |calibration| -> &'static TaskTable {
@@ -274,9 +272,17 @@ fn small_store_trains_calibrates_and_replays() {
     assert_eq!(Bundle::from_bytes(&bytes).unwrap(), trained.bundle);
     let mut detector = rafail::pickplace::Detector::boxed(task).unwrap();
     detector.load(&bytes).unwrap();
-    // The shipped table (no progress regression) refuses a bundle that carries its threshold.
-    let mut shipped_detector = rafail::pickplace::Detector::boxed(shipped).unwrap();
-    assert!(shipped_detector.load(&bytes).is_err());
+    // A table without the progress regression (the paper's) refuses a bundle that carries its
+    // threshold.
+    let without_regression: &'static TaskTable = Box::leak(Box::new(TaskTable {
+        detection: Detection {
+            progress_regression: false,
+            ..task.detection
+        },
+        ..*task
+    }));
+    let mut paper_detector = rafail::pickplace::Detector::boxed(without_regression).unwrap();
+    assert!(paper_detector.load(&bytes).is_err());
     assert_eq!(trained.bundle.calibration.episodes, 5);
     assert_eq!(trained.bundle.calibration.method, 1);
     assert_ne!(trained.bundle.calibration.data_hash, 0);
