@@ -111,6 +111,11 @@ fn tasks_lists_the_three_compiled_tasks() {
         })
         .count();
     assert_eq!(combined, 3, "{stdout}");
+    // The shipped specs add the progress drop to the sum (README row 42).
+    let regression = stdout
+        .matches("; the progress drop is one more share of the sum;")
+        .count();
+    assert_eq!(regression, 3, "{stdout}");
 }
 
 #[test]
