@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use rafail::TaskTable;
+use rafail::runtime::tables::Combine;
 
 /// Prints every compiled task (or the one named `only`).
 pub fn list(only: Option<&str>) -> ExitCode {
@@ -142,9 +143,8 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
         },
         match (d.progress_regression, d.combine) {
             (false, _) => "",
-            (true, rafail::runtime::tables::Combine::Sum) =>
-                "; the progress drop is one more share of the sum",
-            (true, rafail::runtime::tables::Combine::Max) => "; progress regression rule on",
+            (true, Combine::Sum) => "; the progress drop is one more share of the sum",
+            (true, Combine::Max) => "; progress regression rule on",
         },
         task.training.progress_tolerance
     );
