@@ -382,6 +382,45 @@ mod pickplace_episodes {
         );
     }
 
+    /// `monotone_progress` and `progress_regression` together: the scores stay at the highest
+    /// progress told (0.8) while the regression reads each tick's own (0.1) and fires as it
+    /// does without the hold (the test above's second low tick).
+    #[test]
+    fn a_held_progress_still_counts_its_fall_as_a_regression() {
+        let table: &'static TaskTable = Box::leak(Box::new(TaskTable {
+            detection: Detection {
+                monotone_progress: true,
+                ..with_progress_regression(true).detection
+            },
+            ..t::TASK
+        }));
+        let mut bundle = Bundle::random(&t::TASK, 11);
+        bundle.thresholds = vec![1e30; t::RELATIONSHIPS];
+        bundle.progress_threshold = Some(0.2);
+        let mut det = t::Detector::boxed(table).unwrap();
+        det.load_bundle(&bundle).unwrap();
+        let mut tell = |seq: u64, progress: f32| {
+            let mut obs = observation(seq, 0.9);
+            obs.importance = Some([0.2, 0.9, 0.4]);
+            obs.progress = Some(progress);
+            *det.evaluate(Some(&obs), slot(seq))
+        };
+        for seq in 1..=6 {
+            assert_eq!(tell(seq, 0.8).fired, None);
+        }
+        let held = tell(7, 0.1);
+        assert_eq!(
+            (held.progress, held.fired),
+            (0.8, None),
+            "held, 0.14 not yet"
+        );
+        let report = tell(8, 0.1);
+        assert_eq!(report.progress, 0.8, "the scores' progress stays held");
+        assert_eq!(report.fired, Some(1), "the fall of the own progress fires");
+        assert!((report.relationships[1].ratio - 0.252 / 0.2).abs() < 1e-4);
+        assert_eq!(det.tick_progress(), 0.1);
+    }
+
     #[test]
     fn bad_input_is_dropped_counted_clamped_or_estimated_and_never_panics() {
         // Each tick's own progress, so that every case below shows what it was given.

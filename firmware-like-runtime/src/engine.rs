@@ -31,7 +31,8 @@
 //!    `min_points_per_entity` is unobserved.
 //! 3. Importance and progress: the policy's (finite values clamped into `[0, 1]`), with the
 //!    auxiliary estimator ([`crate::estimator`]) filling in what is missing or non-finite; with
-//!    `detection.monotone_progress` the progress used is the episode's highest so far.
+//!    `detection.monotone_progress` the progress used is the episode's highest so far (the
+//!    progress regression still reads each tick's own, [`Detector::tick_progress`]).
 //! 4. Per relationship with both entities observed: pair cloud, DGCNN latent
 //!    ([`crate::encoder`]), FiLM-RND score ([`crate::rnd`]), decision ([`crate::decision`]);
 //!    with `detection.evidence_ticks > 1` on the moving average of the gated score
@@ -137,6 +138,8 @@ struct State<const R: usize> {
     summed_streak: Streak,
     /// The highest progress of the episode's evaluated ticks (`detection.monotone_progress`).
     progress_high: f32,
+    /// The last evaluated tick's own progress, before `monotone_progress` holds it.
+    tick_progress: f32,
     /// The episode's progress regression (`detection.progress_regression`).
     regression: ProgressRegression,
     /// Its threshold from the bundle (`Some` exactly when the spec turns the rule on).
@@ -258,6 +261,7 @@ impl<
                 evidence: [Evidence::default(); R],
                 summed_streak: Streak::default(),
                 progress_high: 0.0,
+                tick_progress: 0.0,
                 regression: ProgressRegression::default(),
                 progress_threshold: None,
                 latch: Latch::default(),
@@ -486,6 +490,7 @@ impl<
         self.state.evidence = [Evidence::default(); R];
         self.state.summed_streak = Streak::default();
         self.state.progress_high = 0.0;
+        self.state.tick_progress = 0.0;
         self.state.regression = ProgressRegression::default();
         self.state.last_seq = None;
         self.state.report = TickReport::default();
@@ -495,6 +500,14 @@ impl<
     /// The latest report.
     pub fn report(&self) -> &TickReport<R> {
         &self.state.report
+    }
+
+    /// The last evaluated tick's own progress (the policy's or the estimator's, clamped into
+    /// `[0, 1]`): the report's progress, except under `detection.monotone_progress`, where the
+    /// report holds the episode's highest so far. The progress regression reads this one, so a
+    /// cup that falls is scored at the stage the episode reached while its fall still counts.
+    pub fn tick_progress(&self) -> f32 {
+        self.state.tick_progress
     }
 
     /// The episode's latched alarm.
@@ -715,7 +728,8 @@ impl<
             }
             progress = progress.or(Some(estimate.progress));
         }
-        let mut progress = progress.unwrap_or(0.0);
+        let tick_progress = progress.unwrap_or(0.0);
+        let mut progress = tick_progress;
         if task.detection.monotone_progress {
             // Kept in `progress_high` only once the tick is scored, like the streaks.
             progress = self.state.progress_high.max(progress);
@@ -742,6 +756,7 @@ impl<
             return self.inference_failed(input);
         }
         self.state.progress_high = progress;
+        self.state.tick_progress = tick_progress;
         let report = &mut self.state.report;
         let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
         let persistence = task.detection.persistence_ticks;
@@ -771,11 +786,11 @@ impl<
             out.ratio = tick.ratio;
             shares[k] = tick.share;
         }
-        // The progress the tick used, as the records calibration reads hold it (with
-        // `monotone_progress` it never falls: the spec refuses the two together).
+        // The tick's own progress, as calibration reads it from the records: under
+        // `monotone_progress` the held one never falls.
         let regression = self.state.progress_threshold.map(|threshold| {
             (
-                self.state.regression.update(progress, evidence_ticks),
+                self.state.regression.update(tick_progress, evidence_ticks),
                 threshold,
             )
         });

@@ -247,7 +247,8 @@ pub struct Detection {
     /// `alpha`; the bundle carries it). Progress never goes back in a successful execution,
     /// and a scene sent back to an earlier stage (a fallen cup, a dropped object) looks normal
     /// to the relationship scores at that stage. The alarm is attributed to the most important
-    /// observed relationship at that tick. `false`: the paper's detector.
+    /// observed relationship at that tick. It reads each tick's own progress, also under
+    /// `monotone_progress` (whose held value never falls). `false`: the paper's detector.
     pub progress_regression: bool,
     /// What the conformal thresholds bound (spec `detection.calibration`).
     pub calibration: CalibrationRule,

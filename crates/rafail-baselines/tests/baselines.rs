@@ -346,6 +346,7 @@ fn quick_fit_and_score_give_well_formed_deterministic_rows() {
     let store_demos = EpisodeStore::open_for_task(&demos, task()).unwrap();
     let episodes: Vec<usize> = fitted.calibration_episodes.clone();
     let record = |progress: f32| StepRecord {
+        tick_progress: None,
         progress,
         observed: Vec::new(),
         score: Vec::new(),

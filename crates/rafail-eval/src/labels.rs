@@ -150,6 +150,7 @@ mod tests {
 
     fn step(progress: f32, importance: &[f32]) -> StepRecord {
         StepRecord {
+            tick_progress: None,
             progress,
             observed: vec![true; importance.len()],
             score: vec![0.0; importance.len()],

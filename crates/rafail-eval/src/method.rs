@@ -231,7 +231,7 @@ pub fn latch(
         }
         let regression = progress_threshold.map(|threshold| {
             (
-                regression.update(step.progress, rule.evidence_ticks),
+                regression.update(step.own_progress(), rule.evidence_ticks),
                 threshold,
             )
         });
@@ -357,6 +357,7 @@ mod tests {
 
     fn step(observed: &[bool], score: &[f32], importance: &[f32]) -> StepRecord {
         StepRecord {
+            tick_progress: None,
             progress: 0.0,
             observed: observed.to_vec(),
             score: score.to_vec(),

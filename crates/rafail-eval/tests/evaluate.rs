@@ -174,6 +174,7 @@ fn records_of(eval: &rafail_eval::TaskEval) -> Vec<Vec<StepRecord>> {
                 .iter()
                 .zip(&trace.progress)
                 .map(|(points, &progress)| StepRecord {
+                    tick_progress: None,
                     progress,
                     observed: points.iter().map(|p| p.observed).collect(),
                     score: points.iter().map(|p| p.score).collect(),

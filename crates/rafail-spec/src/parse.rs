@@ -856,18 +856,6 @@ impl Checker<'_> {
             .progress_regression
             .as_ref()
             .map_or(defaults::PROGRESS_REGRESSION, |v| *v.get_ref());
-        if let (Some(regression), true) = (&raw.progress_regression, monotone_progress)
-            && *regression.get_ref()
-        {
-            self.error(
-                &regression.span(),
-                "detection.progress_regression",
-                "progress_regression needs each tick's own progress, and monotone_progress = true \
-                 holds it at its running maximum (it never falls)"
-                    .into(),
-                "set one of them to false".into(),
-            );
-        }
         let calibration = match &raw.calibration {
             None => defaults::CALIBRATION,
             Some(rule) => CalibrationRule::from_name(rule.get_ref()).unwrap_or_else(|| {
@@ -1195,6 +1183,15 @@ kind = "movable_object"
         assert_eq!(errors.len(), 1);
         assert_eq!(errors[0].field, "detection.combine");
         assert!(errors[0].to_string().contains("calibration = \"detector\""));
+    }
+
+    #[test]
+    fn a_held_progress_and_the_progress_regression_go_together() {
+        let input = format!(
+            "{MINIMAL}\n[detection]\nmonotone_progress = true\nprogress_regression = true\n"
+        );
+        let spec = parse_spec("demo.toml", &input).unwrap();
+        assert!(spec.detection.monotone_progress && spec.detection.progress_regression);
     }
 
     #[test]

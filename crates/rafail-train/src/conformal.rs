@@ -365,7 +365,7 @@ fn progress_drops(steps: &[StepRecord], evidence_ticks: u16) -> Vec<f32> {
     let mut regression = ProgressRegression::default();
     steps
         .iter()
-        .map(|s| regression.update(s.progress, evidence_ticks))
+        .map(|s| regression.update(s.own_progress(), evidence_ticks))
         .collect()
 }
 
@@ -764,6 +764,7 @@ mod tests {
     fn blank(r: usize, steps: usize) -> Vec<StepRecord> {
         vec![
             StepRecord {
+                tick_progress: None,
                 progress: 0.0,
                 observed: vec![false; r],
                 score: vec![0.0; r],
@@ -819,7 +820,8 @@ mod tests {
                     streaks[k].update(false, persistence);
                 }
             }
-            let drop = progress_threshold.map(|th| (regression.update(s.progress, ticks), th));
+            let drop =
+                progress_threshold.map(|th| (regression.update(s.own_progress(), ticks), th));
             fire_detector(
                 &mut tick[..r],
                 &shares[..r],
@@ -1321,6 +1323,13 @@ mod tests {
         assert!((progress_drop(&dip, 1) - 0.4).abs() < 1e-6);
         assert!((progress_drop(&dip, 2) - 0.1).abs() < 1e-6);
         assert_eq!(progress_drop(&with_progress(&[0.1, 0.5, 0.9]), 1), 0.0);
+        // Under monotone_progress the records hold the running maximum and the step's own
+        // progress beside it: the drop is the own progress's.
+        let mut held = dip.clone();
+        for s in &mut held[2..] {
+            (s.tick_progress, s.progress) = (Some(s.progress), 0.6);
+        }
+        assert!((progress_drop(&held, 1) - 0.4).abs() < 1e-6);
 
         // 19 episodes, drops 0.01..0.19: at alpha 0.2 each rule gets 0.1, rank
         // ceil(20 * 0.9) = 18.
@@ -1357,6 +1366,7 @@ mod tests {
     #[test]
     fn unobserved_steps_break_the_persistence_and_decay_the_average() {
         let step = |observed: bool, score: f32, importance: f32| StepRecord {
+            tick_progress: None,
             progress: 0.0,
             observed: vec![observed],
             score: vec![score],

@@ -18,8 +18,14 @@ use crate::data::EpisodeData;
 /// without `fired` and `alarm`, which depend on the thresholds of the bundle that replayed it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepRecord {
-    /// Progress the detector used.
+    /// Progress the detector used (under `detection.monotone_progress` the episode's highest
+    /// so far).
     pub progress: f32,
+    /// The step's own progress where it differs from `progress` (under
+    /// `detection.monotone_progress`), which the progress regression reads; see
+    /// [`StepRecord::own_progress`]. Absent in traces written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tick_progress: Option<f32>,
     /// Per relationship: observed this step.
     pub observed: Vec<bool>,
     /// Per relationship: RND score (0 when unobserved).
@@ -32,6 +38,14 @@ pub struct StepRecord {
     /// The episode's latched alarm, if any, after this step: (step, relationship).
     #[serde(skip)]
     pub alarm: Option<(u64, u8)>,
+}
+
+impl StepRecord {
+    /// The step's own progress (the policy's or the estimator's), what the progress regression
+    /// reads: `progress` unless `detection.monotone_progress` held a higher one.
+    pub fn own_progress(&self) -> f32 {
+        self.tick_progress.unwrap_or(self.progress)
+    }
 }
 
 /// Labels to put into the observations instead of letting the estimator predict them.
@@ -117,15 +131,20 @@ fn replay_on(
         for step in 0..episode.frames {
             fill_observation(&mut observation, episode, step, t::PERIOD_NS, labels);
             let slot = Slot { tick: step as u64, release_ns: step as u64 * t::PERIOD_NS };
-            let report = match networks.as_deref_mut() {
+            let status = match networks.as_deref_mut() {
                 None => detector.evaluate(Some(&observation), slot),
                 Some(networks) => detector.evaluate_with(Some(&observation), slot, networks),
-            };
-            if report.status == TickStatus::InferenceFailed {
+            }
+            .status;
+            if status == TickStatus::InferenceFailed {
                 return Err(format!("step {step}: network inference failed"));
             }
+            let tick_progress = detector.tick_progress();
+            let report = detector.report();
             out.push(StepRecord {
                 progress: report.progress,
+                tick_progress: (tick_progress.to_bits() != report.progress.to_bits())
+                    .then_some(tick_progress),
                 observed: report.relationships.iter().map(|x| x.observed).collect(),
                 score: report.relationships.iter().map(|x| x.score).collect(),
                 importance: report.relationships.iter().map(|x| x.importance).collect(),
