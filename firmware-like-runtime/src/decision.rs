@@ -86,18 +86,33 @@ impl Evidence {
     }
 }
 
+/// One relationship's rule settings (`detection.gate_mode`, `theta_imp`, `evidence_ticks`): how
+/// its importance gates its score and how many ticks its evidence averages over.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RelationshipRule {
+    /// How importance gates the score.
+    pub mode: GateMode,
+    /// The gate's importance level.
+    pub theta_imp: f32,
+    /// Time constant of the moving average of the gated statistic (1: each tick's own).
+    pub evidence_ticks: u16,
+}
+
 /// [`decide`] on the moving average of the gated statistic ([`Evidence`]): `(fired, ratio)`
 /// with ratio `average / threshold`. With `evidence_ticks <= 1` exactly [`decide`] (the
 /// average would be the tick's own statistic; `evidence` is left alone).
 pub fn decide_on_evidence(
-    mode: GateMode,
-    theta_imp: f32,
+    rule: RelationshipRule,
     importance: f32,
     score: f32,
     threshold: f32,
     evidence: &mut Evidence,
-    evidence_ticks: u16,
 ) -> (bool, f32) {
+    let RelationshipRule {
+        mode,
+        theta_imp,
+        evidence_ticks,
+    } = rule;
     if evidence_ticks <= 1 {
         return decide(mode, theta_imp, importance, score, threshold);
     }
@@ -114,18 +129,16 @@ pub fn decide_on_evidence(
 /// `ratio` is what [`decide_on_evidence`] returned for the tick; call it after that, once per
 /// observed relationship. An unobserved relationship's share is 0.
 pub fn summed_share(
-    mode: GateMode,
-    theta_imp: f32,
+    rule: RelationshipRule,
     importance: f32,
     score: f32,
     threshold: f32,
     ratio: f32,
-    evidence_ticks: u16,
 ) -> f32 {
-    let share = if evidence_ticks <= 1 {
+    let share = if rule.evidence_ticks <= 1 {
         // `decide`'s ratio is the raw score's under a closed gate; the sum takes what the
         // rule compares.
-        gated_statistic(mode, theta_imp, importance, score) / threshold
+        gated_statistic(rule.mode, rule.theta_imp, importance, score) / threshold
     } else {
         ratio
     };
@@ -148,32 +161,14 @@ pub struct RuleTick {
 /// the runtime, the evaluation's replay and calibration's equivalence tests all take per
 /// relationship and tick, so the three cannot drift apart. The share costs one division.
 pub fn rule_tick(
-    mode: GateMode,
-    theta_imp: f32,
+    rule: RelationshipRule,
     importance: f32,
     score: f32,
     threshold: f32,
     evidence: &mut Evidence,
-    evidence_ticks: u16,
 ) -> RuleTick {
-    let (held, ratio) = decide_on_evidence(
-        mode,
-        theta_imp,
-        importance,
-        score,
-        threshold,
-        evidence,
-        evidence_ticks,
-    );
-    let share = summed_share(
-        mode,
-        theta_imp,
-        importance,
-        score,
-        threshold,
-        ratio,
-        evidence_ticks,
-    );
+    let (held, ratio) = decide_on_evidence(rule, importance, score, threshold, evidence);
+    let share = summed_share(rule, importance, score, threshold, ratio);
     RuleTick { held, ratio, share }
 }
 
@@ -402,6 +397,15 @@ impl Latch {
 mod tests {
     use super::*;
 
+    /// The rule with the shipped gate level 0.5.
+    fn rule(mode: GateMode, evidence_ticks: u16) -> RelationshipRule {
+        RelationshipRule {
+            mode,
+            theta_imp: 0.5,
+            evidence_ticks,
+        }
+    }
+
     #[test]
     fn progress_regression_is_the_averaged_drop_below_the_peak() {
         let mut r = ProgressRegression::default();
@@ -468,7 +472,7 @@ mod tests {
             for (imp, score) in [(0.2, 3.0), (0.7, 3.0), (0.9, 0.5)] {
                 let mut e = Evidence::default();
                 assert_eq!(
-                    decide_on_evidence(mode, 0.5, imp, score, 1.0, &mut e, 1),
+                    decide_on_evidence(rule(mode, 1), imp, score, 1.0, &mut e),
                     decide(mode, 0.5, imp, score, 1.0)
                 );
             }
@@ -476,7 +480,7 @@ mod tests {
         // Two ticks over a closed gate: the average decays.
         let mut e = Evidence::default();
         let d =
-            |e: &mut Evidence, imp| decide_on_evidence(GateMode::Gate, 0.5, imp, 4.0, 1.5, e, 2);
+            |e: &mut Evidence, imp| decide_on_evidence(rule(GateMode::Gate, 2), imp, 4.0, 1.5, e);
         assert_eq!(d(&mut e, 0.9), (true, 2.0 / 1.5));
         assert_eq!(d(&mut e, 0.1), (false, 1.0 / 1.5));
     }
@@ -544,20 +548,20 @@ mod tests {
         let (_, ratio) = decide(GateMode::Gate, 0.5, 0.2, 2.0, 1.0);
         assert_eq!(ratio, 2.0);
         assert_eq!(
-            summed_share(GateMode::Gate, 0.5, 0.2, 2.0, 1.0, ratio, 1),
+            summed_share(rule(GateMode::Gate, 1), 0.2, 2.0, 1.0, ratio),
             0.0
         );
         assert_eq!(
-            summed_share(GateMode::Weight, 0.5, 0.25, 2.0, 1.0, 0.5, 1),
+            summed_share(rule(GateMode::Weight, 1), 0.25, 2.0, 1.0, 0.5),
             0.5
         );
         // Averaged: the average over the threshold, as `decide_on_evidence` returned it.
         assert_eq!(
-            summed_share(GateMode::Gate, 0.5, 0.9, 2.0, 1.0, 0.75, 4),
+            summed_share(rule(GateMode::Gate, 4), 0.9, 2.0, 1.0, 0.75),
             0.75
         );
         assert_eq!(
-            summed_share(GateMode::None, 0.5, 0.9, f32::NAN, 1.0, f32::NAN, 4),
+            summed_share(rule(GateMode::None, 4), 0.9, f32::NAN, 1.0, f32::NAN),
             0.0
         );
     }

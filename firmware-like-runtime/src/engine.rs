@@ -758,9 +758,13 @@ impl<
         self.state.progress_high = progress;
         self.state.tick_progress = tick_progress;
         let report = &mut self.state.report;
-        let (mode, theta_imp) = (self.state.gate_mode, self.state.theta_imp);
-        let persistence = task.detection.persistence_ticks;
         let evidence_ticks = task.detection.evidence_ticks;
+        let rule = decision::RelationshipRule {
+            mode: self.state.gate_mode,
+            theta_imp: self.state.theta_imp,
+            evidence_ticks,
+        };
+        let persistence = task.detection.persistence_ticks;
         let mut shares = [0.0_f32; R];
         for k in 0..R {
             let out: &mut RelationshipReport = &mut report.relationships[k];
@@ -774,13 +778,11 @@ impl<
             out.observed = true;
             out.score = scores[k];
             let tick = decision::rule_tick(
-                mode,
-                theta_imp,
+                rule,
                 out.importance,
                 out.score,
                 out.threshold,
                 &mut self.state.evidence[k],
-                evidence_ticks,
             );
             out.fired = self.state.streaks[k].update(tick.held, persistence);
             out.ratio = tick.ratio;

@@ -125,15 +125,12 @@ impl Rule {
         threshold: f32,
         evidence: &mut Evidence,
     ) -> RuleTick {
-        decision::rule_tick(
-            self.mode,
-            self.theta_imp,
-            importance,
-            score,
-            threshold,
-            evidence,
-            self.evidence_ticks,
-        )
+        let rule = decision::RelationshipRule {
+            mode: self.mode,
+            theta_imp: self.theta_imp,
+            evidence_ticks: self.evidence_ticks,
+        };
+        decision::rule_tick(rule, importance, score, threshold, evidence)
     }
 
     /// `(name, value)` pairs for the report.

@@ -709,7 +709,9 @@ fn check_scales(r: usize, episodes: usize, scales: Scales<'_>) -> Result<(), Str
 
 #[cfg(test)]
 mod tests {
-    use firmware_like_runtime::decision::{Streak, attribute, fire_detector, rule_tick};
+    use firmware_like_runtime::decision::{
+        RelationshipRule, Streak, attribute, fire_detector, rule_tick,
+    };
     use firmware_like_runtime::report::RelationshipReport;
 
     use super::*;
@@ -801,14 +803,17 @@ mod tests {
                 let rel = &mut tick[k];
                 *rel = RelationshipReport::default();
                 if s.observed[k] {
-                    let tick = rule_tick(
+                    let rule = RelationshipRule {
                         mode,
-                        0.5,
+                        theta_imp: 0.5,
+                        evidence_ticks: ticks,
+                    };
+                    let tick = rule_tick(
+                        rule,
                         s.importance[k],
                         s.score[k],
                         thresholds[k],
                         &mut evidence[k],
-                        ticks,
                     );
                     rel.observed = true;
                     rel.importance = s.importance[k];
