@@ -32,43 +32,60 @@ use crate::method::{
 };
 use crate::metrics::{Confusion, clopper_pearson};
 
+/// Each variant row's name, from one literal: `$full` the gate detector's row
+/// (`RAFAIL (gate, <what>)`), `$what` what the variant adds inside any detector's parentheses
+/// ([`variant_name`]: a weight detector's row is `RAFAIL (weight, <what>)`).
+macro_rules! variant_rows {
+    ($($(#[doc = $doc:literal])* $full:ident, $what:ident = $text:literal;)*) => {
+        $(
+            $(#[doc = $doc])*
+            pub const $full: &str = concat!("RAFAIL (gate, ", $text, ")");
+            #[doc = concat!("What the [`", stringify!($full), "`] row adds to a detector's name.")]
+            pub const $what: &str = $text;
+        )*
+    };
+}
+
+variant_rows! {
+    /// The detector's rule with per-relationship thresholds (the paper's calibration), when the
+    /// bundle is detector-calibrated.
+    RELATIONSHIP_CALIBRATION, RELATIONSHIP_CALIBRATION_WHAT = "relationship calibration";
+    /// The detector's rule with one detector-level threshold, when the bundle is
+    /// relationship-calibrated.
+    DETECTOR_CALIBRATION, DETECTOR_CALIBRATION_WHAT = "detector calibration";
+    /// The same pipeline with the relationship encoder left at its seeded initialisation.
+    UNTRAINED_ENCODER, UNTRAINED_ENCODER_WHAT = "untrained encoder";
+    /// Ablation of the progress regression when the spec sets it: the detector's rule without it.
+    NO_REGRESSION, NO_REGRESSION_WHAT = "no progress regression";
+    /// Ablation of the progress regression when the spec does not set it: the detector's rule
+    /// with it (`detection.progress_regression`).
+    WITH_REGRESSION, WITH_REGRESSION_WHAT = "progress regression";
+    /// Ablation of the persistence when the spec sets one (`persistence_ticks > 1`): the
+    /// detector's rule firing on the first step over the threshold, the paper's instantaneous
+    /// rule.
+    NO_PERSISTENCE, NO_PERSISTENCE_WHAT = "persistence 1";
+    /// Ablation of the persistence when the spec sets none (the paper's rule, the shipped
+    /// specs'): the detector's rule firing once it held on [`STUDIED_PERSISTENCE`] consecutive
+    /// steps.
+    WITH_PERSISTENCE, WITH_PERSISTENCE_WHAT = "persistence 3";
+    /// Ablation of the averaging when the spec sets one (`evidence_ticks > 1`, the shipped
+    /// specs'): the detector's rule on each tick's own gated score, the paper's statistic.
+    NO_EVIDENCE, NO_EVIDENCE_WHAT = "per-tick score";
+    /// Ablation of the averaging when the spec sets none: the detector's rule on the moving
+    /// average of the gated score over [`STUDIED_EVIDENCE`] ticks.
+    WITH_EVIDENCE, WITH_EVIDENCE_WHAT = "averaged over 5 ticks";
+}
+
 /// The gate detector's row (the detector's when the spec's `gate_mode` is `gate`, else its
 /// ablation).
 pub const GATE: &str = "RAFAIL (gate)";
-/// The detector's rule with per-relationship thresholds (the paper's calibration), when the
-/// bundle is detector-calibrated. This and the other variant names below are a gate detector's;
-/// a weight detector's take its name instead (`RAFAIL (weight, relationship calibration)`,
-/// [`variant_name`]).
-pub const RELATIONSHIP_CALIBRATION: &str = "RAFAIL (gate, relationship calibration)";
-/// The detector's rule with one detector-level threshold, when the bundle is
-/// relationship-calibrated.
-pub const DETECTOR_CALIBRATION: &str = "RAFAIL (gate, detector calibration)";
-/// The same pipeline with the relationship encoder left at its seeded initialisation.
-pub const UNTRAINED_ENCODER: &str = "RAFAIL (gate, untrained encoder)";
 /// The weight detector's row, `f = [r * s > theta]` (the detector's when the spec's `gate_mode`
 /// is `weight`, else its ablation).
 pub const WEIGHT: &str = "RAFAIL (weight)";
 /// Ablation: the gate with `theta_imp = 0`.
 pub const THETA_IMP_ZERO: &str = "RAFAIL (theta_imp = 0)";
-/// Ablation of the progress regression when the spec sets it: the detector's rule without it.
-pub const NO_REGRESSION: &str = "RAFAIL (gate, no progress regression)";
-/// Ablation of the progress regression when the spec does not set it: the detector's rule with
-/// it (`detection.progress_regression`).
-pub const WITH_REGRESSION: &str = "RAFAIL (gate, progress regression)";
-/// Ablation of the persistence when the spec sets one (`persistence_ticks > 1`): the detector's
-/// rule firing on the first step over the threshold, the paper's instantaneous rule.
-pub const NO_PERSISTENCE: &str = "RAFAIL (gate, persistence 1)";
-/// Ablation of the persistence when the spec sets none (the paper's rule, the shipped specs'):
-/// the detector's rule firing once it held on [`STUDIED_PERSISTENCE`] consecutive steps.
-pub const WITH_PERSISTENCE: &str = "RAFAIL (gate, persistence 3)";
 /// The persistence of the [`WITH_PERSISTENCE`] row (0.3 s at 10 Hz).
 pub const STUDIED_PERSISTENCE: u16 = 3;
-/// Ablation of the averaging when the spec sets one (`evidence_ticks > 1`, the shipped specs'):
-/// the detector's rule on each tick's own gated score, the paper's statistic.
-pub const NO_EVIDENCE: &str = "RAFAIL (gate, per-tick score)";
-/// Ablation of the averaging when the spec sets none: the detector's rule on the moving
-/// average of the gated score over [`STUDIED_EVIDENCE`] ticks.
-pub const WITH_EVIDENCE: &str = "RAFAIL (gate, averaged over 5 ticks)";
 /// The time constant of the [`WITH_EVIDENCE`] row (0.5 s at 10 Hz).
 pub const STUDIED_EVIDENCE: u16 = 5;
 /// What the combination ablation adds to the detector's name when the detector sums the
@@ -623,7 +640,13 @@ pub fn evaluate_with(
 
     // The other calibration rule's thresholds for the detector's rule, kept for the coverage.
     let other = other_rule(bundle_rule);
-    let other_name = variant_name(&detector_name, &format!("{} calibration", other.as_str()));
+    let other_name = variant_name(
+        &detector_name,
+        match other {
+            CalibrationRule::Relationship => RELATIONSHIP_CALIBRATION_WHAT,
+            CalibrationRule::Detector => DETECTOR_CALIBRATION_WHAT,
+        },
+    );
     let mut other_thresholds: Option<Calibrated> = None;
     if let Some(held) = &held {
         if held.supports(other) {
@@ -898,7 +921,7 @@ fn ablations(detector: Rule, calibration: CalibrationRule) -> Vec<(String, Rule)
     let mut out = Vec::new();
     let (what, persistence_ticks) = other_ticks(
         detector.persistence_ticks,
-        ("persistence 1", "persistence 3"),
+        (NO_PERSISTENCE_WHAT, WITH_PERSISTENCE_WHAT),
         STUDIED_PERSISTENCE,
     );
     out.push((
@@ -910,7 +933,7 @@ fn ablations(detector: Rule, calibration: CalibrationRule) -> Vec<(String, Rule)
     ));
     let (what, evidence_ticks) = other_ticks(
         detector.evidence_ticks,
-        ("per-tick score", "averaged over 5 ticks"),
+        (NO_EVIDENCE_WHAT, WITH_EVIDENCE_WHAT),
         STUDIED_EVIDENCE,
     );
     out.push((
@@ -948,9 +971,9 @@ fn ablations(detector: Rule, calibration: CalibrationRule) -> Vec<(String, Rule)
         ));
     }
     let what = if detector.progress_regression {
-        "no progress regression"
+        NO_REGRESSION_WHAT
     } else {
-        "progress regression"
+        WITH_REGRESSION_WHAT
     };
     out.push((
         variant_name(&base, what),
@@ -1029,7 +1052,7 @@ fn untrained_row(
         ));
     }
     Ok(MethodEval {
-        name: variant_name(detector_name, "untrained encoder"),
+        name: variant_name(detector_name, UNTRAINED_ENCODER_WHAT),
         hyperparameters: hyper,
         verdicts: records.iter().map(|s| detector_verdict(s)).collect(),
     })
