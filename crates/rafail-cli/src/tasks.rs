@@ -127,8 +127,8 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
     let _ = writeln!(
         out,
         "  detection: {} (theta_imp {}) averaged over {} tick(s), fires after {} consecutive \
-         tick(s), alpha {}, calibration {}, relationships combined by {}; progress {}{}; triplet \
-         progress tolerance {}",
+         tick(s), alpha {}, calibration {}, relationships combined by {}; progress {}{}{}; \
+         triplet progress tolerance {}",
         d.gate_mode.as_str(),
         d.theta_imp,
         d.evidence_ticks,
@@ -145,6 +145,11 @@ pub fn describe(out: &mut String, task: &TaskTable, detector_bytes: Option<usize
             (false, _) => "",
             (true, Combine::Sum) => "; the progress drop is one more share of the sum",
             (true, Combine::Max) => "; progress regression rule on",
+        },
+        if d.progress_regression && d.monotone_progress {
+            " (the drop on each tick's own progress)"
+        } else {
+            ""
         },
         task.training.progress_tolerance
     );
@@ -238,5 +243,37 @@ pub fn check_specs(files: &[PathBuf], machine: Option<&Path>) -> ExitCode {
         ExitCode::FAILURE
     } else {
         ExitCode::SUCCESS
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A held progress beside the drop says which progress the drop reads.
+    #[test]
+    fn a_held_progress_beside_the_drop_is_described() {
+        let line = |monotone_progress: bool| {
+            let task = TaskTable {
+                detection: rafail::runtime::tables::Detection {
+                    monotone_progress,
+                    ..rafail::uprighting::TASK.detection
+                },
+                ..rafail::uprighting::TASK
+            };
+            let mut out = String::new();
+            describe(&mut out, &task, None);
+            out.lines()
+                .find(|l| l.trim_start().starts_with("detection:"))
+                .unwrap()
+                .to_string()
+        };
+        assert!(line(false).contains(
+            "progress each tick's own; the progress drop is one more share of the sum; triplet"
+        ));
+        assert!(line(true).contains(
+            "progress the episode's running maximum; the progress drop is one more share of the \
+             sum (the drop on each tick's own progress); triplet"
+        ));
     }
 }
