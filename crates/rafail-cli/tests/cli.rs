@@ -1013,6 +1013,73 @@ fn demo_policy_rolls_out_the_learned_policy_and_adds_its_rows() {
     assert!(inspect.contains("policy heads"), "{inspect}");
 }
 
+/// The Python interpreter for the repository's scripts: `$RAFAIL_PYTHON`, else the workspace's
+/// `.venv/bin/python` when it exists, else `python3`.
+fn python() -> PathBuf {
+    if let Some(python) = std::env::var_os("RAFAIL_PYTHON") {
+        return PathBuf::from(python);
+    }
+    let venv = workspace().join(".venv/bin/python");
+    if venv.exists() {
+        venv
+    } else {
+        PathBuf::from("python3")
+    }
+}
+
+/// `scripts/offline-rules.py --check` on the demo in `tmp/demo`: its replay of the shipped rule
+/// from the records gives the training report's thresholds and every verdict of the detector;
+/// with a spec whose averaging differs from the one the run was built with, the check fails and
+/// says so. Without an interpreter it prints why and passes, unless `RAFAIL_REQUIRE_PYTHON` is
+/// set (CI sets it).
+fn offline_rules_replay_the_demo(tmp: &Path) {
+    let script = workspace().join("scripts/offline-rules.py");
+    let replay = |extra: &[&str]| {
+        Command::new(python())
+            .arg(&script)
+            .arg("demo")
+            .arg("--check")
+            .args(extra)
+            .current_dir(tmp)
+            .output()
+    };
+    let out = match replay(&[]) {
+        Ok(out) => out,
+        Err(e) if std::env::var_os("RAFAIL_REQUIRE_PYTHON").is_none() => {
+            eprintln!("skipping the offline-rules replay: no Python interpreter ({e})");
+            return;
+        }
+        Err(e) => panic!(
+            "RAFAIL_REQUIRE_PYTHON is set and {:?} does not run: {e}",
+            python()
+        ),
+    };
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(
+        stdout.contains(
+            "check: the shipped rule replays the detector's thresholds and all 4 verdicts"
+        ),
+        "{stdout}"
+    );
+    // The same records under a longer average than the spec's: not the detector's record.
+    let spec = std::fs::read_to_string(workspace().join("task-specs/pickplace.toml")).unwrap();
+    let ticks = rafail::pickplace::TASK.detection.evidence_ticks;
+    let line = format!("evidence_ticks = {ticks}");
+    assert!(spec.contains(&line), "{line} not in the pickplace spec");
+    let other = spec.replace(&line, &format!("evidence_ticks = {}", ticks + 2));
+    std::fs::create_dir_all(tmp.join("other-specs")).unwrap();
+    std::fs::write(tmp.join("other-specs/pickplace.toml"), other).unwrap();
+    let out = replay(&["--specs", "other-specs"]).unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("the replay is not the detector's record") && stderr.contains("theta "),
+        "{stderr}"
+    );
+}
+
 #[test]
 fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
     let tmp = scratch("cli-demo");
@@ -1074,6 +1141,8 @@ fn demo_quick_writes_a_consistent_report_and_eval_refuses_calibration_data() {
             "{task}/{method}: {acc} vs {again}"
         );
     }
+
+    offline_rules_replay_the_demo(&tmp);
 
     // `rafail eval` on the rollouts writes a report; on the calibration demos it is refused.
     let ok = run(&[

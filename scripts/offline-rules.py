@@ -1,0 +1,534 @@
+#!/usr/bin/env python3
+"""Offline alarm rules: the shipped detector's rule recomputed from a run's records, and the
+temporal variants of README rows 56-60 calibrated the same way on the same records.
+
+A run is what `rafail demo --out RUN` writes (one seed, or `RUN/seed-N/` for several): per task
+the training report (`<task>/training-report/report.json`, whose `calibration_traces` are the
+held-out records the deployed threshold was calibrated on) and the rollouts' records
+(`report/steps.csv`, `report/episodes.csv`; or `<task>/eval/` as `rafail eval --out` writes).
+Nothing is retrained: each rule replays the recorded scores, importances and progress, so a
+variant takes seconds instead of a `rafail demo`.
+
+    offline-rules.py RUN [RUN ...]                  the shipped rule, per seed and task, pooled
+    offline-rules.py RUN --check                    ... and fail unless it is the detector's own
+    offline-rules.py RUN --rule persistence --ticks 5
+    offline-rules.py RUN --rule stall-rule --tasks pouring
+    offline-rules.py RUN --ceiling                  oracle thresholds and AUROC (a diagnostic)
+
+The shipped rule (task-specs, `combine = "sum"`, `calibration = "detector"`): per relationship
+the gated score (`gate_mode`, `theta_imp`) averaged over `evidence_ticks` (0 added while
+unobserved), over its scale `c_k`, summed; plus the progress drop below the episode's peak over
+the held-out demonstrations' largest drop `D` (leave-one-out in calibration) when
+`progress_regression` is on; the alarm when the sum exceeds the conformal quantile `theta` of
+the held-out episodes' maxima. Other spec settings are refused with the reason.
+
+Standard library only (Python 3.8+; `tomllib` when present, else the spec's flat [detection]
+table is read line by line).
+"""
+import argparse
+import collections
+import csv
+import json
+import math
+import os
+import sys
+
+TASKS = ("pickplace", "pouring", "uprighting")
+RULES = ("shipped", "persistence", "stall-share", "stall-rule", "unseen", "end-check")
+# Relative distance from theta within which an f32 runtime and this f64 replay may disagree.
+ROUNDING = 1e-4
+
+
+class Refused(Exception):
+    """An input this tool cannot replay exactly; the message says why."""
+
+
+# ----------------------------------------------------------------------------- inputs
+
+def read_detection(spec_path):
+    """The [detection] table of a task spec, with the parser's defaults for absent keys."""
+    try:
+        text = open(spec_path, encoding="utf-8").read()
+    except OSError as e:
+        raise Refused(f"{spec_path}: {e.strerror}")
+    try:
+        import tomllib
+        table = tomllib.loads(text).get("detection", {})
+    except ImportError:
+        table = _flat_table(text, "detection")
+    defaults = {"gate_mode": "gate", "theta_imp": 0.5, "alpha": 0.1, "persistence_ticks": 1,
+                "evidence_ticks": 1, "progress_regression": False, "monotone_progress": False,
+                "calibration": "relationship", "combine": "max"}
+    return {k: table.get(k, v) for k, v in defaults.items()}
+
+
+def _flat_table(text, name):
+    """`key = value` lines of `[name]` (strings, booleans, numbers), comments dropped."""
+    table, inside = {}, False
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line.startswith("["):
+            inside = line == f"[{name}]"
+        elif inside and "=" in line:
+            key, value = (x.strip() for x in line.split("=", 1))
+            if value.startswith('"'):
+                table[key] = value.strip('"')
+            elif value in ("true", "false"):
+                table[key] = value == "true"
+            else:
+                table[key] = float(value) if "." in value else int(value)
+    return table
+
+
+def check_supported(task, det, report):
+    """Refuses what the replay does not implement, naming the setting."""
+    wanted = {"combine": "sum", "calibration": "detector", "persistence_ticks": 1,
+              "monotone_progress": False}
+    for key, value in wanted.items():
+        if det[key] != value:
+            raise Refused(f"{task}: detection.{key} = {det[key]!r}; this replay implements "
+                          f"{key} = {value!r} (the shipped rule)")
+    if det["gate_mode"] not in ("gate", "weight", "none"):
+        raise Refused(f"{task}: unknown detection.gate_mode {det['gate_mode']!r}")
+    for key in ("calibration_traces", "fold_scales", "scales", "alpha", "detector_threshold"):
+        if report.get(key) is None:
+            raise Refused(f"{task}: the training report has no {key!r} (train with "
+                          "split.method = \"cross-fit\" and the detector calibration rule)")
+    if report.get("combine") not in (None, "sum") or report.get("calibration_rule") not in (None, "detector"):
+        raise Refused(f"{task}: the training report was calibrated with combine = "
+                      f"{report.get('combine')!r}, rule {report.get('calibration_rule')!r}")
+
+
+Step = collections.namedtuple("Step", "progress observed score importance")
+
+
+def _float(text):
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
+
+
+def read_rollouts(steps_csv, episodes_csv, task, method):
+    """The rollouts' per-step records and, per episode, (success, mode, the detector's verdict)."""
+    by_episode = collections.defaultdict(lambda: collections.defaultdict(dict))
+    with open(steps_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            if row["task"] == task:
+                by_episode[int(row["episode"])][int(row["step"])][row["relationship"]] = row
+    episodes = {}
+    for episode, steps in by_episode.items():
+        seq = []
+        for step in sorted(steps):
+            rels = list(steps[step].values())
+            seq.append(Step(_float(rels[0]["progress"]), [r["observed"] == "true" for r in rels],
+                            [_float(r["score"]) for r in rels], [_float(r["importance"]) for r in rels]))
+        episodes[episode] = seq
+    outcomes = {}
+    with open(episodes_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            if row["task"] == task and row["method"] == method:
+                outcomes[int(row["episode"])] = (row["success"] == "true", row["mode"],
+                                                 row["predicted_failure"] == "true")
+    missing = sorted(set(episodes) - set(outcomes))
+    if missing:
+        raise Refused(f"{task}: episodes {missing[:5]} have steps but no {method!r} row in {episodes_csv}")
+    return episodes, outcomes
+
+
+TaskRun = collections.namedtuple("TaskRun", "seed task det report traces episodes outcomes")
+
+
+def discover(run, specs):
+    """Every (seed, task) with a training report under `run`, as TaskRun."""
+    seeds = sorted(d for d in os.listdir(run) if d.startswith("seed-") and os.path.isdir(os.path.join(run, d)))
+    found = []
+    for seed in seeds or ["."]:
+        base = os.path.normpath(os.path.join(run, seed))
+        for task in TASKS:
+            report_path = os.path.join(base, task, "training-report", "report.json")
+            if not os.path.isfile(report_path):
+                continue
+            records = os.path.join(base, "report")
+            if not os.path.isfile(os.path.join(records, "steps.csv")):
+                records = os.path.join(base, task, "eval")
+            steps_csv, episodes_csv = (os.path.join(records, n) for n in ("steps.csv", "episodes.csv"))
+            for path in (steps_csv, episodes_csv):
+                if not os.path.isfile(path):
+                    raise Refused(f"{path}: missing (run `rafail eval` or `rafail demo` first)")
+            report = json.load(open(report_path))
+            det = read_detection(os.path.join(specs, f"{task}.toml"))
+            check_supported(task, det, report)
+            traces = [[Step(t["progress"] if t["progress"] is not None else math.nan, t["observed"],
+                            [math.nan if x is None else x for x in t["score"]],
+                            [math.nan if x is None else x for x in t["importance"]]) for t in tr]
+                      for tr in report["calibration_traces"]]
+            if det["progress_regression"] != (report.get("progress_threshold") is not None):
+                print(f"offline-rules: note: {base} {task}: the training report was calibrated "
+                      f"{'without' if det['progress_regression'] else 'with'} a progress threshold; "
+                      f"replaying {os.path.join(specs, task + '.toml')}'s rule (progress_regression = "
+                      f"{str(det['progress_regression']).lower()}), not the detector's own",
+                      file=sys.stderr)
+            method = f"RAFAIL ({det['gate_mode']})"
+            episodes, outcomes = read_rollouts(steps_csv, episodes_csv, task, method)
+            found.append(TaskRun(seed if seed != "." else os.path.basename(os.path.normpath(run)),
+                                 task, det, report, traces, episodes, outcomes))
+    if not found:
+        raise Refused(f"{run}: no <task>/training-report/report.json (a `rafail demo --out` directory?)")
+    return found
+
+
+# ----------------------------------------------------------------------------- series
+
+def gated(det, importance, score):
+    mode = det["gate_mode"]
+    if mode == "weight":
+        return importance * score
+    if mode == "gate":
+        return score if importance > det["theta_imp"] else 0.0
+    return score
+
+
+def summed_series(steps, scales, det):
+    """sum_k e_k(t) / c_k: each relationship's averaged gated score, 0 where unobserved."""
+    n = det["evidence_ticks"]
+    evidence = [0.0] * len(scales)
+    out = []
+    for s in steps:
+        total = 0.0
+        for k, c in enumerate(scales):
+            x = gated(det, s.importance[k], s.score[k]) if s.observed[k] else 0.0
+            if math.isnan(x):
+                continue
+            evidence[k] = x if n <= 1 else evidence[k] + (x - evidence[k]) / n
+            if s.observed[k]:
+                total += evidence[k] / c
+        out.append(total)
+    return out
+
+
+def progress_average(steps, n):
+    """The progress moving average (started at the first tick's value; NaN changes nothing)."""
+    average, out = None, []
+    for s in steps:
+        p = s.progress
+        if not math.isnan(p):
+            average = p if average is None or n <= 1 else average + (p - average) / n
+        out.append(average)
+    return out
+
+
+def drops(steps, n):
+    """The progress average below its running maximum (the runtime's ProgressRegression)."""
+    peak, out = None, []
+    for a in progress_average(steps, n):
+        if a is not None:
+            peak = a if peak is None else max(peak, a)
+        out.append(0.0 if peak is None else peak - a)
+    return out
+
+
+def stalls(steps, n, delta):
+    """Ticks since the progress average last rose more than `delta` above its level then."""
+    level, since, out = None, 0, []
+    for a in progress_average(steps, n):
+        if a is not None and (level is None or a > level + delta):
+            level, since = a, 0
+        else:
+            since += 1
+        out.append(since)
+    return out
+
+
+def unseen_runs(steps):
+    """Per tick, per relationship, the current run of unobserved ticks."""
+    run, out = None, []
+    for s in steps:
+        run = [0 if o else r + 1 for o, r in zip(s.observed, run or [0] * len(s.observed))]
+        out.append(run)
+    return out
+
+
+def final_peak(steps, n):
+    peaks = [a for a in progress_average(steps, n) if a is not None]
+    return max(peaks) if peaks else math.nan
+
+
+# ----------------------------------------------------------------------------- rules
+
+def quantile(values, alpha):
+    """The ceil((n+1)(1-alpha))-th smallest value, clamped to the largest."""
+    n = len(values)
+    x = (n + 1) * (1 - alpha)
+    rank = int(round(x)) if abs(x - round(x)) < 1e-9 else math.ceil(x)
+    return sorted(values)[min(rank, n) - 1]
+
+
+def leave_one_out(values):
+    """unit(i): the largest of the values other than the i-th (all of them for i None)."""
+    def unit(i):
+        rest = [v for j, v in enumerate(values) if j != i] if len(values) > 1 else values
+        return max(max(rest, default=0.0), sys.float_info.min)
+    return unit
+
+
+def windowed_min(series, k):
+    return [min(series[t - k + 1:t + 1]) if t + 1 >= k else -math.inf for t in range(len(series))]
+
+
+class Rule:
+    """A detector statistic calibrated on the held-out records: `fit` returns theta and the
+    statistic a rollout is scored with; the alarm is any tick above theta."""
+
+    def __init__(self, args):
+        self.args = args
+
+    def base(self, tr, i, steps, scales):
+        """The shipped statistic: the sum, plus the drop share with progress_regression."""
+        series = summed_series(steps, scales, tr.det)
+        if tr.det["progress_regression"]:
+            unit = self.drop_unit(i)
+            series = [s + d / unit for s, d in zip(series, drops(steps, tr.det["evidence_ticks"]))]
+        return series
+
+    def prepare(self, tr):
+        n = tr.det["evidence_ticks"]
+        self.drop_unit = leave_one_out([max(drops(t, n), default=0.0) for t in tr.traces])
+
+    def statistic(self, tr, i, steps, scales):
+        return self.base(tr, i, steps, scales)
+
+    def fit(self, tr):
+        self.prepare(tr)
+        folds = tr.report["fold_scales"]
+        maxima = [max(self.statistic(tr, i, t, folds[i]), default=0.0) for i, t in enumerate(tr.traces)]
+        theta = quantile(maxima, tr.report["alpha"])
+        return theta, lambda steps: self.statistic(tr, None, steps, tr.report["scales"])
+
+
+class Persistence(Rule):
+    """Row 56: the statistic held for `--ticks` consecutive ticks (their minimum)."""
+
+    def statistic(self, tr, i, steps, scales):
+        return windowed_min(self.base(tr, i, steps, scales), self.args.ticks)
+
+
+class StallShare(Rule):
+    """Row 57: plus `--weight` x the progress stall over the held-out largest (leave-one-out)."""
+
+    def prepare(self, tr):
+        super().prepare(tr)
+        n = tr.det["evidence_ticks"]
+        self.stall_unit = leave_one_out([max(stalls(t, n, self.args.delta)) for t in tr.traces])
+
+    def statistic(self, tr, i, steps, scales):
+        unit = self.stall_unit(i)
+        st = stalls(steps, tr.det["evidence_ticks"], self.args.delta)
+        return [a + self.args.weight * b / unit for a, b in zip(self.base(tr, i, steps, scales), st)]
+
+
+class MaxWithShipped(Rule):
+    """A second statistic in units of the shipped theta, `max(sum, theta_sum x extra)`,
+    calibrated again on the held-out records (rows 58-59)."""
+
+    def extra(self, tr, i, steps):
+        raise NotImplementedError
+
+    def fit(self, tr):
+        theta0, _ = Rule.fit(self, tr)
+        self.theta0 = theta0
+        return Rule.fit(self, tr)
+
+    def prepare(self, tr):
+        Rule.prepare(self, tr)
+        self.prepare_extra(tr)
+
+    def statistic(self, tr, i, steps, scales):
+        base = self.base(tr, i, steps, scales)
+        if not hasattr(self, "theta0"):
+            return base
+        return [max(a, self.theta0 * b) for a, b in zip(base, self.extra(tr, i, steps))]
+
+
+class StallRule(MaxWithShipped):
+    """Row 58: the progress stall over the held-out largest (leave-one-out) as a rule of its own."""
+
+    def prepare_extra(self, tr):
+        n = tr.det["evidence_ticks"]
+        self.stall_unit = leave_one_out([max(stalls(t, n, self.args.delta)) for t in tr.traces])
+
+    def extra(self, tr, i, steps):
+        unit = self.stall_unit(i)
+        return [b / unit for b in stalls(steps, tr.det["evidence_ticks"], self.args.delta)]
+
+
+class UnseenRule(MaxWithShipped):
+    """Row 59: a relationship every held-out demonstration sees, unseen for longer than in any
+    of them (its longest unobserved run, leave-one-out)."""
+
+    def prepare_extra(self, tr):
+        r = len(tr.report["scales"])
+        runs = [unseen_runs(t) for t in tr.traces]
+        self.seen = [k for k in range(r) if all(any(s.observed[k] for s in t) for t in tr.traces)]
+        self.units = {k: leave_one_out([max(x[k] for x in rs) for rs in runs]) for k in self.seen}
+
+    def extra(self, tr, i, steps):
+        return [max([run[k] / max(1.0, self.units[k](i)) for k in self.seen] or [0.0])
+                for run in unseen_runs(steps)]
+
+
+class EndCheck(Rule):
+    """Row 60: the shipped rule, or an episode ending below every held-out demonstration's
+    progress peak (not a statistic over time: applied on the episode's last tick)."""
+
+    def fit(self, tr):
+        theta, score = Rule.fit(self, tr)
+        n = tr.det["evidence_ticks"]
+        lowest = min(final_peak(t, n) for t in tr.traces)
+        def scored(steps):
+            series = score(steps)
+            if final_peak(steps, n) < lowest:
+                series = series[:-1] + [math.inf]
+            return series
+        return theta, scored
+
+
+RULE_CLASSES = {"shipped": Rule, "persistence": Persistence, "stall-share": StallShare,
+                "stall-rule": StallRule, "unseen": UnseenRule, "end-check": EndCheck}
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+def balanced_accuracy(c):
+    p, n = c["tp"] + c["fn"], c["fp"] + c["tn"]
+    if p == 0 or n == 0:
+        return math.nan
+    return 100 * (c["tp"] / p + c["tn"] / n) / 2
+
+
+def score_task(tr, rule):
+    theta, score = rule.fit(tr)
+    counts, maxima = collections.Counter(), {}
+    for episode, steps in tr.episodes.items():
+        success, mode, _ = tr.outcomes[episode]
+        m = max(score(steps), default=-math.inf)
+        maxima[episode] = m
+        alarm = m > theta
+        counts[("fp" if success else "tp") if alarm else ("tn" if success else "fn")] += 1
+        if success and mode == "harmless":
+            counts["harmless"] += 1
+            counts["harmless_fp"] += alarm
+    return theta, counts, maxima
+
+
+def check(tr, rule, theta, maxima):
+    """Problems where the replay of the shipped rule is not the detector's record."""
+    problems = []
+    recorded = tr.report["detector_threshold"]
+    if abs(theta - recorded) > ROUNDING * abs(recorded):
+        problems.append(f"theta {theta:.7g}, the training report's {recorded:.7g}")
+    if tr.det["progress_regression"]:
+        expected, recorded = theta * rule.drop_unit(None), tr.report.get("progress_threshold")
+        if recorded is None or abs(expected - recorded) > ROUNDING * abs(recorded):
+            problems.append(f"progress threshold {expected:.7g}, the training report's {recorded}")
+    for episode, m in sorted(maxima.items()):
+        verdict = tr.outcomes[episode][2]
+        if (m > theta) != verdict and abs(m - theta) > ROUNDING * abs(theta):
+            problems.append(f"episode {episode}: replayed maximum {m:.6g} against theta {theta:.6g}, "
+                            f"the detector {'alarmed' if verdict else 'did not alarm'}")
+    return problems
+
+
+def auroc(maxima, outcomes):
+    pos = [m for e, m in maxima.items() if not outcomes[e][0]]
+    neg = [m for e, m in maxima.items() if outcomes[e][0]]
+    if not pos or not neg:
+        return math.nan
+    return sum((p > q) + 0.5 * (p == q) for p in pos for q in neg) / (len(pos) * len(neg))
+
+
+def oracle_counts(maxima, outcomes):
+    """The confusion counts at the threshold that maximises this task's balanced accuracy."""
+    best = None
+    for t in sorted(set(maxima.values())) + [-math.inf]:
+        c = collections.Counter()
+        for e, m in maxima.items():
+            success = outcomes[e][0]
+            c[("fp" if success else "tp") if m > t else ("tn" if success else "fn")] += 1
+        ba = balanced_accuracy(c)
+        if best is None or ba > best[0]:
+            best = (ba, c)
+    return best[1]
+
+
+def main(argv=None):
+    here = os.path.dirname(os.path.abspath(__file__))
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", help="`rafail demo --out` directories")
+    parser.add_argument("--rule", choices=RULES, default="shipped")
+    parser.add_argument("--tasks", default=",".join(TASKS),
+                        help="tasks the rule applies to; the others keep the shipped rule")
+    parser.add_argument("--ticks", type=int, default=5, help="persistence: consecutive ticks")
+    parser.add_argument("--weight", type=float, default=1.0, help="stall-share: weight of the share")
+    parser.add_argument("--delta", type=float, default=0.0,
+                        help="stall: the rise of the progress average that ends a stall")
+    parser.add_argument("--specs", default=os.path.normpath(os.path.join(here, "..", "task-specs")),
+                        help="task-spec directory the run was built with")
+    parser.add_argument("--check", action="store_true",
+                        help="fail unless the shipped rule replays the detector's thresholds and verdicts")
+    parser.add_argument("--ceiling", action="store_true",
+                        help="also each task's oracle threshold (chosen on the rollouts) and AUROC")
+    args = parser.parse_args(argv)
+    if args.ticks < 1 or args.weight < 0 or args.delta < 0:
+        parser.error("--ticks must be >= 1, --weight and --delta >= 0")
+    if args.check and args.rule != "shipped":
+        parser.error("--check replays the shipped rule; leave --rule out")
+    chosen = set(args.tasks.split(","))
+    if not chosen <= set(TASKS):
+        parser.error(f"--tasks: unknown {sorted(chosen - set(TASKS))}; tasks are {', '.join(TASKS)}")
+    try:
+        runs = [tr for run in args.runs for tr in discover(run, args.specs)]
+    except (Refused, OSError, ValueError, KeyError, TypeError, IndexError) as e:
+        print(f"offline-rules: {e}", file=sys.stderr)
+        return 2
+    per_seed = collections.OrderedDict()
+    oracle = collections.OrderedDict()
+    lines, problems = [], []
+    for tr in runs:
+        name = args.rule if tr.task in chosen else "shipped"
+        rule = RULE_CLASSES[name](args)
+        theta, counts, maxima = score_task(tr, rule)
+        per_seed.setdefault(tr.seed, collections.Counter()).update(counts)
+        line = (f"  {tr.seed:>8} {tr.task:<11} {name:<12} BA {balanced_accuracy(counts):5.1f}  "
+                f"TP {counts['tp']:3} FN {counts['fn']:3} FP {counts['fp']:3} TN {counts['tn']:3}  theta {theta:.4g}")
+        if args.ceiling:
+            oc = oracle_counts(maxima, tr.outcomes)
+            oracle.setdefault(tr.seed, collections.Counter()).update(oc)
+            line += f"  AUROC {auroc(maxima, tr.outcomes):.3f}  oracle BA {balanced_accuracy(oc):5.1f}"
+        lines.append(line)
+        if args.check:
+            problems += [f"{tr.seed} {tr.task}: {p}" for p in check(tr, rule, theta, maxima)]
+    total = sum(per_seed.values(), collections.Counter())
+    bas = [balanced_accuracy(c) for c in per_seed.values()]
+    print(f"rule {args.rule} on {', '.join(sorted(chosen))}: mean {sum(bas) / len(bas):.1f} "
+          f"({' / '.join(f'{b:.1f}' for b in bas)}) pooled over tasks per seed; "
+          f"TPR {100 * total['tp'] / max(1, total['tp'] + total['fn']):.1f} "
+          f"FPR {100 * total['fp'] / max(1, total['fp'] + total['tn']):.1f} "
+          f"harmless {total['harmless_fp']}/{total['harmless']}")
+    if args.ceiling:
+        obas = [balanced_accuracy(c) for c in oracle.values()]
+        print(f"oracle thresholds per task (a diagnostic, not a detector): mean {sum(obas) / len(obas):.1f} "
+              f"({' / '.join(f'{b:.1f}' for b in obas)})")
+    print("\n".join(lines))
+    if args.check:
+        if problems:
+            print("the replay is not the detector's record:\n  " + "\n  ".join(problems), file=sys.stderr)
+            return 1
+        print(f"check: the shipped rule replays the detector's thresholds and all "
+              f"{sum(len(tr.episodes) for tr in runs)} verdicts (within {ROUNDING:g} of theta)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
