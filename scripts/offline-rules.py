@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Offline alarm rules: the shipped detector's rule recomputed from a run's records, and the
-temporal variants of README rows 56-60 calibrated the same way on the same records.
+temporal variants of README rows 56-62 calibrated the same way on the same records.
 
 A run is what `rafail demo --out RUN` writes (one seed, or `RUN/seed-N/` for several): per task
 the training report (`<task>/training-report/report.json`, whose `calibration_traces` are the
@@ -34,7 +34,8 @@ import os
 import sys
 
 TASKS = ("pickplace", "pouring", "uprighting")
-RULES = ("shipped", "persistence", "stall-share", "stall-rule", "unseen", "end-check")
+RULES = ("shipped", "persistence", "stall-share", "stall-rule", "unseen", "end-check",
+         "importance-hold", "drop-rule")
 # Relative distance from theta within which an f32 runtime and this f64 replay may disagree.
 ROUNDING = 1e-4
 
@@ -393,8 +394,42 @@ class EndCheck(Rule):
         return theta, scored
 
 
+class ImportanceHold(Rule):
+    """Row 61: each relationship's importance held at its largest over the last `--ticks`."""
+
+    def base(self, tr, i, steps, scales):
+        return super().base(tr, i, held_importance(steps, self.args.ticks), scales)
+
+    def prepare(self, tr):
+        held = [held_importance(t, self.args.ticks) for t in tr.traces]
+        n = tr.det["evidence_ticks"]
+        self.drop_unit = leave_one_out([max(drops(t, n), default=0.0) for t in held])
+
+
+def held_importance(steps, ticks):
+    out = []
+    for t, s in enumerate(steps):
+        window = steps[max(0, t - ticks + 1):t + 1]
+        out.append(s._replace(importance=[max(w.importance[k] for w in window)
+                                          for k in range(len(s.importance))]))
+    return out
+
+
+class DropRule(MaxWithShipped):
+    """Row 62: the progress drop over the held-out largest as a rule of its own beside the sum
+    (which keeps it as a share), `max(sum, theta_sum x drop / D)`, recalibrated."""
+
+    def prepare_extra(self, tr):
+        pass
+
+    def extra(self, tr, i, steps):
+        unit = self.drop_unit(i)
+        return [d / unit for d in drops(steps, tr.det["evidence_ticks"])]
+
+
 RULE_CLASSES = {"shipped": Rule, "persistence": Persistence, "stall-share": StallShare,
-                "stall-rule": StallRule, "unseen": UnseenRule, "end-check": EndCheck}
+                "stall-rule": StallRule, "unseen": UnseenRule, "end-check": EndCheck,
+                "importance-hold": ImportanceHold, "drop-rule": DropRule}
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -469,7 +504,8 @@ def main(argv=None):
     parser.add_argument("--rule", choices=RULES, default="shipped")
     parser.add_argument("--tasks", default=",".join(TASKS),
                         help="tasks the rule applies to; the others keep the shipped rule")
-    parser.add_argument("--ticks", type=int, default=5, help="persistence: consecutive ticks")
+    parser.add_argument("--ticks", type=int, default=5,
+                        help="persistence: consecutive ticks; importance-hold: the window")
     parser.add_argument("--weight", type=float, default=1.0, help="stall-share: weight of the share")
     parser.add_argument("--delta", type=float, default=0.0,
                         help="stall: the rise of the progress average that ends a stall")
