@@ -34,8 +34,9 @@ import os
 import sys
 
 TASKS = ("pickplace", "pouring", "uprighting")
-RULES = ("shipped", "persistence", "stall-share", "stall-rule", "unseen", "end-check",
-         "importance-hold", "drop-rule")
+RULES = ("shipped", "heldout-units", "progress-band", "cusum", "unobserved-share",
+         "persistence", "stall-share", "stall-rule", "unseen", "end-check", "importance-hold",
+         "drop-rule")
 # Relative distance from theta within which an f32 runtime and this f64 replay may disagree.
 ROUNDING = 1e-4
 
@@ -307,6 +308,156 @@ class Rule:
         return theta, lambda steps: self.statistic(tr, None, steps, tr.report["scales"])
 
 
+def relationship_maxima(steps, scales, det):
+    """Per relationship, the episode's largest averaged gated score over its scale."""
+    n = det["evidence_ticks"]
+    evidence, top = [0.0] * len(scales), [0.0] * len(scales)
+    for s in steps:
+        for k, c in enumerate(scales):
+            x = gated(det, s.importance[k], s.score[k]) if s.observed[k] else 0.0
+            if math.isnan(x):
+                continue
+            evidence[k] = x if n <= 1 else evidence[k] + (x - evidence[k]) / n
+            if s.observed[k]:
+                top[k] = max(top[k], evidence[k] / c)
+    return top
+
+
+def nearest_rank(values, q):
+    values = sorted(values)
+    return values[min(len(values) - 1, max(0, math.ceil(q * len(values)) - 1))]
+
+
+class HeldoutUnits(Rule):
+    """Row 47: each share over `f_k`, the `--quantile` of the relationship's own episode maxima
+    over the other calibration episodes (leave-one-out), floored at `--floor`."""
+
+    def prepare(self, tr):
+        super().prepare(tr)
+        folds = tr.report["fold_scales"]
+        self.maxima = [relationship_maxima(t, folds[i], tr.det) for i, t in enumerate(tr.traces)]
+
+    def factors(self, i):
+        others = [m for j, m in enumerate(self.maxima) if j != i] or self.maxima
+        return [max(nearest_rank([m[k] for m in others], self.args.quantile), self.args.floor, 1e-3)
+                for k in range(len(others[0]))]
+
+    def base(self, tr, i, steps, scales):
+        return super().base(tr, i, steps, [c * f for c, f in zip(scales, self.factors(i))])
+
+
+class ProgressBand(Rule):
+    """Row 48: the shipped statistic over a band on the progress axis (FAIL-Detect's CP band
+    indexed by the 5-tick progress average instead of time): `y / mu(p)` (`--band ratio`) or
+    `(y - mu(p)) / s(p)` (`--band z`), mu and s per `--bins` bin (a bin with fewer than 20 ticks
+    takes the pooled ones) or Gaussian-kernel smoothed (`--kernel H`, on a 51-point grid), from
+    the other calibration episodes (leave-one-out); s floored at 0.1 of its mean."""
+
+    GRID = 51
+
+    def series(self, tr, i, steps, scales):
+        keys = progress_average(steps, tr.det["evidence_ticks"])
+        return [(min(1.0, max(0.0, p if p is not None else 0.0)), y)
+                for p, y in zip(keys, Rule.statistic(self, tr, i, steps, scales))]
+
+    def band(self, points):
+        ys = [y for _, y in points]
+        mean = sum(ys) / len(ys)
+        spread = (sum((y - mean) ** 2 for y in ys) / len(ys)) ** 0.5
+        if self.args.kernel > 0:
+            cells = []
+            for g in range(self.GRID):
+                at = g / (self.GRID - 1)
+                w = [math.exp(-0.5 * ((p - at) / self.args.kernel) ** 2) for p, _ in points]
+                total = sum(w)
+                if total <= 1e-9:
+                    cells.append((1.0, 1.0))
+                    continue
+                m = sum(wi * y for wi, (_, y) in zip(w, points)) / total
+                v = sum(wi * y * y for wi, (_, y) in zip(w, points)) / total - m * m
+                cells.append((m, max(v, 0.0) ** 0.5))
+            floor = 0.1 * sum(sd for _, sd in cells) / len(cells)
+        else:
+            binned = [[] for _ in range(self.args.bins)]
+            for p, y in points:
+                binned[min(self.args.bins - 1, int(p * self.args.bins))].append(y)
+            cells = []
+            for b in binned:
+                if len(b) < 20:
+                    cells.append((mean, spread))
+                    continue
+                m = sum(b) / len(b)
+                cells.append((m, (sum((y - m) ** 2 for y in b) / len(b)) ** 0.5))
+            floor = 0.1 * spread
+        return [(m, max(sd, floor)) for m, sd in cells]
+
+    def normalised(self, series, band):
+        out = []
+        for p, y in series:
+            if self.args.kernel > 0:
+                m, sd = band[int(round(p * (self.GRID - 1)))]
+            else:
+                m, sd = band[min(self.args.bins - 1, int(p * self.args.bins))]
+            out.append((y - m) / sd if self.args.band == "z" else y / max(m, 1e-6))
+        return out
+
+    def fit(self, tr):
+        self.prepare(tr)
+        folds = tr.report["fold_scales"]
+        held = [self.series(tr, i, t, folds[i]) for i, t in enumerate(tr.traces)]
+        maxima = []
+        for i, ser in enumerate(held):
+            band = self.band([x for j, other in enumerate(held) if j != i for x in other])
+            maxima.append(max(self.normalised(ser, band)))
+        theta = quantile(maxima, tr.report["alpha"])
+        band = self.band([x for ser in held for x in ser])
+        return theta, lambda steps: self.normalised(
+            self.series(tr, None, steps, tr.report["scales"]), band)
+
+
+class Cusum(Rule):
+    """Row 51: each relationship's average replaced by a CUSUM of its gated share,
+    `S_k = max(0, S_k + g_k / c_k - kappa)`, summed over `--scale`, plus the drop share."""
+
+    def base(self, tr, i, steps, scales):
+        total, out = [0.0] * len(scales), []
+        for s in steps:
+            for k, c in enumerate(scales):
+                x = gated(tr.det, s.importance[k], s.score[k]) / c if s.observed[k] else 0.0
+                if not math.isnan(x):
+                    total[k] = max(0.0, total[k] + x - self.args.kappa)
+            out.append(sum(total) / self.args.scale)
+        if tr.det["progress_regression"]:
+            unit = self.drop_unit(i)
+            out = [a + d / unit for a, d in zip(out, drops(steps, tr.det["evidence_ticks"]))]
+        return out
+
+
+class UnobservedShare(Rule):
+    """Row 52: plus, per relationship, its importance averaged over `--ticks` on the ticks it is
+    unobserved, over the others' largest (leave-one-out, floored at 0.05); summed or the largest
+    (`--combine`)."""
+
+    def unobserved(self, steps):
+        u, out = None, []
+        for s in steps:
+            u = [x + ((r if not o else 0.0) - x) / self.args.ticks
+                 for x, r, o in zip(u or [0.0] * len(s.observed), s.importance, s.observed)]
+            out.append(u)
+        return out
+
+    def prepare(self, tr):
+        super().prepare(tr)
+        self.maxima = [[max(x) for x in zip(*self.unobserved(t))] for t in tr.traces]
+
+    def statistic(self, tr, i, steps, scales):
+        others = [m for j, m in enumerate(self.maxima) if j != i] or self.maxima
+        units = [max(max(m[k] for m in others), 0.05) for k in range(len(others[0]))]
+        pick = sum if self.args.combine == "sum" else max
+        return [a + pick(x / unit for x, unit in zip(u, units))
+                for a, u in zip(self.base(tr, i, steps, scales), self.unobserved(steps))]
+
+
 class Persistence(Rule):
     """Row 56: the statistic held for `--ticks` consecutive ticks (their minimum)."""
 
@@ -427,7 +578,8 @@ class DropRule(MaxWithShipped):
         return [d / unit for d in drops(steps, tr.det["evidence_ticks"])]
 
 
-RULE_CLASSES = {"shipped": Rule, "persistence": Persistence, "stall-share": StallShare,
+RULE_CLASSES = {"shipped": Rule, "heldout-units": HeldoutUnits, "progress-band": ProgressBand,
+                "cusum": Cusum, "unobserved-share": UnobservedShare, "persistence": Persistence, "stall-share": StallShare,
                 "stall-rule": StallRule, "unseen": UnseenRule, "end-check": EndCheck,
                 "importance-hold": ImportanceHold, "drop-rule": DropRule}
 
@@ -506,6 +658,16 @@ def main(argv=None):
                         help="tasks the rule applies to; the others keep the shipped rule")
     parser.add_argument("--ticks", type=int, default=5,
                         help="persistence: consecutive ticks; importance-hold: the window")
+    parser.add_argument("--quantile", type=float, default=1.0, help="heldout-units: quantile of the maxima")
+    parser.add_argument("--floor", type=float, default=1.0, help="heldout-units: smallest unit")
+    parser.add_argument("--bins", type=int, default=3, help="progress-band: progress bins")
+    parser.add_argument("--kernel", type=float, default=0.0,
+                        help="progress-band: Gaussian bandwidth in progress (0: bins)")
+    parser.add_argument("--band", choices=("ratio", "z"), default="ratio", help="progress-band: form")
+    parser.add_argument("--kappa", type=float, default=1.5, help="cusum: the allowance per tick")
+    parser.add_argument("--scale", type=float, default=20.0, help="cusum: the sum's divisor")
+    parser.add_argument("--combine", choices=("sum", "max"), default="max",
+                        help="unobserved-share: over the relationships")
     parser.add_argument("--weight", type=float, default=1.0, help="stall-share: weight of the share")
     parser.add_argument("--delta", type=float, default=0.0,
                         help="stall: the rise of the progress average that ends a stall")
@@ -516,8 +678,10 @@ def main(argv=None):
     parser.add_argument("--ceiling", action="store_true",
                         help="also each task's oracle threshold (chosen on the rollouts) and AUROC")
     args = parser.parse_args(argv)
-    if args.ticks < 1 or args.weight < 0 or args.delta < 0:
-        parser.error("--ticks must be >= 1, --weight and --delta >= 0")
+    if args.ticks < 1 or args.bins < 1 or min(args.weight, args.delta, args.kernel, args.kappa) < 0:
+        parser.error("--ticks and --bins must be >= 1; --weight, --delta, --kernel, --kappa >= 0")
+    if not 0 < args.quantile <= 1 or args.scale <= 0:
+        parser.error("--quantile must be in (0, 1], --scale > 0")
     if args.check and args.rule != "shipped":
         parser.error("--check replays the shipped rule; leave --rule out")
     chosen = set(args.tasks.split(","))
@@ -567,4 +731,9 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except BrokenPipeError:
+        # A closed stdout (`| head`) ends the run quietly.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(0)
