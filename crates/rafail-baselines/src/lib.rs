@@ -954,10 +954,12 @@ impl Fitted {
         } else {
             format!(
                 "scene triplets (positive: same progress bin, other demo; negatives: other bin \
-                 same demo, other bin other demo; bins of the progress tolerance on the bundle \
-                 estimator's progress; importance weights 1); {} steps x {} anchors (4 clouds \
-                 each), Adam {}, margin {}, yaw +-{} deg, jitter {} m ({}); trained once on the \
-                 {} training demonstrations (as RAFAIL's encoder under cross-fitting)",
+                 same demo, other bin other demo, at least {} bin(s) from the anchor's; bins of \
+                 the progress tolerance on the bundle estimator's progress; importance weights \
+                 1); {} steps x {} anchors (4 clouds each), Adam {}, margin {}, yaw +-{} deg, \
+                 jitter {} m ({}); trained once on the {} training demonstrations (as RAFAIL's \
+                 encoder under cross-fitting)",
+                enc.negative_gap_bins,
                 enc.steps,
                 enc.anchors,
                 enc.learning_rate,

@@ -16,7 +16,7 @@
 //! # Scene triplet rule
 //! An anchor (demo `d`, frame `t`, progress bin `b`) with one positive, the same bin in another
 //! demonstration, and two negatives: another bin of the same demonstration, another bin of
-//! another demonstration. Bins are the task's `progress_tolerance` wide, on the progress the
+//! another demonstration (bins at least `encoder.negative_gap_bins` from the anchor's). Bins are the task's `progress_tolerance` wide, on the progress the
 //! deployed detector uses (the bundle's estimator). Importance weights are 1 (the ablation
 //! uses no importance), so the loss is `mean_j max(0, d(a, +) - d(a, -_j) + m_rel)`.
 //!
@@ -140,13 +140,16 @@ pub fn scene_cloud(
 /// Observed frames per (demo, progress bin).
 struct Bins {
     bins: usize,
+    /// Smallest distance in bins between an anchor and its negatives
+    /// (`encoder.negative_gap_bins`).
+    gap: usize,
     /// `[demo][bin] -> frames`.
     frames: Vec<Vec<Vec<usize>>>,
     bin_of: Vec<Vec<usize>>,
 }
 
 impl Bins {
-    fn new(demos: &[SceneClouds], progress: &[Vec<f32>], tolerance: f32) -> Bins {
+    fn new(demos: &[SceneClouds], progress: &[Vec<f32>], tolerance: f32, gap: usize) -> Bins {
         let bins = (1.0 / tolerance).ceil().max(1.0) as usize;
         let mut frames = vec![vec![Vec::new(); bins]; demos.len()];
         let mut bin_of = Vec::with_capacity(demos.len());
@@ -164,12 +167,14 @@ impl Bins {
         }
         Bins {
             bins,
+            gap: gap.max(1),
             frames,
             bin_of,
         }
     }
 
-    /// A frame of `demo` in bin `same` (Some) or in any bin but `other` (Some).
+    /// A frame of `demo` in bin `same` (Some) or in a bin at least `gap` bins from `other`
+    /// (Some).
     fn pick(
         &self,
         rng: &mut ChaCha8Rng,
@@ -178,7 +183,9 @@ impl Bins {
         other: Option<usize>,
     ) -> Option<usize> {
         let candidates: Vec<&Vec<usize>> = (0..self.bins)
-            .filter(|&b| same.is_none_or(|s| s == b) && other.is_none_or(|o| o != b))
+            .filter(|&b| {
+                same.is_none_or(|s| s == b) && other.is_none_or(|o| b.abs_diff(o) >= self.gap)
+            })
             .map(|b| &self.frames[demo][b])
             .filter(|f| !f.is_empty())
             .collect();
@@ -247,7 +254,7 @@ pub fn train_scene_encoder(
     let ad = device.clone().autodiff();
     let encoder = seeded_init(&ad, seed ^ 0x5ce4_e000, || PairEncoder::new(shapes, &ad));
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005c_e4e0);
-    let bins = Bins::new(demos, progress, tolerance);
+    let bins = Bins::new(demos, progress, tolerance, config.negative_gap_bins);
     let training = TripletTraining {
         config,
         points: SCENE_POINTS,

@@ -196,6 +196,7 @@ impl TrainConfig {
         self.progress.validate()?;
         let positive = [
             ("encoder.anchors", self.encoder.anchors),
+            ("encoder.negative_gap_bins", self.encoder.negative_gap_bins),
             ("rnd.batch", self.rnd.batch),
             ("estimator.batch", self.estimator.batch),
             ("annotation.pairs", self.annotation.pairs),
@@ -278,6 +279,11 @@ mod tests {
         assert!(err.contains("rnd.learning_rate"), "{err}");
         let err = TrainConfig::from_toml("[calibration]\nscale_quantile = 0.0\n").unwrap_err();
         assert!(err.contains("calibration.scale_quantile"), "{err}");
+        let err = TrainConfig::from_toml("[encoder]\nnegative_gap_bins = 0\n").unwrap_err();
+        assert!(
+            err.contains("encoder.negative_gap_bins must be at least 1"),
+            "{err}"
+        );
         let config = TrainConfig::from_toml("[variants]\nuntrained_encoder = false\n").unwrap();
         assert!(!config.variants.untrained_encoder);
         assert!(TrainConfig::default().variants.untrained_encoder);

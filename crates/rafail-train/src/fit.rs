@@ -48,6 +48,11 @@ pub struct EncoderConfig {
     pub yaw_deg: f32,
     /// Augmentation: Gaussian jitter of every point, metres (depth noise).
     pub jitter_m: f32,
+    /// The "other progress" negatives come from progress bins (of the spec's
+    /// `training.progress_tolerance`) at least this many bins from the anchor's. 1 (the
+    /// default) takes any other bin, the adjacent one included, so a frame at p = 0.101 can be
+    /// a negative for an anchor at 0.099; 2 leaves the adjacent bins out.
+    pub negative_gap_bins: usize,
 }
 
 impl Default for EncoderConfig {
@@ -59,6 +64,7 @@ impl Default for EncoderConfig {
             margin: 0.2,
             yaw_deg: 10.0,
             jitter_m: 0.002,
+            negative_gap_bins: 1,
         }
     }
 }
@@ -159,6 +165,8 @@ struct Sample {
 /// Frames per (demo, relationship, progress bin) where the relationship is observed.
 struct BinIndex {
     bins: usize,
+    /// Smallest distance in bins between an anchor and its "other progress" negatives.
+    gap: usize,
     relationships: usize,
     /// `[demo][rel][bin] -> frames`.
     frames: Vec<Vec<Vec<Vec<usize>>>>,
@@ -166,7 +174,7 @@ struct BinIndex {
 }
 
 impl BinIndex {
-    fn new(demos: &[EpisodeData], labels: &[FrameLabels], tolerance: f32) -> BinIndex {
+    fn new(demos: &[EpisodeData], labels: &[FrameLabels], tolerance: f32, gap: usize) -> BinIndex {
         let bins = (1.0 / tolerance).ceil().max(1.0) as usize;
         let relationships = demos.first().map_or(0, |d| d.relationships);
         let mut frames = vec![vec![vec![Vec::new(); bins]; relationships]; demos.len()];
@@ -188,6 +196,7 @@ impl BinIndex {
         }
         BinIndex {
             bins,
+            gap: gap.max(1),
             relationships,
             frames,
             bin_of,
@@ -200,10 +209,13 @@ impl BinIndex {
         demo: usize,
         rel: usize,
         same_bin: Option<usize>,
-        other_bin: Option<usize>,
+        far_from: Option<usize>,
     ) -> Option<usize> {
         let candidates: Vec<&Vec<usize>> = (0..self.bins)
-            .filter(|&b| same_bin.is_none_or(|s| s == b) && other_bin.is_none_or(|o| o != b))
+            .filter(|&b| {
+                same_bin.is_none_or(|s| s == b)
+                    && far_from.is_none_or(|o| b.abs_diff(o) >= self.gap)
+            })
             .map(|b| &self.frames[demo][rel][b])
             .filter(|f| !f.is_empty())
             .collect();
@@ -247,7 +259,8 @@ impl BinIndex {
             return None;
         }
         let k1 = others[rng.random_range(0..others.len())];
-        // Negative 2: same relationship, other progress, same demonstration.
+        // Negative 2: same relationship, other progress (`gap` bins or more away), same
+        // demonstration.
         let t2 = self.pick(rng, d, k, None, Some(bin))?;
         // Negative 3: same relationship, other progress, other demonstration.
         let d3 = other(rng);
@@ -351,7 +364,7 @@ pub fn train_encoder(
     let ad = device.clone().autodiff();
     let encoder = initial_encoder(&ad, shapes, seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4c0_de00);
-    let index = BinIndex::new(demos, labels, tolerance);
+    let index = BinIndex::new(demos, labels, tolerance, config.negative_gap_bins);
     let mut curve = LossCurve {
         name: "encoder".into(),
         total: Vec::new(),
@@ -843,6 +856,51 @@ mod tests {
             images: None,
             true_progress: None,
             true_importance: None,
+        }
+    }
+
+    /// Two demonstrations of 20 frames, one relationship observed everywhere, progress rising
+    /// linearly over 10 bins of 0.1 (two frames per bin).
+    fn binned_demos() -> (Vec<EpisodeData>, Vec<FrameLabels>) {
+        let frames = 20;
+        let demo = |episode| EpisodeData {
+            episode,
+            observed: vec![true; frames],
+            ..episode_of(frames)
+        };
+        let labels = FrameLabels {
+            progress: (0..frames)
+                .map(|t| (t as f32 + 0.5) / frames as f32)
+                .collect(),
+            importance: vec![1.0; frames],
+        };
+        (vec![demo(0), demo(1)], vec![labels.clone(), labels])
+    }
+
+    fn episode_of(frames: usize) -> EpisodeData {
+        EpisodeData {
+            frames,
+            ..episode(vec![0.0; frames])
+        }
+    }
+
+    #[test]
+    fn other_progress_negatives_keep_the_gap_from_the_anchors_bin() {
+        let (demos, labels) = binned_demos();
+        for gap in [1, 2, 3] {
+            let index = BinIndex::new(&demos, &labels, 0.1, gap);
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let mut distances = std::collections::BTreeSet::new();
+            for _ in 0..2000 {
+                let anchor_bin = rng.random_range(0..index.bins);
+                let frame = index
+                    .pick(&mut rng, 1, 0, None, Some(anchor_bin))
+                    .expect("a far bin has frames");
+                let bin = index.bin_of[1][frame];
+                distances.insert(bin.abs_diff(anchor_bin));
+            }
+            assert_eq!(distances.first(), Some(&gap), "gap {gap}: {distances:?}");
+            assert_eq!(distances.last(), Some(&9), "gap {gap}: {distances:?}");
         }
     }
 
