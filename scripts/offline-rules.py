@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Offline alarm rules: the shipped detector's rule recomputed from a run's records, and the
-temporal variants of README rows 56-62 calibrated the same way on the same records.
+variants of README rows 47-62 calibrated the same way on the same records.
 
 A run is what `rafail demo --out RUN` writes (one seed, or `RUN/seed-N/` for several): per task
 the training report (`<task>/training-report/report.json`, whose `calibration_traces` are the
@@ -31,6 +31,7 @@ import csv
 import json
 import math
 import os
+import struct
 import sys
 
 TASKS = ("pickplace", "pouring", "uprighting")
@@ -39,6 +40,7 @@ RULES = ("shipped", "heldout-units", "progress-band", "cusum", "unobserved-share
          "drop-rule")
 # Relative distance from theta within which an f32 runtime and this f64 replay may disagree.
 ROUNDING = 1e-4
+F32_MIN_POSITIVE = 2.0 ** -126
 
 
 class Refused(Exception):
@@ -96,6 +98,12 @@ def check_supported(task, det, report):
         if report.get(key) is None:
             raise Refused(f"{task}: the training report has no {key!r} (train with "
                           "split.method = \"cross-fit\" and the detector calibration rule)")
+    if any("tick_progress" in step for trace in report["calibration_traces"] for step in trace):
+        raise Refused(f"{task}: the held-out records hold progress (monotone_progress); this "
+                      "replay implements each tick's own progress")
+    if any(c.get("ungated_fallback") for c in report.get("calibration", [])):
+        raise Refused(f"{task}: the threshold fell back to the ungated statistic (nothing passed "
+                      "the gate); this replay implements the gated one")
     if report.get("combine") not in (None, "sum") or report.get("calibration_rule") not in (None, "detector"):
         raise Refused(f"{task}: the training report was calibrated with combine = "
                       f"{report.get('combine')!r}, rule {report.get('calibration_rule')!r}")
@@ -111,8 +119,9 @@ def _float(text):
         return math.nan
 
 
-def read_rollouts(steps_csv, episodes_csv, task, method):
-    """The rollouts' per-step records and, per episode, (success, mode, the detector's verdict)."""
+def read_rollouts(steps_csv, episodes_csv, task, method, names):
+    """The rollouts' per-step records (relationships in the order of `names`, the training
+    report's) and, per episode, (success, mode, the detector's verdict)."""
     by_episode = collections.defaultdict(lambda: collections.defaultdict(dict))
     with open(steps_csv, newline="") as f:
         for row in csv.DictReader(f):
@@ -122,7 +131,10 @@ def read_rollouts(steps_csv, episodes_csv, task, method):
     for episode, steps in by_episode.items():
         seq = []
         for step in sorted(steps):
-            rels = list(steps[step].values())
+            if set(steps[step]) != set(names):
+                raise Refused(f"{steps_csv}: {task} episode {episode} step {step} has relationships "
+                              f"{sorted(steps[step])}, the training report {names}")
+            rels = [steps[step][name] for name in names]
             seq.append(Step(_float(rels[0]["progress"]), [r["observed"] == "true" for r in rels],
                             [_float(r["score"]) for r in rels], [_float(r["importance"]) for r in rels]))
         episodes[episode] = seq
@@ -171,9 +183,11 @@ def discover(run, specs):
                       f"replaying {os.path.join(specs, task + '.toml')}'s rule (progress_regression = "
                       f"{str(det['progress_regression']).lower()}), not the detector's own",
                       file=sys.stderr)
-            method = f"RAFAIL ({det['gate_mode']})"
-            episodes, outcomes = read_rollouts(steps_csv, episodes_csv, task, method)
-            found.append(TaskRun(seed if seed != "." else os.path.basename(os.path.normpath(run)),
+            method = "RAFAIL (no gate)" if det["gate_mode"] == "none" else f"RAFAIL ({det['gate_mode']})"
+            names = [c["name"] for c in report["calibration"]]
+            episodes, outcomes = read_rollouts(steps_csv, episodes_csv, task, method, names)
+            label = os.path.normpath(run) if seed == "." else os.path.join(os.path.normpath(run), seed)
+            found.append(TaskRun(label,
                                  task, det, report, traces, episodes, outcomes))
     if not found:
         raise Refused(f"{run}: no <task>/training-report/report.json (a `rafail demo --out` directory?)")
@@ -203,7 +217,7 @@ def summed_series(steps, scales, det):
             if math.isnan(x):
                 continue
             evidence[k] = x if n <= 1 else evidence[k] + (x - evidence[k]) / n
-            if s.observed[k]:
+            if s.observed[k] and not math.isnan(evidence[k]):
                 total += evidence[k] / c
         out.append(total)
     return out
@@ -259,7 +273,9 @@ def final_peak(steps, n):
 # ----------------------------------------------------------------------------- rules
 
 def quantile(values, alpha):
-    """The ceil((n+1)(1-alpha))-th smallest value, clamped to the largest."""
+    """The ceil((n+1)(1-alpha))-th smallest value, clamped to the largest (alpha as the f32 the
+    bundle keeps, so the rank is the runtime's `quantile_rank`)."""
+    alpha = struct.unpack("f", struct.pack("f", alpha))[0]
     n = len(values)
     x = (n + 1) * (1 - alpha)
     rank = int(round(x)) if abs(x - round(x)) < 1e-9 else math.ceil(x)
@@ -270,7 +286,7 @@ def leave_one_out(values):
     """unit(i): the largest of the values other than the i-th (all of them for i None)."""
     def unit(i):
         rest = [v for j, v in enumerate(values) if j != i] if len(values) > 1 else values
-        return max(max(rest, default=0.0), sys.float_info.min)
+        return max(max(rest, default=0.0), F32_MIN_POSITIVE)
     return unit
 
 
@@ -657,7 +673,8 @@ def main(argv=None):
     parser.add_argument("--tasks", default=",".join(TASKS),
                         help="tasks the rule applies to; the others keep the shipped rule")
     parser.add_argument("--ticks", type=int, default=5,
-                        help="persistence: consecutive ticks; importance-hold: the window")
+                        help="persistence: consecutive ticks; importance-hold: the window; "
+                             "unobserved-share: the average's time constant")
     parser.add_argument("--quantile", type=float, default=1.0, help="heldout-units: quantile of the maxima")
     parser.add_argument("--floor", type=float, default=1.0, help="heldout-units: smallest unit")
     parser.add_argument("--bins", type=int, default=3, help="progress-band: progress bins")
@@ -698,7 +715,11 @@ def main(argv=None):
     for tr in runs:
         name = args.rule if tr.task in chosen else "shipped"
         rule = RULE_CLASSES[name](args)
-        theta, counts, maxima = score_task(tr, rule)
+        try:
+            theta, counts, maxima = score_task(tr, rule)
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            print(f"offline-rules: {tr.seed} {tr.task}: malformed records ({e!r})", file=sys.stderr)
+            return 2
         per_seed.setdefault(tr.seed, collections.Counter()).update(counts)
         line = (f"  {tr.seed:>8} {tr.task:<11} {name:<12} BA {balanced_accuracy(counts):5.1f}  "
                 f"TP {counts['tp']:3} FN {counts['fn']:3} FP {counts['fp']:3} TN {counts['tn']:3}  theta {theta:.4g}")
@@ -707,11 +728,17 @@ def main(argv=None):
             oracle.setdefault(tr.seed, collections.Counter()).update(oc)
             line += f"  AUROC {auroc(maxima, tr.outcomes):.3f}  oracle BA {balanced_accuracy(oc):5.1f}"
         lines.append(line)
-        if args.check:
-            problems += [f"{tr.seed} {tr.task}: {p}" for p in check(tr, rule, theta, maxima)]
+        if name == "shipped":
+            found = check(tr, rule, theta, maxima)
+            problems += [f"{tr.seed} {tr.task}: {p}" for p in found]
+            if found and not args.check:
+                print(f"offline-rules: note: {tr.seed} {tr.task}: the replay of the shipped rule is "
+                      "not this run's detector (another spec or build?); --check lists why",
+                      file=sys.stderr)
     total = sum(per_seed.values(), collections.Counter())
     bas = [balanced_accuracy(c) for c in per_seed.values()]
-    print(f"rule {args.rule} on {', '.join(sorted(chosen))}: mean {sum(bas) / len(bas):.1f} "
+    applied = sorted(chosen & {tr.task for tr in runs}) or ["none of the run's tasks"]
+    print(f"rule {args.rule} on {', '.join(applied)}: mean {sum(bas) / len(bas):.1f} "
           f"({' / '.join(f'{b:.1f}' for b in bas)}) pooled over tasks per seed; "
           f"TPR {100 * total['tp'] / max(1, total['tp'] + total['fn']):.1f} "
           f"FPR {100 * total['fp'] / max(1, total['fp'] + total['tn']):.1f} "
