@@ -256,6 +256,12 @@ def stalls(steps, n, delta):
     return out
 
 
+def stall_unit(tr, delta):
+    """The held-out demonstrations' largest stall, leave-one-out (rows 57-58)."""
+    n = tr.det["evidence_ticks"]
+    return leave_one_out([max(stalls(t, n, delta)) for t in tr.traces])
+
+
 def unseen_runs(steps):
     """Per tick, per relationship, the current run of unobserved ticks."""
     run, out = None, []
@@ -486,8 +492,7 @@ class StallShare(Rule):
 
     def prepare(self, tr):
         super().prepare(tr)
-        n = tr.det["evidence_ticks"]
-        self.stall_unit = leave_one_out([max(stalls(t, n, self.args.delta)) for t in tr.traces])
+        self.stall_unit = stall_unit(tr, self.args.delta)
 
     def statistic(self, tr, i, steps, scales):
         unit = self.stall_unit(i)
@@ -522,8 +527,7 @@ class StallRule(MaxWithShipped):
     """Row 58: the progress stall over the held-out largest (leave-one-out) as a rule of its own."""
 
     def prepare_extra(self, tr):
-        n = tr.det["evidence_ticks"]
-        self.stall_unit = leave_one_out([max(stalls(t, n, self.args.delta)) for t in tr.traces])
+        self.stall_unit = stall_unit(tr, self.args.delta)
 
     def extra(self, tr, i, steps):
         unit = self.stall_unit(i)
@@ -566,11 +570,6 @@ class ImportanceHold(Rule):
 
     def base(self, tr, i, steps, scales):
         return super().base(tr, i, held_importance(steps, self.args.ticks), scales)
-
-    def prepare(self, tr):
-        held = [held_importance(t, self.args.ticks) for t in tr.traces]
-        n = tr.det["evidence_ticks"]
-        self.drop_unit = leave_one_out([max(drops(t, n), default=0.0) for t in held])
 
 
 def held_importance(steps, ticks):
